@@ -418,12 +418,12 @@ def _validate_time(t, source, rows, row_word, min_rows):
         i = int(bad[0])
         if dt[i] == 0.0:
             raise RecordingError(
-                f"{source}, {row_word} {rows[i + 1]}: duplicate time stamp {t[i + 1]!r} "
+                f"{source}, {row_word} {rows[i + 1]}: duplicate time stamp {float(t[i + 1])!r} "
                 f"(same as {row_word} {rows[i]}); time stamps must increase strictly"
             )
         raise RecordingError(
-            f"{source}, {row_word} {rows[i + 1]}: non-monotone time stamp {t[i + 1]!r} is before "
-            f"{t[i]!r} on {row_word} {rows[i]}; time stamps must increase strictly"
+            f"{source}, {row_word} {rows[i + 1]}: non-monotone time stamp {float(t[i + 1])!r} "
+            f"is before {float(t[i])!r} on {row_word} {rows[i]}; time stamps must increase strictly"
         )
 
 
@@ -432,7 +432,7 @@ def _check_finite(arr, names, source, rows, row_word):
     if bad.any():
         r, c = np.argwhere(bad)[0]
         raise RecordingError(
-            f"{source}, {row_word} {rows[r]}: value {arr[r, c]!r} in column {names[c]!r} is "
+            f"{source}, {row_word} {rows[r]}: value {float(arr[r, c])!r} in column {names[c]!r} is "
             f"NaN or infinite"
         )
 
