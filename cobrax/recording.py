@@ -437,10 +437,11 @@ def _check_finite(arr, names, source, rows, row_word):
         )
 
 
-def _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, quat_tol):
-    _check_finite(t[:, None], ["t"], source, rows, row_word)
-    _check_finite(pos, ["x", "y", "z"], source, rows, row_word)
-    _check_finite(quat, ["qw", "qx", "qy", "qz"], source, rows, row_word)
+def _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, quat_tol, names=TRAJ_KEYS):
+    """``names``: the 8 column names in TRAJ_KEYS order, for messages."""
+    _check_finite(t[:, None], names[:1], source, rows, row_word)
+    _check_finite(pos, names[1:4], source, rows, row_word)
+    _check_finite(quat, names[4:], source, rows, row_word)
     _validate_time(t, source, rows, row_word, min_rows)
     norm = np.linalg.norm(quat, axis=1)
     bad = np.flatnonzero(np.abs(norm - 1.0) > quat_tol)
@@ -453,9 +454,11 @@ def _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, quat_tol
     return t, pos, quat / norm[:, None]
 
 
-def _finish_trajectory(t, pos, quat, source, rows, row_word, units, check_units, min_rows, tol):
+def _finish_trajectory(
+    t, pos, quat, source, rows, row_word, units, check_units, min_rows, tol, names
+):
     lscale, tscale, _ = parse_units(units)
-    t, pos, quat = _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, tol)
+    t, pos, quat = _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, tol, names)
     t = t * tscale
     pos = pos * lscale
     if check_units:
@@ -535,6 +538,7 @@ def read_tum(
         check_units,
         min_rows,
         quat_tol,
+        ("t", "tx", "ty", "tz", "qw", "qx", "qy", "qz"),
     )
 
 
@@ -693,7 +697,7 @@ def read_mocap_csv(
     """
     source = str(path)
     cols = _pose_columns(columns, quat_order)
-    _, _, data, lines = _read_csv_table(path, delimiter, cols, source)
+    _, names, data, lines = _read_csv_table(path, delimiter, cols, source)
     return _finish_trajectory(
         data[:, 0],
         data[:, 1:4],
@@ -705,6 +709,7 @@ def read_mocap_csv(
         check_units,
         min_rows,
         quat_tol,
+        names,
     )
 
 

@@ -77,9 +77,17 @@ def _bilinear(sp: SurfaceParams, xy):
     return h, n
 
 
-def make_surface(kind: str = "flat", *, incline_deg: float = 0.0, incline_dir_deg: float = 0.0,
-                 z0: float = 0.0, heightmap: np.ndarray | None = None,
-                 origin=(0.0, 0.0), spacing: float = 0.02, dtype=None):
+def make_surface(
+    kind: str = "flat",
+    *,
+    incline_deg: float = 0.0,
+    incline_dir_deg: float = 0.0,
+    z0: float = 0.0,
+    heightmap: np.ndarray | None = None,
+    origin=(0.0, 0.0),
+    spacing: float = 0.02,
+    dtype=None,
+):
     """Build a (Surface, SurfaceParams) pair on the host.
 
     kind: "flat", "incline" (plane tilted by ``incline_deg`` so that it descends along the
@@ -97,8 +105,9 @@ def make_surface(kind: str = "flat", *, incline_deg: float = 0.0, incline_dir_de
             raise ValueError("terrain.surface: kind 'heightmap' needs a height map array")
         hmap = np.asarray(heightmap, dtype=float)
         if hmap.ndim != 2 or min(hmap.shape) < 2:
-            raise ValueError(f"terrain.heightmap: expected a 2-D array of at least 2x2, got "
-                             f"shape {hmap.shape}")
+            raise ValueError(
+                f"terrain.heightmap: expected a 2-D array of at least 2x2, got shape {hmap.shape}"
+            )
         if not np.all(np.isfinite(hmap)):
             raise ValueError("terrain.heightmap: contains NaN or Inf")
         if spacing <= 0:
@@ -106,8 +115,9 @@ def make_surface(kind: str = "flat", *, incline_deg: float = 0.0, incline_dir_de
         normal = np.array([0.0, 0.0, 1.0])
         surf = Surface("heightmap")
     else:
-        raise ValueError(f"terrain.surface: unknown kind {kind!r}; expected flat, incline or "
-                         "heightmap")
+        raise ValueError(
+            f"terrain.surface: unknown kind {kind!r}; expected flat, incline or heightmap"
+        )
     sp = SurfaceParams(
         normal=jnp.asarray(normal, dtype),
         z0=jnp.asarray(z0, dtype),

@@ -1,0 +1,170 @@
+"""One simulated world: robot kinematics → ground forces → servo commands → MJX dynamics.
+
+:class:`Simulator` is static structure (the robot's MJX model, the ground model, log sizes);
+:class:`SimParams` holds every traced parameter (gait, command table, ground law / soil), so
+``jax.grad`` and ``jax.vmap`` act on it directly. One world per function; batch with
+``jax.vmap(sim.rollout, in_axes=(axes, None))`` at the edge (:mod:`cobrax.batch`).
+
+The step is MuJoCo's forward pass split open, so the ground forces see the kinematics of the
+current state and no work is done twice::
+
+    fwd_position, fwd_velocity   (kinematics, com, inertia, bias forces at q_n, v_n)
+    ground.step                  (per-link wrench from the state at t_n  → xfrc_applied)
+    servo set-point              (rate-limited gait command → ctrl)
+    fwd_actuation, fwd_acceleration, euler   (semi-implicit Euler to q_{n+1}, v_{n+1})
+
+MJX's constraint solver and contacts are disabled in the model, so this is differentiable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from cobrax.contact.base import Kinematics, TerrainOutput
+from cobrax.gait import CommandTable, GaitParams, joint_targets, table_targets
+from cobrax.robot import Robot
+
+
+class SimParams(NamedTuple):
+    """gait: GaitParams or None; table: CommandTable or None (exactly one is set); ground: the
+    ground model's params pytree."""
+
+    gait: GaitParams | None
+    table: CommandTable | None
+    ground: Any
+
+
+class SimState(NamedTuple):
+    data: mjx.Data
+    ground: Any
+    target: jax.Array  # (n_joints,) servo set-point
+
+
+class Log(NamedTuple):
+    """Samples at the logging rate; leading axis n_log (then batch axes if vmapped)."""
+
+    t: jax.Array  # (n_log,)
+    xpos: jax.Array  # (n_log, nlink, 3) link body-frame origins (link 0 = head)
+    xquat: jax.Array  # (n_log, nlink, 4) w, x, y, z
+    com: jax.Array  # (n_log, 3) whole-robot centre of mass
+    q: jax.Array  # (n_log, n_joints)
+    qd: jax.Array  # (n_log, n_joints)
+    ctrl: jax.Array  # (n_log, n_joints) servo set-points
+    torque: jax.Array  # (n_log, n_joints) actuator torques
+    wrench: jax.Array  # (n_log, nlink, 6)
+    normal_force: jax.Array  # (n_log, nlink)
+    in_contact: jax.Array  # (n_log, nlink)
+    penetration: jax.Array  # (n_log, nlink)
+    peak_normal: jax.Array  # (n_log, nlink) max normal force since the previous sample
+
+
+def kinematics(robot: Robot, d: mjx.Data) -> Kinematics:
+    """Per-link Kinematics from MJX data after fwd_position/fwd_velocity."""
+    b, gid = robot.link_body, robot.link_geom
+    com = d.xipos[b]
+    cvel = d.cvel[b]
+    ref = d.subtree_com[robot.root_body]
+    omega, lin = cvel[:, :3], cvel[:, 3:]
+    vel = lin + jnp.cross(omega, com - ref)
+    return Kinematics(center=d.geom_xpos[gid], rot=d.geom_xmat[gid], com=com, vel=vel, omega=omega)
+
+
+@dataclass(frozen=True)
+class Simulator:
+    robot: Robot
+    ground: Any  # a GroundModel
+    log_every: int  # integrator steps per log sample
+    n_log: int  # number of log samples
+
+    @property
+    def dt(self) -> float:
+        return self.robot.cfg.dt
+
+    @property
+    def n_steps(self) -> int:
+        return self.log_every * self.n_log
+
+    def init(self, params: SimParams, qpos0) -> SimState:
+        m = self.robot.mjx_model
+        d = mjx.make_data(m)
+        d = d.replace(qpos=jnp.asarray(qpos0, d.qpos.dtype))
+        nj = self.robot.cfg.n_joints
+        return SimState(
+            data=d, ground=self.ground.init(params.ground), target=jnp.zeros((nj,), d.qpos.dtype)
+        )
+
+    def command(self, params: SimParams, t):
+        if params.table is not None:
+            return table_targets(params.table, t)
+        return joint_targets(params.gait, t)
+
+    def step(self, params: SimParams, state: SimState) -> tuple[SimState, TerrainOutput]:
+        new, out, _ = self._step(params, state)
+        return new, out
+
+    def _step(self, params: SimParams, state: SimState):
+        """Returns (next state, ground output, data at t_n with kinematics and actuation)."""
+        m = self.robot.mjx_model
+        cfg = self.robot.cfg
+        d = mjx.fwd_position(m, state.data)
+        d = mjx.fwd_velocity(m, d)
+        kin = kinematics(self.robot, d)
+        shape = self.robot.link_shape(d.qpos.dtype)
+        out, ground = self.ground.step(params.ground, state.ground, kin, shape, self.dt)
+        xfrc = d.xfrc_applied.at[self.robot.link_body].set(out.wrench.astype(d.qpos.dtype))
+        cmd = self.command(params, d.time).astype(d.qpos.dtype)
+        dmax = cfg.speed_limit * self.dt
+        target = state.target + jnp.clip(cmd - state.target, -dmax, dmax)
+        d = d.replace(xfrc_applied=xfrc, ctrl=target)
+        d = mjx.fwd_actuation(m, d)
+        d = mjx.fwd_acceleration(m, d)
+        d = d.replace(qacc=d.qacc_smooth)
+        d_now = d
+        d = mjx.euler(m, d)
+        return SimState(data=d, ground=ground, target=target), out, d_now
+
+    def _sample(self, d: mjx.Data, out: TerrainOutput, peak) -> Log:
+        b = self.robot.link_body
+        mass = self.robot.mjx_model.body_mass[b]
+        com = jnp.sum(d.xipos[b] * mass[:, None], 0) / jnp.sum(mass)
+        return Log(
+            t=d.time,
+            xpos=d.xpos[b],
+            xquat=d.xquat[b],
+            com=com,
+            q=d.qpos[7:],
+            qd=d.qvel[6:],
+            ctrl=d.ctrl,
+            torque=d.actuator_force,
+            wrench=out.wrench,
+            normal_force=out.normal_force,
+            in_contact=out.in_contact,
+            penetration=out.penetration,
+            peak_normal=peak,
+        )
+
+    def rollout(self, params: SimParams, state: SimState, checkpoint: bool = False):
+        """Run ``n_steps``; returns (final state, Log). Each sample is the state at the start of
+        a log interval with the ground output of that step; ``peak_normal`` is the maximum over
+        the interval. ``checkpoint`` rematerialises each interval in the backward pass (memory
+        ∝ n_log instead of n_steps)."""
+
+        def inner(carry, _):
+            st, peak = carry
+            new, out = self.step(params, st)
+            return (new, jnp.maximum(peak, out.normal_force)), None
+
+        def outer(st, _):
+            new, out, d_now = self._step(params, st)
+            (new, peak), _ = jax.lax.scan(
+                inner, (new, out.normal_force), None, length=self.log_every - 1
+            )
+            return new, self._sample(d_now, out, peak)
+
+        body = jax.checkpoint(outer) if checkpoint else outer
+        return jax.lax.scan(body, state, None, length=self.n_log)

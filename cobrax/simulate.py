@@ -1,0 +1,193 @@
+"""From a validated Config to a Simulator, its parameters and outputs on disk."""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax import io
+from cobrax.config import Config, to_dict
+from cobrax.contact.compliant import CompliantGround, CompliantParams
+from cobrax.contact.ground import make_surface
+from cobrax.contact.rigid import RigidGround, RigidParams
+from cobrax.gait import make_gait, read_command_csv
+from cobrax.robot import build_robot, initial_qpos, model_from_urdf
+from cobrax.rollout import Log, SimParams, Simulator
+from cobrax.summary import plot_summary, summarize
+
+
+class Simulation(NamedTuple):
+    sim: Simulator
+    params: SimParams
+    qpos0: np.ndarray
+    cfg: Config
+
+
+def _dtype(cfg: Config):
+    if cfg.sim.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    return jnp.float32
+
+
+def make_ground(cfg: Config, robot, dtype):
+    """(static ground model, traced ground params) for the config's terrain section."""
+    t = cfg.terrain
+    s = t.surface
+    hmap = None
+    if s.kind == "heightmap":
+        hmap = np.load(s.heightmap, allow_pickle=False)
+    surf, sp = make_surface(
+        s.kind,
+        incline_deg=s.incline_deg,
+        incline_dir_deg=s.incline_dir_deg,
+        z0=s.z0,
+        heightmap=hmap,
+        origin=tuple(s.origin),
+        spacing=s.spacing,
+        dtype=dtype,
+    )
+    a = lambda x: jnp.asarray(x, dtype)
+    npt = robot.cfg.contact_points
+    if t.model == "rigid":
+        r = t.rigid
+        params = RigidParams(
+            k=a(r.k),
+            b=a(r.b),
+            w=a(r.w),
+            mu_s=a(r.mu_s),
+            mu_d=a(r.mu_d),
+            v_crit=a(r.v_crit),
+            surface=sp,
+        )
+        return RigidGround(surf, npt, r.implicit), params
+    if t.model == "compliant":
+        c = t.compliant
+        params = CompliantParams(
+            k_n=a(c.k_n),
+            d_n=a(c.d_n),
+            k_t=a(c.k_t),
+            d_t=a(c.d_t),
+            mu=a(c.mu),
+            alpha=a(c.alpha),
+            eps_v=a(c.eps_v),
+            surface=sp,
+        )
+        return CompliantGround(surf, npt, robot.cfg.n_links, c.implicit), params
+    from cobrax.soil import SCMConfig, make_scm_ground
+
+    scm_cfg = SCMConfig.from_dict(t.scm or {}, path="terrain.scm")
+    return make_scm_ground(scm_cfg, robot, surface=(surf, sp), dtype=dtype)
+
+
+def make_simulation(cfg: Config) -> Simulation:
+    dtype = _dtype(cfg)
+    rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
+    mj = model_from_urdf(cfg.robot.urdf, rcfg) if cfg.robot.urdf else None
+    robot = build_robot(rcfg, mj)
+    ground, gparams = make_ground(cfg, robot, dtype)
+    g = cfg.gait
+    table = gait = None
+    if g.csv:
+        table = read_command_csv(g.csv, rcfg.n_joints, dtype)
+    else:
+        ap, ay, f = g.resolved()
+        gait = make_gait(
+            rcfg.joint_is_pitch(),
+            amp_pitch_deg=ap,
+            amp_yaw_deg=ay,
+            freq=f,
+            phase_step_deg=g.phase_step_deg,
+            phase0_deg=g.phase0_deg,
+            signs=g.sign_array(rcfg.n_joints),
+            offsets_deg=g.offsets_deg,
+            t_settle=g.t_settle,
+            t_ramp=g.t_ramp,
+            dtype=dtype,
+        )
+    log_every = int(round(1.0 / (cfg.sim.dt * cfg.sim.log_rate)))
+    n_log = max(1, int(round(cfg.sim.duration / (cfg.sim.dt * log_every))))
+    sim = Simulator(robot=robot, ground=ground, log_every=log_every, n_log=n_log)
+    init = cfg.sim.init
+    z = init.height
+    if z is None:
+        h, n = sim_surface_height(ground, gparams, init.pos)
+        z = h + rcfg.radius / max(n, 1e-6)
+    qpos0 = initial_qpos(robot, (init.pos[0], init.pos[1], z), np.deg2rad(init.yaw_deg))
+    return Simulation(sim, SimParams(gait=gait, table=table, ground=gparams), qpos0, cfg)
+
+
+def sim_surface_height(ground, params, xy):
+    surf = getattr(ground, "surface", None)
+    sp = getattr(params, "surface", None)
+    if surf is None or sp is None:
+        return 0.0, 1.0
+    h, n = surf.height_normal(sp, jnp.asarray(xy, sp.z0.dtype))
+    return float(h), float(n[2])
+
+
+def run(simulation: Simulation):
+    """Jit and run one rollout; returns (final state, Log as numpy, wall seconds)."""
+    sim, params = simulation.sim, simulation.params
+    state = sim.init(params, simulation.qpos0)
+    t0 = time.perf_counter()
+    final, log = jax.jit(sim.rollout)(params, state)
+    log = jax.tree.map(np.asarray, log)
+    return final, log, time.perf_counter() - t0
+
+
+def write_outputs(
+    out_dir: str,
+    simulation: Simulation,
+    log: Log,
+    final,
+    wall: float,
+    extra_arrays: dict | None = None,
+) -> dict:
+    cfg = simulation.cfg
+    g = cfg.gait
+    freq = g.resolved()[2] if not g.csv else None
+    summary = summarize(log, t_start=g.t_settle + (g.t_ramp if not g.csv else 0.0), freq=freq)
+    summary.update(
+        name=cfg.name,
+        terrain=cfg.terrain.model,
+        duration=cfg.sim.duration,
+        steps=simulation.sim.n_steps,
+        wall_time_s=wall,
+        steps_per_s=simulation.sim.n_steps / wall if wall > 0 else None,
+    )
+    os.makedirs(out_dir, exist_ok=True)
+    arrays = {k: np.asarray(v) for k, v in log._asdict().items()}
+    if extra_arrays:
+        arrays.update(extra_arrays)
+    io.write_npz(os.path.join(out_dir, "rollout.npz"), **arrays)
+    head = np.concatenate([arrays["t"][:, None], arrays["xpos"][:, 0], arrays["xquat"][:, 0]], 1)
+    io.write_csv(
+        os.path.join(out_dir, "head.csv"), ["t", "x", "y", "z", "qw", "qx", "qy", "qz"], head
+    )
+    io.write_json(os.path.join(out_dir, "config.json"), to_dict(cfg))
+    if cfg.output.plot:
+        import matplotlib.pyplot as plt
+
+        fig = plot_summary(log, summary, cfg.name)
+        io.save_figure(fig, os.path.join(out_dir, "summary.png"))
+        plt.close(fig)
+    # summary.json last: its presence marks a complete output directory
+    io.write_json(os.path.join(out_dir, "summary.json"), summary)
+    return summary
+
+
+def simulate(cfg: Config, out_dir: str | None = None) -> dict:
+    """Build, run and write a simulation; returns the summary dict."""
+    simulation = make_simulation(cfg)
+    final, log, wall = run(simulation)
+    extra = {}
+    ground = simulation.sim.ground
+    if hasattr(ground, "output_fields"):
+        extra = ground.output_fields(simulation.params.ground, final.ground)
+    return write_outputs(out_dir or cfg.output.dir, simulation, log, final, wall, extra)
