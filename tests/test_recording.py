@@ -152,7 +152,7 @@ GOOD = "0.0 0 0 0 0 0 0 1\n0.1 0.01 0 0 0 0 0 1\n0.2 0.02 0 0 0 0 0 1\n"
 BAD_TUM = [
     ("0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n", r"line 2: expected 8 values .* found 7"),
     ("0.0 0 0 0 0 0 0 1\n0.1 0 abc 0 0 0 0 1\n", r"line 2: cannot parse 'abc' in column 'ty'"),
-    ("0.0 0 0 0 0 0 0 1\n0.1 0 nan 0 0 0 0 1\n", r"line 2: value nan in column 'y' is NaN"),
+    ("0.0 0 0 0 0 0 0 1\n0.1 0 nan 0 0 0 0 1\n", r"line 2: value nan in column 'ty' is NaN"),
     ("0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n", r"line 3: duplicate time"),
     ("0.0 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n", r"line 3: non-monotone time"),
     ("# only a comment\n0.0 0 0 0 0 0 0 1\n", r"too few rows: 1 data row"),
@@ -193,7 +193,7 @@ def test_tum_small_quaternion_deviation_is_normalised_and_units_check_can_be_off
 BAD_CSV = [
     ("t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n0.1,0,0,1,0,0,0\n", r"line 3: wrong column count: 7"),
     ("t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n0.1,0,,0,1,0,0,0\n", r"line 3: missing value .*'y'"),
-    ("t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n0.1,0,0,0,NaN,0,0,0\n", r"line 3: value nan .*'qw'"),
+    ("t,x,y,z,QW,qx,qy,qz\n0,0,0,0,1,0,0,0\n0.1,0,0,0,NaN,0,0,0\n", r"line 3: value nan .*'QW'"),
     ("t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n0,0,0,0,1,0,0,0\n", r"line 3: duplicate time"),
     ("time,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n", r"column 't' not in the header"),
     ("", r"no header row"),
