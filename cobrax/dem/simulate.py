@@ -1,0 +1,565 @@
+"""The DEM time step and the chunked, overflow-safe time loop (DEM.md §1.1, §3.5).
+
+Static structure lives in :class:`DEMModel` (counts, capacities, grid, rebuild period, flags
+that change the compiled program); traced data in :class:`DEMParams` (materials, masses,
+gravity, dt, planes, wheel); the evolving state in :class:`DEMState`. One pure step::
+
+    state, aux = step(model, params, state)
+
+chains named stages: clump poses → sphere kinematics → sphere–sphere contacts (dense both-sided
+neighbour slots, row sums, no scatter) → sphere–plane contacts → sphere–wheel contacts →
+wheel–floor contact → clump reduction (reshape-and-sum) → extended-Taylor integration.
+
+Time loop: :func:`advance` runs ``n_chunks`` × [neighbour rebuild with history remap;
+``rebuild_every`` steps] as nested ``lax.scan``s. Capacities are fixed; overflow and
+skin-violation flags come back as data and :func:`run_frames` reallocates on the host and
+replays the frame from its saved start state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax.dem.clumps import ClumpTemplate, quat_exp, quat_mul, quat_to_mat
+from cobrax.dem.contact import hertz_mindlin
+from cobrax.dem.materials import BOUNDARY, TERRAIN, WHEEL, MaterialParams, pair_coeffs
+from cobrax.dem.neighbors import Grid, build_neighbors, remap_history
+from cobrax.dem.wheel import WheelParams, WheelState, cylinder_sdf
+from cobrax.mathx import safe_norm
+
+
+@dataclass(frozen=True, eq=False)
+class DEMModel:
+    """Static structure (changing any field recompiles).
+
+    n_clumps, template (one clump template per bed), grid (cell list), K (neighbour slots per
+    sphere), W (cell window), skin (neighbour-list margin, m), rebuild_every (steps between
+    rebuilds), n_planes, wheel (whether the analytic wheel exists), gyroscopic (add −ω×Iω to
+    the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
+    build_chunk (spheres per batch in the neighbour build).
+    """
+
+    n_clumps: int
+    template: ClumpTemplate
+    grid: Grid
+    K: int = 16
+    W: int = 8
+    skin: float = 2e-3
+    rebuild_every: int = 40
+    n_planes: int = 5
+    wheel: bool = False
+    gyroscopic: bool = False
+    build_chunk: int = 32768
+
+    @property
+    def n_spheres(self) -> int:
+        return self.n_clumps * self.template.n_spheres
+
+    def replace(self, **kw) -> DEMModel:
+        return dataclasses.replace(self, **kw)
+
+
+class DEMParams(NamedTuple):
+    """Traced parameters.
+
+    mat: MaterialParams; clump_mass: (); clump_inertia: (3,) principal; local: (S, 3) and
+    radius: (S,) template spheres; gravity: (3,); dt: (); v_cap, v_err: () velocity cap and
+    error threshold (m/s); plane_point, plane_normal: (P, 3) analytic planes (normals point into
+    the domain); wheel: WheelParams.
+    """
+
+    mat: MaterialParams
+    clump_mass: jax.Array
+    clump_inertia: jax.Array
+    local: jax.Array
+    radius: jax.Array
+    gravity: jax.Array
+    dt: jax.Array
+    v_cap: jax.Array
+    v_err: jax.Array
+    plane_point: jax.Array
+    plane_normal: jax.Array
+    wheel: WheelParams
+
+
+class Flags(NamedTuple):
+    """Errors as data, OR-accumulated over a frame. ``max_count``/``max_cell`` are the largest
+    candidate count per sphere and occupancy per cell seen (for reallocation)."""
+
+    nbr_overflow: jax.Array
+    cell_overflow: jax.Array
+    skin_violation: jax.Array
+    vel_error: jax.Array
+    max_count: jax.Array
+    max_cell: jax.Array
+
+
+def no_flags() -> Flags:
+    f = jnp.zeros((), bool)
+    z = jnp.zeros((), jnp.int32)
+    return Flags(f, f, f, f, z, z)
+
+
+class DEMState(NamedTuple):
+    """pos (Nc, 3), quat (Nc, 4) body→world, vel (Nc, 3), omega (Nc, 3) *body frame* (as DEME's
+    omgBar); nbr (Ns, K) int32 (padding = Ns); pair_xi (Ns, K, 3), pair_age (Ns, K);
+    wall_xi (Ns, P, 3), wall_age (Ns, P); wheel_xi (Ns, 3), wheel_age (Ns,);
+    ref_x (Ns, 3) sphere positions at the last rebuild; wheel: WheelState; t (); flags."""
+
+    pos: jax.Array
+    quat: jax.Array
+    vel: jax.Array
+    omega: jax.Array
+    nbr: jax.Array
+    pair_xi: jax.Array
+    pair_age: jax.Array
+    wall_xi: jax.Array
+    wall_age: jax.Array
+    wheel_xi: jax.Array
+    wheel_age: jax.Array
+    ref_x: jax.Array
+    wheel: WheelState
+    t: jax.Array
+    flags: Flags
+
+
+class StepAux(NamedTuple):
+    """wheel_force (3,): total contact force on the wheel (grains + floor); wheel_grain_force
+    (3,): grains only; wheel_contacts (): number of grain spheres touching the wheel."""
+
+    wheel_force: jax.Array
+    wheel_grain_force: jax.Array
+    wheel_contacts: jax.Array
+
+
+def init_state(
+    model: DEMModel,
+    pos,
+    quat,
+    vel=None,
+    omega=None,
+    wheel: WheelState | None = None,
+    dtype=jnp.float32,
+):
+    """State with empty neighbour list and zero histories (the first chunk rebuilds)."""
+    nc, ns, K, P = model.n_clumps, model.n_spheres, model.K, model.n_planes
+    pos = jnp.asarray(pos, dtype).reshape(nc, 3)
+    z3 = jnp.zeros((nc, 3), dtype)
+    if wheel is None:
+        from cobrax.dem.wheel import wheel_state
+
+        wheel = wheel_state([0.0, 0.0, 1e3], dtype)
+    return DEMState(
+        pos=pos,
+        quat=jnp.asarray(quat, dtype).reshape(nc, 4),
+        vel=z3 if vel is None else jnp.asarray(vel, dtype).reshape(nc, 3),
+        omega=z3 if omega is None else jnp.asarray(omega, dtype).reshape(nc, 3),
+        nbr=jnp.full((ns, K), ns, jnp.int32),
+        pair_xi=jnp.zeros((ns, K, 3), dtype),
+        pair_age=jnp.zeros((ns, K), dtype),
+        wall_xi=jnp.zeros((ns, P, 3), dtype),
+        wall_age=jnp.zeros((ns, P), dtype),
+        wheel_xi=jnp.zeros((ns, 3), dtype),
+        wheel_age=jnp.zeros((ns,), dtype),
+        ref_x=jnp.zeros((ns, 3), dtype),
+        wheel=wheel,
+        t=jnp.zeros((), dtype),
+        flags=no_flags(),
+    )
+
+
+def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
+    """World sphere centres xs (Ns, 3), lever arms arm = xs − X_owner (Ns, 3), owner linear and
+    world angular velocities (Ns, 3) each, radii (Ns,), and the clump rotations (Nc, 3, 3)."""
+    nc, S = model.n_clumps, model.template.n_spheres
+    rot = quat_to_mat(s.quat)
+    arm = jnp.einsum("cij,sj->csi", rot, p.local)
+    xs = (s.pos[:, None, :] + arm).reshape(-1, 3)
+    w = jnp.einsum("cij,cj->ci", rot, s.omega)
+    v_s = jnp.broadcast_to(s.vel[:, None, :], (nc, S, 3)).reshape(-1, 3)
+    w_s = jnp.broadcast_to(w[:, None, :], (nc, S, 3)).reshape(-1, 3)
+    r_s = jnp.broadcast_to(p.radius[None, :], (nc, S)).reshape(-1)
+    return xs, arm.reshape(-1, 3), v_s, w_s, r_s, rot
+
+
+def owners(model: DEMModel):
+    return jnp.repeat(jnp.arange(model.n_clumps, dtype=jnp.int32), model.template.n_spheres)
+
+
+def rebuild(model: DEMModel, p: DEMParams, s: DEMState) -> DEMState:
+    """Neighbour rebuild (§3.5 step 2) and history remap by pair id (step 3)."""
+    xs, *_ = sphere_kinematics(model, p, s)
+    ns = model.n_spheres
+    nbr, ovf, covf, maxc = build_neighbors(
+        model.grid,
+        xs,
+        jnp.broadcast_to(p.radius[None], (model.n_clumps, model.template.n_spheres)).reshape(-1),
+        owners(model),
+        model.skin,
+        model.K,
+        model.W,
+        model.build_chunk,
+    )
+    xi, age = remap_history(s.nbr, nbr, ns, s.pair_xi, s.pair_age)
+    # Largest cell occupancy, for reallocating W (cheap: one segment_sum over cells).
+    from cobrax.dem.neighbors import _hash, cell_coords
+
+    occ = jax.ops.segment_sum(
+        jnp.ones(ns, jnp.int32), _hash(model.grid, cell_coords(model.grid, xs)), model.grid.n_cells
+    )
+    f = s.flags
+    flags = f._replace(
+        nbr_overflow=f.nbr_overflow | ovf,
+        cell_overflow=f.cell_overflow | covf,
+        max_count=jnp.maximum(f.max_count, maxc),
+        max_cell=jnp.maximum(f.max_cell, jnp.max(occ)),
+    )
+    return s._replace(
+        nbr=nbr, pair_xi=xi, pair_age=age, ref_x=jax.lax.stop_gradient(xs), flags=flags
+    )
+
+
+def _cross(a, b):
+    return jnp.cross(a, b)
+
+
+def step(model: DEMModel, p: DEMParams, s: DEMState):
+    """Advance one time step h = p.dt. Returns (state, StepAux)."""
+    h = p.dt
+    dtype = s.pos.dtype
+    ns, nc, S = model.n_spheres, model.n_clumps, model.template.n_spheres
+    xs, arm, v_s, w_s, r_s, rot = sphere_kinematics(model, p, s)
+    m_c = p.clump_mass
+
+    # sphere–sphere (both-sided dense slots)
+    j = s.nbr
+    active = j < ns
+    take = lambda a: jnp.take(a, j, axis=0, mode="fill", fill_value=0)
+    xj, armj, vj, wj, rj = take(xs), take(arm), take(v_s), take(w_s), take(r_s)
+    d = xs[:, None, :] - xj
+    dist = safe_norm(d)
+    nrm = d / jnp.where(dist > 0, dist, 1.0)[..., None]
+    delta = r_s[:, None] + rj - dist
+    lever = (r_s[:, None] - 0.5 * delta)[..., None] * nrm
+    r_a = arm[:, None, :] - lever
+    r_b = (xs[:, None, :] - lever - xj) + armj
+    rot_a = _cross(w_s[:, None, :], r_a)
+    rot_b = _cross(wj, r_b)
+    v_rel = v_s[:, None, :] + rot_a - vj - rot_b
+    r_eff = r_s[:, None] * rj / jnp.where(active, r_s[:, None] + rj, 1.0)
+    c = pair_coeffs(p.mat, TERRAIN, TERRAIN)
+    pp = hertz_mindlin(
+        delta,
+        nrm,
+        v_rel,
+        rot_a,
+        rot_b,
+        s.pair_xi,
+        s.pair_age,
+        r_eff,
+        0.5 * m_c,
+        c.E,
+        c.G,
+        c.beta,
+        c.mu,
+        c.crr,
+        h,
+        active,
+    )
+    f_s = jnp.sum(pp.force, axis=1)
+    t_s = jnp.sum(_cross(r_a, pp.force + pp.roll), axis=1)
+
+    # sphere–plane
+    pn = p.plane_normal[None, :, :]
+    dist_p = jnp.sum((xs[:, None, :] - p.plane_point[None]) * pn, axis=-1)
+    delta_p = r_s[:, None] - dist_p
+    n_p = jnp.broadcast_to(pn, (ns, model.n_planes, 3))
+    r_a = arm[:, None, :] - (r_s[:, None] - 0.5 * delta_p)[..., None] * n_p
+    rot_a = _cross(w_s[:, None, :], r_a)
+    v_rel = v_s[:, None, :] + rot_a
+    c = pair_coeffs(p.mat, TERRAIN, BOUNDARY)
+    wp = hertz_mindlin(
+        delta_p,
+        n_p,
+        v_rel,
+        rot_a,
+        jnp.zeros_like(rot_a),
+        s.wall_xi,
+        s.wall_age,
+        r_s[:, None],
+        m_c,
+        c.E,
+        c.G,
+        c.beta,
+        c.mu,
+        c.crr,
+        h,
+    )
+    f_s = f_s + jnp.sum(wp.force, axis=1)
+    t_s = t_s + jnp.sum(_cross(r_a, wp.force + wp.roll), axis=1)
+
+    # sphere–wheel and wheel–floor
+    wh, wpar = s.wheel, p.wheel
+    zero3 = jnp.zeros(3, dtype)
+    w_wheel = jnp.stack([jnp.zeros((), dtype), wpar.omega.astype(dtype), jnp.zeros((), dtype)])
+    if model.wheel:
+        dist_w, n_w = cylinder_sdf(xs, wh.pos, wpar.radius, wpar.width)
+        delta_w = r_s - dist_w
+        lev = (r_s - 0.5 * delta_w)[:, None] * n_w
+        r_a = arm - lev
+        r_b = xs - lev - wh.pos
+        rot_a = _cross(w_s, r_a)
+        rot_b = _cross(w_wheel[None, :], r_b)
+        v_rel = v_s + rot_a - wh.vel[None, :] - rot_b
+        c = pair_coeffs(p.mat, TERRAIN, WHEEL)
+        m_eff = m_c * wpar.mass / (m_c + wpar.mass)
+        ww = hertz_mindlin(
+            delta_w,
+            n_w,
+            v_rel,
+            rot_a,
+            rot_b,
+            s.wheel_xi,
+            s.wheel_age,
+            r_s,
+            m_eff,
+            c.E,
+            c.G,
+            c.beta,
+            c.mu,
+            c.crr,
+            h,
+        )
+        f_s = f_s + ww.force
+        t_s = t_s + _cross(r_a, ww.force + ww.roll)
+        f_grain_on_wheel = -jnp.sum(ww.force, axis=0)
+        n_wc = jnp.sum(delta_w > 0).astype(dtype)
+        wheel_xi, wheel_age = ww.xi, ww.age
+        # wheel–floor (plane 0): one point contact at the lowest rim point, R* = R_wheel
+        n0 = p.plane_normal[0]
+        delta_f = wpar.radius - jnp.dot(wh.pos - p.plane_point[0], n0)
+        r_aw = -(wpar.radius - 0.5 * delta_f) * n0
+        rot_aw = _cross(w_wheel, r_aw)
+        c = pair_coeffs(p.mat, WHEEL, BOUNDARY)
+        fw = hertz_mindlin(
+            delta_f,
+            n0,
+            wh.vel + rot_aw,
+            rot_aw,
+            zero3,
+            wh.xi,
+            wh.age,
+            wpar.radius,
+            wpar.mass,
+            c.E,
+            c.G,
+            c.beta,
+            c.mu,
+            c.crr,
+            h,
+        )
+        f_wheel = f_grain_on_wheel + fw.force
+        a_w = f_wheel / wpar.mass + p.gravity
+        a_w = a_w.at[1].set(0.0)
+        new_pos = wh.pos + h * (wh.vel + 0.5 * h * a_w)
+        new_vel = (wh.vel + h * a_w).at[1].set(0.0)
+        wheel = WheelState(new_pos, new_vel, wh.angle + h * wpar.omega, fw.xi, fw.age)
+    else:
+        f_grain_on_wheel = f_wheel = zero3
+        n_wc = jnp.zeros((), dtype)
+        wheel_xi, wheel_age, wheel = s.wheel_xi, s.wheel_age, wh
+
+    # clump reduction and extended-Taylor integration (DEM.md §1.1)
+    f_c = jnp.sum(f_s.reshape(nc, S, 3), axis=1)
+    t_c = jnp.sum(t_s.reshape(nc, S, 3), axis=1)
+    acc = f_c / m_c + p.gravity
+    pos = s.pos + h * (s.vel + 0.5 * h * acc)
+    vel = s.vel + h * acc
+    speed = safe_norm(vel)
+    vel_err = jnp.any(speed > p.v_err)
+    vel = vel * jnp.minimum(1.0, p.v_cap / jnp.maximum(speed, 1e-30))[:, None]
+    inertia = p.clump_inertia
+    tau_b = jnp.einsum("cji,cj->ci", rot, t_c)
+    if model.gyroscopic:
+        tau_b = tau_b - _cross(s.omega, inertia * s.omega)
+    alpha = tau_b / inertia
+    quat = quat_mul(s.quat, quat_exp(h * (s.omega + 0.5 * h * alpha)))
+    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    omega = s.omega + h * alpha
+
+    flags = s.flags._replace(vel_error=s.flags.vel_error | vel_err)
+    new = DEMState(
+        pos,
+        quat,
+        vel,
+        omega,
+        s.nbr,
+        pp.xi,
+        pp.age,
+        wp.xi,
+        wp.age,
+        wheel_xi,
+        wheel_age,
+        s.ref_x,
+        wheel,
+        s.t + h,
+        flags,
+    )
+    return new, StepAux(f_wheel, f_grain_on_wheel, n_wc)
+
+
+def chunk(model: DEMModel, p: DEMParams, s: DEMState):
+    """Rebuild, then ``model.rebuild_every`` steps; sets the skin-violation flag if a sphere
+    moved more than skin/2 since the rebuild. Returns (state, mean StepAux over the chunk)."""
+    s = rebuild(model, p, s)
+    s, aux = jax.lax.scan(lambda st, _: step(model, p, st), s, None, length=model.rebuild_every)
+    xs, *_ = sphere_kinematics(model, p, s)
+    moved = jnp.max(safe_norm(xs - s.ref_x)) if model.n_spheres else 0.0
+    s = s._replace(
+        flags=s.flags._replace(skin_violation=s.flags.skin_violation | (moved > 0.5 * model.skin))
+    )
+    return s, jax.tree_util.tree_map(lambda a: jnp.mean(a, axis=0), aux)
+
+
+def advance(model: DEMModel, p: DEMParams, s: DEMState, n_chunks: int):
+    """``n_chunks`` chunks with flags reset at the start. Returns (state, frame-mean StepAux,
+    last-step wheel force (3,))."""
+    s = s._replace(flags=no_flags())
+    s, aux = jax.lax.scan(lambda st, _: chunk(model, p, st), s, None, length=n_chunks)
+    return s, jax.tree_util.tree_map(lambda a: jnp.mean(a, axis=0), aux)
+
+
+_JIT_CACHE: dict = {}
+
+
+def advance_jit(model: DEMModel, n_chunks: int):
+    """Compiled :func:`advance` for (model, n_chunks), cached by model identity."""
+    key = (id(model), n_chunks)
+    if key not in _JIT_CACHE:
+        _JIT_CACHE[key] = (model, jax.jit(lambda p, s: advance(model, p, s, n_chunks)))
+    return _JIT_CACHE[key][1]
+
+
+def grow_state(s: DEMState, K_new: int) -> DEMState:
+    """Pad the neighbour slots of a state to a larger capacity K_new (history kept)."""
+    ns, K = s.nbr.shape
+    if K_new <= K:
+        return s
+    pad = K_new - K
+    return s._replace(
+        nbr=jnp.concatenate([s.nbr, jnp.full((ns, pad), ns, jnp.int32)], axis=1),
+        pair_xi=jnp.concatenate([s.pair_xi, jnp.zeros((ns, pad, 3), s.pair_xi.dtype)], axis=1),
+        pair_age=jnp.concatenate([s.pair_age, jnp.zeros((ns, pad), s.pair_age.dtype)], axis=1),
+    )
+
+
+def reallocate(model: DEMModel, s: DEMState, flags: Flags, r_max: float):
+    """Host-side reallocation after an overflow: grow K and/or W by the observed maxima × 1.25,
+    and the skin (and so the cell size) by 1.5 after a skin violation."""
+    kw = {}
+    if bool(flags.nbr_overflow):
+        kw["K"] = max(int(np.ceil(int(flags.max_count) * 1.25)) + 2, model.K + 4)
+    if bool(flags.cell_overflow):
+        kw["W"] = max(int(np.ceil(int(flags.max_cell) * 1.25)) + 1, model.W + 2)
+    if bool(flags.skin_violation):
+        skin = model.skin * 1.5
+        g = model.grid
+        lo = np.asarray(g.origin)
+        hi = lo + np.asarray(g.dims) * g.cell_size
+        kw["skin"] = skin
+        kw["grid"] = Grid.covering(lo, hi, 2.0 * r_max + skin)
+    new = model.replace(**kw)
+    return new, grow_state(s, new.K)
+
+
+def run_frames(
+    model,
+    params,
+    state,
+    n_frames: int,
+    n_chunks: int,
+    on_frame=None,
+    max_retries: int = 8,
+    log=None,
+):
+    """Host loop: ``n_frames`` × :func:`advance` (``n_chunks`` chunks each). On neighbour/cell
+    overflow or skin violation, reallocate and replay the frame from its start state. On a
+    velocity error (> v_err) stop and return. ``on_frame(i, state, aux)`` is called after each
+    accepted frame. Returns (model, state, error message or None)."""
+    r_max = float(np.max(model.template.radius))
+    frame = 0
+    retries = 0
+    while frame < n_frames:
+        s1, aux = advance_jit(model, n_chunks)(params, state)
+        f = jax.device_get(s1.flags)
+        if bool(f.nbr_overflow) or bool(f.cell_overflow) or bool(f.skin_violation):
+            retries += 1
+            if retries > max_retries:
+                return model, state, f"reallocation failed after {max_retries} retries ({f})"
+            model, state = reallocate(model, state, f, r_max)
+            if log:
+                log(f"frame {frame}: reallocated K={model.K} W={model.W} skin={model.skin:.3g}")
+            continue
+        retries = 0
+        state = s1
+        if bool(f.vel_error):
+            return model, state, f"velocity above v_err in frame {frame}"
+        if on_frame is not None:
+            on_frame(frame, state, aux)
+        frame += 1
+    return model, state, None
+
+
+def box_planes(lx: float, ly: float, walls: bool = True, dtype=jnp.float32):
+    """Floor z = 0 and (optionally) the four side walls x = 0, x = lx, y = 0, y = ly, with
+    inward normals. Returns (points (P, 3), normals (P, 3))."""
+    pts = [[0.0, 0.0, 0.0]]
+    nrm = [[0.0, 0.0, 1.0]]
+    if walls:
+        pts += [[0.0, 0.0, 0.0], [lx, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, ly, 0.0]]
+        nrm += [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]
+    return jnp.asarray(pts, dtype), jnp.asarray(nrm, dtype)
+
+
+def tilted_gravity(g: float, slope_deg: float, dtype=jnp.float32):
+    """g (−z on a flat bed) tilted by the slope: (g sin θ, 0, −g cos θ); down-slope is +x."""
+    th = np.deg2rad(slope_deg)
+    return jnp.asarray([g * np.sin(th), 0.0, -g * np.cos(th)], dtype)
+
+
+def make_params(
+    template: ClumpTemplate,
+    mat: MaterialParams,
+    density: float,
+    dt: float,
+    gravity,
+    planes,
+    wheel: WheelParams,
+    v_cap: float = 20.0,
+    v_err: float = 35.0,
+    dtype=jnp.float32,
+) -> DEMParams:
+    """Assemble :class:`DEMParams`; mass = ρV and inertia = ρ·MOI of the (scaled) template."""
+    if density <= 0 or dt <= 0:
+        raise ValueError("density and dt must be > 0")
+    pts, nrm = planes
+    return DEMParams(
+        mat=jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), mat),
+        clump_mass=jnp.asarray(template.mass(density), dtype),
+        clump_inertia=jnp.asarray(template.inertia(density), dtype),
+        local=jnp.asarray(template.local, dtype),
+        radius=jnp.asarray(template.radius, dtype),
+        gravity=jnp.asarray(gravity, dtype),
+        dt=jnp.asarray(dt, dtype),
+        v_cap=jnp.asarray(v_cap, dtype),
+        v_err=jnp.asarray(v_err, dtype),
+        plane_point=jnp.asarray(pts, dtype),
+        plane_normal=jnp.asarray(nrm, dtype),
+        wheel=jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), wheel),
+    )
