@@ -1,0 +1,115 @@
+"""Vectorised, volume-conserving bulldozing for the SCM grid (CHRONO_SCM.md section 2.5).
+
+Per step, after the per-node law, in a dilated window of ``W + 2 (rings + 2)`` nodes around each
+body (so the work stays proportional to the bodies, never to the grid):
+
+1. **Boundary raise, per body.** T = touched nodes (pressure > 0, damping included, as Chrono).
+   For body b, V_b = sum of this step's plastic sinkage increments over its touched nodes
+   (a height sum; volume V_b d^2). Boundary_b = 4-neighbours of b's touched nodes that are not
+   touched. Each is raised by flow_factor * V_b / |Boundary_b| (level and initial level together,
+   as Chrono's "add material"). Chrono does this per patch; our patches are per body (see
+   :mod:`cobrax.soil.scm`).
+2. **Erosion domain** D = (union of all boundaries) dilated ``rings`` times by 4-neighbours,
+   minus touched nodes (Chrono adds existing nodes only if their pressure is <= 0).
+3. **Erosion, ``iterations`` Jacobi sweeps.** For each 4-neighbour edge (p, q) with p or q in D
+   and neither touched: dy = h_p - h_q, a flux max(|dy| - d tan(erosion_angle), 0) / 8 moves from
+   the higher to the lower node. All fluxes of a sweep come from the same levels (Jacobi; Chrono
+   updates in place in hash-set order, Gauss-Seidel, so its results are order dependent).
+
+Volume conservation (deviation from Chrono, whose remainder bookkeeping loses or creates
+material): every transfer is antisymmetric (what leaves p arrives at q) and applied once per edge
+(an edge lying in several overlapping windows is applied only by the lowest-index window), and
+the boundary raise adds exactly flow_factor * V_b. So the bulldozing stage changes the total soil
+height sum by exactly flow_factor * sum_b V_b (zero for the erosion sweeps), to float rounding.
+There is no clamping at the hit level and no mass remainder: material raised under a body
+(hit but unloaded boundary nodes) is simply there at the next step and is then loaded by the body.
+The erosion-neighbour test uses "not touched" (pressure <= 0) for both ends where Chrono requires
+the neighbour's pressure to be exactly 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+
+
+def dilate4(m):
+    """4-neighbour dilation of boolean masks (..., R, C) (nodes outside count as False)."""
+    p = jnp.pad(m, [(0, 0)] * (m.ndim - 2) + [(1, 1), (1, 1)])
+    return m | p[..., :-2, 1:-1] | p[..., 2:, 1:-1] | p[..., 1:-1, :-2] | p[..., 1:-1, 2:]
+
+
+def _idx(origin, size, nx, ny):
+    r = origin[:, 1, None] + jnp.arange(size)
+    c = origin[:, 0, None] + jnp.arange(size)
+    valid = ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
+    n = origin.shape[0]
+    R = jnp.broadcast_to(jnp.clip(r, 0, ny - 1)[:, :, None], (n, size, size))
+    C = jnp.broadcast_to(jnp.clip(c, 0, nx - 1)[:, None, :], (n, size, size))
+    return R, C, valid, r, c
+
+
+def edge_ownership(dor, size):
+    """Masks (nb, size, size-1) horizontal and (nb, size-1, size) vertical: True where the edge
+    of window b is not fully inside any lower-index window a < b (so each edge is applied once).
+    dor: (nb, 2) unclipped window origins (ix, iy)."""
+    nb = dor.shape[0]
+    r = dor[:, 1, None] + jnp.arange(size)  # (nb, size) global rows of window b
+    c = dor[:, 0, None] + jnp.arange(size)
+    in_r = (r[None] >= dor[:, 1, None, None]) & (r[None] < dor[:, 1, None, None] + size)
+    in_c = (c[None] >= dor[:, 0, None, None]) & (c[None] < dor[:, 0, None, None] + size)
+    lower = (jnp.arange(nb)[:, None] < jnp.arange(nb)[None, :])[:, :, None, None]  # a < b
+    hh = in_r[:, :, :, None] & (in_c[:, :, None, :-1] & in_c[:, :, None, 1:])
+    vv = (in_r[:, :, :-1, None] & in_r[:, :, 1:, None]) & in_c[:, :, None, :]
+    return ~jnp.any(lower & hh, axis=0), ~jnp.any(lower & vv, axis=0)
+
+
+def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle, flow_factor, *,
+             nx, ny, window, spacing, iterations, rings):  # fmt: skip
+    """Apply boundary raise and erosion; returns new (level, level0), grid arrays (ny, nx).
+
+    sigma: (ny, nx) this step's pressure; origin: (nb, 2) core window origins (ix, iy);
+    touched_core: (nb, W, W) nodes touched by each body in its core window; dsp_sum: (nb,)
+    sum of this step's plastic sinkage increments over them.
+    """
+    P = rings + 2
+    Q = rings + 1
+    Wd = window + 2 * P
+    dor = origin - P
+    Re, Ce, ve, _, _ = _idx(dor - Q, Wd + 2 * Q, nx, ny)
+    T_e = (sigma[Re, Ce] > 0) & ve
+    B_e = dilate4(T_e) & ~T_e & ve
+    D_e = B_e
+    for _ in range(rings):
+        D_e = dilate4(D_e)
+    D_e = D_e & ~T_e & ve
+    crop = (slice(None), slice(Q, Q + Wd), slice(Q, Q + Wd))
+    D, T, valid = D_e[crop], T_e[crop], ve[crop]
+    Rd, Cd = Re[crop], Ce[crop]
+
+    Tb = jnp.zeros(T.shape, bool).at[:, P : P + window, P : P + window].set(touched_core)
+    Bb = dilate4(Tb) & ~T & valid
+    nB = jnp.sum(Bb, axis=(1, 2))
+    rise = flow_factor * dsp_sum / jnp.maximum(nB, 1).astype(level.dtype)
+    dh = jnp.where(Bb, rise[:, None, None], 0.0)
+    level = level.at[Rd, Cd].add(dh)
+    level0 = level0.at[Rd, Cd].add(dh)
+
+    own_h, own_v = edge_ownership(dor, Wd)
+    free = valid & ~T
+    act_h = own_h & free[:, :, :-1] & free[:, :, 1:] & (D[:, :, :-1] | D[:, :, 1:])
+    act_v = own_v & free[:, :-1, :] & free[:, 1:, :] & (D[:, :-1, :] | D[:, 1:, :])
+    dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
+    for _ in range(iterations):
+        h = level[Rd, Cd]
+        dyh = h[:, :, :-1] - h[:, :, 1:]
+        fh = jnp.where(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0, 0.0)
+        dyv = h[:, :-1, :] - h[:, 1:, :]
+        fv = jnp.where(act_v, jnp.sign(dyv) * jnp.maximum(jnp.abs(dyv) - dylim, 0.0) / 8.0, 0.0)
+        delta = jnp.zeros_like(h)
+        delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
+        delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
+        level = level.at[Rd, Cd].add(delta)
+        level0 = level0.at[Rd, Cd].add(delta)
+    return level, level0

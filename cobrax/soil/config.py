@@ -1,0 +1,245 @@
+"""``SCMConfig``: the validated host-side description of an SCM terrain (``terrain.scm`` in a
+run config). Build the model with :func:`cobrax.soil.scm.make_scm`.
+
+Example dict (every key optional)::
+
+    {"soil": "seed_sand", "overrides": {"c": 100.0},
+     "size": [9.0, 8.0], "spacing": 0.02, "center": [0.0, 0.0],
+     "surface": {"kind": "flat", "z0": 0.0},          # or incline / heightmap (file: x.npy)
+     "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
+                    "iterations": 2, "rings": 3},
+     "window": 16, "sharpness": None, "test_height": 0.1,
+     "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
+     "fields": {"K_phi": "kphi_map.npy"}}
+
+``regions`` and ``fields`` make the soil spatially varying (per-node arrays for the fields they
+touch; see ``SCMModel.spatial_fields``). ``sharpness`` (1/m) switches the contact-onset and
+yield gates of the per-node law to sigmoids of that sharpness; ``None`` (default) is Chrono's
+exact law, recovered as sharpness -> infinity.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cobrax.soil.params import FIELDS, get_preset
+
+_SURFACE_KINDS = ("flat", "incline", "heightmap")
+
+
+def _num(v, path, positive=False, nonneg=False):
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError(f"{path}: expected a number, got {type(v).__name__} {v!r}")
+    v = float(v)
+    if not np.isfinite(v):
+        raise ValueError(f"{path}: must be finite, got {v}")
+    if positive and v <= 0:
+        raise ValueError(f"{path}: must be > 0, got {v}")
+    if nonneg and v < 0:
+        raise ValueError(f"{path}: must be >= 0, got {v}")
+    return v
+
+
+def _int(v, path, minimum=0):
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{path}: expected an integer, got {type(v).__name__} {v!r}")
+    if v < minimum:
+        raise ValueError(f"{path}: must be >= {minimum}, got {v}")
+    return v
+
+
+def _pair(v, path, positive=False):
+    if not isinstance(v, list | tuple) or len(v) != 2:
+        raise ValueError(f"{path}: expected a list of 2 numbers, got {v!r}")
+    return tuple(_num(x, f"{path}[{i}]", positive=positive) for i, x in enumerate(v))
+
+
+def _check_keys(d, cls, path):
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a mapping, got {type(d).__name__}")
+    names = [f.name for f in dataclasses.fields(cls)]
+    for k in d:
+        if k not in names:
+            raise ValueError(f"{path}.{k}: unknown key; valid keys: {', '.join(names)}")
+
+
+def _overrides(d, path):
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a mapping of soil parameter -> value")
+    out = {}
+    for k, v in d.items():
+        if k not in FIELDS:
+            raise ValueError(f"{path}.{k}: unknown soil parameter; valid: {', '.join(FIELDS)}")
+        out[k] = _num(v, f"{path}.{k}")
+    return out
+
+
+def _preset(name, path):
+    if not isinstance(name, str):
+        raise ValueError(f"{path}: expected a preset name (string), got {name!r}")
+    try:
+        get_preset(name)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return name
+
+
+@dataclass(frozen=True)
+class SurfaceConfig:
+    kind: str = "flat"
+    z0: float = 0.0
+    incline_deg: float = 0.0
+    incline_dir_deg: float = 0.0
+    file: str | None = None  # heightmap .npy, (ny, nx) heights, loaded with allow_pickle=False
+    file_spacing: float | None = None  # default: the grid spacing
+    file_origin: tuple[float, float] | None = None  # xy of the map's node (0, 0); default: grid's
+
+    @classmethod
+    def from_dict(cls, d, path):
+        _check_keys(d, cls, path)
+        kw = {}
+        if "kind" in d:
+            if d["kind"] not in _SURFACE_KINDS:
+                raise ValueError(f"{path}.kind: unknown surface kind {d['kind']!r}; expected one "
+                                 f"of {', '.join(_SURFACE_KINDS)}")  # fmt: skip
+            kw["kind"] = d["kind"]
+        for k in ("z0", "incline_deg", "incline_dir_deg"):
+            if k in d:
+                kw[k] = _num(d[k], f"{path}.{k}")
+        if "file" in d:
+            if not isinstance(d["file"], str) or not d["file"].endswith(".npy"):
+                raise ValueError(f"{path}.file: expected a path to a .npy file, got {d['file']!r}")
+            kw["file"] = d["file"]
+        if "file_spacing" in d:
+            kw["file_spacing"] = _num(d["file_spacing"], f"{path}.file_spacing", positive=True)
+        if "file_origin" in d:
+            kw["file_origin"] = _pair(d["file_origin"], f"{path}.file_origin")
+        out = cls(**kw)
+        if out.kind == "heightmap" and out.file is None:
+            raise ValueError(f"{path}.file: surface kind 'heightmap' needs a .npy file")
+        return out
+
+
+@dataclass(frozen=True)
+class BulldozingConfig:
+    enabled: bool = False
+    erosion_angle: float = 25.0
+    flow_factor: float = 1.0
+    iterations: int = 2
+    rings: int = 3
+
+    @classmethod
+    def from_dict(cls, d, path):
+        _check_keys(d, cls, path)
+        kw = {}
+        if "enabled" in d:
+            if not isinstance(d["enabled"], bool):
+                raise ValueError(f"{path}.enabled: expected true/false, got {d['enabled']!r}")
+            kw["enabled"] = d["enabled"]
+        if "erosion_angle" in d:
+            a = _num(d["erosion_angle"], f"{path}.erosion_angle", nonneg=True)
+            if a >= 90:
+                raise ValueError(f"{path}.erosion_angle: must be < 90 degrees, got {a}")
+            kw["erosion_angle"] = a
+        if "flow_factor" in d:
+            kw["flow_factor"] = _num(d["flow_factor"], f"{path}.flow_factor", nonneg=True)
+        if "iterations" in d:
+            kw["iterations"] = _int(d["iterations"], f"{path}.iterations", 0)
+        if "rings" in d:
+            kw["rings"] = _int(d["rings"], f"{path}.rings", 0)
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class SoilRegion:
+    box: tuple[float, float, float, float]  # xmin, xmax, ymin, ymax (world, m)
+    soil: str | None = None  # preset replacing the base soil inside the box (else the base)
+    overrides: tuple[tuple[str, float], ...] = ()
+
+    @classmethod
+    def from_dict(cls, d, path):
+        _check_keys(d, cls, path)
+        if "box" not in d:
+            raise ValueError(f"{path}.box: required (xmin, xmax, ymin, ymax)")
+        b = d["box"]
+        if not isinstance(b, list | tuple) or len(b) != 4:
+            raise ValueError(f"{path}.box: expected 4 numbers, got {b!r}")
+        box = tuple(_num(x, f"{path}.box[{i}]") for i, x in enumerate(b))
+        if box[1] <= box[0] or box[3] <= box[2]:
+            raise ValueError(f"{path}.box: need xmin < xmax and ymin < ymax, got {box}")
+        soil = _preset(d["soil"], f"{path}.soil") if "soil" in d else None
+        ov = tuple(sorted(_overrides(d.get("overrides", {}), f"{path}.overrides").items()))
+        return cls(box=box, soil=soil, overrides=ov)
+
+
+@dataclass(frozen=True)
+class SCMConfig:
+    soil: str = "seed_sand"
+    overrides: tuple[tuple[str, float], ...] = ()
+    size: tuple[float, float] = (9.0, 8.0)
+    spacing: float = 0.02
+    center: tuple[float, float] = (0.0, 0.0)
+    surface: SurfaceConfig = field(default_factory=SurfaceConfig)
+    bulldozing: BulldozingConfig = field(default_factory=BulldozingConfig)
+    window: int = 16
+    sharpness: float | None = None
+    test_height: float = 0.1
+    regions: tuple[SoilRegion, ...] = ()
+    fields: tuple[tuple[str, str], ...] = ()
+
+    @classmethod
+    def from_dict(cls, d: dict, path: str = "terrain.scm") -> SCMConfig:
+        """Validate a plain dict (from YAML/JSON); errors name the full dotted field."""
+        _check_keys(d, cls, path)
+        kw = {}
+        if "soil" in d:
+            kw["soil"] = _preset(d["soil"], f"{path}.soil")
+        if "overrides" in d:
+            kw["overrides"] = tuple(sorted(_overrides(d["overrides"], f"{path}.overrides").items()))
+        if "size" in d:
+            kw["size"] = _pair(d["size"], f"{path}.size", positive=True)
+        if "spacing" in d:
+            kw["spacing"] = _num(d["spacing"], f"{path}.spacing", positive=True)
+        if "center" in d:
+            kw["center"] = _pair(d["center"], f"{path}.center")
+        if "surface" in d:
+            kw["surface"] = SurfaceConfig.from_dict(d["surface"], f"{path}.surface")
+        if "bulldozing" in d:
+            kw["bulldozing"] = BulldozingConfig.from_dict(d["bulldozing"], f"{path}.bulldozing")
+        if "window" in d:
+            kw["window"] = _int(d["window"], f"{path}.window", 3)
+        if "sharpness" in d and d["sharpness"] is not None:
+            kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
+        if "test_height" in d:
+            kw["test_height"] = _num(d["test_height"], f"{path}.test_height", positive=True)
+        if "regions" in d:
+            if not isinstance(d["regions"], list | tuple):
+                raise ValueError(f"{path}.regions: expected a list")
+            kw["regions"] = tuple(
+                SoilRegion.from_dict(r, f"{path}.regions[{i}]") for i, r in enumerate(d["regions"])
+            )
+        if "fields" in d:
+            f = d["fields"]
+            if not isinstance(f, dict):
+                raise ValueError(f"{path}.fields: expected a mapping soil parameter -> .npy path")
+            for k, v in f.items():
+                if k not in FIELDS[:8]:
+                    raise ValueError(f"{path}.fields.{k}: unknown or non-spatial soil "
+                                     f"parameter; valid: {', '.join(FIELDS[:8])}")  # fmt: skip
+                if not isinstance(v, str) or not v.endswith(".npy"):
+                    raise ValueError(f"{path}.fields.{k}: expected a .npy path, got {v!r}")
+            kw["fields"] = tuple(sorted(f.items()))
+        cfg = cls(**kw)
+        n = cfg.grid_shape
+        if min(n) < cfg.window:
+            raise ValueError(f"{path}.window: {cfg.window} nodes exceeds the grid {n}")
+        return cfg
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(ny, nx) node counts: round(size / spacing) per axis (9 x 8 m at 2 cm: 400 x 450)."""
+        return (max(int(round(self.size[1] / self.spacing)), 1),
+                max(int(round(self.size[0] / self.spacing)), 1))  # fmt: skip

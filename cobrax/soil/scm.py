@@ -1,0 +1,462 @@
+"""SCM (Soil Contact Model) deformable terrain in pure JAX, following Chrono's ``SCMTerrain``
+(CHRONO_SCM.md is the spec; section numbers below refer to it).
+
+Grid. Nodes ``(ix, iy)`` at ``(x0 + ix*d, y0 + iy*d)``, arrays shaped ``(ny, nx)``; with the
+default 9 x 8 m at d = 0.02 m, ``nx, ny = 450, 400`` and node (nx//2, ny//2) sits at the grid
+centre (Chrono puts node (0, 0) at the SCM origin). State (:class:`SCMState`): current level,
+initial level, plastic sinkage s_p, yield pressure sigma_y, shear displacement j, pressure and
+shear stress of the last step, plus window bookkeeping and overflow counters.
+
+Per step (explicit coupling: forces from the state at t_n, section 1):
+
+1. **Windows.** Each body b owns a static W x W window of nodes centred on its centre node
+   (``lax``-style gathers with traced offsets). All per-step work happens in the windows, so the
+   cost is ``n_bodies * W^2`` nodes whatever the grid size. For every window node the vertical ray
+   (section 2.2, window [h - 0.4, h + test_height], exact analytic geometry from
+   :mod:`cobrax.soil.raycast`) is tested against *all* bodies; the node belongs to the body with the
+   lowest hit, and only that body's window processes it. Updates are scattered back as
+   **deltas with scatter-add**, so overlapping windows of neighbouring links are well defined and
+   every hit node is updated exactly once. A body whose footprint (world AABB) is not inside its
+   window while it is within test height of the soil increments ``state.overflow``; one whose
+   footprint leaves the grid increments ``state.off_grid``. Nothing is clipped silently.
+2. **Patch and b** (section 2.3): see *deviations*.
+3. **Per-node law** (section 2.4), :func:`node_law`: elastic trial K(s - s_p); skip if < 0;
+   Bekker (K_c/b + K_phi) s^n if the trial exceeds sigma_y, then sigma_y, s_p updated; damping
+   R(-v_n) added after the yield logic (unclamped); Mohr-Coulomb tau_max = c + sigma tan(phi) and
+   Janosi tau = tau_max (1 - exp(-j/k)) with j += |v_t| dt (never reset); node force
+   A_c (sigma N + tau T) with N the undeformed surface normal and T opposite to the slip; moment
+   about the COM with the lever arm from the node at its old level.
+4. **Bulldozing** (section 2.5) optionally, :mod:`cobrax.soil.bulldozing`.
+
+Deliberate deviations from Chrono, and why:
+
+* **Patches are per body**, and b = 2A/L uses the *row-span polygon* of the body's hit nodes
+  (per grid row the leftmost and rightmost hit node; the polygon through those end points) instead
+  of the convex hull of a 4-connected component. Exact for axis-aligned rectangles of nodes (a
+  plate: A = (m-1)^2 d^2, L = 4 (m-1) d as in Chrono); for rotated capsule footprints the error in
+  b is a few per cent (measured in ``tests/test_scm_patch.py`` against a NumPy flood-fill +
+  Jarvis-march reference; see the report). Chrono merges touching patches of different bodies;
+  we never do, because a connected-component labelling over overlapping windows needs an
+  iterative propagation per step. For the snake the K_c/b term is ~1 % of K_phi (seed sand), so
+  the difference is small. A < 1e-6 m^2 gives 1/b = 0 as in Chrono.
+* **Zero slip**: Chrono's normalise returns T = (1, 0, 0) for exactly zero tangential velocity,
+  giving a resting body a spurious +x shear force once j > 0; we use T = 0 there.
+* **Rays starting inside a body** (entry below h - 0.4) count as no hit (Bullet behaviour).
+* **Bulldozing** is Jacobi (all fluxes from the same levels) and exactly conservative; see
+  :mod:`cobrax.soil.bulldozing`.
+* Only bodies passed to ``step`` are hit (Chrono hits any collision model, section 4.10).
+
+Non-smooth points of the exact law and what we do about them (requirement: differentiability in
+K_phi, K_c, n, c, phi, k, K, R):
+
+* contact onset (sigma_trial < 0 skips the node) and the yield switch (sigma_trial > sigma_y) are
+  branch selections; along a rollout the gradient is that of the branch taken (finite). Damping
+  makes the force jump by A_c R |v_n| at onset. With ``sharpness`` (1/m, config field) both gates
+  become sigmoids, ``sigmoid(beta (s - s_p))`` and ``sigmoid(beta (sigma_trial - sigma_y)/K)``;
+  ``sharpness=None`` (default) is the exact law, the limit beta -> inf. The gradient tests pass
+  with the exact law.
+* s^n at s = 0 has infinite slope for n < 1: :func:`cobrax.mathx.safe_pow` (zero gradient at 0).
+* |v_t| at zero slip: :func:`cobrax.mathx.safe_norm`. Grazing rays: safe square roots.
+* Mohr-Coulomb is not capped separately in SCM: tau = tau_max (1 - exp(-j/k)) is smooth in j.
+* The hit set and b are piecewise constant in the body pose (discrete grid): no gradient flows
+  through the choice of nodes, only through the per-node values.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
+from cobrax.contact.ground import Surface, SurfaceParams, make_surface
+from cobrax.mathx import safe_norm, safe_pow
+from cobrax.soil import bulldozing as bz
+from cobrax.soil.config import SCMConfig
+from cobrax.soil.params import FIELDS, SoilParams, check_soil_values, get_preset
+from cobrax.soil.raycast import KINDS, MISS, footprint_aabb, in_window, ray_body
+
+TEST_DOWN = 0.4  # Chrono: test_offset_down 0.5 m minus test_offset_up 0.1 m below the surface
+
+
+class SCMParams(NamedTuple):
+    """Traced parameters: soil (scalars or (ny, nx) for ``spatial_fields``) and the initial
+    surface (normals of the undeformed terrain, initial level)."""
+
+    soil: SoilParams
+    surface: SurfaceParams
+
+
+class SCMState(NamedTuple):
+    """Per-world grid state. Grid arrays (ny, nx); ``origin`` (nbody, 2) int32 window origins of
+    the last step (ix, iy), to reset its pressure; ``overflow`` / ``off_grid`` () int32 counts of
+    body-steps whose footprint left its window / the grid (must stay 0 for valid results)."""
+
+    level: jax.Array
+    level0: jax.Array
+    sp: jax.Array
+    sy: jax.Array
+    j: jax.Array
+    sigma: jax.Array
+    tau: jax.Array
+    origin: jax.Array
+    overflow: jax.Array
+    off_grid: jax.Array
+
+
+class Patch(NamedTuple):
+    area: jax.Array
+    perimeter: jax.Array
+    oob: jax.Array  # 1/b = L / (2A), 0 for A < 1e-6 m^2
+
+
+def row_span_patch(mask, d):
+    """Area, perimeter and 1/b of the row-span polygon of the True nodes of ``mask`` (..., R, C)
+    (rows along y, columns along x, spacing d): through the first and last node of each row."""
+    R, C = mask.shape[-2:]
+    cidx = jnp.arange(C)
+    anyr = jnp.any(mask, axis=-1)
+    cmin = jnp.min(jnp.where(mask, cidx, C), axis=-1)
+    cmax = jnp.max(jnp.where(mask, cidx, -1), axis=-1)
+    w = jnp.where(anyr, cmax - cmin, 0.0) * d
+    pair = anyr[..., :-1] & anyr[..., 1:]
+    area = jnp.sum(jnp.where(pair, 0.5 * d * (w[..., :-1] + w[..., 1:]), 0.0), axis=-1)
+    dl = (cmin[..., 1:] - cmin[..., :-1]) * d
+    dr = (cmax[..., 1:] - cmax[..., :-1]) * d
+    sides = jnp.sqrt(d * d + jnp.where(pair, dl, 0.0) ** 2) + jnp.sqrt(
+        d * d + jnp.where(pair, dr, 0.0) ** 2
+    )
+    ridx = jnp.arange(R)
+    first = jnp.min(jnp.where(anyr, ridx, R), axis=-1)
+    last = jnp.max(jnp.where(anyr, ridx, -1), axis=-1)
+    wsel = lambda r: jnp.take_along_axis(w, jnp.clip(r, 0, R - 1)[..., None], axis=-1)[..., 0]
+    ends = jnp.where(last > first, wsel(first) + wsel(last), 2.0 * wsel(first))
+    perim = jnp.sum(jnp.where(pair, sides, 0.0), axis=-1) + jnp.where(jnp.any(anyr, -1), ends, 0.0)
+    ok = area >= 1e-6
+    oob = jnp.where(ok, perim / (2.0 * jnp.where(ok, area, 1.0)), 0.0)
+    return Patch(area, perim, oob)
+
+
+class NodeResult(NamedTuple):
+    level: jax.Array
+    sp: jax.Array
+    sy: jax.Array
+    j: jax.Array
+    sigma: jax.Array  # pressure including damping (0 where not loaded)
+    tau: jax.Array  # Janosi shear stress
+    weight: jax.Array  # 1 where the node was processed (loaded), 0 else (sigmoid if smoothed)
+    s: jax.Array  # total sinkage of processed nodes
+
+
+def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt,
+             sharpness=None) -> NodeResult:  # fmt: skip
+    """Chrono's per-node update (CHRONO_SCM.md 2.4, steps 2-11), elementwise on broadcastable
+    arrays. hit: bool, node hit by its owner body; z_hit: hit z; level/level0/sp/sy/j: node state;
+    ca = n0.z; vn = v.N; vt = |v_t|; oob = 1/b of the node's patch; dt step.
+
+    s* = ca (level0 - z_hit);  sigma_t = K (s* - s_p), K = max(K, K_phi)
+    skip if sigma_t < 0; else level = z_hit, j += vt dt and
+    if sigma_t > sigma_y: sigma = (K_c oob + K_phi) s*^n, sigma_y = sigma, s_p = s* - sigma/K
+    else: sigma = sigma_t;  then sigma += R (-vn);  tau = (c + sigma tan phi)(1 - exp(-j/k)).
+    """
+    K = jnp.maximum(soil.K, soil.K_phi)
+    s = ca * (level0 - z_hit)
+    sig_t = K * (s - sp)
+    bek = (soil.K_c * oob + soil.K_phi) * safe_pow(s, soil.n)
+    if sharpness is None:
+        w = (hit & (sig_t >= 0.0)).astype(s.dtype)
+        plastic = sig_t > sy
+        sig = jnp.where(plastic, bek, sig_t)
+        sy_new = jnp.where(plastic, bek, sy)
+        sp_new = jnp.where(plastic, s - bek / K, sp)
+    else:
+        w = hit * jax.nn.sigmoid(sharpness * (s - sp))
+        wy = jax.nn.sigmoid(sharpness * (sig_t - sy) / K)
+        sig_t = jnp.maximum(sig_t, 0.0)
+        sig = wy * bek + (1.0 - wy) * sig_t
+        sy_new = wy * bek + (1.0 - wy) * sy
+        sp_new = wy * (s - bek / K) + (1.0 - wy) * sp
+    sig = sig + soil.R * (-vn)
+    j_new = j + vt * dt
+    tan_phi = jnp.tan(soil.phi_deg * (math.pi / 180.0))
+    tau = (soil.c + sig * tan_phi) * (1.0 - jnp.exp(-j_new / soil.k))
+    blend = lambda new, old: old + w * (new - old)
+    return NodeResult(
+        level=blend(z_hit, level), sp=blend(sp_new, sp), sy=blend(sy_new, sy), j=blend(j_new, j),
+        sigma=w * sig, tau=w * tau, weight=w, s=w * s,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SCMModel:
+    """Static structure of an SCM terrain (every field static; changing one recompiles).
+
+    nx, ny, spacing, x0, y0: grid (node (ix, iy) at (x0 + ix d, y0 + iy d)); window: W, nodes per
+    side of each body's window; kinds: per-body shape kind ("capsule", "cylinder", "box");
+    surface: the undeformed surface kind; spatial_fields: soil fields stored per node;
+    bulldozing / iterations / rings: bulldozing switches; sharpness: None (exact law) or the
+    sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface.
+    """
+
+    nx: int
+    ny: int
+    spacing: float
+    x0: float
+    y0: float
+    window: int
+    kinds: tuple[str, ...]
+    surface: Surface = Surface("plane")
+    spatial_fields: tuple[str, ...] = ()
+    bulldozing: bool = False
+    iterations: int = 2
+    rings: int = 3
+    sharpness: float | None = None
+    test_height: float = 0.1
+
+    @property
+    def n_bodies(self) -> int:
+        return len(self.kinds)
+
+    # ----------------------------------------------------------------------------- host side
+    def node_xy(self, dtype=jnp.float32):
+        """(ny, nx, 2) world xy of every node."""
+        xs = self.x0 + self.spacing * jnp.arange(self.nx, dtype=dtype)
+        ys = self.y0 + self.spacing * jnp.arange(self.ny, dtype=dtype)
+        X, Y = jnp.meshgrid(xs, ys)
+        return jnp.stack([X, Y], axis=-1)
+
+    def init(self, params: SCMParams) -> SCMState:
+        dtype = params.surface.z0.dtype
+        h0, _ = self.surface.height_normal(params.surface, self.node_xy(dtype))
+        z = jnp.zeros_like(h0)
+        return SCMState(
+            level=h0, level0=h0, sp=z, sy=z, j=z, sigma=z, tau=z,
+            origin=jnp.zeros((self.n_bodies, 2), jnp.int32),
+            overflow=jnp.zeros((), jnp.int32), off_grid=jnp.zeros((), jnp.int32),
+        )  # fmt: skip
+
+    def state_bytes(self, dtype=jnp.float32) -> int:
+        """Bytes of one world's SCMState (plus per-node soil fields, if any)."""
+        item = jnp.dtype(dtype).itemsize
+        return (7 + len(self.spatial_fields)) * self.nx * self.ny * item + self.n_bodies * 8 + 8
+
+    # ----------------------------------------------------------------------------- traced
+    def _origins(self, center):
+        d, W = self.spacing, self.window
+        ic = jnp.round((center[:, 0] - self.x0) / d).astype(jnp.int32)
+        jc = jnp.round((center[:, 1] - self.y0) / d).astype(jnp.int32)
+        ox = jnp.clip(ic - (W - 1) // 2, 0, self.nx - W)
+        oy = jnp.clip(jc - (W - 1) // 2, 0, self.ny - W)
+        return jnp.stack([ox, oy], axis=-1)
+
+    def _window_idx(self, origin, size):
+        r = origin[:, 1, None] + jnp.arange(size)
+        c = origin[:, 0, None] + jnp.arange(size)
+        return jnp.broadcast_to(r[:, :, None], (len(origin), size, size)), jnp.broadcast_to(
+            c[:, None, :], (len(origin), size, size)
+        )
+
+    def _rays(self, xy, kin, shape, half_extents, level):
+        """Lowest hit z of every body for every window node: (nbody_hit, nwin, W, W), windowed."""
+        z = []
+        for b, kind in enumerate(self.kinds):
+            z.append(ray_body(kind, xy, kin.center[b], kin.rot[b], shape.radius[b],
+                              shape.half_length[b], half_extents[b]))  # fmt: skip
+        z = jnp.stack(z)
+        ok = in_window(z, level[None], TEST_DOWN, self.test_height)
+        return jnp.where(ok, z, MISS)
+
+    def step(self, params: SCMParams, state: SCMState, kin: Kinematics, shape: LinkShape, dt,
+             half_extents=None):  # fmt: skip
+        """One SCM step for one world. kin/shape: (nbody, ...) with nbody == len(kinds);
+        half_extents: (nbody, 3) box half sizes (only read for "box" bodies). Returns
+        (TerrainOutput, new SCMState)."""
+        nb, W, d = self.n_bodies, self.window, self.spacing
+        dtype = state.level.dtype
+        if half_extents is None:
+            half_extents = jnp.zeros((nb, 3), dtype)
+        origin = self._origins(kin.center)
+        R, C = self._window_idx(origin, W)
+        lev, lev0 = state.level[R, C], state.level0[R, C]
+        xy = jnp.stack([self.x0 + C.astype(dtype) * d, self.y0 + R.astype(dtype) * d], axis=-1)
+
+        z_all = self._rays(xy, kin, shape, half_extents, lev)
+        z_hit = jnp.min(z_all, axis=0)
+        hit_any = z_hit < 0.5 * MISS
+        owner = jnp.argmin(z_all, axis=0)
+        hit = hit_any & (owner == jnp.arange(nb)[:, None, None])
+        patch = row_span_patch(hit, d)
+
+        soil = params.soil
+        if self.spatial_fields:
+            soil = soil._replace(**{f: getattr(soil, f)[R, C] for f in self.spatial_fields})
+
+        _, N = self.surface.height_normal(params.surface, xy)
+        p = jnp.concatenate([xy, lev[..., None]], axis=-1)
+        r = p - kin.com[:, None, None, :]
+        v = kin.vel[:, None, None, :] + jnp.cross(kin.omega[:, None, None, :], r)
+        vn = jnp.sum(v * N, axis=-1)
+        vt_vec = v - vn[..., None] * N
+        vt = safe_norm(vt_vec)
+        T = -vt_vec / jnp.where(vt > 0, vt, 1.0)[..., None]
+
+        res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, state.sp[R, C],
+                       state.sy[R, C], state.j[R, C], N[..., 2], vn, vt,
+                       patch.oob[:, None, None], dt, self.sharpness)  # fmt: skip
+        Ac = d * d
+        F = Ac * (res.sigma[..., None] * N + res.tau[..., None] * T)
+        force = jnp.sum(F, axis=(1, 2))
+        torque = jnp.sum(jnp.cross(r, F), axis=(1, 2))
+        fnorm = safe_norm(jnp.sum(Ac * res.sigma[..., None] * N, axis=(1, 2)))
+        loaded = res.weight > 0
+        touched = res.sigma > 0  # Chrono's bulldozing "touched" test (damping included)
+
+        def add(a, new, old):
+            return a.at[R, C].add(new - old)
+
+        level = add(state.level, res.level, lev)
+        sp = add(state.sp, res.sp, state.sp[R, C])
+        sy = add(state.sy, res.sy, state.sy[R, C])
+        j = add(state.j, res.j, state.j[R, C])
+        Rp, Cp = self._window_idx(state.origin, W)
+        sigma = state.sigma.at[Rp, Cp].set(0.0).at[R, C].add(res.sigma)
+        tau = state.tau.at[Rp, Cp].set(0.0).at[R, C].add(res.tau)
+
+        # Overflow: footprint outside the window / grid while within test height of the soil.
+        over = jnp.zeros((), jnp.int32)
+        off = jnp.zeros((), jnp.int32)
+        for b, kind in enumerate(self.kinds):
+            x_lo, x_hi, y_lo, y_hi, z_lo = footprint_aabb(kind, kin.center[b], kin.rot[b],
+                                                          shape.radius[b], shape.half_length[b],
+                                                          half_extents[b])  # fmt: skip
+            i_lo = jnp.ceil((x_lo - self.x0) / d)
+            i_hi = jnp.floor((x_hi - self.x0) / d)
+            j_lo = jnp.ceil((y_lo - self.y0) / d)
+            j_hi = jnp.floor((y_hi - self.y0) / d)
+            near = z_lo <= jnp.max(lev[b]) + self.test_height
+            outw = (i_lo < origin[b, 0]) | (i_hi > origin[b, 0] + W - 1)
+            outw = outw | (j_lo < origin[b, 1]) | (j_hi > origin[b, 1] + W - 1)
+            offg = (i_lo < 0) | (i_hi > self.nx - 1) | (j_lo < 0) | (j_hi > self.ny - 1)
+            over = over + (near & outw).astype(jnp.int32)
+            off = off + (near & offg).astype(jnp.int32)
+
+        level0 = state.level0
+        if self.bulldozing:
+            dsp = jnp.where(touched, res.sp - state.sp[R, C], 0.0)
+            level, level0 = bz.bulldoze(
+                level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
+                soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
+                nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
+                rings=self.rings,
+            )  # fmt: skip
+
+        out = TerrainOutput(
+            wrench=jnp.concatenate([force, torque], axis=-1),
+            normal_force=fnorm,
+            in_contact=jnp.any(loaded, axis=(1, 2)).astype(dtype),
+            penetration=jnp.max(res.s, axis=(1, 2)),
+        )
+        new = SCMState(level, level0, sp, sy, j, sigma, tau, origin, state.overflow + over,
+                       state.off_grid + off)  # fmt: skip
+        return out, new
+
+
+def soil_scalar(x):
+    return x if jnp.ndim(x) == 0 else jnp.mean(x)
+
+
+# --------------------------------------------------------------------------------- builder
+def _soil_arrays(cfg: SCMConfig, xy: np.ndarray, path: str):
+    base = get_preset(cfg.soil)
+    base.update(dict(cfg.overrides))
+    base = check_soil_values(base, f"{path}.overrides")
+    if not cfg.regions and not cfg.fields:
+        return base, ()
+    ny, nx = xy.shape[:2]
+    arrays = {f: np.full((ny, nx), base[f]) for f in FIELDS[:8]}
+    touched = set()
+    for i, reg in enumerate(cfg.regions):
+        vals = get_preset(reg.soil) if reg.soil else dict(base)
+        vals.update(dict(reg.overrides))
+        vals = check_soil_values(vals, f"{path}.regions[{i}]")
+        x0, x1, y0, y1 = reg.box
+        m = (xy[..., 0] >= x0) & (xy[..., 0] <= x1) & (xy[..., 1] >= y0) & (xy[..., 1] <= y1)
+        for f in FIELDS[:8]:
+            if np.any(arrays[f][m] != vals[f]):
+                touched.add(f)
+            arrays[f][m] = vals[f]
+    for f, file in cfg.fields:
+        a = np.load(file, allow_pickle=False)
+        if a.shape != (ny, nx):
+            raise ValueError(f"{path}.fields.{f}: array shape {a.shape} != grid (ny, nx) "
+                             f"{(ny, nx)}")  # fmt: skip
+        arrays[f] = np.asarray(a, float)
+        touched.add(f)
+    full = {f: arrays[f] for f in FIELDS[:8]}
+    full.update(erosion_angle=base["erosion_angle"], flow_factor=base["flow_factor"])
+    full = check_soil_values(full, f"{path}.fields")  # positivity per node, K clamp per node
+    spatial = tuple(f for f in FIELDS[:8] if f in touched or f == "K" and "K_phi" in touched)
+    return {f: (full[f] if f in spatial else base[f]) for f in FIELDS}, spatial
+
+
+def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
+             path: str = "terrain.scm"):  # fmt: skip
+    """Build ``(SCMModel, SCMParams)`` on the host from a config (or a dict, validated by
+    :meth:`SCMConfig.from_dict`). kinds: per-body shape kinds (default all "capsule")."""
+    if isinstance(cfg, dict):
+        cfg = SCMConfig.from_dict(cfg, path)
+    dtype = dtype or jnp.zeros(()).dtype
+    kinds = tuple(kinds) if kinds is not None else ("capsule",) * n_bodies
+    if len(kinds) != n_bodies:
+        raise ValueError(f"{path}: {len(kinds)} shape kinds for {n_bodies} bodies")
+    for k in kinds:
+        if k not in KINDS:
+            raise ValueError(f"{path}: unknown body shape kind {k!r}; expected one of {KINDS}")
+    ny, nx = cfg.grid_shape
+    d = cfg.spacing
+    x0 = cfg.center[0] - (nx // 2) * d
+    y0 = cfg.center[1] - (ny // 2) * d
+    if cfg.bulldozing.enabled and min(nx, ny) < cfg.window + 2 * (cfg.bulldozing.rings + 2):
+        raise ValueError(f"{path}.window: window plus bulldozing margin exceeds the grid")
+    sc = cfg.surface
+    if sc.kind == "heightmap":
+        hmap = np.load(sc.file, allow_pickle=False)
+        try:
+            surf, sp = make_surface("heightmap", heightmap=hmap, spacing=sc.file_spacing or d,
+                                    origin=sc.file_origin or (x0, y0), dtype=dtype)  # fmt: skip
+        except ValueError as e:
+            raise ValueError(f"{path}.surface: {e}") from None
+    else:
+        surf, sp = make_surface(
+            sc.kind,
+            incline_deg=sc.incline_deg,
+            incline_dir_deg=sc.incline_dir_deg,
+            z0=sc.z0,
+            dtype=dtype,
+        )
+    xs = x0 + d * np.arange(nx)
+    ys = y0 + d * np.arange(ny)
+    xy = np.stack(np.meshgrid(xs, ys), axis=-1)
+    values, spatial = _soil_arrays(cfg, xy, path)
+    values = dict(values)
+    values["erosion_angle"] = cfg.bulldozing.erosion_angle
+    values["flow_factor"] = cfg.bulldozing.flow_factor
+    soil = SoilParams(**{f: jnp.asarray(values[f], dtype) for f in FIELDS})
+    model = SCMModel(
+        nx=nx, ny=ny, spacing=d, x0=float(x0), y0=float(y0), window=cfg.window, kinds=kinds,
+        surface=surf, spatial_fields=spatial, bulldozing=cfg.bulldozing.enabled,
+        iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
+        sharpness=cfg.sharpness, test_height=cfg.test_height,
+    )  # fmt: skip
+    return model, SCMParams(soil=soil, surface=sp)
+
+
+def memory_report(model: SCMModel, batch: int = 1, dtype=jnp.float32) -> dict:
+    """Bytes of SCM state per world and for ``batch`` worlds."""
+    per = model.state_bytes(dtype)
+    return dict(grid=(model.ny, model.nx), bytes_per_world=per, bytes_total=per * batch,
+                window_nodes=model.n_bodies * model.window**2)  # fmt: skip
