@@ -164,7 +164,7 @@ def to_mjcf(cfg: RobotConfig) -> str:
             f'pos="{L / 2:.10g} 0 0" quat="{q}" contype="0" conaffinity="0" mass="0"/>'
         )
         indent += "  "
-    for i in reversed(range(cfg.n_links)):
+    for _ in range(cfg.n_links):
         indent = indent[:-2]
         lines.append(f"{indent}</body>")
     lines.append("  </worldbody>")

@@ -60,9 +60,9 @@ def compliant_point_forces(
     delta = jnp.maximum(-g, 0.0)
     touching = delta > 0.0
     dn_eff = d_n / (1.0 + d_n * dt / m_e) if implicit else d_n
-    dt_eff = d_t / (1.0 + d_t * dt / m_e) if implicit else d_t
+    dt_eff = d_t / (1.0 + d_t * dt / m_e) if implicit else jnp.broadcast_to(d_t, g.shape)
     f_N = jnp.where(touching, jnp.maximum(k_n * delta + dn_eff * (-u_n), 0.0), 0.0)
-    f_prop = -k_t * sigma - dt_eff * u_T
+    f_prop = -k_t * sigma - dt_eff[..., None] * u_T
     cap = params.mu * f_N
     prop_sq = jnp.sum(f_prop * f_prop, axis=-1)
     stick = touching & (prop_sq <= cap * cap)
