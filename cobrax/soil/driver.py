@@ -81,3 +81,32 @@ def write_csv(path, traj, columns=("t", "x", "z", "fx", "fz")):
 def horizontal_capsule_rot(dtype=jnp.float32):
     """Geom frame whose axis (third column) is along -y: a capsule lying across the x motion."""
     return jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype)
+
+
+def add_soil_args(parser, grid=1.0):
+    """argparse options shared by the SCM experiments."""
+    parser.add_argument("--soil", default="seed_sand", help="soil preset name")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a soil parameter (Chrono names: K_phi, K_c, n, c, "
+                             "phi_deg, k, K, R)")  # fmt: skip
+    parser.add_argument("--spacing", type=float, default=0.02, help="grid spacing (m)")
+    parser.add_argument("--dt", type=float, default=1e-3, help="time step (s)")
+    parser.add_argument("--grid", type=float, default=grid, help="square soil patch side (m)")
+    parser.add_argument("--window", type=int, default=None, help="window size (nodes)")
+    parser.add_argument("--x64", action="store_true", help="run in float64")
+
+
+def config_from_args(args, extent, bulldozing=False):
+    """SCM config dict from the shared options; ``extent`` (m) the body's largest xy size,
+    used for the default window (footprint + 4 nodes of margin)."""
+    overrides = {}
+    for item in args.set:
+        if "=" not in item:
+            raise SystemExit(f"--set expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        overrides[k.strip()] = float(v)
+    window = args.window or int(extent / args.spacing) + 5
+    return {
+        "soil": args.soil, "overrides": overrides, "size": [args.grid, args.grid],
+        "spacing": args.spacing, "window": window, "bulldozing": {"enabled": bool(bulldozing)},
+    }  # fmt: skip
