@@ -48,8 +48,8 @@ class DEMModel:
     n_clumps: int
     template: ClumpTemplate
     grid: Grid
-    K: int = 16
-    W: int = 8
+    K: int = 32
+    W: int = 12
     skin: float = 2e-3
     rebuild_every: int = 40
     n_planes: int = 5
@@ -194,8 +194,10 @@ def owners(model: DEMModel):
 
 def rebuild(model: DEMModel, p: DEMParams, s: DEMState) -> DEMState:
     """Neighbour rebuild (§3.5 step 2) and history remap by pair id (step 3)."""
-    xs, *_ = sphere_kinematics(model, p, s)
     ns = model.n_spheres
+    if ns == 0:
+        return s
+    xs, *_ = sphere_kinematics(model, p, s)
     nbr, ovf, covf, maxc = build_neighbors(
         model.grid,
         xs,
