@@ -1,0 +1,165 @@
+"""Per-node SCM law (CHRONO_SCM.md 2.4) against a plain NumPy loop, and its invariants."""
+
+import math
+
+import numpy as np
+import pytest
+
+import cobrax  # noqa: F401
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from cobrax.soil.params import soil_params  # noqa: E402
+from cobrax.soil.scm import node_law  # noqa: E402
+
+F64 = jnp.float64
+
+
+@pytest.fixture(scope="module", autouse=True)
+def x64():
+    old = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
+def reference(soil, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt):
+    """Chrono's loop, written out node by node with if statements."""
+    Kphi, Kc, n, c, phi, k, K, R = (float(getattr(soil, f)) for f in
+                                    ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R"))
+    K = max(K, Kphi)
+    out = {f: np.array(a, dtype=float) for f, a in
+           dict(level=level, sp=sp, sy=sy, j=j).items()}
+    sigma = np.zeros_like(level)
+    tau = np.zeros_like(level)
+    for i in range(level.size):
+        if not hit.flat[i]:
+            continue
+        s = ca.flat[i] * (level0.flat[i] - z_hit.flat[i])
+        sig = K * (s - sp.flat[i])
+        if sig < 0:
+            continue
+        out["level"].flat[i] = z_hit.flat[i]
+        jn = j.flat[i] + vt.flat[i] * dt
+        out["j"].flat[i] = jn
+        if sig > sy.flat[i]:
+            sig = (Kc * oob.flat[i] + Kphi) * s**n if s > 0 else 0.0
+            out["sy"].flat[i] = sig
+            out["sp"].flat[i] = s - sig / K
+        sig += R * (-vn.flat[i])
+        sigma.flat[i] = sig
+        tau.flat[i] = (c + sig * math.tan(math.radians(phi))) * (1 - math.exp(-jn / k))
+    return out, sigma, tau
+
+
+def random_state(rng, shape):
+    level0 = rng.uniform(-0.01, 0.01, shape)
+    sp = rng.uniform(0.0, 0.02, shape)
+    level = level0 - sp - rng.uniform(0, 0.002, shape)
+    z_hit = level0 - rng.uniform(-0.01, 0.04, shape)
+    sy = rng.uniform(0, 2e4, shape)
+    return dict(
+        hit=rng.uniform(size=shape) < 0.8, z_hit=z_hit, level=level, level0=level0, sp=sp,
+        sy=sy, j=rng.uniform(0, 0.05, shape), ca=rng.uniform(0.9, 1.0, shape),
+        vn=rng.normal(0, 0.05, shape), vt=np.abs(rng.normal(0, 0.05, shape)),
+        oob=rng.uniform(0, 30, shape),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("preset", ["seed_sand", "chrono_lete", "wong_heavy_clay_wes_25"])
+def test_node_law_matches_numpy_loop(preset):
+    rng = np.random.default_rng(0)
+    soil = soil_params(preset, dtype=F64)
+    st = random_state(rng, (40, 50))
+    dt = 1e-3
+    fn = jax.jit(lambda a: node_law(soil, a["hit"], a["z_hit"], a["level"], a["level0"],
+                                    a["sp"], a["sy"], a["j"], a["ca"], a["vn"], a["vt"],
+                                    a["oob"], dt))  # fmt: skip
+    res = fn({k: jnp.asarray(v) for k, v in st.items()})
+    ref, sigma, tau = reference(soil, dt=dt, **st)
+    # Both branches are hit (plastic, elastic reload, skipped): guard against a vacuous test.
+    loaded = np.asarray(res.weight) > 0
+    assert 0.2 < loaded.mean() < 0.8
+    for f in ("level", "sp", "sy", "j"):
+        np.testing.assert_allclose(np.asarray(getattr(res, f)), ref[f], rtol=1e-12, atol=1e-15)
+    # Pressures reach ~1e6 Pa: relative float64 tolerance.
+    np.testing.assert_allclose(np.asarray(res.sigma), sigma, rtol=1e-11, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(res.tau), tau, rtol=1e-11, atol=1e-8)
+
+
+def _one(soil, s, sp, sy, j=0.0, vn=0.0, vt=0.0, oob=0.0, dt=1e-3):
+    a = lambda x: jnp.asarray(x, F64)
+    return node_law(soil, jnp.asarray(True), a(-s), a(0.0), a(0.0), a(sp), a(sy), a(j),
+                    a(1.0), a(vn), a(vt), a(oob), dt)  # fmt: skip
+
+
+def test_unload_reload_follows_K_then_rejoins_bekker():
+    soil = soil_params("seed_sand", dtype=F64, R=0.0)
+    K = float(soil.K)
+    # Load monotonically to s = 2 cm along Bekker.
+    sp, sy = 0.0, 0.0
+    for s in np.linspace(1e-4, 0.02, 50):
+        r = _one(soil, s, sp, sy)
+        sp, sy = float(r.sp), float(r.sy)
+    bek = float(soil.K_phi) * 0.02 ** float(soil.n)
+    assert sy == pytest.approx(bek, rel=1e-12)
+    assert sp == pytest.approx(0.02 - bek / K, rel=1e-12)
+    # Unload: pressure along slope K, state (sp, sy) unchanged.
+    for s in (0.0199, 0.0195, sp + 1e-5):
+        r = _one(soil, s, sp, sy)
+        assert float(r.sigma) == pytest.approx(K * (s - sp), rel=1e-12)
+        assert float(r.sp) == sp and float(r.sy) == sy
+    # Below s_p: no contact at all.
+    r = _one(soil, sp - 1e-4, sp, sy)
+    assert float(r.weight) == 0.0 and float(r.sigma) == 0.0
+    # Reload past the old maximum: back on Bekker.
+    r = _one(soil, 0.021, sp, sy)
+    assert float(r.sigma) == pytest.approx(float(soil.K_phi) * 0.021 ** float(soil.n), rel=1e-12)
+
+
+def test_shear_displacement_accumulates_and_saturates_at_mohr_coulomb():
+    soil = soil_params("seed_sand", dtype=F64, R=0.0)
+    j, dt, vt = 0.0, 1e-3, 0.2
+    s = 0.01
+    sp = s - float(soil.K_phi) * s ** float(soil.n) / float(soil.K)
+    sy = float(soil.K_phi) * s ** float(soil.n)
+    for _ in range(3000):  # 0.6 m of slip = 15 Janosi lengths
+        r = _one(soil, s, sp, sy, j=j, vt=vt, dt=dt)
+        j = float(r.j)
+    assert j == pytest.approx(3000 * vt * dt, rel=1e-12)
+    p = float(r.sigma)
+    tmax = float(soil.c) + p * math.tan(math.radians(float(soil.phi_deg)))
+    assert float(r.tau) == pytest.approx(tmax, rel=1e-6)
+    assert float(r.tau) <= tmax
+    # Part way: Janosi curve.
+    r = _one(soil, s, sp, sy, j=0.04, vt=0.0)
+    assert float(r.tau) == pytest.approx(tmax * (1 - math.exp(-1.0)), rel=1e-12)
+
+
+def test_damping_after_yield_unclamped():
+    soil = soil_params("seed_sand", dtype=F64)
+    r0 = _one(soil, 0.01, 0.0, 0.0, vn=0.0)
+    r1 = _one(soil, 0.01, 0.0, 0.0, vn=+1.0)  # separating fast
+    assert float(r1.sy) == float(r0.sy) and float(r1.sp) == float(r0.sp)
+    assert float(r1.sigma) == pytest.approx(float(r0.sigma) - float(soil.R) * 1.0, rel=1e-12)
+    assert float(r1.sigma) < 0
+
+
+def test_k_clamped_to_kphi():
+    soil = soil_params("seed_sand", dtype=F64, K=10.0)
+    assert float(soil.K) == float(soil.K_phi)
+
+
+def test_smoothed_law_converges_to_exact():
+    rng = np.random.default_rng(1)
+    soil = soil_params("seed_sand", dtype=F64)
+    st = {k: jnp.asarray(v) for k, v in random_state(rng, (200,)).items()}
+    # keep away from the switch points so the sigmoid limit is reached
+    args = [st[k] for k in ("hit", "z_hit", "level", "level0", "sp", "sy", "j", "ca", "vn",
+                            "vt", "oob")]  # fmt: skip
+    exact = node_law(soil, *args, 1e-3)
+    errs = [float(jnp.max(jnp.abs(node_law(soil, *args, 1e-3, b).sigma - exact.sigma)))
+            for b in (1e4, 1e6, 1e8)]  # fmt: skip
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 1e-3 * float(jnp.max(jnp.abs(exact.sigma)))
