@@ -305,7 +305,7 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
                 rows = [list(r) for r in np.asarray(z["log"])]
                 start_frame = int(z["frame"])
     total = n_drop + n_drive
-    x_start = [None]
+    x0d = None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -317,12 +317,14 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
         wheel=params.wheel._replace(omega=jnp.zeros_like(params.wheel.omega))
     )
     error = None
-    if rows:
-        x_start[0] = rows[0][1] - rows[0][13]
+    if len(rows) > n_drop:
+        x0d = rows[n_drop][1] - rows[n_drop][13]
     frame = start_frame
     while frame < total and error is None:
         driving = frame >= n_drop
         p = params if driving else drop_params
+        if driving and x0d is None:
+            x0d = float(state.wheel.pos[0])
         holder = {}
 
         def on_frame(i, st, aux, holder=holder):
@@ -336,9 +338,7 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
         f = np.asarray(aux.wheel_force)
         fg = np.asarray(aux.wheel_grain_force)
         t = (frame + 1 - n_drop) * frame_dt
-        if driving and x_start[0] is None:
-            x_start[0] = float(rows[-1][1]) if rows else float(wh.pos[0])
-        dist = float(wh.pos[0]) - (x_start[0] if x_start[0] is not None else float(wh.pos[0]))
+        dist = float(wh.pos[0]) - x0d if driving else 0.0
         slip = (
             1.0 - dist / (w["omega"] * w["radius"] * t)
             if (driving and t > 0 and w["omega"] > 0)
