@@ -1,0 +1,143 @@
+"""Whole-model SCM checks on small grids: quasi-static plate vs Bekker-Wong, drop, jit/no-jit,
+vmap over presets, overflow reporting, gradients vs central finite differences (float64)."""
+
+import numpy as np
+import pytest
+
+import cobrax  # noqa: F401
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from cobrax.contact.base import Kinematics, LinkShape  # noqa: E402
+from cobrax.soil import make_scm, soil_params, stack_soil  # noqa: E402
+from cobrax.soil.driver import horizontal_capsule_rot, run_single_body  # noqa: E402
+from cobrax.soil.params import bekker_wong_sinkage  # noqa: E402
+
+F64 = jnp.float64
+D = 0.02
+HALF = (0.1, 0.1, 0.025)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def x64():
+    old = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
+@pytest.fixture(scope="module")
+def plate():
+    model, params = make_scm({"size": [0.4, 0.4], "spacing": D, "window": 16}, 1, dtype=F64,
+                             kinds=("box",))  # fmt: skip
+    return model, params
+
+
+def plate_run(model, params, n_steps, mass=10.0, damping=0.0):
+    return run_single_body(model, params, half_extents=HALF, x0=D / 2, y0=D / 2, z0=HALF[2],
+                           mass=mass, dt=1e-3, n_steps=n_steps, damping=damping)  # fmt: skip
+
+
+@pytest.mark.parametrize("preset,mass,damping", [("seed_sand", 10.0, 3000.0),
+                                                  ("chrono_soft", 10.0, 500.0)])
+def test_quasi_static_plate_matches_bekker_wong(plate, preset, mass, damping):
+    model, params = plate
+    params = params._replace(soil=soil_params(preset, dtype=F64))
+    # Heavy body damping -> monotonic (quasi-static) loading, always on the Bekker branch.
+    traj, st = jax.jit(lambda p: plate_run(model, p, 2500, mass, damping))(params)
+    sink = HALF[2] - float(traj["z"][-1])
+    # Half-cell offset plate: exactly 10 x 10 nodes, hull 0.18 x 0.18 -> b = 0.09 m.
+    assert int(jnp.sum(st.sigma > 0)) == 100
+    s = params.soil
+    ref = bekker_wong_sinkage(mass * 9.81, 100 * D * D, 0.09, float(s.K_c), float(s.K_phi),
+                              float(s.n))  # fmt: skip
+    assert abs(float(traj["vz"][-1])) < 1e-4
+    assert sink == pytest.approx(ref, rel=0.01)
+    assert int(st.overflow) == 0 and int(st.off_grid) == 0
+
+
+def test_drop_overshoots_and_settles_deeper(plate):
+    model, params = plate
+    traj, st = jax.jit(lambda p: plate_run(model, p, 1500))(params)
+    s = params.soil
+    ref = bekker_wong_sinkage(98.1, 0.04, 0.09, float(s.K_c), float(s.K_phi), float(s.n))
+    sink = HALF[2] - np.asarray(traj["z"])
+    assert sink.max() > sink[-1] > ref  # plastic memory of the first compression
+    assert float(traj["fz"][-1]) == pytest.approx(98.1, rel=0.02)
+
+
+def test_jit_equals_no_jit_and_vmap_equals_loop(plate):
+    model, params = plate
+    presets = ["seed_sand", "seed_sand_c100", "chrono_soft"]
+    soils = [soil_params(p, dtype=F64) for p in presets]
+    run = lambda soil: plate_run(model, params._replace(soil=soil), 60)[0]["z"]
+    batched = jax.jit(jax.vmap(run))(stack_soil(soils))
+    for i, s in enumerate(soils):
+        np.testing.assert_allclose(batched[i], jax.jit(run)(s), rtol=1e-13, atol=1e-15)
+    # no-jit: a few eager steps of the model itself
+    st0 = model.init(params)
+    kin = Kinematics(center=jnp.asarray([[D / 2, D / 2, 0.02]], F64), rot=jnp.eye(3)[None],
+                     com=jnp.asarray([[D / 2, D / 2, 0.02]], F64),
+                     vel=jnp.asarray([[0.01, 0.0, -0.1]], F64), omega=jnp.zeros((1, 3), F64))
+    shape = LinkShape(*(jnp.zeros(1, F64),) * 3)
+    ext = jnp.asarray([HALF], F64)
+    fj = jax.jit(lambda st: model.step(params, st, kin, shape, 1e-3, ext))
+    a_out, a_st = fj(st0)
+    with jax.disable_jit():
+        b_out, b_st = model.step(params, st0, kin, shape, 1e-3, ext)
+    for x, y in zip(jax.tree.leaves((a_out, a_st)), jax.tree.leaves((b_out, b_st))):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
+    assert float(a_out.normal_force[0]) > 0 and float(a_out.wrench[0, 0]) < 0
+
+
+def test_overflow_is_reported(plate):
+    model, params = plate
+    small, p = make_scm({"size": [0.4, 0.4], "spacing": D, "window": 8}, 1, dtype=F64,
+                        kinds=("box",))  # fmt: skip
+    _, st = jax.jit(lambda p: plate_run(small, p, 5))(p)
+    assert int(st.overflow) == 5  # 0.2 m plate does not fit an 8-node window
+    _, st = jax.jit(lambda p: run_single_body(model, p, half_extents=HALF, x0=0.15, y0=0.0,
+                                              z0=HALF[2], n_steps=3))(params)  # fmt: skip
+    assert int(st.off_grid) == 3
+
+
+SOIL_NAMES = ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")
+
+
+def _fd_check(loss, soil, names, rel_step=1e-6, rtol=2e-3):
+    g = jax.jit(jax.grad(loss))(soil)
+    f = jax.jit(loss)
+    for name in names:
+        x = getattr(soil, name)
+        h = rel_step * float(x)
+        fp = f(soil._replace(**{name: x + h}))
+        fm = f(soil._replace(**{name: x - h}))
+        fd = (float(fp) - float(fm)) / (2 * h)
+        ga = float(getattr(g, name))
+        assert np.isfinite(ga), name
+        assert ga == pytest.approx(fd, rel=rtol, abs=1e-9 * abs(float(f(soil))) / float(x)), name
+
+
+def test_gradient_plate_final_z_vs_finite_differences(plate):
+    model, params = plate
+    soil = params.soil
+
+    def loss(soil):
+        traj, _ = plate_run(model, params._replace(soil=soil), 1000)
+        return traj["z"][-1]
+
+    _fd_check(loss, soil, ("K_phi", "K_c", "n", "K", "R"))
+
+
+def test_gradient_drag_force_vs_finite_differences():
+    model, params = make_scm({"size": [0.5, 0.4], "spacing": D, "window": 14}, 1, dtype=F64)
+
+    def loss(soil):
+        traj, _ = run_single_body(model, params._replace(soil=soil), radius=0.03,
+                                  half_length=0.07, rot=horizontal_capsule_rot(F64), x0=-0.02,
+                                  y0=D / 2, z0=0.03, mass=0.5, dt=1e-3, n_steps=1000,
+                                  speed=0.05, settle_time=0.3)  # fmt: skip
+        return jnp.mean(traj["fx"][400:])
+
+    _fd_check(loss, params.soil, SOIL_NAMES)
