@@ -2,12 +2,12 @@
 
 import math
 
-import cobrax  # noqa: F401  (sets JAX flags before any computation)
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import cobrax  # noqa: F401  (sets JAX flags before any computation)
 from cobrax.dem import clumps, contact, materials
 from cobrax.dem import simulate as sim
 from cobrax.dem.wheel import wheel_params

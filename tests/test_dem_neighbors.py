@@ -1,9 +1,9 @@
 """Cell/neighbour list vs brute force, overflow flags, history remap (DEM.md §2.3, §3.5)."""
 
-import cobrax  # noqa: F401
 import jax.numpy as jnp
 import numpy as np
 
+import cobrax  # noqa: F401
 from cobrax.dem.neighbors import Grid, brute_force_neighbors, build_neighbors, remap_history
 
 
