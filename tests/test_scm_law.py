@@ -2,14 +2,12 @@
 
 import math
 
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
 from cobrax.soil.params import soil_params  # noqa: E402
 from cobrax.soil.scm import node_law  # noqa: E402
 
@@ -26,11 +24,11 @@ def x64():
 
 def reference(soil, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt):
     """Chrono's loop, written out node by node with if statements."""
-    Kphi, Kc, n, c, phi, k, K, R = (float(getattr(soil, f)) for f in
-                                    ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R"))
+    Kphi, Kc, n, c, phi, k, K, R = (
+        float(getattr(soil, f)) for f in ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")
+    )
     K = max(K, Kphi)
-    out = {f: np.array(a, dtype=float) for f, a in
-           dict(level=level, sp=sp, sy=sy, j=j).items()}
+    out = {f: np.array(a, dtype=float) for f, a in dict(level=level, sp=sp, sy=sy, j=j).items()}
     sigma = np.zeros_like(level)
     tau = np.zeros_like(level)
     for i in range(level.size):

@@ -1,18 +1,18 @@
 """Whole-model SCM checks on small grids: quasi-static plate vs Bekker-Wong, drop, jit/no-jit,
 vmap over presets, overflow reporting, gradients vs central finite differences (float64)."""
 
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
 from cobrax.contact.base import Kinematics, LinkShape  # noqa: E402
 from cobrax.soil import make_scm, soil_params, stack_soil  # noqa: E402
 from cobrax.soil.driver import horizontal_capsule_rot, run_single_body  # noqa: E402
 from cobrax.soil.params import bekker_wong_sinkage  # noqa: E402
+from cobrax.soil.raycast import in_window, ray_box  # noqa: E402
+from cobrax.soil.scm import node_law, row_span_patch  # noqa: E402
 
 F64 = jnp.float64
 D = 0.02
@@ -39,8 +39,9 @@ def plate_run(model, params, n_steps, mass=10.0, damping=0.0):
                            mass=mass, dt=1e-3, n_steps=n_steps, damping=damping)  # fmt: skip
 
 
-@pytest.mark.parametrize("preset,mass,damping", [("seed_sand", 10.0, 3000.0),
-                                                  ("chrono_soft", 10.0, 500.0)])
+@pytest.mark.parametrize(
+    "preset,mass,damping", [("seed_sand", 10.0, 3000.0), ("chrono_soft", 10.0, 500.0)]
+)
 def test_quasi_static_plate_matches_bekker_wong(plate, preset, mass, damping):
     model, params = plate
     params = params._replace(soil=soil_params(preset, dtype=F64))
@@ -73,22 +74,38 @@ def test_jit_equals_no_jit_and_vmap_equals_loop(plate):
     soils = [soil_params(p, dtype=F64) for p in presets]
     run = lambda soil: plate_run(model, params._replace(soil=soil), 60)[0]["z"]
     batched = jax.jit(jax.vmap(run))(stack_soil(soils))
+    run_one = jax.jit(run)
     for i, s in enumerate(soils):
-        np.testing.assert_allclose(batched[i], jax.jit(run)(s), rtol=1e-13, atol=1e-15)
-    # no-jit: a few eager steps of the model itself
+        np.testing.assert_allclose(batched[i], run_one(s), rtol=1e-13, atol=1e-15)
+    # jit vs no-jit of one full step: compare with the step's kernels run eagerly (an eager run
+    # of the whole step compiles ~300 ops one by one, ~10 s on CPU).
     st0 = model.init(params)
-    kin = Kinematics(center=jnp.asarray([[D / 2, D / 2, 0.02]], F64), rot=jnp.eye(3)[None],
-                     com=jnp.asarray([[D / 2, D / 2, 0.02]], F64),
-                     vel=jnp.asarray([[0.01, 0.0, -0.1]], F64), omega=jnp.zeros((1, 3), F64))
+    c = jnp.asarray([[D / 2, D / 2, 0.02]], F64)
+    kin = Kinematics(
+        center=c,
+        rot=jnp.eye(3, dtype=F64)[None],
+        com=c,
+        vel=jnp.asarray([[0.01, 0.0, -0.1]], F64),
+        omega=jnp.zeros((1, 3), F64),
+    )
     shape = LinkShape(*(jnp.zeros(1, F64),) * 3)
     ext = jnp.asarray([HALF], F64)
-    fj = jax.jit(lambda st: model.step(params, st, kin, shape, 1e-3, ext))
-    a_out, a_st = fj(st0)
+    out, st1 = jax.jit(lambda st: model.step(params, st, kin, shape, 1e-3, ext))(st0)
     with jax.disable_jit():
-        b_out, b_st = model.step(params, st0, kin, shape, 1e-3, ext)
-    for x, y in zip(jax.tree.leaves((a_out, a_st)), jax.tree.leaves((b_out, b_st))):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
-    assert float(a_out.normal_force[0]) > 0 and float(a_out.wrench[0, 0]) < 0
+        xy = model.node_xy(F64)
+        z = ray_box(xy, c[0], kin.rot[0], ext[0])
+        hit = in_window(z, st0.level, 0.4, 0.1)
+        oob = row_span_patch(hit, D).oob
+        soil = params.soil
+        res = node_law(soil, hit, jnp.where(hit, z, 0.0), st0.level, st0.level0, st0.sp, st0.sy,
+                       st0.j, 1.0, -0.1, 0.01, oob, 1e-3)  # fmt: skip
+        fz = float(jnp.sum(res.sigma) * D * D)
+        fx = -float(jnp.sum(res.tau) * D * D)
+    np.testing.assert_allclose(np.asarray(st1.level), np.asarray(res.level), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(st1.sigma), np.asarray(res.sigma), rtol=1e-12)
+    assert float(out.wrench[0, 2]) == pytest.approx(fz, rel=1e-12)
+    assert float(out.wrench[0, 0]) == pytest.approx(fx, rel=1e-12)
+    assert fz > 0 and fx < 0
 
 
 def test_overflow_is_reported(plate):

@@ -1,13 +1,11 @@
 """Exact vertical-ray intersections vs brute-force dense sampling with point-in-shape tests."""
 
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
 from cobrax.soil import raycast as rc  # noqa: E402
 
 F64 = jnp.float64
@@ -82,6 +80,13 @@ def test_horizontal_capsule_lowest_point_and_window():
 
 
 def test_ray_gradient_finite_at_grazing():
-    g = jax.grad(lambda x: rc.ray_capsule(jnp.stack([x, 0.0])[None], jnp.zeros(3, F64),
-                                          jnp.asarray([0.0, 1.0, 0.0], F64), 0.03, 0.05)[0])
+    g = jax.grad(
+        lambda x: rc.ray_capsule(
+            jnp.stack([x, 0.0])[None],
+            jnp.zeros(3, F64),
+            jnp.asarray([0.0, 1.0, 0.0], F64),
+            0.03,
+            0.05,
+        )[0]
+    )
     assert np.isfinite(float(g(jnp.asarray(0.03, F64))))
