@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax.dem.clumps import ClumpTemplate, quat_exp, quat_mul, quat_to_mat
-from cobrax.dem.contact import hertz_mindlin
+from cobrax.dem.contact import ContactOut, hertz_mindlin
 from cobrax.dem.materials import BOUNDARY, TERRAIN, WHEEL, MaterialParams, pair_coeffs
 from cobrax.dem.neighbors import Grid, build_neighbors, remap_history
 from cobrax.dem.wheel import WheelParams, WheelState, cylinder_sdf
@@ -238,79 +238,84 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     ns, nc, S = model.n_spheres, model.n_clumps, model.template.n_spheres
     xs, arm, v_s, w_s, r_s, rot = sphere_kinematics(model, p, s)
     m_c = p.clump_mass
+    zero3 = jnp.zeros(3, dtype)
 
-    # sphere–sphere (both-sided dense slots)
-    j = s.nbr
-    active = j < ns
-    take = lambda a: jnp.take(a, j, axis=0, mode="fill", fill_value=0)
-    xj, armj, vj, wj, rj = take(xs), take(arm), take(v_s), take(w_s), take(r_s)
-    d = xs[:, None, :] - xj
-    dist = safe_norm(d)
-    nrm = d / jnp.where(dist > 0, dist, 1.0)[..., None]
-    delta = r_s[:, None] + rj - dist
-    lever = (r_s[:, None] - 0.5 * delta)[..., None] * nrm
-    r_a = arm[:, None, :] - lever
-    r_b = (xs[:, None, :] - lever - xj) + armj
-    rot_a = _cross(w_s[:, None, :], r_a)
-    rot_b = _cross(wj, r_b)
-    v_rel = v_s[:, None, :] + rot_a - vj - rot_b
-    r_eff = r_s[:, None] * rj / jnp.where(active, r_s[:, None] + rj, 1.0)
-    c = pair_coeffs(p.mat, TERRAIN, TERRAIN)
-    pp = hertz_mindlin(
-        delta,
-        nrm,
-        v_rel,
-        rot_a,
-        rot_b,
-        s.pair_xi,
-        s.pair_age,
-        r_eff,
-        0.5 * m_c,
-        c.E,
-        c.G,
-        c.beta,
-        c.mu,
-        c.crr,
-        h,
-        active,
-    )
-    f_s = jnp.sum(pp.force, axis=1)
-    t_s = jnp.sum(_cross(r_a, pp.force + pp.roll), axis=1)
+    if ns > 0:
+        # sphere–sphere (both-sided dense slots)
+        j = s.nbr
+        active = j < ns
+        take = lambda a: jnp.take(a, j, axis=0, mode="fill", fill_value=0)
+        xj, armj, vj, wj, rj = take(xs), take(arm), take(v_s), take(w_s), take(r_s)
+        d = xs[:, None, :] - xj
+        dist = safe_norm(d)
+        nrm = d / jnp.where(dist > 0, dist, 1.0)[..., None]
+        delta = r_s[:, None] + rj - dist
+        lever = (r_s[:, None] - 0.5 * delta)[..., None] * nrm
+        r_a = arm[:, None, :] - lever
+        r_b = (xs[:, None, :] - lever - xj) + armj
+        rot_a = _cross(w_s[:, None, :], r_a)
+        rot_b = _cross(wj, r_b)
+        v_rel = v_s[:, None, :] + rot_a - vj - rot_b
+        r_eff = r_s[:, None] * rj / jnp.where(active, r_s[:, None] + rj, 1.0)
+        c = pair_coeffs(p.mat, TERRAIN, TERRAIN)
+        pp = hertz_mindlin(
+            delta,
+            nrm,
+            v_rel,
+            rot_a,
+            rot_b,
+            s.pair_xi,
+            s.pair_age,
+            r_eff,
+            0.5 * m_c,
+            c.E,
+            c.G,
+            c.beta,
+            c.mu,
+            c.crr,
+            h,
+            active,
+        )
+        f_s = jnp.sum(pp.force, axis=1)
+        t_s = jnp.sum(_cross(r_a, pp.force + pp.roll), axis=1)
 
-    # sphere–plane
-    pn = p.plane_normal[None, :, :]
-    dist_p = jnp.sum((xs[:, None, :] - p.plane_point[None]) * pn, axis=-1)
-    delta_p = r_s[:, None] - dist_p
-    n_p = jnp.broadcast_to(pn, (ns, model.n_planes, 3))
-    r_a = arm[:, None, :] - (r_s[:, None] - 0.5 * delta_p)[..., None] * n_p
-    rot_a = _cross(w_s[:, None, :], r_a)
-    v_rel = v_s[:, None, :] + rot_a
-    c = pair_coeffs(p.mat, TERRAIN, BOUNDARY)
-    wp = hertz_mindlin(
-        delta_p,
-        n_p,
-        v_rel,
-        rot_a,
-        jnp.zeros_like(rot_a),
-        s.wall_xi,
-        s.wall_age,
-        r_s[:, None],
-        m_c,
-        c.E,
-        c.G,
-        c.beta,
-        c.mu,
-        c.crr,
-        h,
-    )
-    f_s = f_s + jnp.sum(wp.force, axis=1)
-    t_s = t_s + jnp.sum(_cross(r_a, wp.force + wp.roll), axis=1)
+        # sphere–plane
+        pn = p.plane_normal[None, :, :]
+        dist_p = jnp.sum((xs[:, None, :] - p.plane_point[None]) * pn, axis=-1)
+        delta_p = r_s[:, None] - dist_p
+        n_p = jnp.broadcast_to(pn, (ns, model.n_planes, 3))
+        r_a = arm[:, None, :] - (r_s[:, None] - 0.5 * delta_p)[..., None] * n_p
+        rot_a = _cross(w_s[:, None, :], r_a)
+        v_rel = v_s[:, None, :] + rot_a
+        c = pair_coeffs(p.mat, TERRAIN, BOUNDARY)
+        wp = hertz_mindlin(
+            delta_p,
+            n_p,
+            v_rel,
+            rot_a,
+            jnp.zeros_like(rot_a),
+            s.wall_xi,
+            s.wall_age,
+            r_s[:, None],
+            m_c,
+            c.E,
+            c.G,
+            c.beta,
+            c.mu,
+            c.crr,
+            h,
+        )
+        f_s = f_s + jnp.sum(wp.force, axis=1)
+        t_s = t_s + jnp.sum(_cross(r_a, wp.force + wp.roll), axis=1)
+    else:
+        f_s = t_s = jnp.zeros((0, 3), dtype)
+        pp = ContactOut(None, None, None, s.pair_xi, s.pair_age)
+        wp = ContactOut(None, None, None, s.wall_xi, s.wall_age)
 
     # sphere–wheel and wheel–floor
     wh, wpar = s.wheel, p.wheel
-    zero3 = jnp.zeros(3, dtype)
     w_wheel = jnp.stack([jnp.zeros((), dtype), wpar.omega.astype(dtype), jnp.zeros((), dtype)])
-    if model.wheel:
+    if model.wheel and ns > 0:
         dist_w, n_w = cylinder_sdf(xs, wh.pos, wpar.radius, wpar.width)
         delta_w = r_s - dist_w
         lev = (r_s - 0.5 * delta_w)[:, None] * n_w
@@ -343,6 +348,11 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         f_grain_on_wheel = -jnp.sum(ww.force, axis=0)
         n_wc = jnp.sum(delta_w > 0).astype(dtype)
         wheel_xi, wheel_age = ww.xi, ww.age
+    else:
+        f_grain_on_wheel = zero3
+        n_wc = jnp.zeros((), dtype)
+        wheel_xi, wheel_age = s.wheel_xi, s.wheel_age
+    if model.wheel:
         # wheel–floor (plane 0): one point contact at the lowest rim point, R* = R_wheel
         n0 = p.plane_normal[0]
         delta_f = wpar.radius - jnp.dot(wh.pos - p.plane_point[0], n0)
@@ -373,9 +383,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         new_vel = (wh.vel + h * a_w).at[1].set(0.0)
         wheel = WheelState(new_pos, new_vel, wh.angle + h * wpar.omega, fw.xi, fw.age)
     else:
-        f_grain_on_wheel = f_wheel = zero3
-        n_wc = jnp.zeros((), dtype)
-        wheel_xi, wheel_age, wheel = s.wheel_xi, s.wheel_age, wh
+        f_wheel, wheel = zero3, wh
 
     # clump reduction and extended-Taylor integration (DEM.md §1.1)
     f_c = jnp.sum(f_s.reshape(nc, S, 3), axis=1)
