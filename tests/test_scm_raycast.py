@@ -53,7 +53,9 @@ def test_ray_matches_brute_force(kind):
         xy = jnp.asarray(rng.uniform(-0.1, 0.1, (60, 2)), F64)
         z = rc.ray_body(kind, xy, c, R, r, h, e)
         inside = _inside(kind, c, R, r, h, e)
-        ref = jax.jit(jax.vmap(lambda p: rc.brute_force_lowest(inside, p, -0.1, 0.2, 30001)))(xy)
+        ref = jax.jit(jax.vmap(lambda p, f=inside: rc.brute_force_lowest(f, p, -0.1, 0.2, 30001)))(
+            xy
+        )
         z, ref = np.asarray(z), np.asarray(ref)
         hit = ref < 0.5 * rc.MISS
         # Brute force resolves 1e-5 m; a ray exactly grazing may be missed by the sampling.
