@@ -360,7 +360,12 @@ def from_dict(cls, d: dict, path: str = ""):
     for k, v in d.items():
         kw[k] = _check_type(v, hints[k], f"{path}.{k}" if path else k)
     obj = cls(**kw)
-    obj.validate(path or cls.__name__.lower())
+    try:
+        obj.validate(path or cls.__name__.lower())
+    except ConfigError:
+        raise
+    except ValueError as e:  # range checks of the domain objects (RobotConfig, SCMConfig...)
+        raise ConfigError(str(e)) from None
     return obj
 
 

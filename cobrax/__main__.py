@@ -1,0 +1,5 @@
+import sys
+
+from cobrax.cli import main
+
+sys.exit(main())
