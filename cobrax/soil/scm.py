@@ -30,12 +30,14 @@ Per step (explicit coupling: forces from the state at t_n, section 1):
 
 Deliberate deviations from Chrono, and why:
 
-* **Patches are per body**, and b = 2A/L uses the *row-span polygon* of the body's hit nodes
-  (per grid row the leftmost and rightmost hit node; the polygon through those end points) instead
-  of the convex hull of a 4-connected component. Exact for axis-aligned rectangles of nodes (a
-  plate: A = (m-1)^2 d^2, L = 4 (m-1) d as in Chrono); for rotated capsule footprints the error in
-  b is a few per cent (measured in ``tests/test_scm_patch.py`` against a NumPy flood-fill +
-  Jarvis-march reference; see the report). Chrono merges touching patches of different bodies;
+* **Patches are per body**, and b = 2A/L uses the *span polygon* of the body's hit nodes
+  (per grid row the leftmost and rightmost hit node, the polygon through those end points; the
+  same per column; the one with the larger area) instead of the convex hull of a 4-connected
+  component. Exact for axis-aligned rectangles of nodes (a plate: A = (m-1)^2 d^2,
+  L = 4 (m-1) d as in Chrono) and for capsules at 0, 45, 90 degrees yaw; for other yaws b is
+  under-estimated by up to 6.1 % (mean 1.7 %), measured in ``tests/test_scm_patch.py`` against a
+  NumPy flood-fill + convex-hull reference on COBRA-link capsule footprints. (Rows alone: up
+  to 22 %.) Chrono merges touching patches of different bodies;
   we never do, because a connected-component labelling over overlapping windows needs an
   iterative propagation per step. For the snake the K_c/b term is ~1 % of K_phi (seed sand), so
   the difference is small. A < 1e-6 m^2 gives 1/b = 0 as in Chrono.
@@ -139,6 +141,15 @@ def row_span_patch(mask, d):
     ok = area >= 1e-6
     oob = jnp.where(ok, perim / (2.0 * jnp.where(ok, area, 1.0)), 0.0)
     return Patch(area, perim, oob)
+
+
+def span_patch(mask, d):
+    """Patch of a hit mask (..., R, C): the row-span or the column-span polygon, whichever has
+    the larger area (both lie inside the convex hull of the nodes; the larger is closer to it)."""
+    pr = row_span_patch(mask, d)
+    pc = row_span_patch(jnp.swapaxes(mask, -1, -2), d)
+    use_r = pr.area >= pc.area
+    return Patch(*(jnp.where(use_r, a, b) for a, b in zip(pr, pc)))
 
 
 class NodeResult(NamedTuple):
@@ -289,7 +300,7 @@ class SCMModel:
         hit_any = z_hit < 0.5 * MISS
         owner = jnp.argmin(z_all, axis=0)
         hit = hit_any & (owner == jnp.arange(nb)[:, None, None])
-        patch = row_span_patch(hit, d)
+        patch = span_patch(hit, d)
 
         soil = params.soil
         if self.spatial_fields:

@@ -1,0 +1,71 @@
+"""SCMConfig / preset validation, spatially varying soil, memory report."""
+
+import numpy as np
+import pytest
+
+import cobrax  # noqa: F401
+from cobrax.soil import SCMConfig, get_preset, make_scm, memory_report, preset_names, soil_params
+
+
+@pytest.mark.parametrize(
+    "d,field",
+    [
+        ({"foo": 1}, "terrain.scm.foo"),
+        ({"soil": "mud"}, "terrain.scm.soil"),
+        ({"spacing": -0.02}, "terrain.scm.spacing"),
+        ({"size": [9.0, 0.0]}, "terrain.scm.size[1]"),
+        ({"spacing": "0.02"}, "terrain.scm.spacing"),
+        ({"bulldozing": {"enabled": True, "rngs": 3}}, "terrain.scm.bulldozing.rngs"),
+        ({"bulldozing": {"iterations": 1.5}}, "terrain.scm.bulldozing.iterations"),
+        ({"overrides": {"Kphi": 1.0}}, "terrain.scm.overrides.Kphi"),
+        ({"surface": {"kind": "heightmap"}}, "terrain.scm.surface.file"),
+        ({"surface": {"kind": "wavy"}}, "terrain.scm.surface.kind"),
+        ({"regions": [{"box": [1, 0, 0, 1]}]}, "terrain.scm.regions[0].box"),
+        ({"fields": {"R2": "x.npy"}}, "terrain.scm.fields.R2"),
+    ],
+)
+def test_config_errors_name_the_field(d, field):
+    with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        SCMConfig.from_dict(d)
+
+
+def test_non_positive_modulus_and_unknown_override():
+    with pytest.raises(ValueError, match=r"terrain\.scm\.overrides\.K_phi"):
+        make_scm({"size": [0.4, 0.4], "overrides": {"K_phi": -1.0}}, 1)
+    with pytest.raises(ValueError, match="soil.kphi"):
+        soil_params("seed_sand", kphi=1.0)
+    with pytest.raises(ValueError, match="valid names: .*seed_sand"):
+        get_preset("nope")
+
+
+def test_defaults_and_presets():
+    cfg = SCMConfig.from_dict({})
+    assert cfg.grid_shape == (400, 450) and cfg.spacing == 0.02
+    assert cfg.bulldozing.erosion_angle == 25.0 and cfg.bulldozing.iterations == 2
+    s = get_preset("seed_sand")
+    assert (s["K_phi"], s["K_c"], s["n"], s["c"], s["phi_deg"], s["k"], s["K"], s["R"]) == (
+        0.05e6, 25.0, 0.6, 25.0, 28.0, 0.04, 2.5e6, 5e3)  # fmt: skip
+    assert get_preset("seed_sand_c100")["c"] == 100.0
+    assert {"chrono_lete", "wong_lete_sand", "wong_lunar_nominal"} <= set(preset_names())
+    for name in preset_names():  # every preset builds (K clamped where K < K_phi)
+        p = soil_params(name)
+        assert float(p.K) >= float(p.K_phi)
+
+
+def test_spatial_soil_incline_and_memory(tmp_path):
+    f = tmp_path / "kphi.npy"
+    np.save(f, np.full((20, 30), 7e4))
+    model, params = make_scm({"size": [0.6, 0.4], "fields": {"K_phi": str(f)},
+                              "regions": [{"box": [0.0, 0.3, -0.2, 0.2], "overrides": {"c": 60}}],
+                              "surface": {"kind": "incline", "incline_deg": 10.0}}, 2)  # fmt: skip
+    assert set(model.spatial_fields) >= {"K_phi", "c"}
+    assert params.soil.K_phi.shape == (20, 30) and np.ndim(params.soil.n) == 0
+    c = np.asarray(params.soil.c)
+    assert c[:, -1].max() == 60 and c[:, 0].max() == 25
+    lvl = np.asarray(model.init(params).level)
+    assert lvl[0, 0] > lvl[0, -1]  # descends along +x
+    rep = memory_report(make_scm({}, 12)[0], batch=4096)
+    assert rep["grid"] == (400, 450) and rep["bytes_per_world"] == 7 * 400 * 450 * 4 + 12 * 8 + 8
+    with pytest.raises(ValueError, match=r"fields\.K_phi"):
+        np.save(f, np.ones((3, 3)))
+        make_scm({"size": [0.6, 0.4], "fields": {"K_phi": str(f)}}, 1)
