@@ -124,6 +124,7 @@ def small_bed(tmp_path_factory):
     return cfg, bed, d
 
 
+@pytest.mark.slow
 def test_bed_preparation_and_reload(small_bed):
     """HCP fill + settling: solid fraction in 0.4–0.65 (DEM.md §3.7 step 2 expects ≈ 0.5–0.6;
     a 6-grain-wide box has wall-packing losses), calm at the end, and the cached npz reloads
@@ -138,6 +139,7 @@ def test_bed_preparation_and_reload(small_bed):
     assert bedmod.load_bed(d / "bed.npz").meta["n_clumps"] == bed.n_clumps
 
 
+@pytest.mark.slow
 def test_tilted_bed_without_wheel_stays_put(small_bed):
     """The settled bed under gravity tilted to 24° (DEM.md §3.7 step 4): after 0.4 s no clump has
     moved more than a quarter grain (1 cm) at the 90th percentile and the mean speed is below
@@ -153,6 +155,7 @@ def test_tilted_bed_without_wheel_stays_put(small_bed):
     assert np.linalg.norm(np.asarray(st.vel), axis=1).mean() < 5e-3
 
 
+@pytest.mark.slow
 def test_wheel_on_dem_bed_descends_less_than_rigid(small_bed, tmp_path):
     """run_tumble on the small bed for 0.8 s: the wheel sinks and descends less than ωRt (R6);
     and outputs (CSV, NPZ, summary, plots, snapshots) are written."""
