@@ -22,13 +22,13 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import cobrax  # noqa: E402,F401
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+import cobrax  # noqa: E402,F401
 from cobrax.batch import batched_rollout, make_batch  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
 from cobrax.gait import joint_targets  # noqa: E402
@@ -48,11 +48,21 @@ def _time(fn, args, repeats):
 
 
 def bench_cobrax(config, terrain, batch, steps, repeats):
-    sets = [f"terrain.model={terrain}", "gait.t_settle=0", "gait.t_ramp=0.2",
-            f"sim.duration={steps * 1e-3}", "sim.log_rate=100", "output.plot=false"]
+    sets = (
+        [] if terrain != "scm" else ["terrain.scm={soil: seed_sand, bulldozing: {enabled: true}}"]
+    ) + [
+        f"terrain.model={terrain}",
+        "gait.t_settle=0",
+        "gait.t_ramp=0.2",
+        f"sim.duration={steps * 1e-3}",
+        "sim.log_rate=100",
+        "output.plot=false",
+    ]
     s = make_simulation(load_config(config, sets))
     mu = np.linspace(0.3, 0.6, batch)
-    name = "ground.mu_s" if terrain == "rigid" else "ground.mu"
+    name = {"rigid": "ground.mu_s", "compliant": "ground.mu", "scm": "ground.soil.K_phi"}[terrain]
+    if terrain == "scm":
+        mu = np.linspace(0.04e6, 0.06e6, batch)
     params, axes = make_batch(s.params, {name: mu})
     t0 = time.perf_counter()
     fn = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0)[1].xpos)
@@ -65,12 +75,18 @@ def bench_cobrax(config, terrain, batch, steps, repeats):
 def native_model(cfg_robot):
     xml = to_mjcf(cfg_robot)
     xml = xml.replace('<flag constraint="disable" contact="disable"/>', "")
-    xml = xml.replace('integrator="Euler">', 'integrator="Euler" iterations="1" '
-                      'ls_iterations="4" solver="Newton" cone="pyramidal">')
-    xml = xml.replace('contype="0" conaffinity="0"', 'contype="1" conaffinity="0" '
-                      'friction="0.5 0.005 0.0001"')
-    xml = xml.replace("<worldbody>", '<worldbody>\n    <geom name="floor" type="plane" '
-                      'size="0 0 1" contype="0" conaffinity="1"/>')
+    xml = xml.replace(
+        'integrator="Euler">',
+        'integrator="Euler" iterations="1" ls_iterations="4" solver="Newton" cone="pyramidal">',
+    )
+    xml = xml.replace(
+        'contype="0" conaffinity="0"', 'contype="1" conaffinity="0" friction="0.5 0.005 0.0001"'
+    )
+    xml = xml.replace(
+        "<worldbody>",
+        '<worldbody>\n    <geom name="floor" type="plane" '
+        'size="0 0 1" contype="0" conaffinity="1"/>',
+    )
     return mujoco.MjModel.from_xml_string(xml)
 
 
@@ -111,8 +127,9 @@ def main():
     dev = jax.devices()[0]
     card = getattr(dev, "device_kind", dev.platform)
     results = []
-    template = make_simulation(load_config(a.config, ["gait.t_settle=0", "gait.t_ramp=0.2",
-                                                      "output.plot=false"]))
+    template = make_simulation(
+        load_config(a.config, ["gait.t_settle=0", "gait.t_ramp=0.2", "output.plot=false"])
+    )
     for b in [int(x) for x in a.batches.split(",")]:
         for terrain in a.terrains.split(","):
             try:
@@ -125,13 +142,21 @@ def main():
             r.update(terrain=terrain, batch=b, steps=a.steps, dtype="float32")
             results.append(r)
             print(json.dumps(r), flush=True)
-    meta = {"device": card, "platform": dev.platform, "n_devices": jax.device_count(),
-            "jax": jax.__version__, "mujoco": mujoco.__version__, "host": platform.node(),
-            "cpu_count": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "matmul_precision": jax.config.read("jax_default_matmul_precision"),
-            "results": results}
-    out = a.out or os.path.join(os.path.dirname(__file__), "results",
-                                f"rollout_{card.replace(' ', '_')}.json")
+    meta = {
+        "device": card,
+        "platform": dev.platform,
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "matmul_precision": str(jax.config.jax_default_matmul_precision),
+        "results": results,
+    }
+    out = a.out or os.path.join(
+        os.path.dirname(__file__), "results", f"rollout_{card.replace(' ', '_')}.json"
+    )
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"
     with open(tmp, "w") as f:

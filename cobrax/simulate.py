@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from typing import NamedTuple
@@ -79,10 +80,10 @@ def make_ground(cfg: Config, robot, dtype):
             surface=sp,
         )
         return CompliantGround(surf, npt, robot.cfg.n_links, c.implicit), params
-    from cobrax.soil import SCMConfig, make_scm_ground
+    from cobrax.soil import SCMConfig, make_scm
 
     scm_cfg = SCMConfig.from_dict(t.scm or {}, path="terrain.scm")
-    return make_scm_ground(scm_cfg, robot, surface=(surf, sp), dtype=dtype)
+    return make_scm(scm_cfg, robot.n_links, dtype=dtype)
 
 
 def make_simulation(cfg: Config) -> Simulation:
@@ -131,14 +132,36 @@ def sim_surface_height(ground, params, xy):
     return float(h), float(n[2])
 
 
-def run(simulation: Simulation):
-    """Jit and run one rollout; returns (final state, Log as numpy, wall seconds)."""
+def _segments(n_log: int, most: int = 8) -> int:
+    return max(k for k in range(1, most + 1) if n_log % k == 0)
+
+
+def run(simulation: Simulation, snapshots: bool = False):
+    """Jit and run one rollout; returns (final state, Log as numpy, wall seconds, snapshots).
+
+    With ``snapshots`` the rollout runs in equal segments (at most 8, one compiled program) and
+    the ground model's ``snapshot(params, state)`` fields are collected at each segment end.
+    """
     sim, params = simulation.sim, simulation.params
     state = sim.init(params, simulation.qpos0)
     t0 = time.perf_counter()
-    final, log = jax.jit(sim.rollout)(params, state)
-    log = jax.tree.map(np.asarray, log)
-    return final, log, time.perf_counter() - t0
+    snaps = []
+    if snapshots and hasattr(sim.ground, "snapshot"):
+        k = _segments(sim.n_log)
+        seg = dataclasses.replace(sim, n_log=sim.n_log // k)
+        roll = jax.jit(seg.rollout)
+        logs = []
+        for _ in range(k):
+            state, log = roll(params, state)
+            logs.append(jax.tree.map(np.asarray, log))
+            snaps.append(
+                {"t": float(state.data.time), **sim.ground.snapshot(params.ground, state.ground)}
+            )
+        log = jax.tree.map(lambda *x: np.concatenate(x, axis=0), *logs)
+    else:
+        state, log = jax.jit(sim.rollout)(params, state)
+        log = jax.tree.map(np.asarray, log)
+    return state, log, time.perf_counter() - t0, snaps
 
 
 def write_outputs(
@@ -185,9 +208,25 @@ def write_outputs(
 def simulate(cfg: Config, out_dir: str | None = None) -> dict:
     """Build, run and write a simulation; returns the summary dict."""
     simulation = make_simulation(cfg)
-    final, log, wall = run(simulation)
+    final, log, wall, snaps = run(simulation, snapshots=True)
+    out_dir = out_dir or cfg.output.dir
     extra = {}
     ground = simulation.sim.ground
-    if hasattr(ground, "output_fields"):
-        extra = ground.output_fields(simulation.params.ground, final.ground)
-    return write_outputs(out_dir or cfg.output.dir, simulation, log, final, wall, extra)
+    if snaps:
+        extra = {f"snap_{k}": np.stack([s[k] for s in snaps]) for k in snaps[0]}
+        extra.update(
+            {
+                f"final_{k}": v
+                for k, v in ground.snapshot(simulation.params.ground, final.ground).items()
+            }
+        )
+    summary = write_outputs(out_dir, simulation, log, final, wall, extra)
+    if snaps and cfg.output.plot:
+        import matplotlib.pyplot as plt
+
+        from cobrax.soil.plots import plot_terrain
+
+        fig = plot_terrain(ground, extra, np.asarray(log.xpos))
+        io.save_figure(fig, os.path.join(out_dir, "sinkage.png"))
+        plt.close(fig)
+    return summary
