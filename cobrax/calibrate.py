@@ -1,0 +1,780 @@
+"""Calibrate ground / soil parameters by gradient against recorded head trajectories (SPEC §8).
+
+Problem. For targets i = 1..T (one simulation config + one recording each, e.g. several gaits or
+frequencies fitted jointly) and parameters θ (P,) (:mod:`cobrax.reparam` names), the residual is
+
+    r_i(θ) = √w_i · (A_i(θ) s_i(θ) − y_i)[:, comps]          (M_i, |comps|)
+
+with s_i(θ) (M_i, 3) the simulated head positions at the recording's sample times, y_i (M_i, 3)
+the recording resampled (once, on the host) onto those times and A_i(θ) the best rigid transform
+of the simulation into the recording's unknown start frame (:func:`cobrax.align.align_jax`, yaw
+by default), recomputed inside the loss so gradients see it. The loss is the pooled mean square
+L(θ) = Σ_i ‖r_i‖² / N, N = Σ_i M_i·|comps|.
+
+Optimisation. θ = g(u) by a bounded reparameterisation (log for moduli, sigmoid for n, φ, μ), and
+optax (adam by default) runs on u for S starts at once (``jax.vmap`` over the starts axis).
+The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
+and one jitted optax update per iteration. Gradients:
+
+* ``grad="forward"`` (default; cheapest for P ≲ 10): the residual Jacobian ∂r/∂u (N, P) by
+  forward mode through a single ``lax.scan`` over integrator steps; memory is independent of the
+  horizon, and ∇L = 2 Jᵀr / N. The same compiled function gives the Gauss–Newton matrix at the end.
+* ``grad="reverse"``: ``jax.value_and_grad`` through ``Simulator.rollout(checkpoint=True)``, which
+  rematerialises each log interval (``jax.checkpoint``), so memory grows with the number of log
+  samples, not steps: the choice for many parameters or long horizons. The final Jacobian is
+  then one forward-mode evaluation.
+
+Uncertainty (Laplace / Gauss–Newton). At the best start, J = ∂r/∂log θ (N, P) and
+σ² = ‖r‖² / (N − P − T·n_align) (n_align = 4 for yaw, 6 for se3: the alignment is profiled out,
+and by variable projection the Jacobian of the profiled residual gives θ's marginal covariance).
+Cov(log θ) = σ² (JᵀJ)⁻¹. Identifiability: the eigenvectors of JᵀJ whose eigenvalue is below
+``rel_threshold · λ_max`` are reported as unidentifiable directions with their parameter
+combination (in log θ), and every parameter loading on one (|v_j| ≥ 0.2) is flagged
+``identifiable: false``; its σ then comes from a near-zero eigenvalue and is huge or infinite.
+
+Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
+(u, optax state, step, loss history) every ``checkpoint_every`` iterations and
+``DIR/checkpoints/run_config.json`` beside them (everything needed to rebuild the run: parameter
+names, settings, per-target config and recording). ``resume=True`` restores the last checkpoint,
+checks that the run config is the same, and continues; because every iteration is a
+deterministic function of the state, the answer equals that of an uninterrupted run.
+
+Extra loss terms (sinkage against a measured depth, encoder joint angles against the simulated
+q) are not implemented: :func:`calibrate` takes only head-trajectory targets. The hook is
+``Target``: a term would add its residual block beside the head residual in ``_residual``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from cobrax import io
+from cobrax.align import align_jax
+from cobrax.config import to_dict
+from cobrax.recording import RecordingError, Trajectory, check_quality, read_trajectory, resample
+from cobrax.reparam import ParamSet, describe, resolve
+from cobrax.simulate import Simulation
+
+__all__ = [
+    "Target",
+    "TrainState",
+    "CalibrationResult",
+    "prepare_target",
+    "calibrate",
+    "head_positions",
+    "sample_times",
+    "identifiability",
+]
+
+_COMPS = {"xyz": (0, 1, 2), "xy": (0, 1)}
+_N_ALIGN = {"yaw": 4, "se3": 6}
+
+
+# ----------------------------------------------------------------------------- targets
+
+
+@dataclass(frozen=True, eq=False)
+class Target:
+    """One recording prepared against one simulation (host data, built once).
+
+    Attributes:
+        simulation: the :class:`~cobrax.simulate.Simulation` (its config carries this target's
+            overrides, e.g. another gait frequency).
+        index: (M,) int indices into the simulation's log samples that are fitted.
+        t: (M,) their simulation times [s].
+        rec_xyz: (M, 3) recorded head positions resampled at ``t + time_offset`` [m].
+        weight: residual weight w (the block is scaled by √w).
+        source: the recording's file or label.  time_offset: recording time − sim time [s].
+        quality: the quality check's metrics.
+    """
+
+    simulation: Simulation
+    index: np.ndarray
+    t: np.ndarray
+    rec_xyz: np.ndarray
+    weight: float = 1.0
+    source: str = "<array>"
+    time_offset: float = 0.0
+    quality: dict = field(default_factory=dict)
+
+
+def sample_times(simulation: Simulation) -> np.ndarray:
+    """(n_log,) simulation times of the log samples [s]: sample k is the state after
+    k·log_every steps (as ``Log.t``)."""
+    sim = simulation.sim
+    return np.arange(sim.n_log) * sim.log_every * sim.dt
+
+
+def prepare_target(
+    simulation: Simulation,
+    recording: Trajectory | str | os.PathLike,
+    *,
+    time_offset: float = 0.0,
+    t_start: float | None = None,
+    t_end: float | None = None,
+    quality: dict | bool = True,
+    weight: float = 1.0,
+    min_samples: int = 5,
+) -> Target:
+    """Validate a recording and resample it onto the simulation's log times (host, float64).
+
+    Args:
+        simulation: built with :func:`cobrax.simulate.make_simulation`.
+        recording: a :class:`~cobrax.recording.Trajectory` or a file (``.tum``/``.txt`` → TUM,
+            ``.csv`` → mocap CSV; read with the recording module's validation).
+        time_offset: recording time = simulation time + ``time_offset`` [s].
+        t_start, t_end: fitted window in simulation time (default: from the gait's start
+            ``t_settle`` to the end); restricted further to where the recording has data.
+        quality: ``True`` runs :func:`~cobrax.recording.check_quality` with its defaults, a dict
+            passes those keyword arguments, ``False`` skips it.
+        weight: residual weight (> 0).  min_samples: fewest fitted samples accepted.
+
+    Raises:
+        RecordingError: unreadable or invalid file, the quality check's rejection (with every
+            reason), or too little overlap with the simulated window.  ValueError: bad
+            arguments.
+    """
+    if not (weight > 0 and math.isfinite(weight)):
+        raise ValueError(f"weight must be a positive number, got {weight}")
+    if isinstance(recording, Trajectory):
+        rec = recording.validate()
+    else:
+        if not os.path.isfile(recording):
+            raise RecordingError(f"{recording}: recording file not found")
+        rec = read_trajectory(recording)
+    qmetrics: dict = {}
+    if quality is not False:
+        rep = check_quality(rec, **(quality if isinstance(quality, dict) else {}))
+        rep.raise_if_bad()
+        qmetrics = rep.metrics
+    t_sim = sample_times(simulation)
+    g = simulation.cfg.gait
+    lo = (g.t_settle if not g.csv else 0.0) if t_start is None else float(t_start)
+    hi = t_sim[-1] if t_end is None else float(t_end)
+    eps = 1e-9
+    keep = (
+        (t_sim >= lo - eps)
+        & (t_sim <= hi + eps)
+        & (t_sim + time_offset >= rec.t[0] - eps)
+        & (t_sim + time_offset <= rec.t[-1] + eps)
+    )
+    index = np.flatnonzero(keep)
+    if index.size < min_samples:
+        raise RecordingError(
+            f"{rec.source}: only {index.size} simulated samples in [{lo:g}, {hi:g}] s fall inside "
+            f"the recording [{rec.t[0]:.6g}, {rec.t[-1]:.6g}] s (time offset {time_offset:g} s); "
+            f"at least {min_samples} are needed"
+        )
+    y = resample(rec, t_sim[index] + time_offset, tol=1e-6).pos
+    return Target(
+        simulation, index, t_sim[index], y, float(weight), rec.source, float(time_offset), qmetrics
+    )
+
+
+def _as_targets(items) -> list[Target]:
+    out = []
+    for i, it in enumerate(items):
+        if isinstance(it, Target):
+            out.append(it)
+        elif isinstance(it, (tuple, list)) and len(it) in (2, 3):
+            kw = it[2] if len(it) == 3 else {}
+            out.append(prepare_target(it[0], it[1], **kw))
+        else:
+            raise ValueError(
+                f"target {i}: expected a Target or (Simulation, recording[, kwargs]), got "
+                f"{type(it).__name__}"
+            )
+    if not out:
+        raise ValueError("no targets: give at least one (simulation, recording) pair")
+    return out
+
+
+# ----------------------------------------------------------------------------- traced maths
+
+
+def head_positions(simulation: Simulation, params, *, checkpoint: bool | None = None):
+    """(n_log, 3) simulated head positions at the log samples, traceable.
+
+    ``checkpoint=None``: a single ``lax.scan`` over integrator steps emitting the head position of
+    the state at each step's start and keeping every ``log_every``-th (the same numbers as
+    ``Simulator.rollout``'s ``Log.xpos[:, 0]``; one step body in the program, which halves compile
+    time, the choice for forward mode). ``True``/``False``: ``Simulator.rollout`` with that
+    ``checkpoint`` flag (reverse mode: ``True`` rematerialises each log interval).
+    """
+    sim = simulation.sim
+    state = sim.init(params, simulation.qpos0)
+    if checkpoint is not None:
+        _, log = sim.rollout(params, state, checkpoint=checkpoint)
+        return log.xpos[:, 0]
+    head = sim.robot.link_body[0]
+
+    def body(st, _):
+        new, _, d_now = sim._step(params, st)
+        return new, d_now.xpos[head]
+
+    _, xs = jax.lax.scan(body, state, None, length=sim.n_steps)
+    return xs[:: sim.log_every]
+
+
+def _residual(u, data, statics):
+    """(N,) stacked residual for raw parameters u (P,). ``data``: per-target
+    (base SimParams, index (M,), rec_xyz (M, 3), sqrt weight) pytree."""
+    sims, pset, mode, comps, ck = statics
+    theta = pset.to_physical(u)
+    blocks = []
+    for simulation, (base, index, y, sw) in zip(sims, data):
+        params = base._replace(ground=pset.apply(base.ground, theta))
+        s = head_positions(simulation, params, checkpoint=ck)[index]
+        y = y.astype(s.dtype)
+        _, _, aligned, _ = align_jax(s, y, None, mode)
+        blocks.append(((aligned - y)[:, comps] * sw).ravel())
+    return jnp.concatenate(blocks)
+
+
+_CACHE: dict = {}
+
+
+def _compiled(targets, pset, mode, comps, grad):
+    """Jitted functions for this problem's structure, cached so that repeated calls (a resumed
+    run, tests, several recordings of the same shape) compile once."""
+    key = (tuple(id(t.simulation.sim) for t in targets), pset, mode, comps, grad)
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit[0]
+    sims = tuple(t.simulation for t in targets)
+    fwd = (sims, pset, mode, comps, None)
+
+    def res_jac(u, data):
+        r = _residual(u, data, fwd)
+        return r, jax.jacfwd(_residual)(u, data, fwd)
+
+    jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
+    if grad == "forward":
+
+        def loss_grad(u, data):
+            r, J = jac(u, data)
+            n = r.shape[-1]
+            return jnp.sum(r * r, -1) / n, 2.0 * jnp.einsum("sn,snp->sp", r, J) / n
+
+    else:
+        rev = (sims, pset, mode, comps, True)
+
+        def loss1(u, data):
+            r = _residual(u, data, rev)
+            return jnp.sum(r * r) / r.shape[0]
+
+        loss_grad = jax.jit(jax.vmap(jax.value_and_grad(loss1), in_axes=(0, None)))
+    fns = (loss_grad, jac)
+    # the Simulator objects are kept alive with the entry so their ids are not reused
+    _CACHE[key] = (fns, sims)
+    return fns
+
+
+def _target_data(targets, dtype):
+    return [
+        (
+            t.simulation.params,
+            jnp.asarray(t.index),
+            jnp.asarray(t.rec_xyz, dtype),
+            jnp.asarray(math.sqrt(t.weight), dtype),
+        )
+        for t in targets
+    ]
+
+
+# ----------------------------------------------------------------------------- optimisation
+
+
+class TrainState(NamedTuple):
+    """u: (S, P) raw parameters per start; opt_state: optax state (leading axis S); step: ()
+    int32 iterations done; history: (steps, S) loss before each iteration (NaN = not yet)."""
+
+    u: jax.Array
+    opt_state: Any
+    step: jax.Array
+    history: jax.Array
+
+
+def _optimizer(name: str, lr: float) -> optax.GradientTransformation:
+    makers = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw, "lion": optax.lion}
+    if name not in makers:
+        raise ValueError(f"unknown optimizer {name!r}; expected one of {sorted(makers)}")
+    return makers[name](lr)
+
+
+def _make_update(opt):
+    @jax.jit
+    def update(state: TrainState, loss, grads):
+        """One pure optax step for all starts: (state, loss (S,), grads (S, P)) → state."""
+        upd, opt_state = jax.vmap(opt.update)(grads, state.opt_state, state.u)
+        u = jax.vmap(optax.apply_updates)(state.u, upd)
+        history = state.history.at[state.step].set(loss)
+        return TrainState(u, opt_state, state.step + 1, history)
+
+    return update
+
+
+# ----------------------------------------------------------------------------- uncertainty
+
+
+def identifiability(
+    J, r, names: Sequence[str], *, n_nuisance: int = 0, rel_threshold: float = 1e-4
+) -> dict:
+    """Gauss–Newton / Laplace uncertainty and Fisher eigen-analysis.
+
+    Args:
+        J: (N, P) Jacobian of the residual w.r.t. log θ at the optimum.  r: (N,) residual.
+        names: (P,) parameter names.  n_nuisance: other fitted degrees of freedom (alignment).
+        rel_threshold: eigenvalues of JᵀJ below ``rel_threshold · λ_max`` are unidentifiable.
+
+    Returns:
+        dict with ``sigma2`` (residual variance), ``sigma_log`` (P,) standard deviations of
+        log θ (inf where the direction carries no information), ``cov_log`` (P, P),
+        ``eigenvalues`` (P,) of JᵀJ ascending, ``relative_eigenvalues``, ``eigenvectors`` (P, P)
+        columns, ``unidentifiable`` (list of directions: eigenvalue, relative, combination
+        {name: loading}, text) and ``identifiable`` (P,) bools.
+    """
+    J = np.asarray(J, np.float64)
+    r = np.asarray(r, np.float64)
+    n, p = J.shape
+    dof = max(n - p - n_nuisance, 1)
+    s2 = float(r @ r / dof)
+    lam, V = np.linalg.eigh(J.T @ J)
+    lam = np.maximum(lam, 0.0)
+    lmax = float(lam.max()) if lam.size else 0.0
+    rel = lam / lmax if lmax > 0 else np.zeros_like(lam)
+    weak = rel < rel_threshold
+    with np.errstate(divide="ignore"):
+        inv = np.where(lam > 0, 1.0 / np.where(lam > 0, lam, 1.0), np.inf)
+    V2 = V**2
+    contrib = np.where(V2 > 1e-30, V2 * inv[None, :], 0.0)
+    var = s2 * contrib.sum(1)
+    cov = s2 * (V * np.where(np.isfinite(inv), inv, 0.0)) @ V.T
+    flagged = np.zeros(p, bool)
+    dirs = []
+    for k in np.flatnonzero(weak):
+        v = V[:, k] * np.sign(V[np.argmax(np.abs(V[:, k])), k])
+        flagged |= np.abs(v) >= 0.2
+        comb = {nm: float(c) for nm, c in zip(names, v) if abs(c) >= 0.05}
+        text = " ".join(f"{c:+.3f}*log({nm})" for nm, c in comb.items())
+        dirs.append(
+            dict(eigenvalue=float(lam[k]), relative=float(rel[k]), combination=comb, text=text)
+        )
+    return dict(
+        sigma2=s2,
+        dof=dof,
+        sigma_log=np.sqrt(var),
+        cov_log=cov,
+        eigenvalues=lam,
+        relative_eigenvalues=rel,
+        eigenvectors=V,
+        unidentifiable=dirs,
+        identifiable=~flagged,
+        rel_threshold=rel_threshold,
+    )
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """Outcome of :func:`calibrate` (host NumPy).
+
+    Attributes:
+        names: (P,) parameter names.  theta: (P,) best estimate, physical units.
+        sigma: (P,) 1σ in physical units (delta method, θ·σ_log).  sigma_log: (P,) 1σ of log θ.
+        interval: (P, 2) 2σ interval θ·exp(∓2σ_log).  identifiable: (P,) bools.
+        theta_starts: (S, P) final estimate of every start.  final_losses: (S,).
+        best_start: index of the best start.  history: (steps, S) loss per iteration.
+        theta0: (S, P) initial guesses.  analysis: :func:`identifiability`'s dict.
+        residual: (N,) at the optimum.  fitted: list over targets of (M, 3) aligned simulated
+            head positions at the optimum.  wall_time_s: time of this call.  report: the dict
+            written to ``calibration.json`` (or that would be).
+    """
+
+    names: list[str]
+    theta: np.ndarray
+    sigma: np.ndarray
+    sigma_log: np.ndarray
+    interval: np.ndarray
+    identifiable: np.ndarray
+    theta_starts: np.ndarray
+    final_losses: np.ndarray
+    best_start: int
+    history: np.ndarray
+    theta0: np.ndarray
+    analysis: dict
+    residual: np.ndarray
+    fitted: list
+    wall_time_s: float
+    report: dict
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(zip(self.names, self.theta.tolist()))
+
+
+def _rec_digest(t: Target) -> str:
+    h = hashlib.sha256(np.ascontiguousarray(t.rec_xyz).tobytes())
+    h.update(np.ascontiguousarray(t.index).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _run_config(targets, pset, settings) -> dict:
+    return dict(
+        params=describe(pset),
+        settings=settings,
+        targets=[
+            dict(
+                source=t.source,
+                weight=t.weight,
+                time_offset=t.time_offset,
+                samples=int(t.index.size),
+                t_window=[float(t.t[0]), float(t.t[-1])],
+                data_sha256=_rec_digest(t),
+                config=to_dict(t.simulation.cfg),
+            )
+            for t in targets
+        ],
+    )
+
+
+def _ckpt_dir(out_dir):
+    return os.path.join(os.path.abspath(out_dir), "checkpoints")
+
+
+def _manager(out_dir):
+    import orbax.checkpoint as ocp
+
+    opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    return ocp.CheckpointManager(_ckpt_dir(out_dir), options=opts)
+
+
+def _to_host(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def calibrate(
+    targets,
+    param_names,
+    *,
+    starts: int = 4,
+    steps: int = 100,
+    lr: float = 0.05,
+    seed: int = 0,
+    optimizer: str = "adam",
+    align_mode: str = "yaw",
+    components: str = "xyz",
+    grad: str = "forward",
+    init: np.ndarray | None = None,
+    init_ranges: dict[str, tuple[float, float]] | None = None,
+    init_spread: float = 3.0,
+    include_nominal: bool = True,
+    rel_threshold: float = 1e-4,
+    out_dir: str | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 10,
+    max_steps_this_run: int | None = None,
+    progress: bool = True,
+    plot: bool = True,
+) -> CalibrationResult | None:
+    """Fit ``param_names`` to the targets; see the module docstring for the maths.
+
+    Args:
+        targets: list of :class:`Target`, or of ``(Simulation, recording[, prepare_kwargs])``
+            (prepared with :func:`prepare_target`). All must use the same terrain model; each
+            target's base parameters (gait, other ground params) come from its own config.
+        param_names: list or comma-separated string of :mod:`cobrax.reparam` names.
+        starts: S, multi-start size (vmapped).  steps: total optimiser iterations.  lr: step.
+        seed: draws the initial guesses (start 0 is the configs' nominal values when
+            ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
+        init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
+        optimizer: ``adam`` | ``adamw`` | ``sgd`` | ``lion``.  align_mode: ``yaw`` | ``se3``.
+        components: ``xyz`` or ``xy`` (head coordinates in the residual).
+        grad: ``forward`` | ``reverse`` (module docstring).
+        rel_threshold: identifiability threshold on relative eigenvalues of JᵀJ.
+        out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
+        resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
+        checkpoint_every: iterations between checkpoints.
+        max_steps_this_run: stop after this many iterations in this call (a checkpoint is saved;
+            returns None unless all ``steps`` are done) — for time-limited jobs and tests.
+        progress: tqdm bar with the best loss.  plot: write ``fit.png``.
+
+    Returns:
+        :class:`CalibrationResult`, or None when stopped early by ``max_steps_this_run``.
+
+    Everything is validated before any work and before anything is written: ValueError for
+    bad names/arguments, RecordingError for bad recordings or quality rejections.
+    """
+    t_wall = time.perf_counter()
+    targets = _as_targets(targets)
+    for nm, v, lo in (("starts", starts, 1), ("steps", steps, 1), ("checkpoint_every", checkpoint_every, 1)):  # fmt: skip
+        if not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{nm} must be an integer >= {lo}, got {v!r}")
+    if not (lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"lr must be > 0, got {lr}")
+    if align_mode not in _N_ALIGN:
+        raise ValueError(f"align_mode must be one of {sorted(_N_ALIGN)}, got {align_mode!r}")
+    if components not in _COMPS:
+        raise ValueError(f"components must be one of {sorted(_COMPS)}, got {components!r}")
+    if grad not in ("forward", "reverse"):
+        raise ValueError(f"grad must be 'forward' or 'reverse', got {grad!r}")
+    if max_steps_this_run is not None and max_steps_this_run < 1:
+        raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
+    opt = _optimizer(optimizer, lr)
+    models = {t.simulation.cfg.terrain.model for t in targets}
+    if len(models) != 1:
+        raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
+    model = models.pop()
+    psets = [resolve(param_names, t.simulation.params.ground, f"terrain model {model!r}") for t in targets]  # fmt: skip
+    pset = psets[0]
+    if any(p.paths != pset.paths for p in psets):
+        raise ValueError("the targets' ground params differ in structure")
+    P = len(pset)
+    nominal = pset.get(targets[0].simulation.params.ground)
+    if init is not None:
+        theta0 = np.asarray(init, np.float64)
+        if theta0.shape != (starts, P):
+            raise ValueError(f"init must be (starts, P) = ({starts}, {P}), got {theta0.shape}")
+    else:
+        rng = np.random.default_rng(seed)
+        theta0 = pset.sample(rng, starts, nominal, ranges=init_ranges, spread=init_spread)
+        if include_nominal:
+            eps = 1e-6
+            theta0[0] = [
+                min(max(v, s.lo + eps * (s.hi - s.lo)), s.hi - eps * (s.hi - s.lo))
+                if s.transform == "logit"
+                else v
+                for v, s in zip(nominal, pset.specs)
+            ]
+    pset.check_inside(theta0)
+    u0 = pset.to_raw(theta0)
+    settings = dict(
+        starts=int(starts), steps=int(steps), lr=float(lr), seed=int(seed), optimizer=optimizer,
+        align_mode=align_mode, components=components, grad=grad, init_spread=float(init_spread),
+        include_nominal=bool(include_nominal), init_ranges=init_ranges,
+        theta0=theta0.tolist(),
+    )  # fmt: skip
+    run_cfg = _run_config(targets, pset, settings)
+    mngr = None
+    restored = None
+    if out_dir is not None:
+        cdir = _ckpt_dir(out_dir)
+        cfg_path = os.path.join(cdir, "run_config.json")
+        have = os.path.isdir(cdir) and any(e.isdigit() for e in os.listdir(cdir))
+        if have and not resume:
+            raise ValueError(
+                f"{out_dir}: holds checkpoints of an earlier run; pass resume=True (--resume) to "
+                f"continue it or choose another directory"
+            )
+        if have:
+            with open(cfg_path) as f:
+                old = json.load(f)
+            if old != json.loads(json.dumps(run_cfg, default=io._json_default)):
+                raise ValueError(
+                    f"{out_dir}: cannot resume: the run configuration (parameters, settings, "
+                    f"targets) differs from the checkpointed one in {cfg_path}"
+                )
+            restored = True
+
+    dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
+    dtype = jax.tree.leaves(dtype)[0].dtype
+    data = _target_data(targets, dtype)
+    loss_grad, jac = _compiled(targets, pset, align_mode, _COMPS[components], grad)
+    update = _make_update(opt)
+    u = jnp.asarray(u0, dtype)
+    state = TrainState(
+        u,
+        jax.vmap(opt.init)(u),
+        jnp.asarray(0, jnp.int32),
+        jnp.full((steps, starts), jnp.nan, dtype),
+    )
+    if out_dir is not None:
+        import orbax.checkpoint as ocp
+
+        mngr = _manager(out_dir)
+        io.write_json(cfg_path, run_cfg)
+        if restored:
+            last = mngr.latest_step()
+            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_host(state))
+            state = mngr.restore(last, args=ocp.args.StandardRestore(abstract))
+            state = TrainState(*jax.tree.map(jnp.asarray, tuple(state)))
+
+    done0 = int(state.step)
+    end = steps if max_steps_this_run is None else min(steps, done0 + max_steps_this_run)
+    bar = None
+    if progress and end > done0:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
+    for it in range(done0, end):
+        loss, g = loss_grad(state.u, data)
+        state = update(state, loss, g)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(jnp.nanmin(loss)):.4e}")
+        if mngr is not None and ((it + 1) % checkpoint_every == 0 or it + 1 == end):
+            mngr.save(it + 1, args=ocp.args.StandardSave(_to_host(state)))
+    if bar is not None:
+        bar.close()
+    if mngr is not None:
+        mngr.wait_until_finished()
+        mngr.close()
+    if int(state.step) < steps:
+        return None
+
+    # final evaluation of every start (one call of the compiled Jacobian function)
+    r_all, Ju_all = jac(state.u, data)
+    r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
+    final = np.sum(r_all**2, 1) / r_all.shape[1]
+    final = np.where(np.isfinite(final), final, np.inf)
+    best = int(np.argmin(final))
+    u_best = np.asarray(state.u[best], np.float64)
+    theta = np.asarray(pset.to_physical(jnp.asarray(u_best)))
+    dl = np.asarray(pset.dlogtheta_du(jnp.asarray(u_best)))
+    J_log = Ju_all[best] / dl[None, :]
+    ana = identifiability(
+        J_log,
+        r_all[best],
+        pset.names,
+        n_nuisance=_N_ALIGN[align_mode] * len(targets),
+        rel_threshold=rel_threshold,
+    )
+    sl = ana["sigma_log"]
+    with np.errstate(over="ignore", invalid="ignore"):
+        interval = np.stack([theta * np.exp(-2 * sl), theta * np.exp(2 * sl)], 1)
+    sigma = theta * sl
+    theta_starts = np.asarray(pset.to_physical(state.u), np.float64)
+    history = np.asarray(state.history, np.float64)
+    fitted = _fitted(r_all[best], targets, components)
+    wall = time.perf_counter() - t_wall
+    report = _report(
+        pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history,
+        targets, settings, wall, float(final[best]),
+    )  # fmt: skip
+    res = CalibrationResult(
+        pset.names, theta, sigma, sl, interval, ana["identifiable"], theta_starts, final, best,
+        history, theta0, ana, r_all[best], fitted, wall, report,
+    )  # fmt: skip
+    if out_dir is not None:
+        if plot:
+            _plot(os.path.join(out_dir, "fit.png"), res, targets)
+        io.write_json(os.path.join(out_dir, "calibration.json"), report)
+    return res
+
+
+def _fitted(r, targets, components):
+    """Aligned simulated head positions (M, 3) per target, rebuilt from the residual: the
+    fitted coordinates are y + r/√w; an unfitted z is shown as recorded."""
+    comps = _COMPS[components]
+    out, k = [], 0
+    for t in targets:
+        m = t.index.size * len(comps)
+        block = r[k : k + m].reshape(t.index.size, len(comps)) / math.sqrt(t.weight)
+        k += m
+        s = t.rec_xyz.copy()
+        s[:, comps] += block
+        out.append(s)
+    return out
+
+
+def _jsonable(x):
+    x = np.asarray(x, np.float64)
+    return np.where(np.isfinite(x), x, np.nan).tolist() if x.ndim else (
+        float(x) if np.isfinite(x) else None
+    )  # fmt: skip
+
+
+def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history, targets, settings, wall, loss):  # noqa: E501  # fmt: skip
+    def fin(v):
+        v = float(v)
+        return v if math.isfinite(v) else None
+
+    params = {}
+    for j, s in enumerate(pset.specs):
+        params[s.name] = dict(
+            value=float(theta[j]),
+            unit=s.unit,
+            sigma=fin(sigma[j]),
+            sigma_log=fin(sl[j]),
+            interval_2sigma=[fin(interval[j, 0]), fin(interval[j, 1])],
+            identifiable=bool(ana["identifiable"][j]),
+            transform=s.transform,
+            bounds=[s.lo, s.hi if math.isfinite(s.hi) else None],
+        )
+    hist = np.where(np.isfinite(history), history, np.nan)
+    return dict(
+        parameters=params,
+        best_loss=loss,
+        best_rmse_m=math.sqrt(loss),
+        best_start=best,
+        final_losses=[fin(v) for v in final],
+        theta0=theta0.tolist(),
+        theta_starts=theta_starts.tolist(),
+        loss_history=[[fin(v) for v in row] for row in hist],
+        uncertainty=dict(
+            method="Gauss-Newton/Laplace in log(theta): cov = sigma2 (J^T J)^-1",
+            sigma2_m2=ana["sigma2"],
+            dof=ana["dof"],
+            cov_log=[[fin(v) for v in row] for row in ana["cov_log"]],
+        ),
+        identifiability=dict(
+            rel_threshold=ana["rel_threshold"],
+            eigenvalues=[float(v) for v in ana["eigenvalues"]],
+            relative_eigenvalues=[float(v) for v in ana["relative_eigenvalues"]],
+            eigenvectors=ana["eigenvectors"].tolist(),
+            unidentifiable_directions=ana["unidentifiable"],
+            unidentifiable_parameters=[
+                n for n, ok in zip(pset.names, ana["identifiable"]) if not ok
+            ],
+        ),
+        targets=[
+            dict(source=t.source, samples=int(t.index.size), weight=t.weight, quality=t.quality)
+            for t in targets
+        ],
+        settings=settings,
+        wall_time_s=wall,
+    )
+
+
+def _plot(path, res: CalibrationResult, targets):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(targets)
+    fig, axes = plt.subplots(1, n + 1, figsize=(4.5 * (n + 1), 4.2))
+    for ax, t, s in zip(axes[:n], targets, res.fitted):
+        ax.plot(t.rec_xyz[:, 0], t.rec_xyz[:, 1], "k.", ms=3, label="recorded")
+        ax.plot(s[:, 0], s[:, 1], "r-", lw=1.5, label="fitted (aligned)")
+        ax.set_aspect("equal", "datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(os.path.basename(t.source), fontsize=9)
+        ax.legend(fontsize=8)
+    ax = axes[n]
+    h = res.history
+    for k in range(h.shape[1]):
+        ax.semilogy(h[:, k], lw=2 if k == res.best_start else 0.8, label=f"start {k}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss [m²]")
+    ax.set_title("loss")
+    ax.legend(fontsize=7)
+    txt = ", ".join(f"{nm}={v:.4g}" for nm, v in zip(res.names, res.theta))
+    fig.suptitle(txt, fontsize=9)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
