@@ -144,14 +144,25 @@ def settle(
     rebuild_every=40,
     K=32,
     W=12,
+    skin=None,
+    v_tol=None,
+    min_time=0.0,
+    frame_time=0.05,
     progress=False,
     dtype=jnp.float32,
 ):
-    """Settle clumps under vertical gravity g for ``settle_time`` s, starting with a downward
-    velocity v0 (DEME demos use 0.05 m/s). Returns (pos, quat, info dict)."""
+    """Settle clumps under vertical gravity g, starting with a downward velocity v0 (DEME demos
+    use 0.05 m/s), with the physical contact damping only (CoR; no artificial damping, as in
+    DEME's bed-preparation demos).
+
+    Stopping rule: if ``v_tol`` is None, run ``settle_time`` s. Otherwise run frames of
+    ``frame_time`` s until, after at least ``min_time`` s, the largest clump speed is below
+    ``v_tol`` m/s (the bed is at rest, rattlers included), with ``settle_time`` as the upper
+    bound. ``info["settled"]`` says whether the criterion was met. Returns (pos, quat, info).
+    """
     n = len(pos)
     height = float(np.max(pos[:, 2])) + 2 * float(np.max(template.radius))
-    model = bed_model(template, n, domain, height, K=K, W=W, rebuild_every=rebuild_every)
+    model = bed_model(template, n, domain, height, K=K, W=W, skin=skin, rebuild_every=rebuild_every)
     params = sim.make_params(
         template,
         mat,
@@ -165,34 +176,42 @@ def settle(
     vel = np.zeros((n, 3))
     vel[:, 2] = -v0
     state = sim.init_state(model, pos, quat, vel=vel, dtype=dtype)
-    frame_time = 0.05
     n_chunks = max(1, int(round(frame_time / (dt * rebuild_every))))
-    n_frames = max(1, int(np.ceil(settle_time / (n_chunks * rebuild_every * dt))))
+    f_dt = n_chunks * rebuild_every * dt
+    n_frames = max(1, int(np.ceil(settle_time / f_dt - 1e-9)))
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n_frames, desc="settling bed", unit="frame")
-    ke = []
-
-    def on_frame(i, st, aux):
-        v = np.asarray(st.vel)
+    ke, vmax = [], []
+    frames = 0
+    settled = False
+    while frames < n_frames:
+        model, state, err = sim.run_frames(model, params, state, 1, n_chunks)
+        if err:
+            raise RuntimeError(f"bed settling failed: {err}")
+        frames += 1
+        v = np.asarray(state.vel)
+        sp = np.linalg.norm(v, axis=1) if n else np.zeros(1)
         ke.append(float(0.5 * np.sum(v * v) * template.mass(density)))
+        vmax.append(float(np.max(sp)))
         if bar:
             bar.update(1)
-
-    model, state, err = sim.run_frames(model, params, state, n_frames, n_chunks, on_frame)
+        if v_tol is not None and frames * f_dt >= min_time - 1e-12 and vmax[-1] < v_tol:
+            settled = True
+            break
     if bar:
         bar.close()
-    if err:
-        raise RuntimeError(f"bed settling failed: {err}")
-    v = np.asarray(state.vel)
     info = {
-        "settle_time": n_frames * n_chunks * rebuild_every * dt,
+        "settle_time": frames * f_dt,
+        "settled": bool(settled) if v_tol is not None else None,
+        "v_tol": v_tol,
         "final_kinetic_energy": ke[-1] if ke else 0.0,
-        "final_max_speed": float(np.max(np.linalg.norm(v, axis=1))) if n else 0.0,
+        "final_max_speed": vmax[-1] if vmax else 0.0,
         "K": model.K,
         "W": model.W,
+        "skin": model.skin,
     }
     return np.asarray(state.pos, np.float64), np.asarray(state.quat, np.float64), info
 
@@ -210,11 +229,23 @@ def prepare_bed(
     progress=False,
     dtype=jnp.float32,
     extra_meta=None,
+    **settle_kw,
 ) -> Bed:
-    """HCP fill up to ``fill_height`` + settling; returns a :class:`Bed` with metadata."""
+    """HCP fill up to ``fill_height`` + settling (``settle_kw`` go to :func:`settle`: v_tol,
+    min_time, K, W, skin, rebuild_every, ...); returns a :class:`Bed` with metadata."""
     pos, quat = fill_hcp(template, domain, fill_height, spacing, seed)
     pos, quat, info = settle(
-        template, mat, pos, quat, domain, density, dt, settle_time, progress=progress, dtype=dtype
+        template,
+        mat,
+        pos,
+        quat,
+        domain,
+        density,
+        dt,
+        settle_time,
+        progress=progress,
+        dtype=dtype,
+        **settle_kw,
     )
     r = float(np.max(template.radius))
     bed = Bed(pos, quat)

@@ -448,9 +448,21 @@ def advance(model: DEMModel, p: DEMParams, s: DEMState, n_chunks: int):
 _JIT_CACHE: dict = {}
 
 
+def model_key(model: DEMModel) -> tuple:
+    """Value key of a model (all static fields; the template by its geometry), so equal models
+    built separately (e.g. by two tests, or a resumed run) share one compiled program."""
+    t = model.template
+    tk = (t.name, t.local.tobytes(), t.radius.tobytes(), float(t.volume), t.moi.tobytes())
+    fields = tuple(
+        getattr(model, f.name) for f in dataclasses.fields(model) if f.name != "template"
+    )
+    return (tk, *fields)
+
+
 def advance_jit(model: DEMModel, n_chunks: int):
-    """Compiled :func:`advance` for (model, n_chunks), cached by model identity."""
-    key = (id(model), n_chunks)
+    """Compiled :func:`advance` for (model, n_chunks), cached by the model's value
+    (:func:`model_key`)."""
+    key = (model_key(model), n_chunks)
     if key not in _JIT_CACHE:
         _JIT_CACHE[key] = (model, jax.jit(lambda p, s: advance(model, p, s, n_chunks)))
     return _JIT_CACHE[key][1]

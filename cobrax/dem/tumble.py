@@ -54,8 +54,12 @@ DEFAULTS: dict = {
     "bed": {
         "fill_height": 0.55,
         "spacing_factor": 2.7,
-        "settle_time": 1.0,
+        "settle_time": 2.0,
         "settle_dt": 5.0e-6,
+        "settle_v_tol": 0.01,
+        "settle_min_time": 0.3,
+        "settle_rebuild_every": 40,
+        "settle_skin": None,
         "seed": 0,
         "cache": "beds/tumble_dem_bed.npz",
     },
@@ -78,7 +82,7 @@ _POSITIVE = {
     "domain": ("length", "width", "height"),
     "grains": ("scale", "density"),
     "wheel": ("radius", "width", "mass"),
-    "bed": ("fill_height", "spacing_factor", "settle_time", "settle_dt"),
+    "bed": ("fill_height", "spacing_factor", "settle_time", "settle_dt", "settle_rebuild_every"),
     "simulation": ("g", "dt", "duration", "rebuild_every", "v_cap", "v_err", "K", "W"),
     "output": ("fps", "snapshot_every", "checkpoint_every"),
 }
@@ -124,9 +128,18 @@ def validate_config(cfg: dict) -> dict:
                 raise ValueError(f"{sec}.{k} must be a positive number (got {v!r})")
     if out["wheel"]["omega"] < 0:
         raise ValueError("wheel.omega must be >= 0")
-    sk = out["simulation"]["skin"]
-    if sk is not None and not (isinstance(sk, (int, float)) and sk > 0):
-        raise ValueError(f"simulation.skin must be null or > 0 (got {sk!r})")
+    for sec, key in (
+        ("simulation", "skin"),
+        ("bed", "settle_skin"),
+        ("bed", "settle_v_tol"),
+    ):
+        sk = out[sec][key]
+        if sk is not None and not (
+            isinstance(sk, (int, float)) and not isinstance(sk, bool) and sk > 0
+        ):
+            raise ValueError(f"{sec}.{key} must be null or > 0 (got {sk!r})")
+    if out["bed"]["settle_min_time"] < 0:
+        raise ValueError("bed.settle_min_time must be >= 0")
     if not 0 <= out["simulation"]["slope_deg"] < 90:
         raise ValueError("simulation.slope_deg must be in [0, 90)")
     if out["simulation"]["drop_time"] < 0:
@@ -154,6 +167,8 @@ def _bed_request(cfg) -> dict:
         "spacing_factor": b["spacing_factor"],
         "settle_time_req": b["settle_time"],
         "settle_dt": b["settle_dt"],
+        "settle_v_tol": b["settle_v_tol"],
+        "settle_min_time": b["settle_min_time"],
         "seed": b["seed"],
         "terrain": t,
         "boundary": cfg["materials"]["boundary"],
@@ -178,6 +193,12 @@ def load_or_prepare_bed(cfg: dict, progress: bool = True) -> tuple[bedmod.Bed, b
             spacing=b["spacing_factor"] * cfg["grains"]["scale"],
             seed=b["seed"],
             progress=progress,
+            v_tol=b["settle_v_tol"],
+            min_time=b["settle_min_time"],
+            rebuild_every=int(b["settle_rebuild_every"]),
+            skin=b["settle_skin"],
+            K=int(cfg["simulation"]["K"]),
+            W=int(cfg["simulation"]["W"]),
         )
 
     return bedmod.get_bed(b["cache"], _bed_request(cfg), make)
