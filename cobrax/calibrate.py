@@ -64,7 +64,7 @@ from cobrax import io
 from cobrax.align import align_jax
 from cobrax.config import to_dict
 from cobrax.recording import RecordingError, Trajectory, check_quality, read_trajectory, resample
-from cobrax.reparam import ParamSet, describe, resolve
+from cobrax.reparam import describe, resolve
 from cobrax.simulate import Simulation
 
 __all__ = [
@@ -307,7 +307,55 @@ class TrainState(NamedTuple):
     history: jax.Array
 
 
-def _optimizer(name: str, lr: float) -> optax.GradientTransformation:
+class LMState(NamedTuple):
+    """Levenberg–Marquardt state per start: the last accepted point's raw parameters ``u``
+    (P,), normal matrix ``A = JᵀJ`` (P, P), ``b = Jᵀr`` (P,), loss ``L`` () and damping
+    ``lam`` ()."""
+
+    u: jax.Array
+    A: jax.Array
+    b: jax.Array
+    L: jax.Array
+    lam: jax.Array
+
+
+def _lm_init(u):
+    p = u.shape[-1]
+    z = jnp.zeros_like(u[..., 0])
+    return LMState(u, jnp.zeros(u.shape + (p,), u.dtype), jnp.zeros_like(u), z + jnp.inf, z + 1e-2)
+
+
+@jax.jit
+def _lm_update(state: TrainState, r, J, max_step=0.5):
+    """One pure Levenberg–Marquardt iteration for all starts from the residual r (S, N) and
+    Jacobian J (S, N, P) at ``state.u``: accept the point if its loss is lower than the last
+    accepted one (then λ /= 3), else return to that point (λ *= 4); step
+    Δu = −(A + λ (diag A + 1e-6 tr A / P)) ⁻¹ b from the accepted point, each component clipped
+    to ±``max_step`` (raw units: a factor e for log parameters), so a direction without
+    information (A's row ≈ 0) cannot throw a parameter to its bound."""
+
+    def one(u, lm, r, J):
+        n = r.shape[0]
+        L = jnp.sum(r * r) / n
+        ok = L < lm.L
+        A = jnp.where(ok, J.T @ J, lm.A)
+        b = jnp.where(ok, J.T @ r, lm.b)
+        ua = jnp.where(ok, u, lm.u)
+        La = jnp.where(ok, L, lm.L)
+        lam = jnp.where(ok, lm.lam / 3.0, lm.lam * 4.0)
+        p = u.shape[0]
+        d = jnp.diag(A) + 1e-6 * jnp.trace(A) / p + 1e-300
+        du = jnp.clip(-jnp.linalg.solve(A + lam * jnp.diag(d), b), -max_step, max_step)
+        return ua + du, LMState(ua, A, b, La, lam), L
+
+    u, lm, L = jax.vmap(one)(state.u, state.opt_state, r, J)
+    history = state.history.at[state.step].set(L)
+    return TrainState(u, lm, state.step + 1, history)
+
+
+def _optimizer(name: str, lr: float) -> optax.GradientTransformation | None:
+    if name in ("lm", "gauss-newton"):
+        return None
     makers = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw, "lion": optax.lion}
     if name not in makers:
         raise ValueError(f"unknown optimizer {name!r}; expected one of {sorted(makers)}")
@@ -348,6 +396,8 @@ def identifiability(
     """
     J = np.asarray(J, np.float64)
     r = np.asarray(r, np.float64)
+    if not (np.isfinite(J).all() and np.isfinite(r).all()):
+        raise FloatingPointError("non-finite residual or Jacobian at the optimum (diverged?)")
     n, p = J.shape
     dof = max(n - p - n_nuisance, 1)
     s2 = float(r @ r / dof)
@@ -501,7 +551,9 @@ def calibrate(
         seed: draws the initial guesses (start 0 is the configs' nominal values when
             ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
         init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
-        optimizer: ``adam`` | ``adamw`` | ``sgd`` | ``lion``.  align_mode: ``yaw`` | ``se3``.
+        optimizer: optax ``adam`` | ``adamw`` | ``sgd`` | ``lion``, or ``lm`` (Levenberg–Marquardt
+            on the residual Jacobian, :func:`_lm_update`; ``lr`` unused; converges in far fewer
+            iterations for small P).  align_mode: ``yaw`` | ``se3``.
         components: ``xyz`` or ``xy`` (head coordinates in the residual).
         grad: ``forward`` | ``reverse`` (module docstring).
         rel_threshold: identifiability threshold on relative eigenvalues of JᵀJ.
@@ -534,6 +586,8 @@ def calibrate(
     if max_steps_this_run is not None and max_steps_this_run < 1:
         raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
     opt = _optimizer(optimizer, lr)
+    if opt is None and grad != "forward":
+        raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
     models = {t.simulation.cfg.terrain.model for t in targets}
     if len(models) != 1:
         raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
@@ -593,11 +647,11 @@ def calibrate(
     dtype = jax.tree.leaves(dtype)[0].dtype
     data = _target_data(targets, dtype)
     loss_grad, jac = _compiled(targets, pset, align_mode, _COMPS[components], grad)
-    update = _make_update(opt)
+    update = _make_update(opt) if opt is not None else None
     u = jnp.asarray(u0, dtype)
     state = TrainState(
         u,
-        jax.vmap(opt.init)(u),
+        jax.vmap(opt.init)(u) if opt is not None else _lm_init(u),
         jnp.asarray(0, jnp.int32),
         jnp.full((steps, starts), jnp.nan, dtype),
     )
@@ -620,11 +674,14 @@ def calibrate(
 
         bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
     for it in range(done0, end):
-        loss, g = loss_grad(state.u, data)
-        state = update(state, loss, g)
+        if update is None:
+            state = _lm_update(state, *jac(state.u, data))
+        else:
+            loss, g = loss_grad(state.u, data)
+            state = update(state, loss, g)
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(jnp.nanmin(loss)):.4e}")
+            bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it])):.4e}")
         if mngr is not None and ((it + 1) % checkpoint_every == 0 or it + 1 == end):
             mngr.save(it + 1, args=ocp.args.StandardSave(_to_host(state)))
     if bar is not None:
@@ -655,7 +712,8 @@ def calibrate(
     sl = ana["sigma_log"]
     with np.errstate(over="ignore", invalid="ignore"):
         interval = np.stack([theta * np.exp(-2 * sl), theta * np.exp(2 * sl)], 1)
-    sigma = theta * sl
+    with np.errstate(invalid="ignore"):
+        sigma = theta * sl
     theta_starts = np.asarray(pset.to_physical(state.u), np.float64)
     history = np.asarray(state.history, np.float64)
     fitted = _fitted(r_all[best], targets, components)

@@ -280,7 +280,7 @@ class ParamSet:
                 raise ValueError(f"parameter {s.name!r}: initial range ({a:g}, {b:g}) is empty")
             lo_u[j], hi_u[j] = self._raw1(j, a), self._raw1(j, b)
         u = lo_u + (hi_u - lo_u) * rng.uniform(size=(n, len(self)))
-        return np.asarray(self.to_physical(jnp.asarray(u, jnp.float64)))
+        return np.array(self.to_physical(jnp.asarray(u, jnp.float64)), dtype=np.float64)
 
     def _raw1(self, j, x):
         s = self.specs[j]
