@@ -572,9 +572,10 @@ def calibrate(
     """
     t_wall = time.perf_counter()
     targets = _as_targets(targets)
-    for nm, v, lo in (("starts", starts, 1), ("steps", steps, 1), ("checkpoint_every", checkpoint_every, 1)):  # fmt: skip
-        if not isinstance(v, (int, np.integer)) or v < lo:
-            raise ValueError(f"{nm} must be an integer >= {lo}, got {v!r}")
+    counts = dict(starts=starts, steps=steps, checkpoint_every=checkpoint_every)
+    for nm, v in counts.items():
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be > 0, got {lr}")
     if align_mode not in _N_ALIGN:
@@ -592,7 +593,8 @@ def calibrate(
     if len(models) != 1:
         raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
     model = models.pop()
-    psets = [resolve(param_names, t.simulation.params.ground, f"terrain model {model!r}") for t in targets]  # fmt: skip
+    where = f"terrain model {model!r}"
+    psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
     pset = psets[0]
     if any(p.paths != pset.paths for p in psets):
         raise ValueError("the targets' ground params differ in structure")

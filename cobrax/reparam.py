@@ -229,7 +229,7 @@ class ParamSet:
     def get(self, ground_params) -> np.ndarray:
         """(P,) the current (uniform) values in ``ground_params``, host float64."""
         vals = []
-        for s, p in zip(self.specs, self.paths):
+        for p in self.paths:
             leaf = np.asarray(_get(ground_params, p), dtype=np.float64)
             vals.append(float(np.mean(leaf)))
         return np.asarray(vals)
