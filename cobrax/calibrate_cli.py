@@ -1,0 +1,174 @@
+"""CLI subcommands ``cobrax make-recording`` and ``cobrax calibrate`` (SPEC §8).
+
+Register them from :mod:`cobrax.cli`'s ``build_parser`` with one line after the other
+subcommands::
+
+    from cobrax.calibrate_cli import add_parsers; add_parsers(sub)
+
+Errors (ConfigError, RecordingError, ValueError) propagate to ``cobrax.cli.main``, which prints
+one message and exits with status 2; nothing is written before validation has passed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from cobrax import io
+from cobrax.config import load_config, to_dict
+
+
+def _make_recording(args):
+    import jax
+
+    from cobrax.recording import synthesize, write_trajectory_csv, write_tum
+    from cobrax.simulate import make_simulation
+
+    cfg = load_config(args.config, args.set)
+    if args.rate <= 0:
+        raise ValueError(f"--rate must be > 0, got {args.rate}")
+    if args.noise < 0 or args.drift < 0:
+        raise ValueError("--noise and --drift must be >= 0")
+    fmt = args.format or ("csv" if args.out.lower().endswith(".csv") else "tum")
+    simulation = make_simulation(cfg)
+    sim = simulation.sim
+    state = sim.init(simulation.params, simulation.qpos0)
+    _, log = jax.jit(sim.rollout)(simulation.params, state)
+    t = np.asarray(log.t, np.float64)
+    rec, (R, tr) = synthesize(
+        t,
+        np.asarray(log.xpos[:, 0], np.float64),
+        np.asarray(log.xquat[:, 0], np.float64),
+        rate_hz=args.rate,
+        noise_sigma=args.noise,
+        drift_rate=args.drift,
+        seed=args.seed,
+        source=args.out,
+        return_frame=True,
+    )
+    (write_trajectory_csv if fmt == "csv" else write_tum)(args.out, rec)
+    g = cfg.terrain
+    truth = {"model": g.model}
+    ground = simulation.params.ground
+    from cobrax.reparam import available_names, resolve
+
+    names = available_names(ground)
+    truth["parameters"] = dict(zip(names, resolve(names, ground).get(ground).tolist()))
+    side = dict(
+        recording=os.path.abspath(args.out),
+        format=fmt,
+        overrides=list(args.set or []),
+        truth=truth,
+        start_frame=dict(R=R.tolist(), t=tr.tolist()),
+        rate_hz=args.rate,
+        noise_sigma=args.noise,
+        drift_rate=args.drift,
+        seed=args.seed,
+        config=to_dict(cfg),
+    )
+    io.write_json(args.out + ".truth.json", side)
+    print(f"wrote {len(rec)} samples to {args.out} and the hidden truth to {args.out}.truth.json")
+    return 0
+
+
+def _calibrate(args):
+    from cobrax.calibrate import calibrate, prepare_target
+    from cobrax.simulate import make_simulation
+
+    recs = list(args.recorded)
+    sets = list(args.recorded_set or [])
+    if sets and len(sets) != len(recs):
+        raise ValueError(
+            f"--recorded-set given {len(sets)} times for {len(recs)} recordings; give it once per "
+            f"recording (use '' for none), in the same order"
+        )
+    targets = []
+    for i, path in enumerate(recs):
+        extra = [s for s in (sets[i].split(",") if sets else []) if s.strip()]
+        cfg = load_config(args.config, list(args.set or []) + extra)
+        targets.append((cfg, path))
+    init_ranges = {}
+    for s in args.init_range or []:
+        name, _, rng = s.partition("=")
+        lo, _, hi = rng.partition(":")
+        try:
+            init_ranges[name.strip()] = (float(lo), float(hi))
+        except ValueError:
+            raise ValueError(f"--init-range {s!r}: expected name=lo:hi") from None
+    # validate every recording before any simulation is built or anything written
+    prepared = []
+    for cfg, path in targets:
+        simulation = make_simulation(cfg)
+        prepared.append(prepare_target(simulation, path, time_offset=args.time_offset))
+    res = calibrate(
+        prepared,
+        args.params,
+        starts=args.starts,
+        steps=args.steps,
+        lr=args.lr,
+        seed=args.seed,
+        optimizer=args.optimizer,
+        align_mode=args.align,
+        components=args.components,
+        grad=args.grad,
+        init_ranges=init_ranges or None,
+        out_dir=args.out,
+        resume=args.resume,
+        checkpoint_every=args.checkpoint_every,
+        max_steps_this_run=args.max_steps_this_run,
+    )
+    if res is None:
+        print(f"stopped early; resume with --resume (checkpoints in {args.out}/checkpoints)")
+        return 0
+    rep = res.report
+    print(json.dumps({"parameters": rep["parameters"], "best_loss": rep["best_loss"]}, indent=2))
+    bad = rep["identifiability"]["unidentifiable_parameters"]
+    if bad:
+        print(f"unidentifiable from these data: {', '.join(bad)}")
+    print(f"report in {args.out}/calibration.json, plot in {args.out}/fit.png")
+    return 0
+
+
+def add_parsers(subparsers) -> None:
+    """Register ``make-recording`` and ``calibrate`` on an argparse subparsers object."""
+    m = subparsers.add_parser(
+        "make-recording", help="simulate a hidden truth and write a synthetic recording"
+    )
+    m.add_argument("config")
+    m.add_argument("--out", required=True, help="recording file (.tum or .csv)")
+    m.add_argument("--format", choices=["tum", "csv"])
+    m.add_argument("--rate", type=float, default=30.0, help="recording rate [Hz]")
+    m.add_argument("--noise", type=float, default=0.0, help="position noise σ [m]")
+    m.add_argument("--drift", type=float, default=0.0, help="linear drift rate [m/s]")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--set", action="append", metavar="KEY=VALUE", help="hidden-truth override")
+    m.set_defaults(fn=_make_recording)
+
+    c = subparsers.add_parser("calibrate", help="fit ground/soil parameters to recordings")
+    c.add_argument("config")
+    c.add_argument("--recorded", nargs="+", required=True, metavar="FILE")
+    c.add_argument(
+        "--recorded-set",
+        action="append",
+        metavar="K=V[,K=V]",
+        help="per-recording config overrides, once per --recorded file, in order",
+    )
+    c.add_argument("--params", required=True, help="comma-separated names, e.g. kphi,n,c,phi,k")
+    c.add_argument("--starts", type=int, default=4)
+    c.add_argument("--steps", type=int, default=100)
+    c.add_argument("--lr", type=float, default=0.05)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--optimizer", default="adam", help="adam | adamw | sgd | lion | lm")
+    c.add_argument("--align", choices=["yaw", "se3"], default="yaw")
+    c.add_argument("--components", choices=["xyz", "xy"], default="xyz")
+    c.add_argument("--grad", choices=["forward", "reverse"], default="forward")
+    c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")
+    c.add_argument("--init-range", action="append", metavar="NAME=LO:HI")
+    c.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (all)")
+    c.add_argument("--out", required=True)
+    c.add_argument("--resume", action="store_true")
+    c.add_argument("--checkpoint-every", type=int, default=10)
+    c.add_argument("--max-steps-this-run", type=int)
+    c.set_defaults(fn=_calibrate)
