@@ -277,12 +277,17 @@ LOG_COLUMNS = (
 )
 
 
-def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) -> dict:
+def run_tumble(
+    cfg: dict, out_dir, duration=None, progress=True, resume=True, *, stop_after=None
+) -> dict:
     """Run the DEM tumbling case; returns the summary dict (also written to summary.json).
 
     cfg: the YAML mapping (see configs/tumble_dem.yaml; unknown keys or non-positive values raise
     ValueError naming the field). duration overrides ``simulation.duration``. ``resume``: continue
-    from ``out_dir/checkpoint.npz`` if it was written by the same config.
+    from ``out_dir/checkpoint.npz`` if it was written by the same config (same bed, model
+    grid and capacities, so the resumed run is identical to an uninterrupted one).
+    ``stop_after``: stop after this many frames *in this call* and leave a checkpoint (for
+    wall-clock-limited jobs; call again to continue). The summary then has ``complete`` False.
     """
     cfg = validate_config(cfg)
     if duration is not None:
@@ -309,17 +314,13 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
     if resume and os.path.exists(ckpt_path):
         with np.load(ckpt_path, allow_pickle=False) as z:
             if str(z["cfg_hash"]) == cfg_hash:
-                model = model.replace(K=int(z["K"]), W=int(z["W"]), skin=float(z["skin"]))
-                model = bedmod.bed_model(
-                    model.template,
-                    model.n_clumps,
-                    (cfg["domain"]["length"], cfg["domain"]["width"]),
-                    model.grid.origin[2] + model.grid.dims[2] * model.grid.cell_size,
-                    K=model.K,
-                    W=model.W,
-                    skin=model.skin,
-                    rebuild_every=N,
-                    wheel=True,
+                grid = sim.Grid(
+                    tuple(float(v) for v in z["grid_origin"]),
+                    float(z["grid_cell"]),
+                    tuple(int(v) for v in z["grid_dims"]),
+                )
+                model = model.replace(
+                    K=int(z["K"]), W=int(z["W"]), skin=float(z["skin"]), grid=grid
                 )
                 leaves = [jnp.asarray(z[f"s{i}"]) for i in range(treedef.num_leaves)]
                 state = jax.tree_util.tree_unflatten(treedef, leaves)
@@ -341,7 +342,8 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
     if len(rows) > n_drop:
         x0d = rows[n_drop][1] - rows[n_drop][13]
     frame = start_frame
-    while frame < total and error is None:
+    stop_at = total if stop_after is None else min(total, start_frame + int(stop_after))
+    while frame < stop_at and error is None:
         driving = frame >= n_drop
         p = params if driving else drop_params
         if driving and x0d is None:
@@ -390,7 +392,7 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
                 vel=np.asarray(st.vel),
                 wheel_pos=np.asarray(wh.pos),
             )
-        if frame % ckpt_every == 0:
+        if frame % ckpt_every == 0 or (frame == stop_at and frame < total):
             leaves = jax.tree_util.tree_leaves(state)
             _atomic_savez(
                 ckpt_path,
@@ -398,6 +400,9 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
                 K=np.asarray(model.K),
                 W=np.asarray(model.W),
                 skin=np.asarray(model.skin),
+                grid_origin=np.asarray(model.grid.origin),
+                grid_cell=np.asarray(model.grid.cell_size),
+                grid_dims=np.asarray(model.grid.dims),
                 frame=np.asarray(frame),
                 log=np.asarray(rows, np.float64),
                 **{f"s{i}": np.asarray(a) for i, a in enumerate(leaves)},
@@ -438,6 +443,8 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
         "W": model.W,
         "skin": model.skin,
         "error": error,
+        "complete": frame >= total and error is None,
+        "frames": frame,
         "wall_time_s": time.time() - t_wall,
         "resumed_from_frame": start_frame,
         "jax_backend": jax.default_backend(),
@@ -446,7 +453,7 @@ def run_tumble(cfg: dict, out_dir, duration=None, progress=True, resume=True) ->
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
     _plots(out_dir, log, w)
-    if error is None and os.path.exists(ckpt_path):
+    if frame >= total and error is None and os.path.exists(ckpt_path):
         os.remove(ckpt_path)
     return summary
 
