@@ -48,6 +48,35 @@ def _export(args):
     return 0
 
 
+def _tumble(args):
+    from cobrax.config import safe_load
+
+    try:
+        with open(args.config) as f:
+            raw = safe_load(f)
+    except OSError as e:
+        raise ConfigError(f"{args.config}: cannot read config: {e.strerror}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{args.config}: top level must be a mapping")
+    from cobrax.config import apply_overrides
+
+    raw = apply_overrides(raw, args.set or [])
+    kind = raw.get("model", "dem")
+    if kind == "dem":
+        from cobrax.dem.tumble import run_tumble
+
+        out = args.out or raw.get("output", {}).get("dir", "runs/tumble_dem")
+        summary = run_tumble(raw, out, duration=args.duration, progress=not args.quiet)
+    else:
+        from cobrax.tumbling import run_rigid_tumble
+
+        out = args.out or raw.get("output", {}).get("dir", "runs/tumble_rigid")
+        summary = run_rigid_tumble(raw, out, duration=args.duration, progress=not args.quiet)
+    print(json.dumps(summary, indent=2, default=str)[:4000])
+    print(f"outputs in {out}/")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="cobrax", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -63,6 +92,13 @@ def build_parser():
     e.add_argument("--config", help="config whose robot section to use (default: SPEC values)")
     e.add_argument("--set", action="append", metavar="KEY=VALUE")
     e.set_defaults(fn=_export)
+    t = sub.add_parser("tumble", help="tumbling wheel on a DEM bed or the rigid-incline ring")
+    t.add_argument("config")
+    t.add_argument("--duration", type=float)
+    t.add_argument("--out")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(fn=_tumble)
     return p
 
 
