@@ -47,7 +47,34 @@ def _time(fn, args, repeats):
     return float(np.median(ts))
 
 
+class NoGround:
+    """Ground that applies nothing: isolates the cost of the robot step (profiling aid)."""
+
+    def init(self, params):
+        return jnp.zeros(())
+
+    def step(self, params, state, kin, shape, dt):
+        from cobrax.contact.base import TerrainOutput
+
+        z = jnp.zeros_like(shape.radius)
+        return TerrainOutput(jnp.zeros((z.shape[0], 6), z.dtype), z, z, z), state
+
+
 def bench_cobrax(config, terrain, batch, steps, repeats):
+    if terrain == "none":
+        import dataclasses
+
+        s = make_simulation(load_config(config, ["gait.t_settle=0", "gait.t_ramp=0.2",
+                                                 f"sim.duration={steps * 1e-3}",
+                                                 "sim.log_rate=100", "output.plot=false"]))
+        sim = dataclasses.replace(s.sim, ground=NoGround())
+        params, axes = make_batch(s.params, {"gait.amp_yaw": np.linspace(0.2, 0.4, batch)})
+        fn = jax.jit(lambda p: batched_rollout(sim, p, axes, s.qpos0)[1].xpos)
+        t0 = time.perf_counter()
+        fn(params).block_until_ready()
+        compile_s = time.perf_counter() - t0
+        dt = _time(fn, (params,), repeats)
+        return {"steps_per_s": batch * sim.n_steps / dt, "wall_s": dt, "compile_s": compile_s}
     sets = (
         [] if terrain != "scm" else ["terrain.scm={soil: seed_sand, bulldozing: {enabled: true}}"]
     ) + [
