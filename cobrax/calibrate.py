@@ -409,7 +409,8 @@ def identifiability(
     with np.errstate(divide="ignore"):
         inv = np.where(lam > 0, 1.0 / np.where(lam > 0, lam, 1.0), np.inf)
     V2 = V**2
-    contrib = np.where(V2 > 1e-30, V2 * inv[None, :], 0.0)
+    with np.errstate(invalid="ignore"):
+        contrib = np.where(V2 > 1e-30, V2 * inv[None, :], 0.0)
     var = s2 * contrib.sum(1)
     cov = s2 * (V * np.where(np.isfinite(inv), inv, 0.0)) @ V.T
     flagged = np.zeros(p, bool)
