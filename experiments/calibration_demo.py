@@ -49,8 +49,13 @@ def main(argv=None):
         [prepare_target(sim, rec)], a.params, starts=a.starts, steps=a.steps, optimizer="lm",
         out_dir=a.out,
     )  # fmt: skip
-    print(json.dumps(dict(truth=dict(zip(pset.names, truth.tolist())), fit=res.as_dict(),
-                          interval=res.interval.tolist(), wall_s=res.wall_time_s), indent=2))  # fmt: skip
+    out = dict(
+        truth=dict(zip(pset.names, truth.tolist())),
+        fit=res.as_dict(),
+        interval=res.interval.tolist(),
+        wall_s=res.wall_time_s,
+    )
+    print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
