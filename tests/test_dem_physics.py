@@ -1,7 +1,7 @@
 """Small-bed physics checks on CPU (DEM.md §3.7 steps 1–4, 9–10; SPEC §7 R6).
 
 Grains are the seed's 4 cm clumps (scale 0.02) but softened to E = 1e7 Pa (DEM.md §3.3 calls
-1e7 the safe floor) so that a step of 2e-4 s (≈ 0.14 t_Rayleigh of a 16 mm sphere at E = 1e7,
+1e7 the safe floor) so that a step of 2.5e-4 s (≈ 0.18 t_Rayleigh of a 16 mm sphere at E = 1e7,
 instead of the seed's 5e-6 s at E = 1e8) keeps the whole file within the CPU budget. Beds are a
 few hundred clumps; one bed is prepared per session and shared.
 """
@@ -17,7 +17,7 @@ from cobrax.dem import clumps, materials, tumble
 from cobrax.dem import simulate as sim
 from cobrax.dem.wheel import wheel_params, wheel_state
 
-DT = 2e-4
+DT = 2.5e-4
 
 
 def _mats(mu=0.5, E=1e7):
@@ -98,35 +98,37 @@ def test_wheel_on_rigid_plane_descends_omega_r_t():
 
 
 # The shared small bed (one per test session, prepared once by the module fixture): seed grains
-# (scale 0.02, 4 cm clumps), E softened to 1e7, h = 2e-4 s. Stable-step scaling: the Rayleigh time
-# t_R = πr√(ρ/G)/(0.1631ν + 0.8766) ∝ r/√E is 1.41e-3 s for r = 16 mm at E = 1e7 (5.6e-4 s at the
-# seed's 1e8), so h = 2e-4 ≈ 0.14 t_R, the same fraction as DEM.md §3.3 recommends (0.1–0.2 t_R);
-# h ∝ r/√E keeps that fraction for other grains. Bed 0.8 × 0.24 m, ~0.1 m deep, ~250 clumps.
+# (scale 0.02, 4 cm clumps), E softened to 1e7, h = 2.5e-4 s. Stable-step scaling: the Rayleigh
+# time t_R = πr√(ρ/G)/(0.1631ν + 0.8766) ∝ r/√E is 1.41e-3 s for r = 16 mm at E = 1e7 (4.5e-4 s
+# at the seed's 1e8), so h = 2.5e-4 ≈ 0.18 t_R, inside the 0.1–0.2 t_R of DEM.md §3.3; h ∝ r/√E
+# keeps that fraction for other grains/moduli. Bed 0.8 × 0.24 m, ~0.094 m deep, 233 clumps,
+# poured from an HCP lattice of pitch 2.45 × scale and settled until every clump is < 1 cm/s.
 CFG = {
     "domain": {"length": 0.8, "width": 0.24, "height": 1.0},
     "materials": {"terrain": {"E": 1.0e7}},
     "wheel": {"x0": 0.25, "drop_height": 0.0},
     "bed": {
-        "fill_height": 0.17,
+        "fill_height": 0.13,
+        "spacing_factor": 2.45,
         "settle_time": 1.5,
         "settle_dt": DT,
         "settle_v_tol": 0.01,
         "settle_min_time": 0.3,
         "settle_rebuild_every": 20,
-        "settle_skin": 0.008,
+        "settle_skin": 0.012,
     },
     "simulation": {
         "dt": DT,
-        "duration": 0.288,
-        "drop_time": 0.288,
+        "duration": 0.3,
+        "drop_time": 0.3,
         "rebuild_every": 20,
         "K": 24,
         "W": 10,
         "skin": 0.008,
     },
-    "output": {"fps": 20.0, "snapshot_every": 0.288, "checkpoint_every": 0.288},
+    "output": {"fps": 20.0, "snapshot_every": 0.3, "checkpoint_every": 0.3},
 }
-FRAME_CHUNKS = 12  # run_tumble's frame at 20 FPS: 12 chunks x 20 steps x 2e-4 s = 0.048 s
+FRAME_CHUNKS = 10  # run_tumble's frame at 20 FPS: 10 chunks x 20 steps x 2.5e-4 s = 0.05 s
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +149,7 @@ def test_bed_preparation_and_reload(small_bed):
     assert 150 < bed.n_clumps < 600
     assert bed.meta["settled"] is True
     assert bed.meta["final_max_speed"] < 0.01
-    assert 0.38 < bed.meta["solid_fraction"] < 0.6
+    assert 0.38 < bed.meta["solid_fraction"] < 0.6  # measured 0.44
     again, cached = tumble.load_or_prepare_bed(cfg, progress=False)
     assert cached
     np.testing.assert_array_equal(again.pos, bed.pos)
@@ -169,28 +171,30 @@ def _tilt(cfg, bed, slope, n_frames):
 
 
 def test_tilted_bed_stays_put_at_24_deg_and_flows_at_50_deg(small_bed):
-    """Angle of repose bracket (DEM.md §3.7 steps 3–4; μ = 0.67, C_rr = 0.05 must give a repose
+    """Angle-of-repose bracket (DEM.md §3.7 steps 3–4; μ = 0.67, C_rr = 0.05 must give a repose
     angle > 24°). Gravity is tilted suddenly over the flat settled bed (as DEME WheelSlopeSlip
-    does); the loose pour (φ ≈ 0.42) first re-consolidates under the new load direction for
-    ≈ 0.4 s (median shift ~1 cm, mostly down-slope compaction against the end wall; this
+    does). The loose pour (φ ≈ 0.44) first re-consolidates under the new load direction for
+    ≈ 0.45 s (median shift ≈ 1.2 cm, mostly down-slope compaction against the end wall: this
     transient, not flow, is what the old "90th percentile < 1 cm from t = 0" bound caught), then:
 
-    * 24°: it is at rest — in the window 0.43–0.53 s the 90th-percentile clump displacement is
-      < 1 mm (measured 0.2 mm: residual creep ≈ 1 mm/s, a few surface rattlers) and the mean
-      speed at 0.53 s is < 5 mm/s (measured ≈ 1.6 mm/s);
-    * 50° (> atan μ = 33.8°): it flows — median displacement in 0.19–0.29 s > 1 cm and mean
-      speed at 0.29 s > 5 cm/s (measured at 45°: ≈ 3.7 cm and 0.4 m/s; it is still
-      accelerating). The run is kept short because the flow soon outruns the neighbour skin
-      (reallocation and recompiles).
+    * 24°: at rest — over 0.5–0.6 s the 90th-percentile clump displacement is < 1 mm (measured
+      0.65 mm) and the mean speed at 0.6 s is < 5 mm/s (measured 3.4 mm/s, still decaying);
+    * 50°: it fails — after 0.1 s the median displacement is > 1 cm (measured 1.9 cm), the mean
+      speed > 0.1 m/s (measured 0.33 m/s, accelerating) and the top layer (z > 6 cm) has moved
+      > 3 mm further down-slope than the bottom layer (z < 3 cm) (measured 7.6 mm), i.e. the
+      material shears, not only the base slides (floor pair μ = 0.635, atan = 32.4°, is exceeded
+      too at 50°). Kept short: the flow soon outruns the neighbour skin (reallocation).
     """
-    pos, vel = _tilt(small_bed[0], small_bed[1], 24.0, 11)
-    creep = np.linalg.norm(pos[10] - pos[8], axis=1)
+    pos, vel = _tilt(small_bed[0], small_bed[1], 24.0, 12)
+    creep = np.linalg.norm(pos[11] - pos[9], axis=1)
     assert np.percentile(creep, 90) < 1e-3
     assert np.linalg.norm(vel, axis=1).mean() < 5e-3
-    pos, vel = _tilt(small_bed[0], small_bed[1], 50.0, 6)
-    flow = np.linalg.norm(pos[5] - pos[3], axis=1)
-    assert np.median(flow) > 0.01
-    assert np.linalg.norm(vel, axis=1).mean() > 0.05
+    bed = small_bed[1]
+    pos, vel = _tilt(small_bed[0], bed, 50.0, 2)
+    assert np.median(np.linalg.norm(pos[1] - bed.pos, axis=1)) > 0.01
+    assert np.linalg.norm(vel, axis=1).mean() > 0.1
+    dx, z = pos[1][:, 0] - bed.pos[:, 0], bed.pos[:, 2]
+    assert np.median(dx[z > 0.06]) - np.median(dx[z < 0.03]) > 3e-3
 
 
 @pytest.fixture(scope="module")
@@ -202,7 +206,7 @@ def wheel_run(small_bed, tmp_path_factory):
 
 
 def test_wheel_on_dem_bed_runs_and_balances_forces(wheel_run):
-    """run_tumble on the small bed: drop phase (spin 0) for 0.288 s, then 0.288 s driven. Outputs
+    """run_tumble on the small bed: drop phase (spin 0) for 0.3 s, then 0.3 s driven. Outputs
     (CSV, NPZ, summary, plots, snapshots) are written, the lateral position stays locked, and the
     frame-mean contact force carries the wheel: mean F_z over the drive = m g cos 24° = 53.7 N
     within 15 % (the wheel neither flies nor falls through)."""
@@ -239,7 +243,7 @@ def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path)
     cfg, _, _ = small_bed
     cfg = {
         **cfg,
-        "simulation": {**cfg["simulation"], "drop_time": 0.048, "duration": 0.096},
+        "simulation": {**cfg["simulation"], "drop_time": 0.05, "duration": 0.1},
         "output": {"fps": 20.0, "snapshot_every": 1.0, "checkpoint_every": 1.0},
     }
     full = tumble.run_tumble(cfg, tmp_path / "a", progress=False)

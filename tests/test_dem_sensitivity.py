@@ -44,8 +44,8 @@ def _case():
 def test_descent_jvp_matches_central_difference():
     """dD/dμ_wheel–terrain over 0.02 s (100 steps, the contacts slip while the wheel spins up, so
     D(μ) is smooth there): finite, positive (more friction, faster spin-up), and within 10 % of the
-    central difference [D(μ+0.02) − D(μ−0.02)]/0.04 (float32; the loose tolerance covers f32
-    rounding and the O(Δμ²) FD error)."""
+    central difference [D(μ+0.02) − D(μ−0.02)]/0.04 (measured 4.56e-5 vs 4.57e-5 m; float32;
+    the loose tolerance covers f32 rounding and the O(Δμ²) FD error)."""
     model, p, s = _case()
     n_chunks = 5
     d, dd, flags = sensitivity.descent_jvp(model, p, s, n_chunks, "mu", "wheel", "terrain")
@@ -53,12 +53,13 @@ def test_descent_jvp_matches_central_difference():
     d, dd = float(d), float(dd)
     assert math.isfinite(d) and math.isfinite(dd) and dd > 0
     run = sim.advance_jit(model, n_chunks)
+    st, _ = run(p, s)  # the jvp primal is the plain run
+    assert float(st.wheel.pos[0] - s.wheel.pos[0]) == pytest.approx(d, abs=1e-7)
 
-    def descent(mu):
-        st, _ = run(sensitivity.with_material(p, "mu", "wheel", "terrain", mu), s)
-        return float(st.wheel.pos[0] - s.wheel.pos[0])
+    def descent(mu):  # the primal of the (cached, already compiled) jvp program
+        pm = sensitivity.with_material(p, "mu", "wheel", "terrain", mu)
+        return float(sensitivity.descent_jvp(model, pm, s, n_chunks, "mu", "wheel", "terrain")[0])
 
-    assert descent(0.4) == pytest.approx(d, abs=1e-7)  # the jvp primal is the plain run
     h = 0.02
     fd = (descent(0.4 + h) - descent(0.4 - h)) / (2 * h)
     assert dd == pytest.approx(fd, rel=0.1)

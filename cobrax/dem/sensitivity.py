@@ -43,13 +43,20 @@ def descent_jvp(model, params, state, n_chunks: int, name="mu", a="wheel", b="te
     """
     ia, ib = MATERIAL_NAMES.index(a), MATERIAL_NAMES.index(b)
     theta0 = params.mat.E[ia] if name == "E" else getattr(params.mat, name)[ia, ib]
-    x0 = state.wheel.pos[0]
 
-    def f(theta):
-        st, _ = sim.advance(model, with_material(params, name, a, b, theta), state, n_chunks)
-        return st.wheel.pos[0] - x0, st.flags
+    key = (sim.model_key(model), n_chunks, name, a, b)
+    if key not in _JVP_CACHE:
 
-    (d, flags), (dd, _) = jax.jit(lambda t, v: jax.jvp(f, (t,), (v,)))(
-        theta0, jnp.ones_like(theta0)
-    )
+        def g(p, s, t, v):
+            def f(theta):
+                st, _ = sim.advance(model, with_material(p, name, a, b, theta), s, n_chunks)
+                return st.wheel.pos[0] - s.wheel.pos[0], st.flags
+
+            return jax.jvp(f, (t,), (v,))
+
+        _JVP_CACHE[key] = (model, jax.jit(g))
+    (d, flags), (dd, _) = _JVP_CACHE[key][1](params, state, theta0, jnp.ones_like(theta0))
     return d, dd, flags
+
+
+_JVP_CACHE: dict = {}
