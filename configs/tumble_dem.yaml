@@ -25,8 +25,12 @@ wheel:
 bed:
   fill_height: 0.55            # m, top of the HCP lattice before settling
   spacing_factor: 2.7          # HCP pitch = 2.7 * scale (DEME WheelDPSimplified)
-  settle_time: 1.0             # s, settling under vertical gravity
+  settle_time: 2.0             # s, upper bound of settling under vertical gravity
   settle_dt: 5.0e-6            # s
+  settle_v_tol: 0.01           # m/s: settled once every clump is slower (null: run settle_time)
+  settle_min_time: 0.3         # s, settle at least this long
+  settle_rebuild_every: 40     # steps between neighbour rebuilds while settling
+  settle_skin: null            # m; null = 0.1 r_sphere (grown automatically on skin violation)
   seed: 0                      # orientation RNG seed
   cache: beds/tumble_dem_bed.npz   # settled bed is saved here and reused if its metadata match
 simulation:
@@ -34,7 +38,8 @@ simulation:
   g: 9.8
   dt: 5.0e-6                   # s
   duration: 14.0               # s of driven rolling (after drop_time)
-  drop_time: 0.2               # s with spin 0 to let the wheel settle onto the bed
+  drop_time: 0.5               # s with spin 0: the wheel settles onto the bed and the bed
+                               # re-consolidates under the tilted gravity (~0.45 s on the test bed)
   rebuild_every: 40            # steps between neighbour-list rebuilds (seed CD frequency)
   v_cap: 20.0                  # m/s, velocity cap
   v_err: 35.0                  # m/s, error flag above this

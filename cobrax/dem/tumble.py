@@ -68,7 +68,7 @@ DEFAULTS: dict = {
         "g": 9.8,
         "dt": 5.0e-6,
         "duration": 14.0,
-        "drop_time": 0.2,
+        "drop_time": 0.5,
         "rebuild_every": 40,
         "v_cap": 20.0,
         "v_err": 35.0,
