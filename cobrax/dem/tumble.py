@@ -9,7 +9,13 @@ of grain contacts and sinkage, to ``log.csv``/``log.npz``, particle snapshots
 (``snapshots/snap_XXXX.npz``), plots and ``summary.json``. The loop runs frame by frame (one
 compiled ``advance`` of nested ``lax.scan``s per frame), so memory stays flat; a checkpoint is
 written atomically every ``output.checkpoint_every`` s and a rerun with the same config and
-out_dir resumes from it.
+out_dir resumes from it; ``stop_after=k`` stops after k frames and leaves a checkpoint (for
+wall-clock-limited jobs). Checkpoints store the model grid and capacities, so a resumed run is the
+same compiled program as an uninterrupted one.
+
+The drop phase (default 0.5 s, spin 0) also lets the flat bed re-consolidate under the tilted
+gravity: a loose pour shifts ~1 cm down-slope during the first ~0.45 s after the tilt and is then
+at rest at 24° (tests/test_dem_physics.py), so the drive should start after it.
 
 Sinkage is measured against the settled bed's surface height z_s (95th percentile of sphere
 tops over the run-in strip): sinkage = z_s − (z_wheel − R).
