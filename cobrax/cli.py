@@ -92,6 +92,9 @@ def build_parser():
     e.add_argument("--config", help="config whose robot section to use (default: SPEC values)")
     e.add_argument("--set", action="append", metavar="KEY=VALUE")
     e.set_defaults(fn=_export)
+    from cobrax.calibrate_cli import add_parsers
+
+    add_parsers(sub)
     t = sub.add_parser("tumble", help="tumbling wheel on a DEM bed or the rigid-incline ring")
     t.add_argument("config")
     t.add_argument("--duration", type=float)
