@@ -115,15 +115,23 @@ def build_neighbors(grid: Grid, x, radius, owner, skin, K: int, W: int, chunk: i
 
 def remap_history(old_nbr, new_nbr, n_pad: int, *hist):
     """Carry per-slot history arrays (N, K_old, ...) to the new list (N, K_new, ...) by matching
-    neighbour ids; slots without a match (and padding slots, id ``n_pad``) start from zero."""
-    match = (old_nbr[:, :, None] == new_nbr[:, None, :]) & (new_nbr[:, None, :] != n_pad)
-    m = match.astype(hist[0].dtype if hist else jnp.float32)
+    neighbour ids; slots without a match (and padding slots, id ``n_pad``) start from zero.
+
+    Rows are sorted ascending with padding ``n_pad`` (> every id) at the end, as
+    :func:`build_neighbors` emits them, so each new id is looked up by a per-row binary search:
+    O(N K log K) work and O(N K) memory (a dense K_old × K_new match would be 12 GB at 3 M
+    spheres, K = 32)."""
+    idx = jax.vmap(lambda o, q: jnp.searchsorted(o, q, side="left"))(old_nbr, new_nbr)
+    idx = jnp.minimum(idx, old_nbr.shape[1] - 1).astype(jnp.int32)
+    found = (jnp.take_along_axis(old_nbr, idx, axis=1) == new_nbr) & (new_nbr != n_pad)
     out = []
     for a in hist:
         if a.ndim == 2:
-            out.append(jnp.einsum("nok,no->nk", m, a))
+            g = jnp.take_along_axis(a, idx, axis=1)
+            out.append(jnp.where(found, g, jnp.zeros((), a.dtype)))
         else:
-            out.append(jnp.einsum("nok,nod->nkd", m, a))
+            g = jnp.take_along_axis(a, idx[:, :, None], axis=1)
+            out.append(jnp.where(found[:, :, None], g, jnp.zeros((), a.dtype)))
     return tuple(out)
 
 
