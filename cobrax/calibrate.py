@@ -27,10 +27,19 @@ and one jitted optax update per iteration. Gradients:
 Uncertainty (Laplace / Gauss–Newton). At the best start, J = ∂r/∂log θ (N, P) and
 σ² = ‖r‖² / (N − P − T·n_align) (n_align = 4 for yaw, 6 for se3: the alignment is profiled out,
 and by variable projection the Jacobian of the profiled residual gives θ's marginal covariance).
-Cov(log θ) = σ² (JᵀJ)⁻¹. Identifiability: the eigenvectors of JᵀJ whose eigenvalue is below
-``rel_threshold · λ_max`` are reported as unidentifiable directions with their parameter
-combination (in log θ), and every parameter loading on one (|v_j| ≥ 0.2) is flagged
-``identifiable: false``; its σ then comes from a near-zero eigenvalue and is huge or infinite.
+Cov(log θ) = σ² (JᵀJ)⁻¹. Identifiability: an eigenvector v_k of JᵀJ is an unidentifiable
+direction when its eigenvalue is below ``rel_threshold · λ_max`` (numerically degenerate: only
+a combination is seen, even without noise) or when the standard deviation along it,
+√(σ²/λ_k), exceeds ``max_sigma_log`` (statistically unconstrained at this noise level). Each is
+reported with its parameter combination (in log θ), and every parameter loading on one
+(|v_j| ≥ 0.2) is flagged ``identifiable: false``; with noise its σ is then large or infinite.
+
+Caveat (measured): the compliant law's stick/slip switch is discontinuous, so its loss is
+piecewise smooth with many small jumps. J is exact on the current branch but does not describe
+the loss across branches (a central FD of ∂r/∂log k_t with step 1e-4 is 60× the AD value at
+k_t = 4000), so Gauss–Newton steps and σ's are unreliable for parameters that act mainly
+through stick (k_t, d_t, alpha). The rigid law is C1 along trajectories and SCM is
+differentiable: prefer them, or a compliant fit of μ alone, for calibration.
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
@@ -378,21 +387,32 @@ def _make_update(opt):
 
 
 def identifiability(
-    J, r, names: Sequence[str], *, n_nuisance: int = 0, rel_threshold: float = 1e-4
+    J,
+    r,
+    names: Sequence[str],
+    *,
+    n_nuisance: int = 0,
+    rel_threshold: float = 1e-4,
+    max_sigma_log: float = 1.0,
 ) -> dict:
     """Gauss–Newton / Laplace uncertainty and Fisher eigen-analysis.
 
     Args:
         J: (N, P) Jacobian of the residual w.r.t. log θ at the optimum.  r: (N,) residual.
         names: (P,) parameter names.  n_nuisance: other fitted degrees of freedom (alignment).
-        rel_threshold: eigenvalues of JᵀJ below ``rel_threshold · λ_max`` are unidentifiable.
+        rel_threshold: eigenvalues of JᵀJ below ``rel_threshold · λ_max`` are unidentifiable
+            (numerically degenerate: the data see only a combination, whatever the noise).
+        max_sigma_log: an eigen-direction v_k whose standard deviation √(σ²/λ_k) in log θ
+            exceeds this is unidentifiable too (statistically unconstrained at this noise level:
+            1.0 means a 2σ interval wider than a factor e² either way).
 
     Returns:
         dict with ``sigma2`` (residual variance), ``sigma_log`` (P,) standard deviations of
         log θ (inf where the direction carries no information), ``cov_log`` (P, P),
         ``eigenvalues`` (P,) of JᵀJ ascending, ``relative_eigenvalues``, ``eigenvectors`` (P, P)
         columns, ``unidentifiable`` (list of directions: eigenvalue, relative, combination
-        {name: loading}, text) and ``identifiable`` (P,) bools.
+        {name: loading}, sigma_log along it, reason, text) and ``identifiable`` (P,) bools
+        (False for every parameter loading ≥ 0.2 on an unidentifiable direction).
     """
     J = np.asarray(J, np.float64)
     r = np.asarray(r, np.float64)
@@ -405,9 +425,13 @@ def identifiability(
     lam = np.maximum(lam, 0.0)
     lmax = float(lam.max()) if lam.size else 0.0
     rel = lam / lmax if lmax > 0 else np.zeros_like(lam)
-    weak = rel < rel_threshold
     with np.errstate(divide="ignore"):
         inv = np.where(lam > 0, 1.0 / np.where(lam > 0, lam, 1.0), np.inf)
+    with np.errstate(invalid="ignore"):
+        sig_dir = np.sqrt(s2 * inv)  # 1σ along each eigen-direction, log θ units
+    degenerate = rel < rel_threshold
+    loose = ~degenerate & (sig_dir > max_sigma_log)
+    weak = degenerate | loose
     V2 = V**2
     with np.errstate(invalid="ignore"):
         contrib = np.where(V2 > 1e-30, V2 * inv[None, :], 0.0)
@@ -420,8 +444,20 @@ def identifiability(
         flagged |= np.abs(v) >= 0.2
         comb = {nm: float(c) for nm, c in zip(names, v) if abs(c) >= 0.05}
         text = " ".join(f"{c:+.3f}*log({nm})" for nm, c in comb.items())
+        reason = (
+            f"relative eigenvalue {rel[k]:.2e} < {rel_threshold:g}"
+            if degenerate[k]
+            else f"sigma along it {sig_dir[k]:.3g} > {max_sigma_log:g} (log units)"
+        )
         dirs.append(
-            dict(eigenvalue=float(lam[k]), relative=float(rel[k]), combination=comb, text=text)
+            dict(
+                eigenvalue=float(lam[k]),
+                relative=float(rel[k]),
+                sigma_log=float(sig_dir[k]) if np.isfinite(sig_dir[k]) else None,
+                combination=comb,
+                reason=reason,
+                text=text,
+            )
         )
     return dict(
         sigma2=s2,
@@ -434,6 +470,7 @@ def identifiability(
         unidentifiable=dirs,
         identifiable=~flagged,
         rel_threshold=rel_threshold,
+        max_sigma_log=max_sigma_log,
     )
 
 
@@ -534,6 +571,7 @@ def calibrate(
     init_spread: float = 3.0,
     include_nominal: bool = True,
     rel_threshold: float = 1e-4,
+    max_sigma_log: float = 1.0,
     out_dir: str | None = None,
     resume: bool = False,
     checkpoint_every: int = 10,
@@ -557,7 +595,7 @@ def calibrate(
             iterations for small P).  align_mode: ``yaw`` | ``se3``.
         components: ``xyz`` or ``xy`` (head coordinates in the residual).
         grad: ``forward`` | ``reverse`` (module docstring).
-        rel_threshold: identifiability threshold on relative eigenvalues of JᵀJ.
+        rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
         out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
         resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
         checkpoint_every: iterations between checkpoints.
@@ -711,6 +749,7 @@ def calibrate(
         pset.names,
         n_nuisance=_N_ALIGN[align_mode] * len(targets),
         rel_threshold=rel_threshold,
+        max_sigma_log=max_sigma_log,
     )
     sl = ana["sigma_log"]
     with np.errstate(over="ignore", invalid="ignore"):
@@ -793,6 +832,7 @@ def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, 
         ),
         identifiability=dict(
             rel_threshold=ana["rel_threshold"],
+            max_sigma_log=ana["max_sigma_log"],
             eigenvalues=[float(v) for v in ana["eigenvalues"]],
             relative_eigenvalues=[float(v) for v in ana["relative_eigenvalues"]],
             eigenvectors=ana["eigenvectors"].tolist(),

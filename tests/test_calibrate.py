@@ -1,9 +1,17 @@
-"""Calibration against synthetic recordings on the compliant ground (SPEC §8).
+"""Calibration against synthetic recordings on the rigid ground (SPEC §8).
 
-One problem structure (12-link robot, 1.4 s at dt 2 ms, gait from 0.2 s, log 50 Hz, 2 starts,
-parameters mu, k_t, eps_v) is compiled once for the module; every fit reuses it. float64: the
-recovery and resume comparisons are tight. eps_v (the slip-velocity floor, 1 mm/s) has no effect
-in this motion (no contact slides slower than it), so it must be reported unidentifiable.
+Why the rigid law: it is C1 along trajectories (AD = central FD to 1e-7 over 2000 steps), so
+Gauss–Newton steps and σ's mean what they say. The compliant law's stick/slip switch is
+discontinuous: its loss along k_t is a jagged valley with plateaus and local minima (a k_t fit
+stalled at 3900–4300 vs 3000 and its branch-local σ excluded the truth), see cobrax.calibrate.
+
+Problem: 12-link robot, Gait 1 at 1 Hz, 1.2 s at dt 2 ms (gait from 0.2 s, ramp 0.2 s), log
+50 Hz, float64, 2 starts (the config's nominal values + one random draw), parameters
+mu_s, mu_d, v_crit. Hidden truth mu_s 0.6, mu_d 0.4 (nominal 0.5, 0.3), v_crit 1 mm/s. In this
+motion almost every contact slides faster than v_crit, so mu_d is strongly identified while
+mu_s acts only through the stiction band μ_s·exp(−(s−v_c)/v_c): the data see one combination of
+mu_s and v_crit, and the report must flag that direction. One problem structure is compiled
+once for the module (the forward-mode Jacobian program, ~70 s of the file's time).
 """
 
 import os
@@ -13,14 +21,15 @@ import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
-from cobrax.calibrate import calibrate, prepare_target
+from cobrax.calibrate import calibrate, head_positions, identifiability, prepare_target
 from cobrax.config import load_config
 from cobrax.recording import RecordingError, Trajectory, synthesize, write_tum
+from cobrax.reparam import resolve
 from cobrax.simulate import make_simulation
 
-CFG = os.path.join(os.path.dirname(__file__), "..", "configs", "sidewinding_compliant.yaml")
+CFG = os.path.join(os.path.dirname(__file__), "..", "configs", "sidewinding_rigid.yaml")
 BASE = [
-    "sim.duration=1.4",
+    "sim.duration=1.2",
     "sim.dt=2e-3",
     "sim.log_rate=50",
     "gait.t_settle=0.2",
@@ -28,8 +37,10 @@ BASE = [
     "gait.freq=1.0",
     "sim.dtype=float64",
 ]
-TRUTH = {"mu": 0.6, "k_t": 3000.0}
-NAMES = "mu,k_t,eps_v"
+NAMES = "mu_s,mu_d,v_crit"
+TRUTH = np.array([0.6, 0.4, 1e-3])
+IDENT = ["mu_d"]
+WEAK = ["mu_s", "v_crit"]
 
 
 @pytest.fixture(scope="module")
@@ -37,15 +48,15 @@ def problem():
     old = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
     sim = make_simulation(load_config(CFG, BASE))
-    rollout = jax.jit(lambda p: sim.sim.rollout(p, sim.sim.init(p, sim.qpos0))[1])
-    g = sim.params.ground._replace(mu=np.float64(TRUTH["mu"]), k_t=np.float64(TRUTH["k_t"]))
-    log = jax.tree.map(np.asarray, rollout(sim.params._replace(ground=g)))
+    pset = resolve(NAMES, sim.params.ground)
+    p = sim.params._replace(ground=pset.apply(sim.params.ground, TRUTH))
+    head = np.asarray(jax.jit(lambda q: head_positions(sim, q))(p))
+    t = np.arange(head.shape[0]) * sim.sim.log_every * sim.sim.dt
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (head.shape[0], 1))  # orientation is not fitted
 
     def recording(noise, seed):
-        # at the log rate and on the log times: the noise-free recording is exact
-        return synthesize(
-            log.t, log.xpos[:, 0], log.xquat[:, 0], rate_hz=50.0, noise_sigma=noise, seed=seed
-        )
+        # at the log rate, on the log times, in a random start frame
+        return synthesize(t, head, quat, rate_hz=50.0, noise_sigma=noise, seed=seed)
 
     yield sim, recording
     jax.config.update("jax_enable_x64", old)
@@ -54,10 +65,6 @@ def problem():
 def _fit(sim, rec, **kw):
     kw.setdefault("optimizer", "lm")
     kw.setdefault("steps", 6)
-    # start in the basin: k_t's loss valley is shallow and not convex over a factor 3 (a
-    # multi-start from the nominal 5e3 stalled at 4.3e3 within 6 iterations)
-    kw.setdefault("init_ranges", {"mu": (0.5, 0.7), "k_t": (2500.0, 3600.0)})
-    kw.setdefault("include_nominal", False)
     return calibrate([prepare_target(sim, rec)], NAMES, starts=2, seed=0, progress=False, **kw)
 
 
@@ -65,29 +72,69 @@ def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
     sim, recording = problem
     res = _fit(sim, recording(0.0, 1), out_dir=str(tmp_path))
     est = res.as_dict()
-    for k, v in TRUTH.items():
-        assert abs(est[k] / v - 1) < 0.05, (k, est[k], v)
-        assert res.identifiable[res.names.index(k)]
-    j = res.names.index("eps_v")
-    assert not res.identifiable[j]
-    assert not np.isfinite(res.sigma_log[j]) or res.sigma_log[j] > 1.0
-    rep = res.report
-    assert "eps_v" in rep["identifiability"]["unidentifiable_parameters"]
-    assert any(
-        "eps_v" in d["combination"] for d in rep["identifiability"]["unidentifiable_directions"]
-    )
+    nominal = res.theta0[0]
+    assert np.all(np.abs(nominal[:2] / TRUTH[:2] - 1) >= 0.15)  # not started at the truth
+    for k in IDENT:
+        j = res.names.index(k)
+        assert abs(est[k] / TRUTH[j] - 1) < 0.05, (k, est[k], TRUTH[j])
+        assert res.identifiable[j]
+    assert res.report["best_rmse_m"] < 1e-5
+    ident = res.report["identifiability"]
+    for k in WEAK:
+        assert not res.identifiable[res.names.index(k)], k
+        assert k in ident["unidentifiable_parameters"]
+    # the weak direction is named and is the mu_s / v_crit combination, not mu_d
+    dirs = ident["unidentifiable_directions"]
+    assert any(set(WEAK) <= set(d["combination"]) for d in dirs), dirs
+    assert all(abs(d["combination"].get("mu_d", 0.0)) < 0.2 for d in dirs), dirs
     assert os.path.isfile(tmp_path / "calibration.json") and os.path.isfile(tmp_path / "fit.png")
-    assert len(rep["final_losses"]) == 2 and len(rep["loss_history"]) == 6
+    assert len(res.report["final_losses"]) == 2 and len(res.report["loss_history"]) == 6
 
 
 def test_noisy_truth_inside_two_sigma(problem):
     sim, recording = problem
-    res = _fit(sim, recording(0.002, 7))
-    for k, v in TRUTH.items():
-        lo, hi = res.interval[res.names.index(k)]
-        assert lo < v < hi, (k, lo, v, hi)
+    sigma = 0.002
+    res = _fit(sim, recording(sigma, 7))
+    for k in IDENT:
+        j = res.names.index(k)
+        lo, hi = res.interval[j]
+        assert lo < TRUTH[j] < hi, (k, lo, TRUTH[j], hi)
         assert hi / lo < 1.5  # an informative interval, not a vacuous one
-    assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(0.002**2, rel=0.3)
+        assert res.identifiable[j]
+    for k in WEAK:
+        j = res.names.index(k)
+        assert not res.identifiable[j], k
+        sl = res.sigma_log[j]
+        assert not np.isfinite(sl) or sl > 1.0, (k, sl)  # 2σ interval wider than e^±2
+    assert res.report["best_rmse_m"] == pytest.approx(sigma, rel=0.3)
+    assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(sigma**2, rel=0.4)
+
+
+def test_identifiability_on_a_known_jacobian():
+    """Exact linear-Gaussian cases: columns a, b, a + b (degenerate), a tiny one, a loose one."""
+    rng = np.random.default_rng(0)
+    a, b, c = rng.normal(size=(3, 400))
+    e = rng.normal(size=400) * 1e-3
+    J = np.stack([a, b, a + b, 1e-4 * c], 1)
+    ana = identifiability(J, e, ["p", "q", "s", "tiny"], rel_threshold=1e-6)
+    assert ana["sigma2"] == pytest.approx(1e-6, rel=0.2)
+    # p + q − s is exactly degenerate: flagged, named, σ huge; 'tiny' (relative 3e-9) too
+    assert not ana["identifiable"].any()
+    assert np.all(ana["sigma_log"][:3] > 10.0)
+    dirs = ana["unidentifiable"]
+    assert any(set(d["combination"]) == {"p", "q", "s"} for d in dirs), dirs
+    assert all(d["reason"].startswith("relative") for d in dirs)
+    # a resolvable column: identifiable, σ_log = √(σ²/‖col‖²) (columns nearly orthogonal)
+    K = np.stack([a, b, 0.1 * c], 1)
+    ana = identifiability(K, e, ["p", "q", "t"], rel_threshold=1e-6)
+    assert ana["identifiable"].all() and not ana["unidentifiable"]
+    assert ana["sigma_log"][2] == pytest.approx(1e-3 / np.linalg.norm(K[:, 2]), rel=0.05)
+    # statistically loose without being degenerate (σ along it ≈ 5 > max_sigma_log = 1)
+    ana = identifiability(K * [1, 1, 1e-2], e * 1e2, ["p", "q", "t"], rel_threshold=1e-8)
+    assert list(ana["identifiable"]) == [True, True, False]
+    (d,) = ana["unidentifiable"]
+    assert d["reason"].startswith("sigma") and set(d["combination"]) == {"t"}
+    assert d["sigma_log"] == pytest.approx(5.0, rel=0.2)
 
 
 def test_resume_equals_uninterrupted(problem, tmp_path):
@@ -133,7 +180,7 @@ def test_bad_recordings_rejected_and_nothing_written(problem, tmp_path):
         with pytest.raises(exc, match=msg):
             calibrate([(sim, rec)], NAMES, out_dir=str(out), progress=False)
         assert not out.exists()
-    for names, msg in (("mu,kphi", "does not exist"), ("mu,bogus", "unknown parameter")):
+    for names, msg in (("mu_s,kphi", "does not exist"), ("mu_s,bogus", "unknown parameter")):
         with pytest.raises(ValueError, match=msg):
             calibrate([(sim, str(tmp_path / "ok.tum"))], names, out_dir=str(out))
         assert not out.exists()
