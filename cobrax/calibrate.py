@@ -12,7 +12,7 @@ by default), recomputed inside the loss so gradients see it. The loss is the poo
 L(θ) = Σ_i ‖r_i‖² / N, N = Σ_i M_i·|comps|.
 
 Optimisation. θ = g(u) by a bounded reparameterisation (log for moduli, sigmoid for n, φ, μ), and
-optax (adam by default) runs on u for S starts at once (``jax.vmap`` over the starts axis).
+Levenberg–Marquardt (``optimizer="lm"``, default) or optax (adam, ...) runs on u for S starts at once (``jax.vmap`` over the starts axis).
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
 and one jitted optax update per iteration. Gradients:
 
@@ -562,7 +562,7 @@ def calibrate(
     steps: int = 100,
     lr: float = 0.05,
     seed: int = 0,
-    optimizer: str = "adam",
+    optimizer: str = "lm",
     align_mode: str = "yaw",
     components: str = "xyz",
     grad: str = "forward",
@@ -714,12 +714,16 @@ def calibrate(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
+    t_iter = []
     for it in range(done0, end):
+        t_it = time.perf_counter()
         if update is None:
             state = _lm_update(state, *jac(state.u, data))
         else:
             loss, g = loss_grad(state.u, data)
             state = update(state, loss, g)
+        jax.block_until_ready(state.u)
+        t_iter.append(time.perf_counter() - t_it)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it])):.4e}")
@@ -760,6 +764,14 @@ def calibrate(
     history = np.asarray(state.history, np.float64)
     fitted = _fitted(r_all[best], targets, components)
     wall = time.perf_counter() - t_wall
+    settings = dict(
+        settings,
+        timing=dict(
+            first_iteration_s=t_iter[0] if t_iter else None,
+            per_iteration_s=float(np.median(t_iter[1:])) if len(t_iter) > 1 else None,
+            note="first iteration includes compiling (unless cached in this process)",
+        ),
+    )
     report = _report(
         pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history,
         targets, settings, wall, float(final[best]),

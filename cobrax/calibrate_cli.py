@@ -160,7 +160,9 @@ def add_parsers(subparsers) -> None:
     c.add_argument("--steps", type=int, default=100)
     c.add_argument("--lr", type=float, default=0.05)
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--optimizer", default="adam", help="adam | adamw | sgd | lion | lm")
+    c.add_argument(
+        "--optimizer", default="lm", help="lm (Levenberg–Marquardt) | adam | adamw | sgd | lion"
+    )
     c.add_argument("--align", choices=["yaw", "se3"], default="yaw")
     c.add_argument("--components", choices=["xyz", "xy"], default="xyz")
     c.add_argument("--grad", choices=["forward", "reverse"], default="forward")
