@@ -11,8 +11,9 @@ of the simulation into the recording's unknown start frame (:func:`cobrax.align.
 by default), recomputed inside the loss so gradients see it. The loss is the pooled mean square
 L(θ) = Σ_i ‖r_i‖² / N, N = Σ_i M_i·|comps|.
 
-Optimisation. θ = g(u) by a bounded reparameterisation (log for moduli, sigmoid for n, φ, μ), and
-Levenberg–Marquardt (``optimizer="lm"``, default) or optax (adam, ...) runs on u for S starts at once (``jax.vmap`` over the starts axis).
+Optimisation. θ = g(u) by a bounded reparameterisation (log for moduli, sigmoid for n, φ, μ);
+Levenberg–Marquardt (``optimizer="lm"``, default) or optax (adam, ...) runs on u for S starts at
+once (``jax.vmap`` over the starts axis).
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
 and one jitted optax update per iteration. Gradients:
 
