@@ -280,7 +280,18 @@ class ParamSet:
                 raise ValueError(f"parameter {s.name!r}: initial range ({a:g}, {b:g}) is empty")
             lo_u[j], hi_u[j] = self._raw1(j, a), self._raw1(j, b)
         u = lo_u + (hi_u - lo_u) * rng.uniform(size=(n, len(self)))
-        return np.array(self.to_physical(jnp.asarray(u, jnp.float64)), dtype=np.float64)
+        return self._physical_host(u)
+
+    def _physical_host(self, u) -> np.ndarray:
+        """NumPy float64 twin of :meth:`to_physical` (host; independent of jax_enable_x64)."""
+        u = np.asarray(u, np.float64)
+        out = np.empty_like(u)
+        for j, s in enumerate(self.specs):
+            if s.transform == "log":
+                out[..., j] = np.exp(u[..., j])
+            else:
+                out[..., j] = s.lo + (s.hi - s.lo) / (1.0 + np.exp(-u[..., j]))
+        return out
 
     def _raw1(self, j, x):
         s = self.specs[j]
