@@ -759,6 +759,10 @@ def calibrate(
     sl = ana["sigma_log"]
     with np.errstate(over="ignore", invalid="ignore"):
         interval = np.stack([theta * np.exp(-2 * sl), theta * np.exp(2 * sl)], 1)
+    # a bounded (logit) parameter's interval cannot leave its bounds
+    lo_b = np.asarray([s.lo for s in pset.specs])
+    hi_b = np.asarray([s.hi for s in pset.specs])
+    interval = np.clip(interval, lo_b[:, None], hi_b[:, None])
     with np.errstate(invalid="ignore"):
         sigma = theta * sl
     theta_starts = np.asarray(pset.to_physical(state.u), np.float64)
