@@ -226,8 +226,8 @@ def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
         bed.n_clumps,
         (d["length"], d["width"]),
         grid_h,
-        K=int(sc["K"]),
-        W=int(sc["W"]),
+        K=max(int(sc["K"]), int(bed.meta.get("K", 0))),
+        W=max(int(sc["W"]), int(bed.meta.get("W", 0))),
         skin=skin,
         rebuild_every=N,
         wheel=True,
@@ -245,9 +245,28 @@ def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
         sc["v_err"],
         dtype,
     )
-    wpos = [x0, 0.5 * d["width"], z_s + w["radius"] + w["drop_height"]]
+    z_c = wheel_clear_height(tmpl, bed, x0, 0.5 * d["width"], w["radius"], w["width"])
+    wpos = [x0, 0.5 * d["width"], max(z_c, z_s + w["radius"]) + w["drop_height"]]
     state = sim.init_state(model, bed.pos, bed.quat, wheel=wheel_state(wpos, dtype), dtype=dtype)
     return model, params, state, z_s
+
+
+def wheel_clear_height(tmpl, bed: bedmod.Bed, x0, y0, radius, width) -> float:
+    """Lowest axle height at which the wheel's rim touches no grain sphere: max over spheres in
+    the wheel's width band of z + √((R + r)² − Δx²). Placing the wheel at the surface height
+    z_s + R instead (z_s = 95th percentile of sphere tops) makes the rim start *inside* the top
+    grains (overlaps up to a grain size → kN forces on 0.09 kg clumps → grains launched at the
+    velocity cap, the neighbour skin grown ~8×, the bed disturbed under the wheel)."""
+    from cobrax.dem.clumps import quat_to_mat
+
+    rot = np.asarray(quat_to_mat(np.asarray(bed.quat, np.float64)))
+    xs = (bed.pos[:, None, :] + np.einsum("cij,sj->csi", rot, tmpl.local)).reshape(-1, 3)
+    r = np.broadcast_to(tmpl.radius, (bed.n_clumps, tmpl.n_spheres)).reshape(-1)
+    dx, dy = xs[:, 0] - x0, xs[:, 1] - y0
+    band = (np.abs(dy) < 0.5 * width + r) & (np.abs(dx) < radius + r)
+    if not np.any(band):
+        return 0.0
+    return float(np.max(xs[band, 2] + np.sqrt((radius + r[band]) ** 2 - dx[band] ** 2)))
 
 
 def _atomic_savez(path, **arrays):
