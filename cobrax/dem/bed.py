@@ -188,7 +188,8 @@ def settle(
     frames = 0
     settled = False
     while frames < n_frames:
-        model, state, err = sim.run_frames(model, params, state, 1, n_chunks)
+        n_ch = (n_chunks * rebuild_every) // model.rebuild_every  # rebuild_every may be halved
+        model, state, err = sim.run_frames(model, params, state, 1, n_ch)
         if err:
             raise RuntimeError(f"bed settling failed: {err}")
         frames += 1
@@ -212,6 +213,7 @@ def settle(
         "K": model.K,
         "W": model.W,
         "skin": model.skin,
+        "rebuild_every": model.rebuild_every,
     }
     return np.asarray(state.pos, np.float64), np.asarray(state.quat, np.float64), info
 

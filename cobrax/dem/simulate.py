@@ -481,21 +481,27 @@ def grow_state(s: DEMState, K_new: int) -> DEMState:
     )
 
 
-def reallocate(model: DEMModel, s: DEMState, flags: Flags, r_max: float):
-    """Host-side reallocation after an overflow: grow K and/or W by the observed maxima × 1.25,
-    and the skin (and so the cell size) by 1.5 after a skin violation."""
+def reallocate(model: DEMModel, s: DEMState, flags: Flags, r_max: float, min_rebuild: int = 5):
+    """Host-side reallocation after an overflow: grow K and/or W by the observed maxima × 1.25.
+    After a skin violation, rebuild twice as often when ``rebuild_every`` is even and ≥ 2 ×
+    ``min_rebuild`` (keeps K small: a fast grain costs more rebuilds, not a bigger list for all
+    spheres); otherwise grow the skin (and so the cell size) by 1.5."""
     kw = {}
     if bool(flags.nbr_overflow):
         kw["K"] = max(int(np.ceil(int(flags.max_count) * 1.25)) + 2, model.K + 4)
     if bool(flags.cell_overflow):
         kw["W"] = max(int(np.ceil(int(flags.max_cell) * 1.25)) + 1, model.W + 2)
     if bool(flags.skin_violation):
-        skin = model.skin * 1.5
-        g = model.grid
-        lo = np.asarray(g.origin)
-        hi = lo + np.asarray(g.dims) * g.cell_size
-        kw["skin"] = skin
-        kw["grid"] = Grid.covering(lo, hi, 2.0 * r_max + skin)
+        N = model.rebuild_every
+        if N % 2 == 0 and N >= 2 * min_rebuild:
+            kw["rebuild_every"] = N // 2
+        else:
+            skin = model.skin * 1.5
+            g = model.grid
+            lo = np.asarray(g.origin)
+            hi = lo + np.asarray(g.dims) * g.cell_size
+            kw["skin"] = skin
+            kw["grid"] = Grid.covering(lo, hi, 2.0 * r_max + skin)
     new = model.replace(**kw)
     return new, grow_state(s, new.K)
 
@@ -510,14 +516,18 @@ def run_frames(
     max_retries: int = 8,
     log=None,
 ):
-    """Host loop: ``n_frames`` × :func:`advance` (``n_chunks`` chunks each). On neighbour/cell
-    overflow or skin violation, reallocate and replay the frame from its start state. On a
+    """Host loop: ``n_frames`` × :func:`advance` (``n_chunks`` chunks each, i.e. a fixed number of
+    steps per frame: if a reallocation halves ``rebuild_every``, the chunk count doubles). On
+    neighbour/cell overflow or skin violation, reallocate and replay the frame from its start
+    state. On a
     velocity error (> v_err) stop and return. ``on_frame(i, state, aux)`` is called after each
     accepted frame. Returns (model, state, error message or None)."""
     r_max = float(np.max(model.template.radius))
+    steps_per_frame = n_chunks * model.rebuild_every
     frame = 0
     retries = 0
     while frame < n_frames:
+        n_chunks = steps_per_frame // model.rebuild_every
         s1, aux = advance_jit(model, n_chunks)(params, state)
         f = jax.device_get(s1.flags)
         if bool(f.nbr_overflow) or bool(f.cell_overflow) or bool(f.skin_violation):
@@ -526,7 +536,10 @@ def run_frames(
                 return model, state, f"reallocation failed after {max_retries} retries ({f})"
             model, state = reallocate(model, state, f, r_max)
             if log:
-                log(f"frame {frame}: reallocated K={model.K} W={model.W} skin={model.skin:.3g}")
+                log(
+                    f"frame {frame}: reallocated K={model.K} W={model.W} skin={model.skin:.3g} "
+                    f"rebuild_every={model.rebuild_every}"
+                )
             continue
         retries = 0
         state = s1

@@ -345,7 +345,11 @@ def run_tumble(
                     tuple(int(v) for v in z["grid_dims"]),
                 )
                 model = model.replace(
-                    K=int(z["K"]), W=int(z["W"]), skin=float(z["skin"]), grid=grid
+                    K=int(z["K"]),
+                    W=int(z["W"]),
+                    skin=float(z["skin"]),
+                    grid=grid,
+                    rebuild_every=int(z["rebuild_every"]),
                 )
                 leaves = [jnp.asarray(z[f"s{i}"]) for i in range(treedef.num_leaves)]
                 state = jax.tree_util.tree_unflatten(treedef, leaves)
@@ -378,7 +382,9 @@ def run_tumble(
         def on_frame(i, st, aux, holder=holder):
             holder["st"], holder["aux"] = st, aux
 
-        model, state, error = sim.run_frames(model, p, state, 1, n_chunks, on_frame)
+        model, state, error = sim.run_frames(
+            model, p, state, 1, (n_chunks * N) // model.rebuild_every, on_frame
+        )
         if error:
             break
         st, aux = holder["st"], holder["aux"]
@@ -425,6 +431,7 @@ def run_tumble(
                 K=np.asarray(model.K),
                 W=np.asarray(model.W),
                 skin=np.asarray(model.skin),
+                rebuild_every=np.asarray(model.rebuild_every),
                 grid_origin=np.asarray(model.grid.origin),
                 grid_cell=np.asarray(model.grid.cell_size),
                 grid_dims=np.asarray(model.grid.dims),
@@ -467,6 +474,7 @@ def run_tumble(
         "K": model.K,
         "W": model.W,
         "skin": model.skin,
+        "rebuild_every": model.rebuild_every,
         "error": error,
         "complete": frame >= total and error is None,
         "frames": frame,
