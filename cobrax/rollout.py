@@ -149,11 +149,49 @@ class Simulator:
         )
 
     def rollout(self, params: SimParams, state: SimState, checkpoint: bool = False):
-        """Run ``n_steps``; returns (final state, Log). Each sample is the state at the start of
-        a log interval with the ground output of that step; ``peak_normal`` is the maximum over
-        the interval. ``checkpoint`` rematerialises each interval in the backward pass (memory
-        ∝ n_log instead of n_steps)."""
+        """Run ``n_steps``; returns (final state, Log). Sample k is the state at the start of log
+        interval k (step k·log_every) with the ground output of that step; ``peak_normal`` is
+        the maximum normal force over the interval.
 
+        ``checkpoint=False``: one flat ``lax.scan`` over steps that writes each sample into a
+        preallocated log (cheapest to compile: one copy of the step). ``checkpoint=True``: a scan
+        over log intervals of a scan over steps, each interval rematerialised in the backward
+        pass (``jax.checkpoint``), so reverse-mode memory grows with n_log + log_every instead of
+        n_steps. Both give the same numbers."""
+        if checkpoint:
+            return self._rollout_nested(params, state)
+        L = self.log_every
+
+        def first_sample():
+            _, out, d = self._step(params, state)
+            return self._sample(d, out, out.normal_force)
+
+        spec = jax.eval_shape(first_sample)
+        log0 = jax.tree.map(lambda x: jnp.zeros((self.n_log,) + x.shape, x.dtype), spec)
+
+        def body(carry, i):
+            st, log, peak = carry
+            new, out, d_now = self._step(params, st)
+            k = i // L
+            first = (i % L) == 0
+            peak = jnp.where(first, out.normal_force, jnp.maximum(peak, out.normal_force))
+            sample = self._sample(d_now, out, peak)
+
+            def put(buf, x):
+                old = jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False)
+                return jax.lax.dynamic_update_index_in_dim(buf, jnp.where(first, x, old), k, 0)
+
+            log = jax.tree.map(put, log, sample)
+            log = log._replace(
+                peak_normal=jax.lax.dynamic_update_index_in_dim(log.peak_normal, peak, k, 0)
+            )
+            return (new, log, peak), None
+
+        peak0 = jnp.zeros(spec.peak_normal.shape, spec.peak_normal.dtype)
+        (final, log, _), _ = jax.lax.scan(body, (state, log0, peak0), jnp.arange(self.n_steps))
+        return final, log
+
+    def _rollout_nested(self, params: SimParams, state: SimState):
         def inner(carry, _):
             st, peak = carry
             new, out = self.step(params, st)
@@ -166,5 +204,4 @@ class Simulator:
             )
             return new, self._sample(d_now, out, peak)
 
-        body = jax.checkpoint(outer) if checkpoint else outer
-        return jax.lax.scan(body, state, None, length=self.n_log)
+        return jax.lax.scan(jax.checkpoint(outer), state, None, length=self.n_log)

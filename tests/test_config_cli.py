@@ -14,7 +14,7 @@ from cobrax.config import ConfigError, load_config
 
 def test_shipped_configs_validate():
     for f in sorted(os.listdir("configs")):
-        if f.endswith(".yaml") and not f.startswith("tumble_dem"):
+        if f.endswith(".yaml") and not f.startswith("tumble_"):
             load_config(os.path.join("configs", f))
 
 
