@@ -123,18 +123,21 @@ def bench_native(sim_template, batch, steps, repeats):
     mx = mjx.put_model(m)
     g = s.params.gait
 
-    def one(mu):
+    def one(amp_yaw):
+        # each world has its own gait amplitude, so vmap really batches the dynamics (a
+        # parameter that never enters the step would let XLA simulate one world and broadcast)
+        gw = g._replace(amp_yaw=amp_yaw)
         d = mjx.make_data(mx).replace(qpos=jnp.asarray(s.qpos0, jnp.float32))
 
         def body(d, _):
-            d = d.replace(ctrl=joint_targets(g, d.time))
+            d = d.replace(ctrl=joint_targets(gw, d.time))
             return mjx.step(mx, d), None
 
         d, _ = jax.lax.scan(body, d, None, length=steps)
-        return d.qpos + 0 * mu
+        return d.qpos
 
     fn = jax.jit(jax.vmap(one))
-    mu = jnp.linspace(0.3, 0.6, batch)
+    mu = jnp.linspace(0.2, 0.4, batch)
     t0 = time.perf_counter()
     fn(mu).block_until_ready()
     compile_s = time.perf_counter() - t0
