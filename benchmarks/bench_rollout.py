@@ -64,9 +64,18 @@ def bench_cobrax(config, terrain, batch, steps, repeats):
     if terrain == "none":
         import dataclasses
 
-        s = make_simulation(load_config(config, ["gait.t_settle=0", "gait.t_ramp=0.2",
-                                                 f"sim.duration={steps * 1e-3}",
-                                                 "sim.log_rate=100", "output.plot=false"]))
+        s = make_simulation(
+            load_config(
+                config,
+                [
+                    "gait.t_settle=0",
+                    "gait.t_ramp=0.2",
+                    f"sim.duration={steps * 1e-3}",
+                    "sim.log_rate=100",
+                    "output.plot=false",
+                ],
+            )
+        )
         sim = dataclasses.replace(s.sim, ground=NoGround())
         params, axes = make_batch(s.params, {"gait.amp_yaw": np.linspace(0.2, 0.4, batch)})
         fn = jax.jit(lambda p: batched_rollout(sim, p, axes, s.qpos0)[1].xpos)

@@ -14,12 +14,7 @@ from cobrax.soil.scm import node_law  # noqa: E402
 F64 = jnp.float64
 
 
-@pytest.fixture(scope="module", autouse=True)
-def x64():
-    old = jax.config.read("jax_enable_x64")
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
+pytestmark = pytest.mark.usefixtures("x64")  # conftest: float64, restored after
 
 
 def reference(soil, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt):

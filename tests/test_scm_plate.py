@@ -19,12 +19,7 @@ D = 0.02
 HALF = (0.1, 0.1, 0.025)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def x64():
-    old = jax.config.read("jax_enable_x64")
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
+pytestmark = pytest.mark.usefixtures("x64")  # conftest: float64, restored after
 
 
 @pytest.fixture(scope="module")

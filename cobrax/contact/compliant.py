@@ -31,9 +31,9 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput, point_wrench
+from cobrax.contact.base import Kinematics, LinkShape
 from cobrax.contact.ground import Surface, SurfaceParams
-from cobrax.contact.points import contact_points
+from cobrax.contact.points import contact_points, link_output
 
 
 class CompliantParams(NamedTuple):
@@ -98,12 +98,5 @@ class CompliantGround:
             params, cp.g, u_n, u_T, sigma, m_e, dt, self.n_points, self.implicit
         )
         f = f_N[..., None] * cp.n + f_T[..., :1] * cp.t1 + f_T[..., 1:] * cp.t2
-        wrench = jnp.sum(point_wrench(f, cp.p, kin.com[:, None, :]), axis=1)
-        pen = jnp.maximum(-cp.g, 0.0)
-        out = TerrainOutput(
-            wrench=wrench,
-            normal_force=jnp.sum(f_N, axis=1),
-            in_contact=jnp.any(pen > 0, axis=1).astype(f.dtype),
-            penetration=jnp.max(pen, axis=1),
-        )
+        out = link_output(cp, f, f_N, kin.com)
         return out, sigma_next

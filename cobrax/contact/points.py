@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cobrax.contact.base import Kinematics, LinkShape
+from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput, point_wrench
 from cobrax.contact.ground import Surface, SurfaceParams
 from cobrax.mathx import tangent_basis
 
@@ -52,3 +52,15 @@ def contact_points(
     t1, t2 = tangent_basis(n)
     u = kin.vel[:, None, :] + jnp.cross(kin.omega[:, None, :], p - kin.com[:, None, :])
     return ContactPoints(g=g, n=n, t1=t1, t2=t2, p=p, u=u)
+
+
+def link_output(cp: ContactPoints, f, f_n, com) -> TerrainOutput:
+    """Sum per-sphere world forces f (nlink, npt, 3) with normal parts f_n (nlink, npt) into the
+    per-link TerrainOutput (wrench about each link's centre of mass ``com`` (nlink, 3))."""
+    pen = jnp.maximum(-cp.g, 0.0)
+    return TerrainOutput(
+        wrench=jnp.sum(point_wrench(f, cp.p, com[:, None, :]), axis=1),
+        normal_force=jnp.sum(f_n, axis=1),
+        in_contact=jnp.any(pen > 0, axis=1).astype(f.dtype),
+        penetration=jnp.max(pen, axis=1),
+    )

@@ -32,9 +32,9 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput, point_wrench
+from cobrax.contact.base import Kinematics, LinkShape
 from cobrax.contact.ground import Surface, SurfaceParams
-from cobrax.contact.points import contact_points
+from cobrax.contact.points import contact_points, link_output
 from cobrax.mathx import smoothstep
 
 
@@ -96,12 +96,5 @@ class RigidGround:
         m_e = jnp.broadcast_to((shape.mass / self.n_points)[:, None], cp.g.shape)
         f_n, f_t = rigid_point_forces(params, cp.g, u_n, u_t, m_e, dt, self.n_points, self.implicit)
         f = f_n[..., None] * cp.n + f_t
-        wrench = jnp.sum(point_wrench(f, cp.p, kin.com[:, None, :]), axis=1)
-        pen = jnp.maximum(-cp.g, 0.0)
-        out = TerrainOutput(
-            wrench=wrench,
-            normal_force=jnp.sum(f_n, axis=1),
-            in_contact=jnp.any(pen > 0, axis=1).astype(f.dtype),
-            penetration=jnp.max(pen, axis=1),
-        )
+        out = link_output(cp, f, f_n, kin.com)
         return out, state

@@ -375,7 +375,6 @@ class SCMModel:
                        state.off_grid + off)  # fmt: skip
         return out, new
 
-
     # ----------------------------------------------------------------------------- host side
     def snapshot(self, params: SCMParams, state: SCMState) -> dict:
         """Host copies of the grid fields (ny, nx): level (height map), sinkage (level0 − level,
@@ -385,9 +384,15 @@ class SCMModel:
         K = np.maximum(np.asarray(params.soil.K), np.asarray(params.soil.K_phi))
         sp, sy = np.asarray(state.sp), np.asarray(state.sy)
         level, level0 = np.asarray(state.level), np.asarray(state.level0)
-        return {"level": level, "sinkage": level0 - level, "max_sinkage": sp + sy / K,
-                "plastic_sinkage": sp, "pressure": np.asarray(state.sigma),
-                "shear": np.asarray(state.tau), "j": np.asarray(state.j)}
+        return {
+            "level": level,
+            "sinkage": level0 - level,
+            "max_sinkage": sp + sy / K,
+            "plastic_sinkage": sp,
+            "pressure": np.asarray(state.sigma),
+            "shear": np.asarray(state.tau),
+            "j": np.asarray(state.j),
+        }
 
     def diagnostics(self, state: SCMState) -> dict:
         """Counts that must be 0 for a valid run: body-steps whose footprint left its window
@@ -396,8 +401,12 @@ class SCMModel:
 
     def extent(self):
         """(x_min, x_max, y_min, y_max) of the node grid, for plots."""
-        return (self.x0, self.x0 + (self.nx - 1) * self.spacing, self.y0,
-                self.y0 + (self.ny - 1) * self.spacing)
+        return (
+            self.x0,
+            self.x0 + (self.nx - 1) * self.spacing,
+            self.y0,
+            self.y0 + (self.ny - 1) * self.spacing,
+        )
 
 
 def soil_scalar(x):

@@ -1,0 +1,156 @@
+"""Sweeps: grid/random specs, chunking with a padded last chunk, divergence flagged per variant,
+4-device sharding equal to one device, CLI input errors (exit 2, nothing written)."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cobrax.cli import main
+from cobrax.config import ConfigError, load_config
+from cobrax.simulate import make_simulation
+from cobrax.sweep import METRICS, NUMERIC_METRICS, make_spec, read_csv, run_sweep
+
+CFG = "configs/sidewinding_rigid.yaml"
+SETS = [
+    "sim.duration=0.4",
+    "sim.log_rate=50",
+    "gait.t_settle=0.0",
+    "gait.t_ramp=0.1",
+    "output.plot=false",
+]
+# float32 worlds computed in batches of different sizes / on different devices: the same
+# operations, so agreement is to float32 rounding (XLA may vectorise differently per batch size)
+RTOL, ATOL = 1e-5, 1e-6
+
+
+@pytest.fixture(scope="module")
+def simulation():
+    """One Simulation for the in-process sweeps, so they share compiled programs."""
+    return make_simulation(load_config(CFG, SETS))
+
+
+def _same_metrics(a, b):
+    for k in NUMERIC_METRICS:
+        x, y = a[k], b[k]
+        if x is None or y is None:
+            assert x is None and y is None, k
+            continue
+        np.testing.assert_allclose(x, y, rtol=RTOL, atol=ATOL, err_msg=k)
+    assert a["diverged"] == b["diverged"]
+
+
+def test_spec_grid_random_and_product():
+    s = make_spec(["amp_yaw_deg=10,20,30", "ground.mu_s=0.3:0.6:2"], [], None, 0)
+    v = s.variations()
+    assert list(v) == ["amp_yaw_deg", "ground.mu_s"]
+    np.testing.assert_allclose(v["amp_yaw_deg"], [10, 10, 20, 20, 30, 30])
+    np.testing.assert_allclose(v["ground.mu_s"], [0.3, 0.6] * 3)
+    r = make_spec([], ["ground.mu_s=0.2:0.8"], 5, 3).variations()["ground.mu_s"]
+    assert r.shape == (5,) and np.all((r >= 0.2) & (r <= 0.8))
+    np.testing.assert_array_equal(
+        r, make_spec([], ["ground.mu_s=0.2:0.8"], 5, 3).variations()["ground.mu_s"]
+    )
+    both = make_spec(["freq=0.3,0.4"], ["ground.mu_s=0.2:0.8"], 5, 3).variations()
+    np.testing.assert_allclose(both["freq"], [0.3] * 5 + [0.4] * 5)
+    np.testing.assert_array_equal(both["ground.mu_s"], np.tile(r, 2))  # same draws per point
+
+
+def test_divergent_variant_flagged_others_unchanged(simulation):
+    """An absurd rigid stiffness (k = 1e30 N/m: float32 overflow, NaN state by t = 0.02 s) blows
+    one world up; it is flagged
+    and the other worlds of its chunk match a sweep without it."""
+    good = [5e3, 1e4, 2e4]
+    bad = run_sweep(simulation, {"ground.k": [good[0], 1e30, *good[1:]]}, chunk=4, progress=False)
+    ref = run_sweep(simulation, {"ground.k": good}, chunk=4, progress=False)
+    assert bad[1]["diverged"] and bad[1]["divergence_reason"], bad[1]
+    assert [r["variant"] for r in bad] == [0, 1, 2, 3]
+    for a, b in zip([bad[0], bad[2], bad[3]], ref):
+        assert not a["diverged"]
+        _same_metrics(a, b)
+
+
+def test_padded_last_chunk_equals_one_chunk(simulation, tmp_path):
+    vals = {"ground.k": [6e3, 1.2e4, 3e4]}
+    chunked = run_sweep(simulation, vals, chunk=2, out_dir=str(tmp_path), progress=False)
+    whole = run_sweep(simulation, vals, chunk=4, progress=False)
+    assert len(chunked) == len(whole) == 3
+    for a, b in zip(chunked, whole):
+        assert a["ground.k"] == b["ground.k"]
+        _same_metrics(a, b)
+    meta = json.loads((tmp_path / "sweep.json").read_text())
+    assert meta["chunking"]["chunk"] == 2
+    assert meta["chunking"]["n_chunks"] == 2
+    assert meta["chunking"]["padded_rows"] == 1
+    assert meta["traces"] <= 1  # one compiled program for both chunks
+    assert len(read_csv(str(tmp_path / "sweep.csv"))) == 3
+    assert (tmp_path / "sweep.png").stat().st_size > 1000
+
+
+def test_cli_sweep_4_devices_equals_single_device(simulation, tmp_path):
+    """The CLI end to end in a process with 4 host devices (XLA_FLAGS must be set before JAX
+    starts): a 2 x 2 grid sharded one world per device equals the in-process 1-device run."""
+    out = tmp_path / "sweep"
+    flags = re.sub(r"--xla_force_host_platform_device_count=\S+", "", os.environ["XLA_FLAGS"])
+    env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=4".strip())
+    cmd = [sys.executable, "-m", "cobrax.cli", "sweep", CFG, "--grid", "amp_yaw_deg=10,30"]
+    cmd += ["--grid", "ground.mu_s=0.3,0.6", "--chunk", "4", "--quiet", "--out", str(out)]
+    for s in SETS:
+        cmd += ["--set", s]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["n_devices"] == 4 and len(meta["devices"]) == 4
+    assert meta["chunking"]["chunk"] == 4 and meta["chunking"]["n_chunks"] == 1
+    header = (out / "sweep.csv").read_text().splitlines()[0].split(",")
+    assert header == ["variant", "amp_yaw_deg", "ground.mu_s", *METRICS]
+    rows = read_csv(str(out / "sweep.csv"))
+    assert len(rows) == 4
+    assert [(r["amp_yaw_deg"], r["ground.mu_s"]) for r in rows] == [
+        (10.0, 0.3),
+        (10.0, 0.6),
+        (30.0, 0.3),
+        (30.0, 0.6),
+    ]
+    assert (out / "sweep.png").stat().st_size > 1000
+    spec = make_spec(["amp_yaw_deg=10,30", "ground.mu_s=0.3,0.6"], [], None, 0)
+    local = run_sweep(simulation, spec.variations(), chunk=4, progress=False)
+    for a, b in zip(rows, local):
+        assert not a["diverged"]
+        _same_metrics(a, b)
+    assert abs(local[0]["displacement_per_cycle"]) > 0  # the gait moved the robot
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--grid", "gait.amp_yawz=1,2"], "valid names: amp_yaw_deg"),
+        (["--grid", "amp_yaw_deg"], "expected name=values"),
+        (["--grid", "amp_yaw_deg=10,abc"], "is not a number"),
+        (["--grid", "amp_yaw_deg=10:20"], "lo:hi:num"),
+        (["--random", "ground.mu_s=0.6:0.3"], "need lo < hi"),
+        (["--random", "ground.mu_s=0.3"], "expected name=lo:hi"),
+        (["--random", "ground.mu_s=0.2:0.4", "--n", "0"], "--n: must be"),
+        (["--grid", "ground.mu_s=0.3", "--random", "ground.mu_s=0.2:0.4"], "both"),
+        (["--grid", "freq=0.3", "--grid", "gait.freq=0.4"], "already varied"),
+        (["--grid", "ground.mu_s=0.3", "--plot-metric", "speed"], "--plot-metric"),
+        (["--grid", "ground.mu_s=0.3", "--chunk", "0"], "--chunk"),
+        (["--grid", "ground.mu_s=0.3", "--set", "robot.mass=0"], "robot.mass"),
+        ([], "at least one --grid or --random"),
+    ],
+)
+def test_cli_bad_input_exits_2_writes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "sweep"
+    rc = main(["sweep", CFG, *args, "--out", str(out)])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_api_unknown_name_lists_valid(simulation):
+    with pytest.raises(ConfigError, match=r"valid names: .*ground\.mu_s"):
+        run_sweep(simulation, {"ground.mu": [0.3]}, progress=False)
