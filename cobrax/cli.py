@@ -77,6 +77,40 @@ def _tumble(args):
     return 0
 
 
+def _sweep(args):
+    from cobrax import sweep as sw
+
+    spec = sw.make_spec(args.grid, args.random, args.n, args.seed)
+    if args.plot_metric not in sw.NUMERIC_METRICS:
+        raise ConfigError(
+            f"--plot-metric {args.plot_metric!r}: expected one of {', '.join(sw.NUMERIC_METRICS)}"
+        )
+    if args.chunk is not None and args.chunk < 1:
+        raise ConfigError(f"--chunk: must be >= 1, got {args.chunk}")
+    sw.maybe_initialize_distributed()  # COBRAX_DISTRIBUTED=1: before any JAX computation
+    cfg = load_config(args.config, args.set or [])
+    from cobrax.simulate import make_simulation
+
+    simulation = make_simulation(cfg)
+    variations = spec.variations()
+    sw.resolve(simulation.params, variations)  # unknown names fail here, before any work
+    rows = sw.run_sweep(
+        simulation,
+        variations,
+        chunk=args.chunk,
+        out_dir=args.out,
+        progress=not args.quiet,
+        spec=spec,
+        plot_metric=args.plot_metric,
+    )
+    n_bad = sum(r["diverged"] for r in rows)
+    print(
+        f"{len(rows)} variants, {n_bad} diverged; outputs in {args.out}/ "
+        "(sweep.csv, sweep.json, sweep.png)"
+    )
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="cobrax", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -102,6 +136,26 @@ def build_parser():
     t.add_argument("--set", action="append", metavar="KEY=VALUE")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(fn=_tumble)
+    w = sub.add_parser(
+        "sweep",
+        help="run a grid / random sweep of parameters as batched, sharded rollouts",
+        description="Sweep SimParams leaves (dotted paths such as gait.amp_yaw, ground.mu_s, "
+        "ground.k, ground.soil.K_phi, or aliases amp_yaw_deg, amp_pitch_deg, phase_step_deg, "
+        "phase0_deg in degrees and freq in Hz). Grid: Cartesian product; random: uniform draws; "
+        "both: every grid point x the same --n draws. Writes sweep.csv, sweep.json, sweep.png. "
+        "Multi-host: COBRAX_DISTRIBUTED=1 calls jax.distributed.initialize().",
+    )
+    w.add_argument("config")
+    w.add_argument("--grid", action="append", metavar="NAME=V1,V2,...|LO:HI:NUM")
+    w.add_argument("--random", action="append", metavar="NAME=LO:HI")
+    w.add_argument("--n", type=int, help="random draws (default 16)")
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--chunk", type=int, help="worlds per compiled call (default: from memory)")
+    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field")
+    w.add_argument("--plot-metric", default="displacement_per_cycle")
+    w.add_argument("--out", required=True)
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(fn=_sweep)
     return p
 
 

@@ -23,9 +23,12 @@ SETS = [
     "gait.t_ramp=0.1",
     "output.plot=false",
 ]
-# float32 worlds computed in batches of different sizes / on different devices: the same
-# operations, so agreement is to float32 rounding (XLA may vectorise differently per batch size)
-RTOL, ATOL = 1e-5, 1e-6
+# The same world in batches of different sizes (or one per device) runs code XLA vectorised
+# differently, so float32 rounding differs (observed up to ~3e-7 relative on positions). Positions
+# (m) and forces (N): rtol 1e-4, atol 1e-5. heading_deg is atan2 of a few-cm displacement, so a
+# 1e-6 m position difference moves it by ~1e-3 deg (observed 1e-4 deg): atol 2e-3 deg.
+RTOL, ATOL = 1e-4, 1e-5
+ATOL_OF = {"heading_deg": 2e-3}
 
 
 @pytest.fixture(scope="module")
@@ -34,13 +37,15 @@ def simulation():
     return make_simulation(load_config(CFG, SETS))
 
 
-def _same_metrics(a, b):
+def _same_metrics(a, b, exact=False):
     for k in NUMERIC_METRICS:
         x, y = a[k], b[k]
         if x is None or y is None:
             assert x is None and y is None, k
-            continue
-        np.testing.assert_allclose(x, y, rtol=RTOL, atol=ATOL, err_msg=k)
+        elif exact:
+            assert x == y, (k, x, y)
+        else:
+            np.testing.assert_allclose(x, y, rtol=RTOL, atol=ATOL_OF.get(k, ATOL), err_msg=k)
     assert a["diverged"] == b["diverged"]
 
 
@@ -62,8 +67,8 @@ def test_spec_grid_random_and_product():
 
 def test_divergent_variant_flagged_others_unchanged(simulation):
     """An absurd rigid stiffness (k = 1e30 N/m: float32 overflow, NaN state by t = 0.02 s) blows
-    one world up; it is flagged
-    and the other worlds of its chunk match a sweep without it."""
+    one world up. It is flagged, and the other worlds of its chunk equal, bit for bit, those of a
+    sweep without it (same compiled program: the 3 good variants padded to the chunk of 4)."""
     good = [5e3, 1e4, 2e4]
     bad = run_sweep(simulation, {"ground.k": [good[0], 1e30, *good[1:]]}, chunk=4, progress=False)
     ref = run_sweep(simulation, {"ground.k": good}, chunk=4, progress=False)
@@ -71,7 +76,7 @@ def test_divergent_variant_flagged_others_unchanged(simulation):
     assert [r["variant"] for r in bad] == [0, 1, 2, 3]
     for a, b in zip([bad[0], bad[2], bad[3]], ref):
         assert not a["diverged"]
-        _same_metrics(a, b)
+        _same_metrics(a, b, exact=True)
 
 
 def test_padded_last_chunk_equals_one_chunk(simulation, tmp_path):
