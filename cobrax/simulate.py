@@ -184,6 +184,13 @@ def write_outputs(
         wall_time_s=wall,
         steps_per_s=simulation.sim.n_steps / wall if wall > 0 else None,
     )
+    ground = simulation.sim.ground
+    if hasattr(ground, "diagnostics"):
+        diag = ground.diagnostics(final.ground)
+        summary["ground_diagnostics"] = diag
+        if any(diag.values()) and not summary["diverged"]:
+            summary["diverged"] = True
+            summary["divergence_reason"] = f"ground model overflow: {diag}"
     os.makedirs(out_dir, exist_ok=True)
     arrays = {k: np.asarray(v) for k, v in log._asdict().items()}
     if extra_arrays:
