@@ -525,11 +525,13 @@ def run_sweep(
 
         bar = tqdm(total=n_chunks, desc=f"sweep {n} variants", unit="chunk", dynamic_ncols=True)
     t_run = time.perf_counter()
+    chunk_s: list[float] = []  # wall time per chunk as collected (the first includes compiling)
     pending = None
     for k in range(n_chunks + 1):
         nxt = launch(k) if k < n_chunks else None  # dispatch ahead: one chunk in flight
         if pending is not None:
             collect(*pending)
+            chunk_s.append(time.perf_counter() - t_run - sum(chunk_s))
             if writer:
                 write_csv(os.path.join(out_dir, "sweep.csv"), rows, names)
             if bar is not None:
@@ -563,9 +565,13 @@ def run_sweep(
         "process_count": jax.process_count(),
         "traces": traces[0] - traces0,
         "steps_per_world": sim.n_steps,
-        "run_time_s": run_s,
+        "run_time_s": run_s,  # all chunks, compilation included
         "wall_time_s": time.perf_counter() - t_wall,
-        "world_steps_per_s": n * sim.n_steps / run_s if run_s > 0 else None,
+        "chunk_times_s": chunk_s,
+        # throughput after compilation: chunks 2.. (None with a single chunk)
+        "world_steps_per_s": (
+            (n_chunks - 1) * chunk * sim.n_steps / sum(chunk_s[1:]) if n_chunks > 1 else None
+        ),
         "n_diverged": sum(r["diverged"] for r in rows),
         "plot_metric": plot_metric,
         "best": _best(rows, plot_metric),
@@ -681,6 +687,9 @@ def plot_sweep(rows, names, metric="displacement_per_cycle", spec: SweepSpec | N
             with np.errstate(invalid="ignore", divide="ignore"):
                 m = np.where(c > 0, s / np.maximum(c, 1), np.nan)
             im = ax.imshow(m, origin="lower", aspect="auto", cmap="viridis")
+            if bad.any():
+                ax.plot(i0[bad], i1[bad], "rx", ms=10, label="diverged")
+                ax.legend(fontsize=8)
             ax.set_xticks(range(u0.size), [f"{v:.3g}" for v in u0], rotation=45, fontsize=7)
             ax.set_yticks(range(u1.size), [f"{v:.3g}" for v in u1], fontsize=7)
         else:

@@ -13,7 +13,16 @@ import pytest
 from cobrax.cli import main
 from cobrax.config import ConfigError, load_config
 from cobrax.simulate import make_simulation
-from cobrax.sweep import METRICS, NUMERIC_METRICS, make_spec, read_csv, run_sweep
+from cobrax.sweep import (
+    CPU_CHUNK,
+    METRICS,
+    NUMERIC_METRICS,
+    choose_chunk,
+    make_spec,
+    per_world_bytes,
+    read_csv,
+    run_sweep,
+)
 
 CFG = "configs/sidewinding_rigid.yaml"
 SETS = [
@@ -80,6 +89,8 @@ def test_divergent_variant_flagged_others_unchanged(simulation):
 
 
 def test_padded_last_chunk_equals_one_chunk(simulation, tmp_path):
+    """3 variants in chunks of 2 (the last one padded) = one chunk of 4 (the program compiled for
+    the test above: same simulation, same varied leaf, same chunk)."""
     vals = {"ground.k": [6e3, 1.2e4, 3e4]}
     chunked = run_sweep(simulation, vals, chunk=2, out_dir=str(tmp_path), progress=False)
     whole = run_sweep(simulation, vals, chunk=4, progress=False)
@@ -98,12 +109,13 @@ def test_padded_last_chunk_equals_one_chunk(simulation, tmp_path):
 
 def test_cli_sweep_4_devices_equals_single_device(simulation, tmp_path):
     """The CLI end to end in a process with 4 host devices (XLA_FLAGS must be set before JAX
-    starts): a 2 x 2 grid sharded one world per device equals the in-process 1-device run."""
+    starts): a 2 x 2 grid sharded one world per device equals the in-process 1-device run; the
+    per-variant gait frequency (alias ``freq``) reaches the rollout and the per-cycle metrics."""
     out = tmp_path / "sweep"
     flags = re.sub(r"--xla_force_host_platform_device_count=\S+", "", os.environ["XLA_FLAGS"])
     env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=4".strip())
     cmd = [sys.executable, "-m", "cobrax.cli", "sweep", CFG, "--grid", "amp_yaw_deg=10,30"]
-    cmd += ["--grid", "ground.mu_s=0.3,0.6", "--chunk", "4", "--quiet", "--out", str(out)]
+    cmd += ["--grid", "freq=0.4,0.8", "--chunk", "4", "--quiet", "--out", str(out)]
     for s in SETS:
         cmd += ["--set", s]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
@@ -112,17 +124,19 @@ def test_cli_sweep_4_devices_equals_single_device(simulation, tmp_path):
     assert meta["n_devices"] == 4 and len(meta["devices"]) == 4
     assert meta["chunking"]["chunk"] == 4 and meta["chunking"]["n_chunks"] == 1
     header = (out / "sweep.csv").read_text().splitlines()[0].split(",")
-    assert header == ["variant", "amp_yaw_deg", "ground.mu_s", *METRICS]
+    assert header == ["variant", "amp_yaw_deg", "freq", *METRICS]
     rows = read_csv(str(out / "sweep.csv"))
     assert len(rows) == 4
-    assert [(r["amp_yaw_deg"], r["ground.mu_s"]) for r in rows] == [
-        (10.0, 0.3),
-        (10.0, 0.6),
-        (30.0, 0.3),
-        (30.0, 0.6),
+    assert [(r["amp_yaw_deg"], r["freq"]) for r in rows] == [
+        (10.0, 0.4),
+        (10.0, 0.8),
+        (30.0, 0.4),
+        (30.0, 0.8),
     ]
+    np.testing.assert_allclose(rows[1]["gait_cycles"], 2 * rows[0]["gait_cycles"], rtol=1e-6)
+    assert rows[0]["net_dx"] != rows[1]["net_dx"]  # the frequency changed the gait
     assert (out / "sweep.png").stat().st_size > 1000
-    spec = make_spec(["amp_yaw_deg=10,30", "ground.mu_s=0.3,0.6"], [], None, 0)
+    spec = make_spec(["amp_yaw_deg=10,30", "freq=0.4,0.8"], [], None, 0)
     local = run_sweep(simulation, spec.variations(), chunk=4, progress=False)
     for a, b in zip(rows, local):
         assert not a["diverged"]
@@ -159,3 +173,20 @@ def test_cli_bad_input_exits_2_writes_nothing(tmp_path, capsys, args, message):
 def test_api_unknown_name_lists_valid(simulation):
     with pytest.raises(ConfigError, match=r"valid names: .*ground\.mu_s"):
         run_sweep(simulation, {"ground.mu": [0.3]}, progress=False)
+
+
+def test_chunk_choice(simulation):
+    """Explicit chunks are kept (rounded up to the device count); the default is sized to a
+    device's memory from the per-world bytes (jax.eval_shape), or CPU_CHUNK when unknown."""
+    assert choose_chunk(3, 1, 4) == (4, "option")
+    assert choose_chunk(10, 4, 5) == (8, "option")
+    assert choose_chunk(1000, 1, None) == (CPU_CHUNK, "default")
+    assert choose_chunk(5, 4, None) == (8, "default")
+    s = simulation
+    world = per_world_bytes(s.sim, s.params, s.qpos0)
+    n_log, nlink = s.sim.n_log, s.sim.robot.cfg.n_links
+    assert world > n_log * nlink * 6 * 4  # at least the logged wrenches
+    c, src = choose_chunk(10**6, 4, None, world, 80e9)
+    assert src == "memory estimate" and c % 4 == 0 and 4 <= c <= 8192
+    c_small, _ = choose_chunk(10**6, 4, None, world, 80e6)
+    assert c_small < c
