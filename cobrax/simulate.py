@@ -36,9 +36,9 @@ def _dtype(cfg: Config):
     return jnp.float32
 
 
-def make_ground(cfg: Config, robot, dtype):
-    """(static ground model, traced ground params) for the config's terrain section."""
-    t = cfg.terrain
+def make_ground(t, n_links: int, contact_points: int, dtype):
+    """(static ground model, traced ground params) for a terrain section (``cfg.terrain``) and
+    ``n_links`` capsule bodies with ``contact_points`` spheres each (point-contact laws)."""
     s = t.surface
     hmap = None
     if s.kind == "heightmap":
@@ -54,7 +54,7 @@ def make_ground(cfg: Config, robot, dtype):
         dtype=dtype,
     )
     a = lambda x: jnp.asarray(x, dtype)
-    npt = robot.cfg.contact_points
+    npt = contact_points
     if t.model == "rigid":
         r = t.rigid
         params = RigidParams(
@@ -79,11 +79,11 @@ def make_ground(cfg: Config, robot, dtype):
             eps_v=a(c.eps_v),
             surface=sp,
         )
-        return CompliantGround(surf, npt, robot.cfg.n_links, c.implicit), params
+        return CompliantGround(surf, npt, n_links, c.implicit), params
     from cobrax.soil import SCMConfig, make_scm
 
     scm_cfg = SCMConfig.from_dict(t.scm or {}, path="terrain.scm")
-    return make_scm(scm_cfg, robot.n_links, dtype=dtype)
+    return make_scm(scm_cfg, n_links, dtype=dtype)
 
 
 def make_simulation(cfg: Config) -> Simulation:
@@ -91,7 +91,7 @@ def make_simulation(cfg: Config) -> Simulation:
     rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
     mj = model_from_urdf(cfg.robot.urdf, rcfg) if cfg.robot.urdf else None
     robot = build_robot(rcfg, mj)
-    ground, gparams = make_ground(cfg, robot, dtype)
+    ground, gparams = make_ground(cfg.terrain, rcfg.n_links, rcfg.contact_points, dtype)
     g = cfg.gait
     table = gait = None
     if g.csv:

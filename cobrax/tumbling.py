@@ -219,21 +219,12 @@ class Tumbler:
 
 
 def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32):
-    from cobrax.config import Config
     from cobrax.simulate import make_ground
 
     b = cfg.body
     rc, side, inertia = b.geometry()
     link_r = b.link_radius
     n = b.n_links
-
-    # The ground builders take a robot description; a stand-in with the ring's link count.
-    class _R:
-        class cfg:  # noqa: N801
-            contact_points = 3
-            n_links = n
-
-        n_links = n
 
     tcfg = dataclasses.replace(cfg.terrain)
     s = tcfg.surface
@@ -244,7 +235,7 @@ def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32):
         scm = dict(tcfg.scm or {})
         scm["surface"] = {"kind": "incline", "incline_deg": cfg.slope_deg}
         tcfg.scm = scm
-    ground, gparams = make_ground(Config(terrain=tcfg), _R, dtype)
+    ground, gparams = make_ground(tcfg, n, 3, dtype)
     log_every = int(round(1 / (cfg.sim.dt * cfg.sim.log_rate)))
     n_log = max(1, int(round(cfg.sim.duration / (cfg.sim.dt * log_every))))
     tum = Tumbler(
