@@ -104,16 +104,16 @@ class GaitBounds:
 
 def gait_to_yaml_dict(g: GaitParams) -> dict:
     """The ``gait:`` section (plain floats) that reproduces ``g`` with ``cobrax simulate``."""
-    f = lambda x: float(np.asarray(x))
+    f = lambda x: round(float(np.asarray(x)), 6)
     return {
         "preset": None,
-        "amp_pitch_deg": float(np.rad2deg(f(g.amp_pitch))),
-        "amp_yaw_deg": float(np.rad2deg(f(g.amp_yaw))),
+        "amp_pitch_deg": f(np.rad2deg(g.amp_pitch)),
+        "amp_yaw_deg": f(np.rad2deg(g.amp_yaw)),
         "freq": f(g.freq),
-        "phase_step_deg": float(np.rad2deg(f(g.phase_step))),
-        "phase0_deg": float(np.rad2deg(f(g.phase0))),
-        "signs": [float(s) for s in np.asarray(g.signs)],
-        "offsets_deg": [float(o) for o in np.rad2deg(np.asarray(g.offsets))],
+        "phase_step_deg": f(np.rad2deg(g.phase_step)),
+        "phase0_deg": f(np.rad2deg(g.phase0)),
+        "signs": [f(s) for s in np.asarray(g.signs)],
+        "offsets_deg": [f(o) for o in np.rad2deg(np.asarray(g.offsets))],
         "t_settle": f(g.t_settle),
         "t_ramp": f(g.t_ramp),
     }

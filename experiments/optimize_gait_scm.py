@@ -108,13 +108,17 @@ def main():
     state = init(s.params.gait)
     ts = jax.jit(train_step)
     hist, t0 = [], time.perf_counter()
+    best_z, best_loss = state.z, np.inf
     for k in range(steps):
+        z_before = state.z
         state, m = ts(state)
         loss = float(m["loss"])
+        if loss < best_loss:  # the loss reported is that of the parameters before the update
+            best_z, best_loss = z_before, loss
         hist.append({"step": k, "loss": loss, "grad_norm": float(m["grad_norm"])})
         print(f"  step {k:3d}  disp/cycle {-loss:+.4f} m  |grad| {float(m['grad_norm']):.3g}  "
               f"({time.perf_counter() - t0:6.1f} s)", flush=True)  # fmt: skip
-    best = to_gait(state.z)
+    best = to_gait(best_z)  # the best evaluated parameters
     gsec = gait_to_yaml_dict(best)
 
     # the same simulator for all three gaits (Gait 2 at its own 0.3 Hz)

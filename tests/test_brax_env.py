@@ -39,31 +39,38 @@ def test_sizes_and_registry():
         CobraEnv(simulation=full.simulation, action_mode="torque")
 
 
-def test_jit_vmap_round_trip(env):
-    """vmapped reset/step equal the single-env jitted ones; shapes, finiteness; NaN → done."""
+@pytest.fixture(scope="module")
+def wrapped(env):
+    """brax.envs.training.wrap (Vmap + Episode + AutoReset, what PPO uses), episodes of 3 steps;
+    jitted once for the module (2 worlds)."""
+    w = brax_training.wrap(env, episode_length=3)
+    return w, jax.jit(w.reset), jax.jit(w.step)
+
+
+def test_jit_vmap_round_trip_and_auto_reset(env, wrapped):
+    """Under brax's training wrappers (vmapped) reset/step equal the single-env jitted step;
+    shapes, finiteness, the servo rate limit; a NaN state → done with finite observation and
+    zero reward; episodes end at the episode length and auto-reset."""
+    _, wreset, wstep = wrapped
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     acts = jnp.stack([jnp.full(NJ, 0.5), jnp.linspace(-1.0, 1.0, NJ)])
     step = jax.jit(env.step)
-    vstep = jax.jit(jax.vmap(env.step))
-    vreset = jax.jit(jax.vmap(env.reset))
-    vs = vreset(keys)
+    vs = wreset(keys)
     assert vs.obs.shape == (2, env.observation_size)
-    for _ in range(3):
-        vs = vstep(vs, acts)
+    s = jax.tree.map(lambda x: x[1], vs)
+    for _ in range(2):
+        vs = wstep(vs, acts)
+        s = step(s, acts[1])
     assert vs.reward.shape == (2,) and np.all(np.isfinite(vs.reward))
     assert np.all(np.asarray(vs.done) == 0)
-    s = jax.tree.map(lambda x: x[1], vreset(keys))
-    for _ in range(3):
-        s = step(s, acts[1])
     np.testing.assert_allclose(s.obs, vs.obs[1], rtol=1e-5, atol=1e-6)
     # the previous action is the observation's tail
     np.testing.assert_allclose(s.obs[-NJ:], acts[1])
     # the servo set-point moves toward the command at the speed bound (3.1 rad/s)
-    step_max = 3 * N_SUB * 3.1e-3
+    step_max = 2 * N_SUB * 3.1e-3
     expect = np.clip(np.asarray(acts[1]) * np.pi / 2, -step_max, step_max)
     np.testing.assert_allclose(s.pipeline_state.sim.target, expect, atol=1e-6)
     assert set(s.metrics) >= {"forward_speed", "torque_penalty"}
-    # a blown-up state ends the episode with a finite observation and zero reward
     d = s.pipeline_state.sim.data
     bad = s.pipeline_state._replace(
         sim=s.pipeline_state.sim._replace(data=d.replace(qvel=d.qvel.at[0].set(jnp.nan)))
@@ -71,39 +78,27 @@ def test_jit_vmap_round_trip(env):
     b = step(s.replace(pipeline_state=bad), acts[1])
     assert float(b.done) == 1.0 and float(b.reward) == 0.0
     assert np.all(np.isfinite(b.obs))
-
-
-def test_brax_training_wrappers_auto_reset(env):
-    """brax.envs.training.wrap (Vmap + Episode + AutoReset, what PPO uses): episodes of 3 steps
-    restart by themselves, rewards stay finite."""
-    w = brax_training.wrap(env, episode_length=3)
-    reset, step = jax.jit(w.reset), jax.jit(w.step)
-    s = reset(jax.random.split(jax.random.PRNGKey(1), 2))
-    obs0 = np.asarray(s.obs)
-    a = jnp.full((2, env.action_size), 0.8)
-    dones, rewards = [], []
-    for _ in range(4):
-        s = step(s, a)
-        dones.append(np.asarray(s.done))
-        rewards.append(np.asarray(s.reward))
-    assert np.all(np.isfinite(rewards))
-    np.testing.assert_array_equal(np.stack(dones)[:, 0], [0, 0, 1, 0])
-    assert np.asarray(s.info["steps"])[0] == 1
-    # step 3 ended the episode: auto-reset put the first observation back, step 4 moved on
-    assert not np.allclose(np.asarray(s.obs), obs0)
-    assert "forward_speed" in s.info["episode_metrics"]
+    # training wrappers: the 3-step episode ends at step 3 and restarts by itself at step 4
+    dones = [np.asarray(vs.done)]
+    for _ in range(2):
+        vs = wstep(vs, acts)
+        dones.append(np.asarray(vs.done))
+        assert np.all(np.isfinite(vs.reward))
+    np.testing.assert_array_equal(np.stack(dones)[:, 0], [0, 1, 0])
+    np.testing.assert_array_equal(np.asarray(vs.info["steps"]), [1, 1])
+    assert "forward_speed" in vs.info["episode_metrics"]
 
 
 def test_gait_optimizer_reduces_loss():
-    """A few adam steps on bounded gait parameters (gradients through a 0.5 s rollout of a
+    """A few adam steps on bounded gait parameters (gradients through a 0.4 s rollout of a
     6-link robot, to keep compile time small) reduce −displacement per cycle by a clear margin
-    (measured: 0.083 → −0.16 in 5 steps)."""
+    (measured: 0.013 → −0.244 in 4 steps; asserted: a drop of at least 0.1)."""
     s = make_simulation(
         load_config(
             CONFIG,
             SMALL
             + [
-                "sim.duration=0.5",
+                "sim.duration=0.4",
                 "sim.log_rate=100",
                 "gait.t_settle=0",
                 "gait.t_ramp=0.1",
@@ -117,7 +112,7 @@ def test_gait_optimizer_reduces_loss():
     st = init(s.params.gait)
     ts = jax.jit(train_step)
     losses = []
-    for _ in range(5):
+    for _ in range(4):
         st, m = ts(st)
         losses.append(float(m["loss"]))
     assert np.all(np.isfinite(losses))
