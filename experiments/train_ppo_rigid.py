@@ -3,19 +3,19 @@
     python experiments/train_ppo_rigid.py --quick            # CPU, a few PPO iterations (~minutes)
     python experiments/train_ppo_rigid.py                    # full settings, for a GPU
     python experiments/train_ppo_rigid.py --action-mode gait # policy outputs gait parameters
-    python experiments/train_ppo_rigid.py --replay OUT/ppo_params.pkl   # roll the policy out
+    python experiments/train_ppo_rigid.py --replay OUT/ppo_params.npz   # roll the policy out
 
-Writes to ``--out``: ``ppo_params.pkl`` (brax.io.model: normaliser, policy, value params),
-``ppo_run.json`` (env and PPO settings, learning curve: enough to rebuild the networks and the
-env), ``learning_curve.png``.
+Writes to ``--out``: ``ppo_params.npz`` (normaliser, policy, value params as the flat leaves of
+their pytree, no pickle), ``ppo_run.json`` (env and PPO settings, learning curve: enough to
+rebuild the networks and the env), ``learning_curve.png``.
 
 Replay: ``--replay PATH`` rebuilds the env from the ``ppo_run.json`` beside PATH, the networks
 with ``ppo_networks.make_ppo_networks`` (same observation normaliser) and runs the deterministic
 policy for one episode, printing the COM displacement along the heading. In your own code::
 
-    params = brax.io.model.load_params(path)
     nets = ppo_networks.make_ppo_networks(env.observation_size, env.action_size,
                                           preprocess_observations_fn=running_statistics.normalize)
+    params = load_params(path, template_params(env, nets))   # this module's helpers
     policy = ppo_networks.make_inference_fn(nets)(params, deterministic=True)
     action, _ = policy(state.obs, key)
 """
@@ -37,7 +37,6 @@ import cobrax  # noqa: E402,F401  (XLA CPU flags before JAX starts)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from brax.io import model as brax_model  # noqa: E402
 from brax.training.acme import running_statistics  # noqa: E402
 from brax.training.agents.ppo import networks as ppo_networks  # noqa: E402
 from brax.training.agents.ppo import train as ppo  # noqa: E402
@@ -129,8 +128,8 @@ def train(a):
         **s,
     )
     os.makedirs(a.out, exist_ok=True)
-    path = os.path.join(a.out, "ppo_params.pkl")
-    brax_model.save_params(path, params)
+    path = os.path.join(a.out, "ppo_params.npz")
+    save_params(path, params)
     run = {"config": CONFIG, "action_mode": a.action_mode, "n_substeps": a.n_substeps,
            "heading_deg": a.heading_deg, "hidden": list(hidden), "settings": s,
            "curve": curve, "wall_s": time.perf_counter() - t0}  # fmt: skip
@@ -155,6 +154,32 @@ def plot(curve, path):
     plt.close(fig)
 
 
+def save_params(path, params):
+    """(normaliser, policy, value) params as the flat leaves of the pytree in an ``.npz`` (no
+    pickle: brax.io.model pickles), written atomically."""
+    leaves = jax.tree.leaves(params)
+    io.write_npz(path, **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
+
+
+def template_params(env, nets):
+    """A freshly initialised (normaliser, policy, value) tuple: the structure to restore into."""
+    from brax.training import acme
+
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    spec = acme.specs.Array((env.observation_size,), jnp.float32)
+    return (running_statistics.init_state(spec), nets.policy_network.init(k1),
+            nets.value_network.init(k2))  # fmt: skip
+
+
+def load_params(path, template):
+    with np.load(path, allow_pickle=False) as z:
+        leaves = [z[f"leaf_{i:04d}"] for i in range(len(z.files))]
+    ref, treedef = jax.tree.flatten(template)
+    if len(ref) != len(leaves) or any(np.shape(r) != x.shape for r, x in zip(ref, leaves)):
+        raise ValueError(f"{path}: parameters do not match this network (hidden sizes?)")
+    return jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
+
+
 def replay(path, steps):
     with open(os.path.join(os.path.dirname(path), "ppo_run.json")) as f:
         run = json.load(f)
@@ -164,7 +189,8 @@ def replay(path, steps):
         env.action_size,
         preprocess_observations_fn=running_statistics.normalize,
     )
-    policy = ppo_networks.make_inference_fn(nets)(brax_model.load_params(path), deterministic=True)
+    params = load_params(path, template_params(env, nets))
+    policy = ppo_networks.make_inference_fn(nets)(params, deterministic=True)
     step, pol = jax.jit(env.step), jax.jit(policy)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     com0, ret = np.asarray(state.pipeline_state.com), 0.0
