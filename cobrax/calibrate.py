@@ -217,11 +217,13 @@ def _as_targets(items) -> list[Target]:
 def head_positions(simulation: Simulation, params, *, checkpoint: bool | None = None):
     """(n_log, 3) simulated head positions at the log samples, traceable.
 
-    ``checkpoint=None``: a single ``lax.scan`` over integrator steps emitting the head position of
-    the state at each step's start and keeping every ``log_every``-th (the same numbers as
-    ``Simulator.rollout``'s ``Log.xpos[:, 0]``; one step body in the program, which halves compile
-    time, the choice for forward mode). ``True``/``False``: ``Simulator.rollout`` with that
-    ``checkpoint`` flag (reverse mode: ``True`` rematerialises each log interval).
+    ``checkpoint=None``: a single ``lax.scan`` over integrator steps emitting only the head
+    position of the state at each step's start and keeping every ``log_every``-th (the same
+    numbers as ``Simulator.rollout``'s ``Log.xpos[:, 0]``). The flat ``Simulator.rollout`` has the
+    same single step body but writes the whole log each step; emitting 3 numbers instead keeps
+    forward-mode tangents small, so this is the choice for ``jacfwd``. ``True``/``False``:
+    ``Simulator.rollout`` with that ``checkpoint`` flag (reverse mode: ``True`` rematerialises
+    each log interval).
     """
     sim = simulation.sim
     state = sim.init(params, simulation.qpos0)
