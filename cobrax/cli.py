@@ -111,6 +111,50 @@ def _sweep(args):
     return 0
 
 
+def _csv(kind):
+    def parse(text):
+        try:
+            return [kind(x) for x in text.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {kind.__name__}s") from None
+
+    return parse
+
+
+def _checkpoints(text):
+    table = {"none": False, "false": False, "interval": True, "true": True, "sqrt": "sqrt"}
+    out = []
+    for x in text.split(","):
+        if x.strip().lower() not in table:
+            raise argparse.ArgumentTypeError(f"checkpoint {x!r}: choose from none, interval, sqrt")
+        out.append(table[x.strip().lower()])
+    return out
+
+
+def _bench(args):
+    from cobrax import bench
+
+    out = args.out or bench.default_out()
+    bench.run_bench(
+        out,
+        terrains=args.terrains,
+        batches=args.batches,
+        steps=args.steps,
+        repeats=args.repeats,
+        scm_batches=args.scm_batches,
+        scm_steps=args.scm_steps,
+        grad_terrains=args.grad,
+        grad_batch=args.grad_batch,
+        grad_duration=args.grad_duration,
+        grad_checkpoints=args.grad_checkpoints,
+        horizons=args.horizons,
+        horizon_checkpoints=args.horizon_checkpoints,
+        config=args.config,
+    )
+    print(f"results in {out} (+ plot {out.rsplit('.', 1)[0]}.png)")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="cobrax", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -156,6 +200,28 @@ def build_parser():
     w.add_argument("--out", required=True)
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(fn=_sweep)
+    b = sub.add_parser(
+        "bench",
+        help="env-steps/s, gradient cost and memory per variant, beside MJX's own contact",
+        description="Throughput of vmapped Gait-1 rollouts per terrain and batch (float32) with "
+        "MJX's native contact as the baseline in the same process; optionally forward vs "
+        "backward cost and memory (cobrax.bench). Writes JSON (after every case) and a plot.",
+    )
+    b.add_argument("--terrains", type=_csv(str), default=["rigid", "compliant", "native"])
+    b.add_argument("--batches", type=_csv(int), default=[1, 64])
+    b.add_argument("--steps", type=int, default=500, help="steps per timed rollout (dt 1 ms)")
+    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--scm-batches", type=_csv(int), help="batches for scm (default --batches)")
+    b.add_argument("--scm-steps", type=int, help="steps for scm (default --steps)")
+    b.add_argument("--grad", type=_csv(str), default=[], help="terrains for the gradient cost")
+    b.add_argument("--grad-batch", type=int, default=64)
+    b.add_argument("--grad-duration", type=float, default=5.0, help="seconds of rollout")
+    b.add_argument("--grad-checkpoints", type=_checkpoints, default=[False, True])
+    b.add_argument("--horizons", type=_csv(float), default=[], help="memory-vs-horizon seconds")
+    b.add_argument("--horizon-checkpoints", type=_checkpoints, default=[False, True, "sqrt"])
+    b.add_argument("--config", default="configs/sidewinding_rigid.yaml")
+    b.add_argument("--out", help="JSON path (default benchmarks/results/bench_<card>.json)")
+    b.set_defaults(fn=_bench)
     return p
 
 

@@ -148,18 +148,28 @@ class Simulator:
             peak_normal=peak,
         )
 
-    def rollout(self, params: SimParams, state: SimState, checkpoint: bool = False):
+    def rollout(self, params: SimParams, state: SimState, checkpoint: bool | str = False):
         """Run ``n_steps``; returns (final state, Log). Sample k is the state at the start of log
         interval k (step k·log_every) with the ground output of that step; ``peak_normal`` is
         the maximum normal force over the interval.
 
-        ``checkpoint=False``: one flat ``lax.scan`` over steps that writes each sample into a
-        preallocated log (cheapest to compile: one copy of the step). ``checkpoint=True``: a scan
-        over log intervals of a scan over steps, each interval rematerialised in the backward
-        pass (``jax.checkpoint``), so reverse-mode memory grows with n_log + log_every instead of
-        n_steps. Both give the same numbers."""
-        if checkpoint:
+        ``checkpoint`` picks how reverse mode stores the trajectory (all give the same numbers):
+
+        * ``False``: one flat ``lax.scan`` over steps writing each sample into a preallocated log
+          (cheapest to compile and to differentiate; reverse-mode memory ∝ n_steps residuals).
+        * ``True``: a scan over log intervals of a scan over steps, each interval rematerialised
+          in the backward pass (``jax.checkpoint``): memory ∝ n_log states + log_every residuals,
+          one extra forward pass of compute.
+        * ``"sqrt"``: the log intervals grouped into G ≈ √n_log segments, each segment and each
+          interval inside it rematerialised: memory ∝ (G + n_log/G) states + log_every residuals,
+          i.e. grows as √horizon; two extra forward passes of compute.
+        """
+        if checkpoint == "sqrt":
+            return self._rollout_sqrt(params, state)
+        if checkpoint is True:
             return self._rollout_nested(params, state)
+        if checkpoint is not False:
+            raise ValueError(f"checkpoint must be False, True or 'sqrt', got {checkpoint!r}")
         L = self.log_every
 
         def first_sample():
@@ -192,16 +202,39 @@ class Simulator:
         return final, log
 
     def _rollout_nested(self, params: SimParams, state: SimState):
-        def inner(carry, _):
-            st, peak = carry
-            new, out = self.step(params, st)
-            return (new, jnp.maximum(peak, out.normal_force)), None
-
         def outer(st, _):
-            new, out, d_now = self._step(params, st)
-            (new, peak), _ = jax.lax.scan(
-                inner, (new, out.normal_force), None, length=self.log_every - 1
-            )
-            return new, self._sample(d_now, out, peak)
+            return self._interval(params, st)
 
         return jax.lax.scan(jax.checkpoint(outer), state, None, length=self.n_log)
+
+    def _interval(self, params: SimParams, st: SimState):
+        """One log interval: (state after log_every steps, sample at its start)."""
+
+        def inner(carry, _):
+            s, peak = carry
+            new, out = self.step(params, s)
+            return (new, jnp.maximum(peak, out.normal_force)), None
+
+        new, out, d_now = self._step(params, st)
+        (new, peak), _ = jax.lax.scan(
+            inner, (new, out.normal_force), None, length=self.log_every - 1
+        )
+        return new, self._sample(d_now, out, peak)
+
+    def _rollout_sqrt(self, params: SimParams, state: SimState):
+        n = self.n_log
+        seg = segment_length(n)
+        interval = jax.checkpoint(lambda st, _: self._interval(params, st))
+
+        @jax.checkpoint
+        def segment(st, _):
+            return jax.lax.scan(interval, st, None, length=seg)
+
+        final, log = jax.lax.scan(segment, state, None, length=n // seg)
+        return final, jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), log)
+
+
+def segment_length(n: int) -> int:
+    """The divisor of n closest to √n (segments of the ``"sqrt"`` checkpoint schedule)."""
+    divs = [d for d in range(1, n + 1) if n % d == 0]
+    return min(divs, key=lambda d: (abs(d - n**0.5), d))

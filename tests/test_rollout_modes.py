@@ -1,13 +1,20 @@
-"""The flat rollout and the checkpointed (nested) rollout give the same log."""
+"""The flat rollout and the checkpointed rollouts (per interval, √ schedule) give the same log."""
 
 import jax
 import numpy as np
+import pytest
 
 from cobrax.config import load_config
+from cobrax.rollout import segment_length
 from cobrax.simulate import make_simulation
 
 
-def test_flat_equals_checkpointed():
+def test_segment_length():
+    assert [segment_length(n) for n in (1, 7, 30, 100, 500, 2500)] == [1, 1, 5, 10, 20, 50]
+
+
+@pytest.mark.parametrize("mode", [True, "sqrt"])
+def test_flat_equals_checkpointed(mode):
     s = make_simulation(
         load_config(
             "configs/sidewinding_rigid.yaml",
@@ -17,22 +24,23 @@ def test_flat_equals_checkpointed():
                 "gait.t_settle=0.0",
                 "gait.t_ramp=0.1",
                 "output.plot=false",
+                "sim.dtype=float64",
             ],
         )
     )
     st = s.sim.init(s.params, s.qpos0)
     f1, a = jax.jit(lambda p, x: s.sim.rollout(p, x))(s.params, st)
-    f2, b = jax.jit(lambda p, x: s.sim.rollout(p, x, checkpoint=True))(s.params, st)
-    # the same float32 arithmetic compiled into two loop structures: XLA may fuse and reorder
-    # differently, so allow a few float32 ulps, amplified by the servo gain (kp = 30) in torques
+    f2, b = jax.jit(lambda p, x: s.sim.rollout(p, x, checkpoint=mode))(s.params, st)
+    # the same arithmetic compiled into different loop structures: XLA may fuse and reorder
+    # differently, so allow rounding (float64), amplified by the stiff contact and servo gains
     for name in a._fields:
         np.testing.assert_allclose(
             np.asarray(getattr(a, name)),
             np.asarray(getattr(b, name)),
-            rtol=1e-4,
-            atol=1e-4,
+            rtol=1e-9,
+            atol=1e-9,
             err_msg=name,
         )
-    np.testing.assert_allclose(np.asarray(f1.data.qpos), np.asarray(f2.data.qpos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f1.data.qpos), np.asarray(f2.data.qpos), atol=1e-12)
     # sample k is taken at step k·log_every
     np.testing.assert_allclose(np.asarray(a.t), np.arange(30) * 0.01, atol=1e-6)
