@@ -128,8 +128,7 @@ def native_model(cfg_robot):
         ('<flag constraint="disable" contact="disable"/>', ""),
         (
             'integrator="Euler">',
-            'integrator="Euler" iterations="1" ls_iterations="4" solver="Newton" '
-            'cone="pyramidal">',
+            'integrator="Euler" iterations="1" ls_iterations="4" solver="Newton" cone="pyramidal">',
         ),
         (
             'contype="0" conaffinity="0"',
@@ -180,9 +179,7 @@ GRAD_PARAMS = {
     "none": ("gait.amp_yaw", "gait.amp_pitch", "gait.phase_step"),
     "rigid": ("ground.k", "ground.b", "ground.mu_s", "ground.mu_d", "ground.v_crit"),
     "compliant": ("ground.k_n", "ground.d_n", "ground.k_t", "ground.d_t", "ground.mu"),
-    "scm": tuple(
-        f"ground.soil.{n}" for n in ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")
-    ),
+    "scm": tuple(f"ground.soil.{n}" for n in ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")),
 }
 
 
@@ -278,7 +275,6 @@ def device_meta() -> dict:
 
     dev = jax.devices()[0]
     try:
-        import mujoco.mjx as _mjx  # noqa: F401
         from importlib.metadata import version
 
         mjx_version = version("mujoco-mjx")
@@ -405,7 +401,8 @@ def format_table(res: dict) -> str:
         lines.append(f"{'terrain':>10} {'batch':>7} {'env-steps/s':>12} {'compile s':>10}")
         for r in res["throughput"]:
             v = f"{r['steps_per_s']:.3g}" if "steps_per_s" in r else r["error"][:50]
-            lines.append(f"{r['terrain']:>10} {r['batch']:>7} {v:>12} {r.get('compile_s', 0):>10.1f}")
+            c = r.get("compile_s", 0)
+            lines.append(f"{r['terrain']:>10} {r['batch']:>7} {v:>12} {c:>10.1f}")
     for r in res["gradient"]:
         if "error" in r:
             lines.append(f"grad {r['terrain']} checkpoint={r['checkpoint']}: {r['error'][:80]}")
