@@ -233,8 +233,12 @@ def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem")):
     if "compliant" in terrains:
         raw = compliant_raw(s["duration"])
         m, series["compliant"] = run_ground(raw, os.path.join(runs, "compliant"), s["t_skip"])
-        m["parameters"] = {"law": "compliant (SPEC §4), over-damped", **COMPLIANT_OVERDAMPED,
-                           "dt": COMPLIANT_DT, "vertical_mode": vertical_damping_ratio(raw)}  # fmt: skip
+        m["parameters"] = {
+            "law": "compliant (SPEC §4), over-damped",
+            **COMPLIANT_OVERDAMPED,
+            "dt": COMPLIANT_DT,
+            "vertical_mode": vertical_damping_ratio(raw),
+        }
         results["compliant"] = m
     if "dem" in terrains:
         cfg = dem_cfg(quick, s["dem_duration"], out)
@@ -327,10 +331,13 @@ def main():
     for name in ("rigid", "compliant", "dem"):
         if name in results:
             r = results[name]
-            print(f"{name:9s} {r['distance_descended']:.3f} m in {r['duration']:.1f} s "
-                  f"({r['mean_downslope_speed']:.4f} m/s), F_n mean {r['mean_normal_force']:.1f} "
-                  f"peak {r['peak_normal_force']:.1f} N, CoM osc {1e3 * r['com_height_oscillation']:.2f} mm, "
-                  f"lost {r['support_lost_fraction']:.3f}")  # fmt: skip
+            osc = 1e3 * r["com_height_oscillation"]
+            print(
+                f"{name:9s} {r['distance_descended']:.3f} m in {r['duration']:.1f} s "
+                f"({r['mean_downslope_speed']:.4f} m/s), F_n mean {r['mean_normal_force']:.1f} "
+                f"peak {r['peak_normal_force']:.1f} N, CoM osc {osc:.2f} mm, "
+                f"lost {r['support_lost_fraction']:.3f}"
+            )
     print(results["orderings"])
     print(f"wrote {a.out}/tumbling.json and figures")
 
