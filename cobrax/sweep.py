@@ -8,8 +8,9 @@ radians, ...). The variants are stacked on the varied leaves (:func:`cobrax.batc
 and run through one ``jax.jit(vmap(rollout))`` program in fixed-size chunks: the last chunk is
 padded by repeating its last variant and the padded rows are dropped, so every chunk reuses the
 same compiled program. Each world is summarised on the host (:func:`cobrax.summary.summarize`),
-so a world that diverges (NaN/Inf or penetration past the bound) is flagged in its own row and
-cannot change another world's numbers.
+so a world that diverges (NaN/Inf or penetration past the bound, or a ground model's
+``counters`` non-zero at the end: SCM footprints that left their window or the grid) is flagged in
+its own row and cannot change another world's numbers.
 
 Multi-device: the variant axis of each chunk is sharded over a ``Mesh`` of all devices
 (``NamedSharding(mesh, P("batch"))``; unvaried leaves replicated) and the chunk size is rounded
@@ -351,10 +352,14 @@ def _runner(sim, paths: tuple[str, ...], axes, mesh: Mesh):
     if hit is not None and hit[0] is sim:
         return hit[1], hit[2]
     traces = [0]
+    counters = getattr(sim.ground, "counters", None)
 
     def fn(p, q0):
         traces[0] += 1
-        return batched_rollout(sim, p, axes, q0)[1]
+        final, log = batched_rollout(sim, p, axes, q0)
+        # per-world ground-model counters that must stay 0 (SCM: footprint left the window or
+        # the grid); only these scalars leave the device, not the final ground state
+        return log, (jax.vmap(counters)(final.ground) if counters is not None else {})
 
     jf = jax.jit(fn, out_shardings=NamedSharding(mesh, P(BATCH)))
     if len(_RUNNERS) >= 4:
@@ -432,9 +437,12 @@ def run_sweep(
     spec: SweepSpec | None = None,
     plot_metric: str = "displacement_per_cycle",
     penetration_bound: float = 0.2,
-) -> list[dict]:
+    return_meta: bool = False,
+) -> list[dict] | tuple[list[dict], dict]:
     """Run every variant and return one dict per variant (in order): ``variant`` index, the swept
-    values under the names given (user units), then :data:`METRICS`.
+    values under the names given (user units), then :data:`METRICS`. With ``return_meta``:
+    ``(rows, meta)``, meta being the dict written to ``sweep.json`` (for callers that write their
+    own outputs with ``out_dir=None``).
 
     Args:
         cfg: a validated :class:`cobrax.config.Config`, or a :class:`cobrax.simulate.Simulation`
@@ -503,8 +511,8 @@ def run_sweep(
 
     rows: list[dict] = []
 
-    def collect(lo, hi, log):
-        log = _gather(log)
+    def collect(lo, hi, out):
+        log, counts = _gather(out)
         for i in range(lo, hi):
             one = jax.tree.map(lambda x, j=i - lo: x[j], log)
             with warnings.catch_warnings(), np.errstate(all="ignore"):
@@ -515,6 +523,10 @@ def run_sweep(
                     freq=None if freq[i] is None else float(freq[i]),
                     penetration_bound=penetration_bound,
                 )
+            diag = {k: int(v[i - lo]) for k, v in counts.items()}
+            if any(diag.values()) and not s["diverged"]:  # as simulate.write_outputs does
+                s["diverged"] = True
+                s["divergence_reason"] = f"ground model overflow: {diag}"
             row = {"variant": i, **{k: float(columns[k][i]) for k in names}}
             row.update(flatten_summary(s))
             rows.append(row)
@@ -579,7 +591,7 @@ def run_sweep(
     }
     if writer:
         write_outputs(out_dir, rows, names, meta, plot_metric, spec)
-    return rows
+    return (rows, meta) if return_meta else rows
 
 
 def _best(rows, metric):

@@ -394,10 +394,15 @@ class SCMModel:
             "j": np.asarray(state.j),
         }
 
+    def counters(self, state: SCMState) -> dict:
+        """The :meth:`diagnostics` counts as arrays, traceable (``jax.jit``/``vmap``: a batched
+        state gives one count per world); sweeps use it to flag worlds that left the grid."""
+        return {"scm_overflow": state.overflow, "scm_off_grid": state.off_grid}
+
     def diagnostics(self, state: SCMState) -> dict:
         """Counts that must be 0 for a valid run: body-steps whose footprint left its window
         (``overflow``: raise ``terrain.scm.window``) or the grid (``off_grid``)."""
-        return {"scm_overflow": int(state.overflow), "scm_off_grid": int(state.off_grid)}
+        return {k: int(v) for k, v in self.counters(state).items()}
 
     def extent(self):
         """(x_min, x_max, y_min, y_max) of the node grid, for plots."""
