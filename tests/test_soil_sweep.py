@@ -1,0 +1,46 @@
+"""experiments/soil_sweep.py in its quick configuration, shrunk to 2 x 1 x 2 variants and 1 s:
+finite displacement per cycle for every variant, one CSV row per variant in grid order, the
+JSON summary written last and its statistics matching the rows."""
+
+import importlib.util
+import json
+import os
+
+import numpy as np
+
+from cobrax.sweep import read_csv
+
+_PATH = os.path.join(os.path.dirname(__file__), "..", "experiments", "soil_sweep.py")
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("soil_sweep", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_quick_soil_sweep_writes_one_row_per_variant(tmp_path):
+    ss = _module()
+    grid = {ss.AMP: [15.0, 30.0], ss.KPHI: [5e4], ss.PHI: [22.0, 34.0]}
+    res = ss.soil_sweep(
+        quick=True, out=str(tmp_path), grid=grid, sets=["sim.duration=1.0"], progress=False,
+        command="test",
+    )  # fmt: skip
+    rows = res["rows"]
+    assert len(rows) == 4
+    d = np.array([r["displacement_per_cycle"] for r in rows], float)
+    assert np.all(np.isfinite(d)) and np.all(d > 0), d
+    assert not any(r["diverged"] for r in rows), [r["divergence_reason"] for r in rows]
+    assert all(np.isfinite(r["max_penetration"]) and r["max_penetration"] > 0 for r in rows)
+    csv_rows = read_csv(tmp_path / "soil_sweep.csv")
+    assert [r["variant"] for r in csv_rows] == [0, 1, 2, 3]
+    np.testing.assert_allclose([r[ss.AMP] for r in csv_rows], [15, 15, 30, 30])
+    np.testing.assert_allclose([r[ss.PHI] for r in csv_rows], [22, 34, 22, 34])
+    np.testing.assert_allclose([r["displacement_per_cycle"] for r in csv_rows], d, rtol=1e-6)
+    for f in ("soil_sweep.png", "soil_sweep_sinkage.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    meta = json.loads((tmp_path / "soil_sweep.json").read_text())
+    assert meta["n_variants"] == 4 and meta["grid_shape"] == [2, 1, 2]
+    assert meta["metrics"]["displacement_per_cycle"]["max"] == float(d.max())
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
