@@ -1,6 +1,7 @@
 """experiments/soil_sweep.py in its quick configuration, shrunk to 2 x 1 x 2 variants and 1 s:
 finite displacement per cycle for every variant, one CSV row per variant in grid order, the
-JSON summary written last and its statistics matching the rows."""
+JSON summary written last and its statistics matching the rows. And a sweep flags SCM worlds
+whose footprint left the grid."""
 
 import importlib.util
 import json
@@ -44,3 +45,21 @@ def test_quick_soil_sweep_writes_one_row_per_variant(tmp_path):
     assert meta["n_variants"] == 4 and meta["grid_shape"] == [2, 1, 2]
     assert meta["metrics"]["displacement_per_cycle"]["max"] == float(d.max())
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
+
+
+def test_sweep_flags_worlds_off_the_scm_grid():
+    """The robot (head at x = 0, tail at x ≈ 1.6 m) on a grid ending at x = 0.6 m: its tail links
+    are off the grid, so every world is flagged by the SCM counters (``run_sweep`` reads
+    ``SCMGround.counters`` of the final state) even though nothing blows up."""
+    from cobrax.config import load_config
+    from cobrax.simulate import make_simulation
+    from cobrax.sweep import run_sweep
+
+    sets = ["sim.duration=0.2", "sim.log_rate=50", "gait.t_settle=0.1", "gait.t_ramp=0.1",
+            "terrain.scm={soil: seed_sand, size: [1.2, 0.8], center: [0.0, 0.0], spacing: 0.04, "
+            "window: 8, bulldozing: {enabled: false}}"]  # fmt: skip
+    sim = make_simulation(load_config("configs/sidewinding_scm.yaml", sets))
+    rows = run_sweep(sim, {"ground.soil.phi_deg": [22.0, 34.0]}, progress=False)
+    assert all(r["diverged"] for r in rows)
+    assert all("scm_off_grid" in r["divergence_reason"] for r in rows), rows[0]
+    assert all(np.isfinite(r["net_displacement_xy"]) for r in rows)
