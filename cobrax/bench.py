@@ -78,11 +78,14 @@ def time_call(fn: Callable, args: tuple, repeats: int) -> tuple[float, float]:
     return first, float(np.median(ts))
 
 
-def simulation_for(terrain: str, duration: float, config: str = DEFAULT_CONFIG, log_rate=100):
-    """The benchmark's Simulation: Gait 1 at 0.4 Hz from t = 0 (0.2 s ramp), float32."""
+def simulation_for(
+    terrain: str, duration: float, config: str = DEFAULT_CONFIG, log_rate=100, sets=()
+):
+    """The benchmark's Simulation: Gait 1 at 0.4 Hz from t = 0 (0.2 s ramp), float32; ``sets``:
+    extra config overrides (``key=value``) applied last."""
     if terrain not in TERRAINS or terrain == "native":
         raise ValueError(f"terrain must be one of {TERRAINS[:-1]}, got {terrain!r}")
-    sets = [
+    base = [
         "gait.t_settle=0",
         "gait.t_ramp=0.2",
         f"sim.duration={duration}",
@@ -91,10 +94,10 @@ def simulation_for(terrain: str, duration: float, config: str = DEFAULT_CONFIG, 
         "output.plot=false",
     ]
     if terrain == "scm":
-        sets = [SCM_TERRAIN, "terrain.model=scm"] + sets
+        base = [SCM_TERRAIN, "terrain.model=scm"] + base
     elif terrain != "none":
-        sets = [f"terrain.model={terrain}"] + sets
-    s = make_simulation(load_config(config, sets))
+        base = [f"terrain.model={terrain}"] + base
+    s = make_simulation(load_config(config, base + list(sets)))
     if terrain == "none":
         s = s._replace(sim=dataclasses.replace(s.sim, ground=NoGround()))
     return s
@@ -105,11 +108,11 @@ def _variants(s, terrain: str, batch: int):
     return make_batch(s.params, {path: np.linspace(lo, hi, batch)})
 
 
-def throughput(terrain: str, batch: int, steps: int, repeats: int = 3, config=DEFAULT_CONFIG):
+def throughput(terrain, batch, steps, repeats=3, config=DEFAULT_CONFIG, sets=()):
     """env-steps/s of ``batch`` worlds for ``steps`` steps (dt = 1 ms)."""
     if terrain == "native":
         return native_throughput(batch, steps, repeats, config)
-    s = simulation_for(terrain, steps * 1e-3, config)
+    s = simulation_for(terrain, steps * 1e-3, config, sets=sets)
     params, axes = _variants(s, terrain, batch)
     fn = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0)[1].xpos)
     first, dt = time_call(fn, (params,), repeats)
@@ -219,9 +222,9 @@ def _grad_programs(s, terrain: str, batch: int, checkpoint):
     return fwd, vg, (theta, params)
 
 
-def gradient_cost(terrain, batch, duration=5.0, checkpoint=False, repeats=2, config=None):
+def gradient_cost(terrain, batch, duration=5.0, checkpoint=False, repeats=2, config=None, sets=()):
     """Forward vs value-and-gradient wall time of a ``duration`` rollout, and memory."""
-    s = simulation_for(terrain, duration, config or DEFAULT_CONFIG)
+    s = simulation_for(terrain, duration, config or DEFAULT_CONFIG, sets=sets)
     fwd, vg, args = _grad_programs(s, terrain, batch, checkpoint)
     t0 = time.perf_counter()
     vg_c = vg.lower(*args).compile()
@@ -247,11 +250,11 @@ def gradient_cost(terrain, batch, duration=5.0, checkpoint=False, repeats=2, con
     return r
 
 
-def memory_vs_horizon(terrain, horizons, checkpoints, batch=1, config=None) -> list[dict]:
+def memory_vs_horizon(terrain, horizons, checkpoints, batch=1, config=None, sets=()):
     """Compiled memory per variant of the value-and-gradient program (compile only)."""
     rows = []
     for h in horizons:
-        s = simulation_for(terrain, h, config or DEFAULT_CONFIG)
+        s = simulation_for(terrain, h, config or DEFAULT_CONFIG, sets=sets)
         for ck in checkpoints:
             _, vg, args = _grad_programs(s, terrain, batch, ck)
             t0 = time.perf_counter()
@@ -339,6 +342,7 @@ def run_bench(
     horizons: Sequence[float] = (),
     horizon_checkpoints: Sequence = (False, True, "sqrt"),
     config: str = DEFAULT_CONFIG,
+    sets: Sequence[str] = (),
     log: Callable[[str], None] = print,
 ) -> dict:
     """Run the suite; write ``out`` (JSON) after every case and ``out``'s .png plot."""
@@ -348,7 +352,7 @@ def run_bench(
         if t not in TERRAINS:
             raise ValueError(f"unknown terrain {t!r}; choose from {TERRAINS}")
     meta = device_meta()
-    res = {**meta, "throughput": [], "gradient": [], "memory_vs_horizon": []}
+    res = {**meta, "sets": list(sets), "throughput": [], "gradient": [], "memory_vs_horizon": []}
 
     def save():
         write_json(out, res)
@@ -358,7 +362,7 @@ def run_bench(
         n = scm_steps if (terrain == "scm" and scm_steps) else steps
         for b in bs:
             try:
-                r = throughput(terrain, b, n, repeats, config)
+                r = throughput(terrain, b, n, repeats, config, sets)
             except Exception as e:  # noqa: BLE001  (out of memory at a large batch: record it)
                 r = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
             r = {"terrain": terrain, "batch": b, "steps": n, **r}
@@ -368,7 +372,7 @@ def run_bench(
     for terrain in grad_terrains:
         for ck in grad_checkpoints:
             try:
-                r = gradient_cost(terrain, grad_batch, grad_duration, ck, config=config)
+                r = gradient_cost(terrain, grad_batch, grad_duration, ck, config=config, sets=sets)
             except Exception as e:  # noqa: BLE001
                 r = {"checkpoint": ck, "error": f"{type(e).__name__}: {str(e)[:300]}"}
             r = {"terrain": terrain, "batch": grad_batch, **r}
@@ -378,7 +382,7 @@ def run_bench(
     if horizons:
         t = grad_terrains[0] if grad_terrains else "rigid"
         try:
-            rows = memory_vs_horizon(t, horizons, horizon_checkpoints, config=config)
+            rows = memory_vs_horizon(t, horizons, horizon_checkpoints, config=config, sets=sets)
         except Exception as e:  # noqa: BLE001
             rows = [{"error": f"{type(e).__name__}: {str(e)[:300]}"}]
         res["memory_vs_horizon"] = rows

@@ -150,6 +150,7 @@ def _bench(args):
         horizons=args.horizons,
         horizon_checkpoints=args.horizon_checkpoints,
         config=args.config,
+        sets=args.set or [],
     )
     print(f"results in {out} (+ plot {out.rsplit('.', 1)[0]}.png)")
     return 0
@@ -220,6 +221,7 @@ def build_parser():
     b.add_argument("--horizons", type=_csv(float), default=[], help="memory-vs-horizon seconds")
     b.add_argument("--horizon-checkpoints", type=_checkpoints, default=[False, True, "sqrt"])
     b.add_argument("--config", default="configs/sidewinding_rigid.yaml")
+    b.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
     b.add_argument("--out", help="JSON path (default benchmarks/results/bench_<card>.json)")
     b.set_defaults(fn=_bench)
     return p

@@ -1,0 +1,101 @@
+"""Wall time to calibrate soil parameters from a recorded head trajectory (issue: calibration).
+
+    python benchmarks/bench_calibrate.py --starts 256 --duration 5 --out DIR      # GPU case
+    python benchmarks/bench_calibrate.py --starts 2 --duration 1 --steps 2 --out DIR  # smoke
+
+A synthetic 30 Hz VIO-like recording (2 mm noise, random start frame) of Gait 1 on SCM seed
+sand with hidden soil parameters, then ``cobrax.calibrate.calibrate`` of (K_φ, n, c, φ, k) with
+``--starts`` multi-starts (vmapped), Levenberg–Marquardt on the forward-mode Jacobian, float32.
+The grid covers the trajectory (``--size``, 2 cm nodes, bulldozing on). Reports the compile
+time (first iteration) and the wall time of the whole fit, and the estimate vs the truth, in
+``DIR/bench_calibrate.json`` (written atomically) beside the calibration report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cobrax.bench import device_meta  # noqa: E402
+from cobrax.calibrate import calibrate, head_positions, prepare_target  # noqa: E402
+from cobrax.config import load_config  # noqa: E402
+from cobrax.io import write_json  # noqa: E402
+from cobrax.recording import synthesize  # noqa: E402
+from cobrax.reparam import resolve  # noqa: E402
+from cobrax.simulate import make_simulation  # noqa: E402
+
+PARAMS = "kphi,n,c,phi,k"
+TRUTH = [0.065e6, 0.7, 40.0, 31.0, 0.03]  # seed sand nominal: 0.05e6, 0.6, 25, 28, 0.04
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--starts", type=int, default=256)
+    ap.add_argument("--duration", type=float, default=5.0, help="seconds of sidewinding")
+    ap.add_argument("--steps", type=int, default=10, help="LM iterations")
+    ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
+    ap.add_argument("--center", default="0.85,0.6")
+    ap.add_argument("--noise", type=float, default=0.002)
+    ap.add_argument("--out", default="runs/bench_calibrate")
+    a = ap.parse_args(argv)
+    sx, sy = (float(v) for v in a.size.split(","))
+    cx, cy = (float(v) for v in a.center.split(","))
+    over = [
+        f"terrain.scm.size=[{sx}, {sy}]",
+        f"terrain.scm.center=[{cx}, {cy}]",
+        "gait.t_settle=0.0",
+        "gait.t_ramp=0.5",
+        f"sim.duration={a.duration}",
+        "sim.log_rate=50",
+        "sim.dtype=float32",
+        "output.plot=false",
+    ]
+    sim = make_simulation(load_config("configs/sidewinding_scm.yaml", over))
+    pset = resolve(PARAMS, sim.params.ground)
+    truth = np.asarray(TRUTH, np.float64)
+    p = sim.params._replace(ground=pset.apply(sim.params.ground, truth))
+    t0 = time.perf_counter()
+    head = np.asarray(jax.jit(lambda x: head_positions(sim, x))(p))
+    t_truth = time.perf_counter() - t0
+    t = np.arange(head.shape[0]) * sim.sim.log_every * sim.sim.dt
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (head.shape[0], 1))
+    rec = synthesize(t, head, quat, rate_hz=30.0, noise_sigma=a.noise, seed=1)
+    t0 = time.perf_counter()
+    res = calibrate(
+        [prepare_target(sim, rec)], PARAMS, starts=a.starts, steps=a.steps, optimizer="lm",
+        out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    out = {
+        **device_meta(),
+        "case": "SCM seed sand, Gait 1 0.4 Hz, forward-mode LM",
+        "params": pset.names,
+        "truth": dict(zip(pset.names, truth.tolist())),
+        "fit": res.as_dict(),
+        "rel_error": {n: float(abs(v / tv - 1)) for n, v, tv in zip(pset.names, res.theta, truth)},
+        "identifiable": dict(zip(pset.names, np.asarray(res.identifiable).tolist())),
+        "starts": a.starts,
+        "lm_iterations": a.steps,
+        "duration_s": a.duration,
+        "grid_size_m": [sx, sy],
+        "recording_rate_hz": 30.0,
+        "noise_m": a.noise,
+        "truth_rollout_s": t_truth,
+        "calibrate_wall_s": wall,
+        "calibrate_reported_wall_s": res.wall_time_s,
+        "best_rmse_m": res.report.get("best_rmse_m"),
+        "loss_first_last": [float(np.min(res.history[0])), float(np.min(res.history[-1]))],
+    }
+    write_json(os.path.join(a.out, "bench_calibrate.json"), out)
+    print({k: out[k] for k in ("device", "starts", "calibrate_wall_s", "fit", "rel_error")})
+
+
+if __name__ == "__main__":
+    main()
