@@ -33,6 +33,8 @@ import math
 
 import jax.numpy as jnp
 
+from cobrax.soil import windows
+
 
 def dilate4(m):
     """4-neighbour dilation of boolean masks (..., R, C) (nodes outside count as False)."""
@@ -40,14 +42,11 @@ def dilate4(m):
     return m | p[..., :-2, 1:-1] | p[..., 2:, 1:-1] | p[..., 1:-1, :-2] | p[..., 1:-1, 2:]
 
 
-def _idx(origin, size, nx, ny):
+def _valid(origin, size, nx, ny):
+    """(nb, size, size) True where window node (origin + (row, col)) lies inside the grid."""
     r = origin[:, 1, None] + jnp.arange(size)
     c = origin[:, 0, None] + jnp.arange(size)
-    valid = ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
-    n = origin.shape[0]
-    R = jnp.broadcast_to(jnp.clip(r, 0, ny - 1)[:, :, None], (n, size, size))
-    C = jnp.broadcast_to(jnp.clip(c, 0, nx - 1)[:, None, :], (n, size, size))
-    return R, C, valid, r, c
+    return ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
 
 
 def edge_ownership(dor, size):
@@ -77,8 +76,8 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     Q = rings + 1
     Wd = window + 2 * P
     dor = origin - P
-    Re, Ce, ve, _, _ = _idx(dor - Q, Wd + 2 * Q, nx, ny)
-    T_e = (sigma[Re, Ce] > 0) & ve
+    ve = _valid(dor - Q, Wd + 2 * Q, nx, ny)
+    T_e = (windows.gather(sigma, dor - Q, Wd + 2 * Q) > 0) & ve
     B_e = dilate4(T_e) & ~T_e & ve
     D_e = B_e
     for _ in range(rings):
@@ -86,15 +85,14 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     D_e = D_e & ~T_e & ve
     crop = (slice(None), slice(Q, Q + Wd), slice(Q, Q + Wd))
     D, T, valid = D_e[crop], T_e[crop], ve[crop]
-    Rd, Cd = Re[crop], Ce[crop]
 
     Tb = jnp.zeros(T.shape, bool).at[:, P : P + window, P : P + window].set(touched_core)
     Bb = dilate4(Tb) & ~T & valid
     nB = jnp.sum(Bb, axis=(1, 2))
     rise = flow_factor * dsp_sum / jnp.maximum(nB, 1).astype(level.dtype)
     dh = jnp.where(Bb, rise[:, None, None], 0.0)
-    level = level.at[Rd, Cd].add(dh)
-    level0 = level0.at[Rd, Cd].add(dh)
+    level = windows.add(level, dor, dh)
+    level0 = windows.add(level0, dor, dh)
 
     own_h, own_v = edge_ownership(dor, Wd)
     free = valid & ~T
@@ -102,7 +100,7 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     act_v = own_v & free[:, :-1, :] & free[:, 1:, :] & (D[:, :-1, :] | D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
     for _ in range(iterations):
-        h = level[Rd, Cd]
+        h = windows.gather(level, dor, Wd)
         dyh = h[:, :, :-1] - h[:, :, 1:]
         fh = jnp.where(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0, 0.0)
         dyv = h[:, :-1, :] - h[:, 1:, :]
@@ -110,6 +108,6 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
         delta = jnp.zeros_like(h)
         delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
         delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
-        level = level.at[Rd, Cd].add(delta)
-        level0 = level0.at[Rd, Cd].add(delta)
+        level = windows.add(level, dor, delta)
+        level0 = windows.add(level0, dor, delta)
     return level, level0

@@ -78,6 +78,7 @@ from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
 from cobrax.contact.ground import Surface, SurfaceParams, make_surface
 from cobrax.mathx import safe_norm, safe_pow
 from cobrax.soil import bulldozing as bz
+from cobrax.soil import windows
 from cobrax.soil.config import SCMConfig
 from cobrax.soil.params import FIELDS, SoilParams, check_soil_values, get_preset
 from cobrax.soil.raycast import KINDS, MISS, footprint_aabb, in_window, ray_body
@@ -264,13 +265,6 @@ class SCMModel:
         oy = jnp.clip(jc - (W - 1) // 2, 0, self.ny - W)
         return jnp.stack([ox, oy], axis=-1)
 
-    def _window_idx(self, origin, size):
-        r = origin[:, 1, None] + jnp.arange(size)
-        c = origin[:, 0, None] + jnp.arange(size)
-        return jnp.broadcast_to(r[:, :, None], (len(origin), size, size)), jnp.broadcast_to(
-            c[:, None, :], (len(origin), size, size)
-        )
-
     def _rays(self, xy, kin, shape, half_extents, level):
         """Lowest hit z of every body for every window node: (nbody_hit, nwin, W, W), windowed."""
         z = []
@@ -291,9 +285,16 @@ class SCMModel:
         if half_extents is None:
             half_extents = jnp.zeros((nb, 3), dtype)
         origin = self._origins(kin.center)
-        R, C = self._window_idx(origin, W)
-        lev, lev0 = state.level[R, C], state.level0[R, C]
-        xy = jnp.stack([self.x0 + C.astype(dtype) * d, self.y0 + R.astype(dtype) * d], axis=-1)
+
+        def win(a):
+            return windows.gather(a, origin, W, in_grid=True)
+
+        lev, lev0 = win(state.level), win(state.level0)
+        sp_w, sy_w, j_w = win(state.sp), win(state.sy), win(state.j)
+        ar = jnp.arange(W, dtype=dtype)
+        X = self.x0 + d * (origin[:, 0, None, None].astype(dtype) + ar[None, None, :])
+        Y = self.y0 + d * (origin[:, 1, None, None].astype(dtype) + ar[None, :, None])
+        xy = jnp.stack(jnp.broadcast_arrays(X, Y), axis=-1)
 
         z_all = self._rays(xy, kin, shape, half_extents, lev)
         z_hit = jnp.min(z_all, axis=0)
@@ -304,7 +305,7 @@ class SCMModel:
 
         soil = params.soil
         if self.spatial_fields:
-            soil = soil._replace(**{f: getattr(soil, f)[R, C] for f in self.spatial_fields})
+            soil = soil._replace(**{f: win(getattr(soil, f)) for f in self.spatial_fields})
 
         _, N = self.surface.height_normal(params.surface, xy)
         p = jnp.concatenate([xy, lev[..., None]], axis=-1)
@@ -315,8 +316,8 @@ class SCMModel:
         vt = safe_norm(vt_vec)
         T = -vt_vec / jnp.where(vt > 0, vt, 1.0)[..., None]
 
-        res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, state.sp[R, C],
-                       state.sy[R, C], state.j[R, C], N[..., 2], vn, vt,
+        res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
+                       N[..., 2], vn, vt,
                        patch.oob[:, None, None], dt, self.sharpness)  # fmt: skip
         Ac = d * d
         F = Ac * (res.sigma[..., None] * N + res.tau[..., None] * T)
@@ -327,15 +328,14 @@ class SCMModel:
         touched = res.sigma > 0  # Chrono's bulldozing "touched" test (damping included)
 
         def add(a, new, old):
-            return a.at[R, C].add(new - old)
+            return windows.add(a, origin, new - old, in_grid=True)
 
         level = add(state.level, res.level, lev)
-        sp = add(state.sp, res.sp, state.sp[R, C])
-        sy = add(state.sy, res.sy, state.sy[R, C])
-        j = add(state.j, res.j, state.j[R, C])
-        Rp, Cp = self._window_idx(state.origin, W)
-        sigma = state.sigma.at[Rp, Cp].set(0.0).at[R, C].add(res.sigma)
-        tau = state.tau.at[Rp, Cp].set(0.0).at[R, C].add(res.tau)
+        sp = add(state.sp, res.sp, sp_w)
+        sy = add(state.sy, res.sy, sy_w)
+        j = add(state.j, res.j, j_w)
+        sigma = windows.add(windows.set_zero(state.sigma, state.origin, W), origin, res.sigma, True)
+        tau = windows.add(windows.set_zero(state.tau, state.origin, W), origin, res.tau, True)
 
         # Overflow: footprint outside the window / grid while within test height of the soil.
         over = jnp.zeros((), jnp.int32)
@@ -357,7 +357,7 @@ class SCMModel:
 
         level0 = state.level0
         if self.bulldozing:
-            dsp = jnp.where(touched, res.sp - state.sp[R, C], 0.0)
+            dsp = jnp.where(touched, res.sp - sp_w, 0.0)
             level, level0 = bz.bulldoze(
                 level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
