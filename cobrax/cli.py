@@ -1,5 +1,5 @@
-"""Command line: ``cobrax simulate|export-model ...``. Errors in input exit with status 2 and one
-message naming the field; nothing is written."""
+"""Command line: ``cobrax simulate|export-model|render ...``. Errors in input exit with status 2
+and one message naming the field; nothing is written."""
 
 from __future__ import annotations
 
@@ -111,6 +111,29 @@ def _sweep(args):
     return 0
 
 
+def _render(args):
+    from cobrax.render import GLUnavailable, render_run
+
+    try:
+        r = render_run(
+            args.run_dir,
+            args.out,
+            fps=args.fps,
+            width=args.width,
+            height=args.height,
+            start=args.start,
+            end=args.end,
+        )
+    except GLUnavailable as e:
+        print(f"cobrax: error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {r['frames']} frames ({r['t_range'][0]:g}-{r['t_range'][1]:g} s, {r['fps']:g} fps, "
+        f"{r['size'][0]}x{r['size'][1]}) to {r['path']} ({r['bytes'] / 1e6:.2f} MB)"
+    )
+    return 0
+
+
 def _csv(kind):
     def parse(text):
         try:
@@ -171,6 +194,22 @@ def build_parser():
     e.add_argument("--config", help="config whose robot section to use (default: SPEC values)")
     e.add_argument("--set", action="append", metavar="KEY=VALUE")
     e.set_defaults(fn=_export)
+    r = sub.add_parser(
+        "render",
+        help="render a run directory (robot + terrain) to .gif or .mp4 (MuJoCo offscreen GL)",
+        description="Render RUN_DIR (written by cobrax simulate --out RUN_DIR) with MuJoCo's "
+        "offscreen renderer: the robot from rollout.npz, the ground as a plane or, for SCM, a "
+        "height field that follows the terrain snapshots. MUJOCO_GL selects the GL backend "
+        "(default egl). .mp4 needs imageio or ffmpeg; .gif needs only Pillow.",
+    )
+    r.add_argument("run_dir")
+    r.add_argument("--out", required=True, help="output file, .gif or .mp4")
+    r.add_argument("--fps", type=float, default=15.0)
+    r.add_argument("--width", type=int, default=480)
+    r.add_argument("--height", type=int, default=320)
+    r.add_argument("--start", type=float, help="first frame time in s (default: log start)")
+    r.add_argument("--end", type=float, help="last frame time in s (default: log end)")
+    r.set_defaults(fn=_render)
     from cobrax.calibrate_cli import add_parsers
 
     add_parsers(sub)
