@@ -8,7 +8,8 @@ over the SCM node grid whose elevation follows the soil: at each frame the lates
 snapshot taken at or before that time (``snap_level``, one per rollout segment; the undeformed
 level before the first), or the final level when the run holds no snapshots. Each frame sets
 ``qpos`` from the log (free base = link 0's body origin and orientation, then the joint angles)
-and a camera follows the smoothed centroid of the links, looking across the direction of travel.
+and a camera follows the smoothed centroid of the links, by default from behind and to the left
+of the mean direction of travel, so that the body and its tracks are both in view.
 
 Offscreen GL: ``MUJOCO_GL`` selects the backend (``egl``, ``osmesa`` or ``glfw``); when it is
 unset, ``egl`` is used on Linux. The context is created through the backend's own module, so it
@@ -365,14 +366,17 @@ def render_run(
     height: int = 320,
     start: float | None = None,
     end: float | None = None,
-    distance: float = 2.2,
+    distance: float = 2.4,
     elevation: float = -35.0,
+    azimuth: float = 135.0,
     colors: int = 96,
 ) -> dict:
     """Render ``run_dir`` to ``out_path`` (.gif or .mp4) and return a small report dict
-    (path, frames, fps, size, bytes, terrain). ``start``/``end`` in seconds of simulated time
-    (default: the whole log); the camera (``distance`` m, ``elevation`` deg) follows the robot.
-    Raises RenderError for bad input, GLUnavailable when offscreen GL is missing."""
+        (path, frames, fps, size, bytes, terrain). ``start``/``end`` in seconds of simulated time
+        (default: the whole log). The camera follows the robot's smoothed centroid at ``distance``
+    (m) and ``elevation`` (deg), its azimuth ``azimuth`` deg from the mean direction of travel
+    (90: looking across it, travel to the right; 180: from behind).
+        Raises RenderError for bad input, GLUnavailable when offscreen GL is missing."""
     ext = os.path.splitext(out_path)[1].lower()
     if ext not in (".gif", ".mp4"):
         raise RenderError(f"--out {out_path!r}: expected a .gif or .mp4 file name")
@@ -403,7 +407,7 @@ def render_run(
     r = _Offscreen(model, width, height)
     frames, shown = [], -1
     try:
-        r.cam.azimuth = heading + 90.0
+        r.cam.azimuth = heading + azimuth
         r.cam.elevation = elevation
         r.cam.distance = distance
         for i, tf in zip(idx, times):
