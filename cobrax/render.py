@@ -95,8 +95,6 @@ def gl_available(width: int = 16, height: int = 16) -> tuple[bool, str]:
         r.close()
     except GLUnavailable as e:
         return False, str(e)
-    except mujoco.FatalError as e:
-        return False, f"offscreen GL is unavailable: MuJoCo render setup failed: {e}"
     return True, _backend()
 
 
@@ -110,9 +108,13 @@ class _Offscreen:
         try:
             self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
-        except Exception:
+        except Exception as e:
             self.gl.free()
-            raise
+            raise GLUnavailable(
+                f"offscreen GL is unavailable: a GL context (MUJOCO_GL={_backend()!r}) was "
+                f"created but MuJoCo could not set up rendering in it ({e}); try another "
+                "backend: MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+            ) from e
         self.scene = mujoco.MjvScene(model, maxgeom=2000)
         self.opt = mujoco.MjvOption()
         self.cam = mujoco.MjvCamera()
@@ -295,6 +297,19 @@ def _smooth(x: np.ndarray, t: np.ndarray, tau: float) -> np.ndarray:
     return num / den
 
 
+def _hold_finite(*arrays):
+    """Replace time samples (axis 0) that are not finite in any array by the last finite one
+    (a diverged run renders its last good pose instead of failing)."""
+    ok = np.all([np.isfinite(a.reshape(len(a), -1)).all(axis=1) for a in arrays], axis=0)
+    if ok.all():
+        return arrays
+    if not ok.any():
+        raise RenderError("rollout.npz: no time sample with a finite robot pose")
+    src = np.maximum.accumulate(np.where(ok, np.arange(len(ok)), -1))
+    src = np.where(src < 0, int(np.argmax(ok)), src)
+    return tuple(a[src] for a in arrays)
+
+
 def frame_indices(t: np.ndarray, fps: float, start: float | None, end: float | None):
     """Log indices (nearest sample) of frames at start, start + 1/fps, ... <= end."""
     t0 = float(t[0]) if start is None else float(start)
@@ -388,7 +403,8 @@ def render_run(
     rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
     terrain = terrain_from_run(cfg, a)
     model = mujoco.MjModel.from_xml_string(scene_mjcf(to_mjcf(rcfg), terrain, width, height))
-    t, xpos, xquat, q = (np.asarray(a[k], float) for k in ("t", "xpos", "xquat", "q"))
+    t = np.asarray(a["t"], float)
+    xpos, xquat, q = _hold_finite(*(np.asarray(a[k], float) for k in ("xpos", "xquat", "q")))
     if q.shape[1] != model.nq - 7 or xpos.shape[1] != rcfg.n_links:
         raise RenderError(
             f"{run_dir}/rollout.npz: {xpos.shape[1]} links / {q.shape[1]} joints do not match "

@@ -81,8 +81,9 @@ def _check_frames(frames, n, w=96, h=64):
     for f in frames:
         assert f.shape == (h, w, 3)
         assert f.std() > 5.0, "blank frame"
-    diffs = [np.abs(a - b).mean() for a, b in zip(frames[:-1], frames[1:])]
-    assert max(diffs) > 0.5, f"frames do not change over time: {diffs}"
+    # the robot moves: a visible share of the pixels changes between first and last frame
+    changed = np.mean(np.any(frames[0] != frames[-1], axis=-1))
+    assert changed > 0.02, f"frames do not change over time ({changed:.2%} of pixels differ)"
 
 
 @needs_gl
@@ -133,3 +134,18 @@ def test_no_gl_is_reported(rigid_run, tmp_path, monkeypatch):
     with pytest.raises(GLUnavailable, match="MUJOCO_GL=osmesa"):
         render_run(str(rigid_run), str(tmp_path / "x.gif"), fps=5, width=32, height=32)
     assert not (tmp_path / "x.gif").exists()
+
+
+@needs_gl
+def test_diverged_samples_hold_last_pose(rigid_run, tmp_path):
+    """Non-finite poses (a diverged run) render as the last finite pose instead of failing."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(rigid_run, run)
+    a = io.load_npz(str(run / "rollout.npz"))
+    a["xpos"][10:] = np.nan
+    io.write_npz(str(run / "rollout.npz"), **a)
+    r = render_run(str(run), str(tmp_path / "d.gif"), fps=10, width=96, height=64)
+    assert r["frames"] == 4
+    _check_frames(_frames(tmp_path / "d.gif"), 4)
