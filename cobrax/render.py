@@ -348,7 +348,8 @@ def _write_gif(frames, path: str, fps: float, colors: int) -> None:
         )
 
 
-def _write_mp4(frames, path: str, fps: float) -> None:
+def _mp4_writer(path: str):
+    """(imageio.v3 module or None, ffmpeg path or None); RenderError when neither exists."""
     try:
         import imageio.v3 as iio
     except ImportError:
@@ -359,11 +360,23 @@ def _write_mp4(frames, path: str, fps: float) -> None:
             f"{path}: writing .mp4 needs imageio (with imageio-ffmpeg or pyav) or an ffmpeg "
             "executable on PATH, and neither is available; write a .gif instead (--out FILE.gif)"
         )
+    return iio, ffmpeg
+
+
+def _write_mp4(frames, path: str, fps: float) -> None:
+    iio, ffmpeg = _mp4_writer(path)
     h, w = frames[0].shape[:2]
     with io.atomic_path(path, ".mp4") as tmp:
         if iio is not None:
-            iio.imwrite(tmp, np.stack(frames), fps=fps, extension=".mp4")
-            return
+            try:
+                iio.imwrite(tmp, np.stack(frames), fps=fps, extension=".mp4")
+                return
+            except Exception as e:  # imageio without an mp4 plugin (imageio-ffmpeg / pyav)
+                if ffmpeg is None:
+                    raise RenderError(
+                        f"{path}: imageio could not write .mp4 ({type(e).__name__}: {e}); install "
+                        "imageio-ffmpeg or pyav, or write a .gif instead (--out FILE.gif)"
+                    ) from e
         cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
                "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-", "-pix_fmt", "yuv420p",
                "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-f", "mp4", tmp]  # fmt: skip
@@ -397,6 +410,8 @@ def render_run(
         raise RenderError(f"--out {out_path!r}: expected a .gif or .mp4 file name")
     if not (fps > 0 and width >= 16 and height >= 16):
         raise RenderError(f"fps must be > 0 and width, height >= 16 (got {fps}, {width}, {height})")
+    if ext == ".mp4":
+        _mp4_writer(out_path)  # fail before rendering, not after
     cfg, a = load_run(run_dir)
     from cobrax.robot import to_mjcf
 

@@ -13,10 +13,15 @@ from PIL import Image
 from cobrax import io
 from cobrax.cli import main
 from cobrax.config import load_config, to_dict
-from cobrax.render import GLUnavailable, RenderError, gl_available, render_run
+from cobrax.render import GLUnavailable, RenderError, _mp4_writer, gl_available, render_run
 from cobrax.simulate import simulate
 
 GL_OK, GL_WHY = gl_available()
+try:
+    _mp4_writer("x.mp4")
+    HAVE_MP4 = True
+except RenderError:
+    HAVE_MP4 = False
 needs_gl = pytest.mark.skipif(
     not GL_OK,
     reason=f"offscreen GL is unavailable on this machine, so no frames can be rendered: {GL_WHY}",
@@ -124,6 +129,9 @@ def test_render_errors(tmp_path, capsys):
     with pytest.raises(RenderError, match="expected a .gif or .mp4"):
         render_run(str(tmp_path), str(tmp_path / "a.avi"))
     assert not (tmp_path / "a.gif").exists()
+    if not HAVE_MP4:
+        assert main(["render", str(tmp_path), "--out", str(tmp_path / "a.mp4")]) == 2
+        assert "write a .gif instead" in capsys.readouterr().err
 
 
 def test_no_gl_is_reported(rigid_run, tmp_path, monkeypatch):
