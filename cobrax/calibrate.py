@@ -61,6 +61,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -214,8 +215,11 @@ def _as_targets(items) -> list[Target]:
 # ----------------------------------------------------------------------------- traced maths
 
 
-def head_positions(simulation: Simulation, params, *, checkpoint: bool | None = None):
-    """(n_log, 3) simulated head positions at the log samples, traceable.
+def head_positions(
+    simulation: Simulation, params, *, checkpoint: bool | None = None, return_final=False
+):
+    """(n_log, 3) simulated head positions at the log samples, traceable (with
+    ``return_final``: and the final SimState).
 
     ``checkpoint=None``: a single ``lax.scan`` over integrator steps emitting only the head
     position of the state at each step's start and keeping every ``log_every``-th (the same
@@ -228,31 +232,48 @@ def head_positions(simulation: Simulation, params, *, checkpoint: bool | None = 
     sim = simulation.sim
     state = sim.init(params, simulation.qpos0)
     if checkpoint is not None:
-        _, log = sim.rollout(params, state, checkpoint=checkpoint)
-        return log.xpos[:, 0]
-    head = sim.robot.link_body[0]
+        final, log = sim.rollout(params, state, checkpoint=checkpoint)
+        xs = log.xpos[:, 0]
+    else:
+        head = sim.robot.link_body[0]
 
-    def body(st, _):
-        new, _, d_now = sim._step(params, st)
-        return new, d_now.xpos[head]
+        def body(st, _):
+            new, _, d_now = sim._step(params, st)
+            return new, d_now.xpos[head]
 
-    _, xs = jax.lax.scan(body, state, None, length=sim.n_steps)
-    return xs[:: sim.log_every]
+        final, xs = jax.lax.scan(body, state, None, length=sim.n_steps)
+        xs = xs[:: sim.log_every]
+    return (xs, final) if return_final else xs
 
 
-def _residual(u, data, statics):
-    """(N,) stacked residual for raw parameters u (P,). ``data``: per-target
-    (base SimParams, index (M,), rec_xyz (M, 3), sqrt weight) pytree."""
+def _ground_flags(simulation: Simulation, final) -> jax.Array:
+    """() int32: the ground model's must-be-zero counters summed (SCM: body-steps whose
+    footprint left its window or the grid); 0 for ground models without counters."""
+    counters = getattr(simulation.sim.ground, "counters", None)
+    if counters is None:
+        return jnp.zeros((), jnp.int32)
+    return sum(jnp.asarray(v, jnp.int32) for v in counters(final.ground).values())
+
+
+def _residual_aux(u, data, statics):
+    """((N,) stacked residual, (T,) ground flags) for raw parameters u (P,). ``data``:
+    per-target (base SimParams, index (M,), rec_xyz (M, 3), sqrt weight) pytree."""
     sims, pset, mode, comps, ck = statics
     theta = pset.to_physical(u)
-    blocks = []
+    blocks, flags = [], []
     for simulation, (base, index, y, sw) in zip(sims, data):
         params = base._replace(ground=pset.apply(base.ground, theta))
-        s = head_positions(simulation, params, checkpoint=ck)[index]
+        s, final = head_positions(simulation, params, checkpoint=ck, return_final=True)
+        s = s[index]
         y = y.astype(s.dtype)
         _, _, aligned, _ = align_jax(s, y, None, mode)
         blocks.append(((aligned - y)[:, comps] * sw).ravel())
-    return jnp.concatenate(blocks)
+        flags.append(_ground_flags(simulation, final))
+    return jnp.concatenate(blocks), jnp.stack(flags)
+
+
+def _residual(u, data, statics):
+    return _residual_aux(u, data, statics)[0]
 
 
 _CACHE: dict = {}
@@ -269,14 +290,18 @@ def _compiled(targets, pset, mode, comps, grad):
     fwd = (sims, pset, mode, comps, None)
 
     def res_jac(u, data):
-        r = _residual(u, data, fwd)
-        return r, jax.jacfwd(_residual)(u, data, fwd)
+        # one primal pass, P tangents (jvp vmapped over the basis): (r, J (N, P), flags (T,))
+        def push(t):
+            return jax.jvp(lambda v: _residual_aux(v, data, fwd), (u,), (t,), has_aux=True)
+
+        r, J, flags = jax.vmap(push, out_axes=(None, 1, None))(jnp.eye(u.shape[0], dtype=u.dtype))
+        return r, J, flags
 
     jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
     if grad == "forward":
 
         def loss_grad(u, data):
-            r, J = jac(u, data)
+            r, J, _ = jac(u, data)
             n = r.shape[-1]
             return jnp.sum(r * r, -1) / n, 2.0 * jnp.einsum("sn,snp->sp", r, J) / n
 
@@ -721,7 +746,7 @@ def calibrate(
     for it in range(done0, end):
         t_it = time.perf_counter()
         if update is None:
-            state = _lm_update(state, *jac(state.u, data))
+            state = _lm_update(state, *jac(state.u, data)[:2])
         else:
             loss, g = loss_grad(state.u, data)
             state = update(state, loss, g)
@@ -741,7 +766,7 @@ def calibrate(
         return None
 
     # final evaluation of every start (one call of the compiled Jacobian function)
-    r_all, Ju_all = jac(state.u, data)
+    r_all, Ju_all, flags_all = jac(state.u, data)
     r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)
@@ -783,6 +808,21 @@ def calibrate(
         pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history,
         targets, settings, wall, float(final[best]),
     )  # fmt: skip
+    flags = np.asarray(flags_all)[best]
+    report["ground_check"] = dict(
+        valid=bool(np.all(flags == 0)),
+        flags_per_target=[int(v) for v in flags],
+        note="ground-model counters that must stay 0 at the best estimate (SCM: body-steps whose "
+        "footprint left its window or the grid); non-zero means the fit used invalid terrain",
+    )
+    if not report["ground_check"]["valid"]:
+        bad = [t.source for t, v in zip(targets, flags) if v]
+        warnings.warn(
+            f"calibration: the best estimate's rollout left the SCM grid or a window for "
+            f"{bad} (counters {flags.tolist()}): enlarge terrain.scm.size/window; the fit is "
+            "flagged invalid in calibration.json (ground_check)",
+            stacklevel=2,
+        )
     res = CalibrationResult(
         pset.names, theta, sigma, sl, interval, ana["identifiable"], theta_starts, final, best,
         history, theta0, ana, r_all[best], fitted, wall, report,

@@ -79,6 +79,7 @@ def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
         assert abs(est[k] / TRUTH[j] - 1) < 0.05, (k, est[k], TRUTH[j])
         assert res.identifiable[j]
     assert res.report["best_rmse_m"] < 1e-5
+    assert res.report["ground_check"] == {**res.report["ground_check"], "valid": True}
     ident = res.report["identifiability"]
     for k in WEAK:
         assert not res.identifiable[res.names.index(k)], k
