@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from cobrax.batch import get_leaf, set_leaf
 from cobrax.config import load_config
@@ -75,3 +76,22 @@ def test_grad_compliant(x64):
         1e-6,
         1e-4,
     )
+
+
+@pytest.mark.parametrize("terrain", ["rigid", "compliant"])
+def test_grad_of_a_step_from_rest_is_finite(terrain):
+    """At exact rest (t = 0, zero tangential velocity) the slip speed |u_t| is at its
+    non-differentiable point; its gradient must be finite for every ground parameter, the
+    surface normal included (a plain sqrt gave NaN there)."""
+    from cobrax.bench import simulation_for
+
+    s = simulation_for(terrain, 0.01)
+    st = s.sim.init(s.params, s.qpos0)
+
+    def f(ground):
+        _, out = s.sim.step(s.params._replace(ground=ground), st)
+        return jnp.sum(out.wrench)
+
+    g = jax.jit(jax.grad(f))(s.params.ground)
+    for path, x in jax.tree_util.tree_leaves_with_path(g):
+        assert np.all(np.isfinite(np.asarray(x))), jax.tree_util.keystr(path)

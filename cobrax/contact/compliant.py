@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from cobrax.contact.base import Kinematics, LinkShape
 from cobrax.contact.ground import Surface, SurfaceParams
 from cobrax.contact.points import contact_points, link_output
+from cobrax.mathx import safe_norm
 
 
 class CompliantParams(NamedTuple):
@@ -66,7 +67,7 @@ def compliant_point_forces(
     cap = params.mu * f_N
     prop_sq = jnp.sum(f_prop * f_prop, axis=-1)
     stick = touching & (prop_sq <= cap * cap)
-    speed = jnp.sqrt(jnp.sum(u_T * u_T, axis=-1))
+    speed = safe_norm(u_T)  # plain sqrt: NaN gradient at exact rest (t = 0)
     floor = jnp.maximum(speed, params.eps_v)
     if implicit:
         floor = floor + cap * dt / m_e

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from cobrax.contact.base import Kinematics, LinkShape
 from cobrax.contact.ground import Surface, SurfaceParams
 from cobrax.contact.points import contact_points, link_output
-from cobrax.mathx import smoothstep
+from cobrax.mathx import safe_norm, smoothstep
 
 
 class RigidParams(NamedTuple):
@@ -71,7 +71,7 @@ def rigid_point_forces(
     s = smoothstep(d, params.w)
     denom_n = 1.0 + s * b * dt / m_e if implicit else 1.0
     f_n = jnp.maximum(s * (k * d + b * ddot) / denom_n, 0.0)
-    speed = jnp.sqrt(jnp.sum(u_t * u_t, axis=-1))
+    speed = safe_norm(u_t)  # plain sqrt: NaN gradient at exact rest (t = 0)
     gs = friction_slope(params.mu_s, params.mu_d, params.v_crit, speed)
     denom_t = 1.0 + gs * f_n * dt / m_e if implicit else 1.0
     f_t = -(gs * f_n / denom_t)[..., None] * u_t
