@@ -327,6 +327,34 @@ def plot_throughput(rows: Sequence[dict], path: str, title: str = "") -> None:
     plt.close(fig)
 
 
+def plot_memory(rows: Sequence[dict], path: str, title: str = "") -> None:
+    """Compiled memory per variant of the gradient program vs horizon, per checkpoint schedule."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    names = {False: "none (flat scan)", True: "per log interval", "sqrt": "√ schedule"}
+    for ck, label in names.items():
+        pts = sorted(
+            (r["duration_s"], r["total_bytes_per_variant"] / 2**20)
+            for r in rows
+            if r.get("checkpoint") == ck and "total_bytes_per_variant" in r
+        )
+        if pts:
+            h, m = zip(*pts, strict=True)
+            ax.loglog(h, m, marker="o", label=label)
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel("MiB per variant (value and gradient)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
 def run_bench(
     out: str,
     terrains: Sequence[str] = ("rigid", "compliant", "native"),
@@ -389,7 +417,13 @@ def run_bench(
         for r in rows:
             log(json.dumps(r))
         save()
-    if res["throughput"]:
+    if res["memory_vs_horizon"]:
+        plot_memory(
+            res["memory_vs_horizon"],
+            os.path.splitext(out)[0] + "_memory.png",
+            f"{meta['device']} · float32 · gradient memory",
+        )
+    if len({r["batch"] for r in res["throughput"]}) > 1:
         plot_throughput(
             res["throughput"],
             os.path.splitext(out)[0] + ".png",
