@@ -175,7 +175,12 @@ def _bench(args):
         config=args.config,
         sets=args.set or [],
     )
-    print(f"results in {out} (+ plot {out.rsplit('.', 1)[0]}.png)")
+    import os
+
+    plots = [
+        p for p in (out.rsplit(".", 1)[0] + x for x in (".png", "_memory.png")) if os.path.exists(p)
+    ]
+    print(f"results in {out}" + (f" (plots: {', '.join(plots)})" if plots else ""))
     return 0
 
 
