@@ -20,14 +20,12 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cobrax.bench import device_meta  # noqa: E402
-from cobrax.calibrate import calibrate, head_positions, prepare_target  # noqa: E402
+from cobrax.calibrate import calibrate, prepare_target, synthetic_recording  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
 from cobrax.io import write_json  # noqa: E402
-from cobrax.recording import synthesize  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
@@ -60,13 +58,9 @@ def main(argv=None):
     sim = make_simulation(load_config("configs/sidewinding_scm.yaml", over))
     pset = resolve(PARAMS, sim.params.ground)
     truth = np.asarray(TRUTH, np.float64)
-    p = sim.params._replace(ground=pset.apply(sim.params.ground, truth))
     t0 = time.perf_counter()
-    head = np.asarray(jax.jit(lambda x: head_positions(sim, x))(p))
+    rec = synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=a.noise, seed=1)
     t_truth = time.perf_counter() - t0
-    t = np.arange(head.shape[0]) * sim.sim.log_every * sim.sim.dt
-    quat = np.tile([1.0, 0.0, 0.0, 0.0], (head.shape[0], 1))
-    rec = synthesize(t, head, quat, rate_hz=30.0, noise_sigma=a.noise, seed=1)
     t0 = time.perf_counter()
     res = calibrate(
         [prepare_target(sim, rec)], PARAMS, starts=a.starts, steps=a.steps, optimizer="lm",

@@ -74,7 +74,14 @@ import optax
 from cobrax import io
 from cobrax.align import align_jax
 from cobrax.config import to_dict
-from cobrax.recording import RecordingError, Trajectory, check_quality, read_trajectory, resample
+from cobrax.recording import (
+    RecordingError,
+    Trajectory,
+    check_quality,
+    read_trajectory,
+    resample,
+    synthesize,
+)
 from cobrax.reparam import describe, resolve
 from cobrax.simulate import Simulation
 
@@ -244,6 +251,38 @@ def head_positions(
         final, xs = jax.lax.scan(body, state, None, length=sim.n_steps)
         xs = xs[:: sim.log_every]
     return (xs, final) if return_final else xs
+
+
+def synthetic_recording(
+    simulation: Simulation,
+    param_names,
+    truth,
+    *,
+    rate_hz: float,
+    noise_sigma: float = 0.0,
+    drift_rate: float = 0.0,
+    seed: int = 0,
+    source: str = "synthetic",
+) -> Trajectory:
+    """A recording of ``simulation`` run with hidden values ``truth`` (P,) of ``param_names``
+    (:mod:`cobrax.reparam` names), sampled at ``rate_hz`` in a random start frame with noise and
+    drift (:func:`cobrax.recording.synthesize`): the test bench for :func:`calibrate`."""
+    pset = resolve(param_names, simulation.params.ground)
+    params = simulation.params._replace(
+        ground=pset.apply(simulation.params.ground, np.asarray(truth, np.float64))
+    )
+    sim = simulation.sim
+    _, log = jax.jit(sim.rollout)(params, sim.init(params, simulation.qpos0))
+    return synthesize(
+        np.asarray(log.t, np.float64),
+        np.asarray(log.xpos[:, 0], np.float64),
+        np.asarray(log.xquat[:, 0], np.float64),
+        rate_hz=rate_hz,
+        noise_sigma=noise_sigma,
+        drift_rate=drift_rate,
+        seed=seed,
+        source=source,
+    )
 
 
 def _ground_flags(simulation: Simulation, final) -> jax.Array:

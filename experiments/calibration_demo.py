@@ -26,9 +26,8 @@ import jax
 import numpy as np
 
 import cobrax  # noqa: F401
-from cobrax.calibrate import calibrate, head_positions, prepare_target
+from cobrax.calibrate import calibrate, prepare_target, synthetic_recording
 from cobrax.config import load_config
-from cobrax.recording import synthesize
 from cobrax.reparam import resolve
 from cobrax.simulate import make_simulation
 
@@ -51,6 +50,7 @@ CASES = {
             "sim.dt=1e-3",
             "sim.log_rate=50",
             "terrain.scm.size=[2.4, 1.0]",
+            "terrain.scm.center=[0.8, 0.3]",  # the robot spans x = -0.05 .. 1.6 m
             "terrain.scm.spacing=0.04",
             "terrain.scm.window=8",
             "terrain.scm.bulldozing.enabled=false",
@@ -76,13 +76,9 @@ def main(argv=None):
     sim = make_simulation(load_config(case["config"], over))
     pset = resolve(case["params"], sim.params.ground)
     truth = np.asarray(case["truth"], np.float64)
-    p = sim.params._replace(ground=pset.apply(sim.params.ground, truth))
     t0 = time.perf_counter()
-    head = np.asarray(jax.jit(lambda x: head_positions(sim, x))(p))
+    rec = synthetic_recording(sim, case["params"], truth, rate_hz=50.0, noise_sigma=a.noise, seed=1)
     t_truth = time.perf_counter() - t0
-    t = np.arange(head.shape[0]) * sim.sim.log_every * sim.sim.dt
-    quat = np.tile([1.0, 0.0, 0.0, 0.0], (head.shape[0], 1))
-    rec = synthesize(t, head, quat, rate_hz=50.0, noise_sigma=a.noise, seed=1)
     out_dir = os.path.join(a.out, a.case + ("_quick" if a.quick else ""))
     if os.path.isdir(os.path.join(out_dir, "checkpoints")):
         import shutil
@@ -109,7 +105,7 @@ def main(argv=None):
         ],
         best_rmse_m=rep["best_rmse_m"],
         noise_m=a.noise,
-        head_displacement_m=(head[-1] - head[0]).tolist(),
+        head_net_displacement_m=float(np.linalg.norm(rec.pos[-1] - rec.pos[0])),
         truth_rollout_s=t_truth,
         calibrate_wall_s=res.wall_time_s,
         steps=case["steps"][q],
