@@ -324,16 +324,32 @@ class GaitOptState(NamedTuple):
 
 
 def displacement_per_cycle(
-    sim: Simulator, params: SimParams, qpos0, heading_deg: float, t_start: float, checkpoint=True
+    sim: Simulator,
+    params: SimParams,
+    qpos0,
+    heading_deg: float,
+    t_start: float,
+    checkpoint=True,
+    n_cycles: float | None = None,
 ):
-    """COM displacement (m) along the heading per gait cycle, from ``t_start`` to the last log
-    sample, of one rollout of ``params.gait`` (formula gait). Returns (value, Log)."""
+    """COM displacement (m) along the heading per gait cycle of one rollout of ``params.gait``
+    (formula gait), measured from the log sample at ``t_start`` to the last log sample, or, with
+    ``n_cycles``, over the first ``n_cycles`` gait cycles after ``t_start`` (end index from the
+    gait frequency, clipped to the log: the rollout must be long enough for the lowest frequency).
+    Dividing by the cycles actually spanned keeps gaits of different frequency comparable over
+    whole cycles. Returns (value, Log)."""
     params = params._replace(table=None)
     _, log = sim.rollout(params, sim.init(params, qpos0), checkpoint)
-    i0 = min(int(round(t_start / (sim.dt * sim.log_every))), sim.n_log - 2)
+    dt_log = sim.dt * sim.log_every
+    i0 = min(int(round(t_start / dt_log)), sim.n_log - 2)
+    if n_cycles is None:
+        i1 = sim.n_log - 1
+    else:
+        i1 = i0 + jnp.round(n_cycles / (params.gait.freq * dt_log)).astype(jnp.int32)
+        i1 = jnp.clip(i1, i0 + 1, sim.n_log - 1)
     h = _heading(heading_deg, log.com.dtype)
-    d = jnp.dot(log.com[-1, :2] - log.com[i0, :2], h)
-    cycles = params.gait.freq * (log.t[-1] - log.t[i0])
+    d = jnp.dot(log.com[i1, :2] - log.com[i0, :2], h)
+    cycles = params.gait.freq * (log.t[i1] - log.t[i0])
     return d / cycles, log
 
 
@@ -344,6 +360,7 @@ def make_gait_optimizer(
     t_start: float,
     learning_rate: float = 0.05,
     checkpoint: bool = True,
+    n_cycles: float | None = None,
 ):
     """Pure optax loop on bounded gait parameters (STYLE §12).
 
@@ -351,7 +368,7 @@ def make_gait_optimizer(
     (clipped into the bounds), ``train_step(state) -> (state, metrics)`` is one adam step on
     ``loss = −displacement per cycle along the heading`` (jit it), ``to_gait(z)`` maps parameters
     back to a GaitParams. Gradients flow through the whole rollout (``checkpoint`` rematerialises
-    each log interval to bound memory)."""
+    each log interval to bound memory); ``n_cycles`` as in :func:`displacement_per_cycle`."""
     sim, params, qpos0 = simulation.sim, simulation.params, simulation.qpos0
     base = params.gait
     opt = optax.adam(learning_rate)
@@ -361,7 +378,7 @@ def make_gait_optimizer(
 
     def loss_fn(z):
         d, _ = displacement_per_cycle(
-            sim, params._replace(gait=to_gait(z)), qpos0, heading_deg, t_start, checkpoint
+            sim, params._replace(gait=to_gait(z)), qpos0, heading_deg, t_start, checkpoint, n_cycles
         )
         return -d
 

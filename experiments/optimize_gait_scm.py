@@ -1,24 +1,35 @@
 """Gait optimisation on SCM seed sand by analytic gradients through the differentiable rollout.
 
-    python experiments/optimize_gait_scm.py --quick     # CPU: 3 m x 3 m grid, one cycle, 3 steps
-    python experiments/optimize_gait_scm.py             # full: 9 x 8 m grid, 4 cycles, 40 steps
+    python experiments/optimize_gait_scm.py --mode quick    # smoke: 3 x 3 m, 1 cycle, 3 steps
+    python experiments/optimize_gait_scm.py --mode medium   # CPU: 3 x 3 m, 2 cycles, 6 steps
+    python experiments/optimize_gait_scm.py --mode full     # GPU: 9 x 8 m, 4 cycles, 40 steps
 
-Loss = −(COM displacement along the heading per gait cycle) after the settle + ramp; optax adam
-on unbounded parameters z with gait = GaitBounds.to_gait(tanh(z)): amplitudes, phase step and
-per-joint offsets inside fixed bounds, frequency fixed (0.4 Hz; a per-cycle loss with a free
-frequency would just lower it). Starts from Gait 1. Rollouts are rematerialised per log interval
-(``jax.checkpoint``) so reverse-mode memory does not hold the soil grid at every step.
+Loss = −(COM displacement along the heading per gait cycle) over the first ``train_cycles`` whole
+cycles after the settle + ramp (end of the window from the gait's own frequency). optax adam on
+unbounded parameters z with gait = GaitBounds.to_gait(tanh(z)): amplitudes, frequency, phase step
+and per-joint offsets inside :data:`BOUNDS`, whose amplitude and frequency ranges contain both
+seed gaits (Gait 1 = 40°/20°/0.4 Hz, Gait 2 = 60°/30°/0.3 Hz) and go no higher than their maxima.
+Starts from Gait 1. Rollouts are rematerialised per log interval (``jax.checkpoint``).
 
-Writes to ``--out``: ``optimized_gait.yaml`` (a ``gait:`` section), ``optimized_scm.yaml`` (the
-full config with that gait: ``cobrax simulate OUT/optimized_scm.yaml`` replays it),
-``gait_opt.json`` (loss history, table) and prints a table comparing Gait 1, Gait 2 and the
-optimised gait from the same simulator.
+Gait 1, Gait 2 and the optimised gait are then evaluated by one vmapped forward rollout of the same
+simulator (same grid, dt, settle and ramp) on a longer horizon of ``eval_cycles`` whole cycles of
+each gait; the table reports the mean displacement per cycle over those cycles, over the training
+window only, and every cycle's displacement (a transient lunge shows up as a first cycle unlike
+the others).
+
+Writes to ``--out``: ``ckpt/`` (orbax checkpoints after every step; a rerun resumes from the
+latest unless ``--fresh``), ``learning_curve.png``, ``optimized_gait.yaml`` (a ``gait:``
+section), ``optimized_scm.yaml`` (the full config at the training horizon: ``python -m cobrax
+simulate OUT/optimized_scm.yaml`` replays it, and ``--check-replay`` runs exactly that command and
+compares its displacement per cycle with the optimiser's), ``optimized_scm_eval.yaml`` (the same
+at the evaluation horizon) and ``gait_opt.json`` (history, table, bounds, timings).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 
@@ -35,7 +46,6 @@ import yaml  # noqa: E402
 from cobrax import io  # noqa: E402
 from cobrax.brax_env import (  # noqa: E402
     GaitBounds,
-    displacement_per_cycle,
     gait_to_yaml_dict,
     make_gait_optimizer,
 )
@@ -43,124 +53,356 @@ from cobrax.config import apply_overrides, load_config, safe_load  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
 CONFIG = "configs/sidewinding_scm.yaml"
+# Amplitude and frequency ranges: the box spanned by zero-ish amplitudes up to the larger seed
+# (Gait 2: 60°, 30°) and the two seed frequencies; Gait 1 and Gait 2 both lie inside.
 BOUNDS = GaitBounds(
     amp_pitch_deg=(20.0, 60.0),
     amp_yaw_deg=(10.0, 30.0),
     phase_step_deg=(0.0, 90.0),
-    freq=(0.4, 0.4),
+    freq=(0.3, 0.4),
     offsets_deg=(-15.0, 15.0),
 )
+SEEDS = {"gait1": (40.0, 20.0, 0.4), "gait2": (60.0, 30.0, 0.3)}  # pitch°, yaw°, Hz
 SCM_SMALL = (
     "terrain.scm={soil: seed_sand, size: [3.0, 3.0], center: [0.85, 0.9], spacing: 0.02, "
     "window: 16, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
     "iterations: 2, rings: 3}}"
 )
+MODES = {
+    "quick": dict(small=True, t_settle=0.25, t_ramp=0.25, train_cycles=1, eval_cycles=1, steps=3),
+    "medium": dict(small=True, t_settle=0.25, t_ramp=0.25, train_cycles=2, eval_cycles=3, steps=6),
+    "full": dict(small=False, t_settle=1.0, t_ramp=0.5, train_cycles=4, eval_cycles=6, steps=40),
+}
 
 
-def overrides(quick: bool) -> tuple[list[str], float]:
-    t_settle, t_ramp = (0.25, 0.25) if quick else (1.0, 0.5)
-    duration = t_settle + t_ramp + (2.5 if quick else 10.0)  # 1 or 4 cycles at 0.4 Hz
-    o = [f"sim.duration={duration}", "sim.log_rate=100", f"gait.t_settle={t_settle}",
-         f"gait.t_ramp={t_ramp}", "gait.freq=0.4", "output.plot=false"]  # fmt: skip
-    return o + ([SCM_SMALL] if quick else []), t_settle + t_ramp
+def overrides(m: dict, cycles: int) -> list[str]:
+    """Config overrides for a rollout long enough for ``cycles`` whole cycles of the slowest
+    gait inside the bounds (plus two log samples)."""
+    t_start = m["t_settle"] + m["t_ramp"]
+    duration = round(t_start + cycles / BOUNDS.freq[0] + 0.02, 3)
+    o = [
+        f"sim.duration={duration}",
+        "sim.log_rate=100",
+        f"gait.t_settle={m['t_settle']}",
+        f"gait.t_ramp={m['t_ramp']}",
+        "gait.freq=0.4",
+        "output.plot=false",
+    ]
+    return o + ([SCM_SMALL] if m["small"] else [])
 
 
-def compare(s, gaits: dict, heading_deg: float, t_start: float) -> dict:
-    """Displacement per cycle, speed along the heading and mean mechanical power for each gait,
-    as one vmapped batch of the same simulator."""
+def seed_gait(base, name: str):
+    p, y, f = SEEDS[name]
+    c = lambda x: jnp.asarray(x, base.freq.dtype)
+    return base._replace(amp_pitch=c(np.deg2rad(p)), amp_yaw=c(np.deg2rad(y)), freq=c(f))
+
+
+def cycle_positions(t, com, freq, heading_deg: float, t_start: float, dt_log: float, n: int):
+    """COM position along the heading at the start of the window and after each of ``n`` whole
+    cycles (n + 1,), and the cycles actually spanned by each boundary (n + 1,); the same index
+    rule as :func:`cobrax.brax_env.displacement_per_cycle` (works on jax or numpy arrays)."""
+    xp = jnp if isinstance(com, jax.Array) else np
+    n_log = com.shape[0]
+    i0 = min(int(round(t_start / dt_log)), n_log - 2)
+    k = xp.arange(n + 1)
+    idx = i0 + xp.round(k / (freq * dt_log)).astype(xp.int32)
+    idx = xp.clip(idx, i0, n_log - 1)
+    h = np.deg2rad(heading_deg)
+    pos = com[idx, 0] * np.cos(h) + com[idx, 1] * np.sin(h)
+    return pos, freq * (t[idx] - t[i0])
+
+
+def compare(s, gaits: dict, heading_deg: float, t_start: float, train_cycles: int, n: int):
+    """One vmapped forward rollout of the same simulator for all gaits; per gait the displacement
+    of each of ``n`` whole cycles after ``t_start``, means over all n and over the first
+    ``train_cycles``, speed, mean mechanical power over the window, finiteness and whether the
+    links stayed on the SCM grid."""
     names = list(gaits)
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *gaits.values())
+    dt_log = s.sim.dt * s.sim.log_every
+    i0 = min(int(round(t_start / dt_log)), s.sim.n_log - 2)
 
     def one(g):
-        d, log = displacement_per_cycle(
-            s.sim, s.params._replace(gait=g), s.qpos0, heading_deg, t_start, checkpoint=False
-        )
-        i0 = min(int(round(t_start / (s.sim.dt * s.sim.log_every))), s.sim.n_log - 2)
+        p = s.params._replace(gait=g, table=None)
+        _, log = s.sim.rollout(p, s.sim.init(p, s.qpos0), False)
+        pos, cyc = cycle_positions(log.t, log.com, g.freq, heading_deg, t_start, dt_log, n)
         power = jnp.mean(jnp.sum(jnp.abs(log.torque * log.qd), -1)[i0:])
-        return d, d * g.freq, power, jnp.isfinite(log.com).all()
+        xy = log.xpos[..., :2]
+        return pos, cyc, power, jnp.isfinite(log.com).all(), xy.min((0, 1)), xy.max((0, 1))
 
-    d, v, p, ok = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))
-    return {
-        n: {
-            "disp_per_cycle_m": float(d[i]),
-            "speed_m_s": float(v[i]),
+    pos, cyc, p, ok, lo, hi = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))
+    sc = s.cfg.terrain.scm
+    margin = 0.5 * sc.window * sc.spacing
+    g_lo = np.asarray(sc.center) - 0.5 * np.asarray(sc.size) + margin
+    g_hi = np.asarray(sc.center) + 0.5 * np.asarray(sc.size) - margin
+    out = {}
+    for i, name in enumerate(names):
+        f = float(stacked.freq[i])
+        per = np.diff(pos[i]) / np.diff(cyc[i])
+        tr = (pos[i][train_cycles] - pos[i][0]) / cyc[i][train_cycles]
+        d = (pos[i][-1] - pos[i][0]) / cyc[i][-1]
+        out[name] = {
+            "freq_hz": f,
+            "disp_per_cycle_m": float(d),
+            "disp_per_cycle_train_window_m": float(tr),
+            "per_cycle_m": [float(x) for x in per],
+            "speed_m_s": float(d * f),
             "power_W": float(p[i]),
             "finite": bool(ok[i]),
-        }  # fmt: skip
-        for i, n in enumerate(names)
+            "on_grid": bool(np.all(lo[i] >= g_lo) and np.all(hi[i] <= g_hi)),
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _ckpt_manager(path: str):
+    import orbax.checkpoint as ocp
+
+    opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    return ocp, ocp.CheckpointManager(os.path.abspath(path), options=opts)
+
+
+def save_ckpt(ocp, mngr, step: int, state, best_z, best_loss: float, meta: dict):
+    leaves = jax.tree.leaves(state)
+    tree = {
+        "leaves": {str(i): np.asarray(x) for i, x in enumerate(leaves)},
+        "best_z": np.asarray(best_z),
+        "best_loss": np.asarray(best_loss),
     }
+    mngr.save(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
+    )
+    mngr.wait_until_finished()
+
+
+def restore_ckpt(ocp, mngr, state0):
+    """(state, best_z, best_loss, meta) from the latest checkpoint, or None."""
+    step = mngr.latest_step()
+    if step is None:
+        return None
+    leaves, treedef = jax.tree.flatten(state0)
+    abstract = {
+        "leaves": {str(i): np.asarray(x) for i, x in enumerate(leaves)},
+        "best_z": np.asarray(state0.z),
+        "best_loss": np.asarray(0.0, np.float32),
+    }
+    r = mngr.restore(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+        ),
+    )
+    t = r["state"]
+    state = jax.tree.unflatten(
+        treedef, [jnp.asarray(t["leaves"][str(i)]) for i in range(len(leaves))]
+    )
+    return state, jnp.asarray(t["best_z"]), float(t["best_loss"]), r["meta"]
+
+
+def plot_learning_curve(path: str, hist: list, table: dict, mode: str, n: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    k = [h["step"] for h in hist]
+    ax.plot(k, [-h["loss"] for h in hist], "o-", label="optimiser (gait before each update)")
+    for name, ls in (("gait1", "--"), ("gait2", ":")):
+        if name in table:
+            v = table[name]["disp_per_cycle_train_window_m"]
+            ax.axhline(v, ls=ls, c="k", lw=1, label=f"{name} ({table[name]['freq_hz']:g} Hz)")
+    ax.set_xlabel("adam step")
+    ax.set_ylabel(f"COM displacement per cycle (m), first {n} cycle(s)")
+    ax.set_title(f"gait optimisation on SCM seed sand ({mode})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
+
+
+def write_config(path: str, ov: list[str], gsec: dict, name: str, out_dir: str):
+    with open(CONFIG) as f:
+        raw = apply_overrides(safe_load(f), ov)
+    raw["gait"] = gsec
+    raw["name"] = name
+    raw.setdefault("output", {})["dir"] = out_dir
+    with open(path, "w") as f:
+        yaml.safe_dump(raw, f, sort_keys=False)
+
+
+def check_replay(cpath: str, out_dir: str, heading_deg: float, t_start: float, n: int, freq):
+    """Run ``python -m cobrax simulate cpath`` and measure its displacement per cycle with the
+    optimiser's rule from the written rollout.npz."""
+    env = dict(os.environ)
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    cmd = [sys.executable, "-m", "cobrax", "simulate", cpath, "--out", out_dir]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env, cwd=root)
+    wall = time.perf_counter() - t0
+    z = io.load_npz(os.path.join(out_dir, "rollout.npz"))
+    dt_log = float(z["t"][1] - z["t"][0])
+    pos, cyc = cycle_positions(z["t"], z["com"], freq, heading_deg, t_start, dt_log, n)
+    return float((pos[-1] - pos[0]) / cyc[-1]), wall, " ".join(["python", "-m"] + cmd[2:])
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--steps", type=int, default=None, help="adam steps (3 quick, 40 full)")
+    ap.add_argument("--mode", choices=list(MODES), default="full")
+    ap.add_argument("--quick", action="store_true", help="same as --mode quick")
+    ap.add_argument("--steps", type=int, default=None, help="total adam steps (mode default)")
     ap.add_argument("--lr", type=float, default=0.1)
     ap.add_argument("--heading-deg", type=float, default=90.0, help="degrees from +x")
     ap.add_argument("--out", default="runs/gait_opt_scm")
+    ap.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
+    ap.add_argument(
+        "--check-replay",
+        action="store_true",
+        help="run `python -m cobrax simulate OUT/optimized_scm.yaml` and compare",
+    )
     a = ap.parse_args()
-    steps = a.steps or (3 if a.quick else 40)
-    ov, t_start = overrides(a.quick)
+    mode = "quick" if a.quick else a.mode
+    m = MODES[mode]
+    steps = a.steps or m["steps"]
+    t_start = m["t_settle"] + m["t_ramp"]
+    n_tr, n_ev = m["train_cycles"], m["eval_cycles"]
+    ov = overrides(m, n_tr)
     s = make_simulation(load_config(CONFIG, ov))
-    print(f"SCM seed sand, {s.sim.n_steps} steps/rollout, bounds {BOUNDS}", flush=True)
+    print(f"SCM seed sand ({mode}), {s.sim.n_steps} steps/rollout, bounds {BOUNDS}", flush=True)
+    os.makedirs(a.out, exist_ok=True)
+    T0 = time.perf_counter()
 
-    init, train_step, to_gait = make_gait_optimizer(s, BOUNDS, a.heading_deg, t_start, a.lr)
-    state = init(s.params.gait)
+    init, train_step, to_gait = make_gait_optimizer(
+        s, BOUNDS, a.heading_deg, t_start, a.lr, n_cycles=n_tr
+    )
+    state = init(seed_gait(s.params.gait, "gait1"))
     ts = jax.jit(train_step)
-    hist, t0 = [], time.perf_counter()
-    best_z, best_loss = state.z, np.inf
-    for k in range(steps):
+    meta = {
+        "mode": mode,
+        "lr": a.lr,
+        "heading_deg": a.heading_deg,
+        "overrides": ov,
+        "bounds": {k: list(v) for k, v in BOUNDS.__dict__.items()},
+    }
+    ocp, mngr = _ckpt_manager(os.path.join(a.out, "ckpt"))
+    hist, best_z, best_loss, start = [], state.z, np.inf, 0
+    r = None if a.fresh else restore_ckpt(ocp, mngr, state)
+    if r is not None:
+        if {k: r[3].get(k) for k in meta} != meta:
+            raise SystemExit(f"checkpoint in {a.out}/ckpt is of another setup; use --fresh")
+        state, best_z, best_loss, got = r
+        hist, start = got["history"], int(state.step)
+        print(f"resumed from step {start} (best so far {-best_loss:+.4f} m/cycle)", flush=True)
+    from tqdm import tqdm
+
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc="adam", unit="step")
+    t_train = time.perf_counter()
+    for k in bar:
         z_before = state.z
-        state, m = ts(state)
-        loss = float(m["loss"])
+        state, mt = ts(state)
+        loss = float(mt["loss"])
         if loss < best_loss:  # the loss reported is that of the parameters before the update
             best_z, best_loss = z_before, loss
-        hist.append({"step": k, "loss": loss, "grad_norm": float(m["grad_norm"])})
-        print(f"  step {k:3d}  disp/cycle {-loss:+.4f} m  |grad| {float(m['grad_norm']):.3g}  "
-              f"({time.perf_counter() - t0:6.1f} s)", flush=True)  # fmt: skip
+        hist.append(
+            {
+                "step": k,
+                "loss": loss,
+                "grad_norm": float(mt["grad_norm"]),
+                "wall_s": time.perf_counter() - t_train,
+            }
+        )
+        bar.set_postfix(disp=f"{-loss:+.4f} m/cyc", grad=f"{float(mt['grad_norm']):.3g}")
+        save_ckpt(ocp, mngr, k + 1, state, best_z, best_loss, {**meta, "history": hist})
+    bar.close()
+    mngr.close()
+    train_wall = time.perf_counter() - t_train
     best = to_gait(best_z)  # the best evaluated parameters
     gsec = gait_to_yaml_dict(best)
 
-    # the same simulator for all three gaits (Gait 2 at its own 0.3 Hz)
-    base = s.params.gait
-    c = lambda x: jnp.asarray(x, base.freq.dtype)
-    g1 = base._replace(amp_pitch=c(np.deg2rad(40.0)), amp_yaw=c(np.deg2rad(20.0)), freq=c(0.4))
-    g2 = base._replace(amp_pitch=c(np.deg2rad(60.0)), amp_yaw=c(np.deg2rad(30.0)), freq=c(0.3))
-    table = compare(s, {"gait1_0.4Hz": g1, "gait2_0.3Hz": g2, "optimized": best}, a.heading_deg,
-                    t_start)  # fmt: skip
+    # the same simulator, longer horizon, for all three gaits (each at its own frequency)
+    t_ev = time.perf_counter()
+    ov_ev = overrides(m, n_ev)
+    s_ev = make_simulation(load_config(CONFIG, ov_ev))
+    base = s_ev.params.gait
+    gaits = {
+        "gait1": seed_gait(base, "gait1"),
+        "gait2": seed_gait(base, "gait2"),
+        "optimized": best,
+    }
+    table = compare(s_ev, gaits, a.heading_deg, t_start, n_tr, n_ev)
+    eval_wall = time.perf_counter() - t_ev
 
-    os.makedirs(a.out, exist_ok=True)
     gpath = os.path.join(a.out, "optimized_gait.yaml")
     with open(gpath, "w") as f:
         yaml.safe_dump({"gait": gsec}, f, sort_keys=False)
-    with open(CONFIG) as f:
-        raw = apply_overrides(safe_load(f), ov)
-    raw["gait"] = gsec
-    raw["name"] = "sidewinding_scm_optimized"
-    raw.setdefault("output", {})["dir"] = os.path.join(a.out, "replay")
     cpath = os.path.join(a.out, "optimized_scm.yaml")
-    with open(cpath, "w") as f:
-        yaml.safe_dump(raw, f, sort_keys=False)
-    # the written config rebuilds exactly the optimised gait
-    replay = make_simulation(load_config(cpath)).params.gait
-    for x, y in zip(replay, best):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
-    io.write_json(
-        os.path.join(a.out, "gait_opt.json"),
-        {
-            "history": hist,
-            "table": table,
-            "gait": gsec,
-            "bounds": BOUNDS.__dict__,
-            "overrides": ov,
-            "wall_s": time.perf_counter() - t0,
-        },  # fmt: skip
+    write_config(cpath, ov, gsec, "sidewinding_scm_optimized", os.path.join(a.out, "replay"))
+    write_config(
+        os.path.join(a.out, "optimized_scm_eval.yaml"),
+        ov_ev,
+        gsec,
+        "sidewinding_scm_optimized_eval",
+        os.path.join(a.out, "replay_eval"),
     )
-    print(f"\n{'gait':<14}{'disp/cycle (m)':>16}{'speed (m/s)':>14}{'power (W)':>12}")
+    # the written config rebuilds exactly the optimised gait
+    replay_gait = make_simulation(load_config(cpath)).params.gait
+    for x, y in zip(replay_gait, best):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    res = {
+        "mode": mode,
+        "command": " ".join(["python"] + sys.argv),
+        "history": hist,
+        "best_train_disp_per_cycle_m": -best_loss,
+        "table": table,
+        "gait": gsec,
+        "bounds": meta["bounds"],
+        "seeds": SEEDS,
+        "train": {"cycles": n_tr, "overrides": ov, "n_steps": s.sim.n_steps},
+        "eval": {"cycles": n_ev, "overrides": ov_ev, "n_steps": s_ev.sim.n_steps},
+        "t_start_s": t_start,
+        "heading_deg": a.heading_deg,
+        "lr": a.lr,
+        "train_wall_s": train_wall,
+        "eval_wall_s": eval_wall,
+    }
+    if a.check_replay:
+        d, wall, cmd = check_replay(
+            cpath, os.path.join(a.out, "replay"), a.heading_deg, t_start, n_tr, float(best.freq)
+        )
+        res["replay"] = {
+            "command": cmd,
+            "disp_per_cycle_m": d,
+            "optimizer_m": -best_loss,
+            "abs_diff_m": abs(d + best_loss),
+            "wall_s": wall,
+        }
+        print(f"replay ({cmd}): {d:+.5f} m/cycle vs optimiser {-best_loss:+.5f}", flush=True)
+    res["wall_s"] = time.perf_counter() - T0
+    io.write_json(os.path.join(a.out, "gait_opt.json"), res)
+    plot_learning_curve(os.path.join(a.out, "learning_curve.png"), hist, table, mode, n_tr)
+
+    print(f"\nmean over {n_ev} cycles after t = {t_start} s (training window: first {n_tr})")
+    print(
+        f"{'gait':<11}{'Hz':>5}{'disp/cyc':>10}{'train win':>11}{'speed':>8}{'power W':>9}"
+        "  per cycle (m)"
+    )
     for n, r in table.items():
-        print(f"{n:<14}{r['disp_per_cycle_m']:>16.4f}{r['speed_m_s']:>14.4f}{r['power_W']:>12.2f}")
+        pc = " ".join(f"{x:+.3f}" for x in r["per_cycle_m"])
+        print(
+            f"{n:<11}{r['freq_hz']:>5.2f}{r['disp_per_cycle_m']:>10.4f}"
+            f"{r['disp_per_cycle_train_window_m']:>11.4f}{r['speed_m_s']:>8.4f}"
+            f"{r['power_W']:>9.2f}  {pc}{'' if r['on_grid'] else '  OFF GRID'}"
+        )
     print(f"\noptimised gait: {yaml.safe_dump(gsec, default_flow_style=True, width=1000).strip()}")
-    print(f"wrote {gpath} and {cpath}; replay: cobrax simulate {cpath}")
+    print(
+        f"wrote {a.out}/: gait_opt.json learning_curve.png {os.path.basename(gpath)} "
+        f"{os.path.basename(cpath)}; replay: python -m cobrax simulate {cpath}"
+    )
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_training
 
-from cobrax.brax_env import CobraEnv, GaitBounds, make_gait_optimizer
+from cobrax.brax_env import CobraEnv, GaitBounds, displacement_per_cycle, make_gait_optimizer
 from cobrax.config import load_config
 from cobrax.simulate import make_simulation
 
@@ -120,3 +120,11 @@ def test_gait_optimizer_reduces_loss():
     g = to_gait(st.z)
     assert float(g.freq) == pytest.approx(1.0)  # a fixed range stays fixed
     assert 0.0 <= float(g.amp_pitch) <= np.deg2rad(60.0) + 1e-6
+    # a whole-cycle window: n_cycles cycles after t_start at the gait's own frequency (1 Hz here,
+    # log at 100 Hz: 0.15 cycles = samples 10 → 25), divided by the cycles actually spanned
+    p = s.params._replace(gait=g)
+    d, log = jax.jit(
+        lambda p: displacement_per_cycle(s.sim, p, s.qpos0, 90.0, 0.1, False, n_cycles=0.15)
+    )(p)
+    com, t = np.asarray(log.com), np.asarray(log.t)
+    np.testing.assert_allclose(float(d), (com[25, 1] - com[10, 1]) / (t[25] - t[10]), rtol=1e-4)
