@@ -132,9 +132,9 @@ def compare(s, gaits: dict, heading_deg: float, t_start: float, train_cycles: in
 
     pos, cyc, p, ok, lo, hi = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))
     sc = s.cfg.terrain.scm
-    margin = 0.5 * sc.window * sc.spacing
-    g_lo = np.asarray(sc.center) - 0.5 * np.asarray(sc.size) + margin
-    g_hi = np.asarray(sc.center) + 0.5 * np.asarray(sc.size) - margin
+    margin = 0.5 * sc["window"] * sc["spacing"]  # a link's window must stay on the grid
+    g_lo = np.asarray(sc["center"]) - 0.5 * np.asarray(sc["size"]) + margin
+    g_hi = np.asarray(sc["center"]) + 0.5 * np.asarray(sc["size"]) - margin
     out = {}
     for i, name in enumerate(names):
         f = float(stacked.freq[i])
@@ -261,12 +261,27 @@ def main():
     ap.add_argument("--out", default="runs/gait_opt_scm")
     ap.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
     ap.add_argument(
+        "--extra-gait",
+        action="append",
+        default=[],
+        metavar="NAME=YAML",
+        help="also evaluate the gait: section of YAML (e.g. an earlier run's optimized_gait.yaml)",
+    )
+    ap.add_argument(
+        "--jax-cache",
+        default="runs/.jax_cache",
+        help="persistent compilation cache ('' = off): a resumed run skips the minutes of compile",
+    )
+    ap.add_argument(
         "--check-replay",
         action="store_true",
         help="run `python -m cobrax simulate OUT/optimized_scm.yaml` and compare",
     )
     a = ap.parse_args()
     mode = "quick" if a.quick else a.mode
+    if a.jax_cache:
+        jax.config.update("jax_compilation_cache_dir", os.path.abspath(a.jax_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 5.0)
     m = MODES[mode]
     steps = a.steps or m["steps"]
     t_start = m["t_settle"] + m["t_ramp"]
@@ -334,6 +349,15 @@ def main():
         "gait2": seed_gait(base, "gait2"),
         "optimized": best,
     }
+    extra = {}
+    for spec in a.extra_gait:
+        name, path = spec.split("=", 1)
+        with open(path) as f:
+            extra[name] = safe_load(f)["gait"]
+        with open(CONFIG) as f:
+            raw = apply_overrides(safe_load(f), ov_ev)
+        raw["gait"] = extra[name]
+        gaits[name] = make_simulation(load_config(None, raw=raw)).params.gait
     table = compare(s_ev, gaits, a.heading_deg, t_start, n_tr, n_ev)
     eval_wall = time.perf_counter() - t_ev
 
@@ -360,6 +384,7 @@ def main():
         "best_train_disp_per_cycle_m": -best_loss,
         "table": table,
         "gait": gsec,
+        "extra_gaits": extra,
         "bounds": meta["bounds"],
         "seeds": SEEDS,
         "train": {"cycles": n_tr, "overrides": ov, "n_steps": s.sim.n_steps},
