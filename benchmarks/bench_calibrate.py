@@ -6,7 +6,8 @@
 A synthetic 30 Hz VIO-like recording (2 mm noise, random start frame) of Gait 1 on SCM seed
 sand with hidden soil parameters, then ``cobrax.calibrate.calibrate`` of (K_φ, n, c, φ, k) with
 ``--starts`` multi-starts (vmapped), Levenberg–Marquardt on the forward-mode Jacobian, float32.
-The grid covers the trajectory (``--size``, 2 cm nodes, bulldozing on). Reports the compile
+The grid covers the trajectory (``--size``, 2 cm nodes, bulldozing on); the shear direction is
+regularised (``slip_eps`` 0.01 m/s) so the 5 s Jacobian stays bounded. Reports the compile
 time (first iteration) and the wall time of the whole fit, and the estimate vs the truth, in
 ``DIR/bench_calibrate.json`` (written atomically) beside the calibration report.
 """
@@ -48,6 +49,7 @@ def main(argv=None):
     over = [
         f"terrain.scm.size=[{sx}, {sy}]",
         f"terrain.scm.center=[{cx}, {cy}]",
+        "terrain.scm.slip_eps=0.01",  # bounded tangents over 5 s (cobrax.soil.scm docstring)
         "gait.t_settle=0.0",
         "gait.t_ramp=0.5",
         f"sim.duration={a.duration}",

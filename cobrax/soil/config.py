@@ -8,14 +8,19 @@ Example dict (every key optional)::
      "surface": {"kind": "flat", "z0": 0.0},          # or incline / heightmap (file: x.npy)
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
                     "iterations": 2, "rings": 3},
-     "window": 16, "sharpness": None, "test_height": 0.1,
+     "window": 16, "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
 
 ``regions`` and ``fields`` make the soil spatially varying (per-node arrays for the fields they
 touch; see ``SCMModel.spatial_fields``). ``sharpness`` (1/m) switches the contact-onset and
 yield gates of the per-node law to sigmoids of that sharpness; ``None`` (default) is Chrono's
-exact law, recovered as sharpness -> infinity.
+exact law, recovered as sharpness -> infinity. ``slip_eps`` (m/s) regularises the shear
+direction: T = -v_t / max(|v_t|, slip_eps); 0 (default) is Chrono's exact law. The exact
+direction has a derivative ~ tau / |v_t| at low slip, which makes forward/reverse-mode tangents
+of a rollout grow without bound after ~1-2 s of sidewinding; 0.01 m/s keeps them bounded over
+4 s (measured against finite differences) at the price of a weaker shear force below 1 cm/s.
+Use it for gradient work over long horizons (calibration, gait optimisation).
 """
 
 from __future__ import annotations
@@ -186,6 +191,7 @@ class SCMConfig:
     bulldozing: BulldozingConfig = field(default_factory=BulldozingConfig)
     window: int = 16
     sharpness: float | None = None
+    slip_eps: float = 0.0
     test_height: float = 0.1
     regions: tuple[SoilRegion, ...] = ()
     fields: tuple[tuple[str, str], ...] = ()
@@ -213,6 +219,8 @@ class SCMConfig:
             kw["window"] = _int(d["window"], f"{path}.window", 3)
         if "sharpness" in d and d["sharpness"] is not None:
             kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
+        if "slip_eps" in d:
+            kw["slip_eps"] = _num(d["slip_eps"], f"{path}.slip_eps", nonneg=True)
         if "test_height" in d:
             kw["test_height"] = _num(d["test_height"], f"{path}.test_height", positive=True)
         if "regions" in d:

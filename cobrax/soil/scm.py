@@ -59,6 +59,12 @@ K_phi, K_c, n, c, phi, k, K, R):
   with the exact law.
 * s^n at s = 0 has infinite slope for n < 1: :func:`cobrax.mathx.safe_pow` (zero gradient at 0).
 * |v_t| at zero slip: :func:`cobrax.mathx.safe_norm`. Grazing rays: safe square roots.
+* The shear direction T = -v_t/|v_t| has a derivative of size tau/|v_t| at low slip: exact per
+  step, but it makes the tangents of a rollout grow without bound (measured for Gait 1 on seed
+  sand, d(head displacement)/d(yaw amplitude): forward mode = central FD (1e-7) to 1e-8 at
+  0.5 s, ~1e4x too large at 2 s, 1e11 at 4 s). ``slip_eps`` (m/s, config field) uses
+  -v_t / max(|v_t|, slip_eps): with 0.01 the same derivative matches FD (1e-7) over 2 and 4 s.
+  ``slip_eps=0`` (default) is the exact law.
 * Mohr-Coulomb is not capped separately in SCM: tau = tau_max (1 - exp(-j/k)) is smooth in j.
 * The hit set and b are piecewise constant in the body pose (discrete grid): no gradient flows
   through the choice of nodes, only through the per-node values.
@@ -211,7 +217,8 @@ class SCMModel:
     side of each body's window; kinds: per-body shape kind ("capsule", "cylinder", "box");
     surface: the undeformed surface kind; spatial_fields: soil fields stored per node;
     bulldozing / iterations / rings: bulldozing switches; sharpness: None (exact law) or the
-    sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface.
+    sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface;
+    slip_eps: shear-direction regularisation in m/s (0: exact).
     """
 
     nx: int
@@ -228,6 +235,7 @@ class SCMModel:
     rings: int = 3
     sharpness: float | None = None
     test_height: float = 0.1
+    slip_eps: float = 0.0
 
     @property
     def n_bodies(self) -> int:
@@ -314,7 +322,10 @@ class SCMModel:
         vn = jnp.sum(v * N, axis=-1)
         vt_vec = v - vn[..., None] * N
         vt = safe_norm(vt_vec)
-        T = -vt_vec / jnp.where(vt > 0, vt, 1.0)[..., None]
+        if self.slip_eps > 0.0:  # regularised shear direction (config terrain.scm.slip_eps)
+            T = -vt_vec / jnp.maximum(vt, self.slip_eps)[..., None]
+        else:
+            T = -vt_vec / jnp.where(vt > 0, vt, 1.0)[..., None]
 
         res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
                        N[..., 2], vn, vt,
@@ -499,7 +510,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         nx=nx, ny=ny, spacing=d, x0=float(x0), y0=float(y0), window=cfg.window, kinds=kinds,
         surface=surf, spatial_fields=spatial, bulldozing=cfg.bulldozing.enabled,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
-        sharpness=cfg.sharpness, test_height=cfg.test_height,
+        sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
     )  # fmt: skip
     return model, SCMParams(soil=soil, surface=sp)
 
