@@ -63,6 +63,7 @@ BOUNDS = GaitBounds(
     offsets_deg=(-15.0, 15.0),
 )
 SEEDS = {"gait1": (40.0, 20.0, 0.4), "gait2": (60.0, 30.0, 0.3)}  # pitch°, yaw°, Hz
+SLIP_EPS = 0.01  # m/s; 0 = Chrono's exact shear direction, whose gradients explode after ~1 s
 SCM_SMALL = (
     "terrain.scm={soil: seed_sand, size: [3.0, 3.0], center: [0.85, 0.9], spacing: 0.02, "
     "window: 16, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
@@ -88,7 +89,8 @@ def overrides(m: dict, cycles: int) -> list[str]:
         "gait.freq=0.4",
         "output.plot=false",
     ]
-    return o + ([SCM_SMALL] if m["small"] else [])
+    # bounded rollout tangents over several seconds (cobrax.soil.scm: shear direction)
+    return o + ([SCM_SMALL] if m["small"] else []) + [f"terrain.scm.slip_eps={SLIP_EPS}"]
 
 
 def seed_gait(base, name: str):
