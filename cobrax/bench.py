@@ -186,7 +186,7 @@ GRAD_PARAMS = {
 }
 
 
-def _loss_fn(s, terrain, checkpoint):
+def _loss_fn(s, checkpoint):
     """loss(theta, params) = −(head displacement along x), theta = {path: value}."""
 
     def loss(theta, p):
@@ -214,7 +214,7 @@ def _memory(compiled, batch: int) -> dict:
 
 def _grad_programs(s, terrain: str, batch: int, checkpoint):
     params, axes = _variants(s, terrain, batch)
-    loss = _loss_fn(s, terrain, checkpoint)
+    loss = _loss_fn(s, checkpoint)
     theta = {k: get_leaf(params, k) for k in GRAD_PARAMS[terrain]}
     ax = ({k: get_leaf(axes, k) for k in theta}, axes)
     fwd = jax.jit(jax.vmap(loss, in_axes=ax))

@@ -202,10 +202,8 @@ class Simulator:
         return final, log
 
     def _rollout_nested(self, params: SimParams, state: SimState):
-        def outer(st, _):
-            return self._interval(params, st)
-
-        return jax.lax.scan(jax.checkpoint(outer), state, None, length=self.n_log)
+        interval = jax.checkpoint(lambda st, _: self._interval(params, st))
+        return jax.lax.scan(interval, state, None, length=self.n_log)
 
     def _interval(self, params: SimParams, st: SimState):
         """One log interval: (state after log_every steps, sample at its start)."""

@@ -42,13 +42,6 @@ def dilate4(m):
     return m | p[..., :-2, 1:-1] | p[..., 2:, 1:-1] | p[..., 1:-1, :-2] | p[..., 1:-1, 2:]
 
 
-def _valid(origin, size, nx, ny):
-    """(nb, size, size) True where window node (origin + (row, col)) lies inside the grid."""
-    r = origin[:, 1, None] + jnp.arange(size)
-    c = origin[:, 0, None] + jnp.arange(size)
-    return ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
-
-
 def edge_ownership(dor, size):
     """Masks (nb, size, size-1) horizontal and (nb, size-1, size) vertical: True where the edge
     of window b is not fully inside any lower-index window a < b (so each edge is applied once).
@@ -76,7 +69,7 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     Q = rings + 1
     Wd = window + 2 * P
     dor = origin - P
-    ve = _valid(dor - Q, Wd + 2 * Q, nx, ny)
+    ve = windows.inside(dor - Q, Wd + 2 * Q, (ny, nx))
     T_e = (windows.gather(sigma, dor - Q, Wd + 2 * Q) > 0) & ve
     B_e = dilate4(T_e) & ~T_e & ve
     D_e = B_e

@@ -43,6 +43,14 @@ def _clipped(origin, size, shape):
     return oc, jnp.stack([origin[:, 1], origin[:, 0]], axis=-1) - oc
 
 
+def inside(origin, size, shape):
+    """(nb, size, size) True where window node origin + (row, col) lies inside the grid."""
+    ny, nx = shape
+    r = origin[:, 1, None] + jnp.arange(size)
+    c = origin[:, 0, None] + jnp.arange(size)
+    return ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
+
+
 def _node_index(origin, size, shape):
     """Per-node (row, col) indices (nb, size, size) of the windows, clipped to the grid."""
     ny, nx = shape
@@ -80,10 +88,7 @@ def add(grid, origin, updates, in_grid: bool = False):
     updates at nodes outside the grid are dropped."""
     size = updates.shape[-1]
     if size > min(grid.shape):
-        ny, nx = grid.shape
-        r = origin[:, 1, None] + jnp.arange(size)
-        c = origin[:, 0, None] + jnp.arange(size)
-        ok = ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
+        ok = inside(origin, size, grid.shape)
         rr, cc = _node_index(origin, size, grid.shape)
         return grid.at[rr, cc].add(jnp.where(ok, updates, 0).astype(grid.dtype))
     start, shift = _clipped(origin, size, grid.shape)
