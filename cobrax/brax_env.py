@@ -30,7 +30,9 @@ Observation: joint q (n_j), q̇ (n_j), head orientation quaternion (4, w x y z),
 COM velocity in the heading frame (forward, lateral, up; 3), previous action.
 
 The second half of the module is the differentiable alternative to RL: :func:`make_gait_optimizer`
-runs optax on bounded gait parameters with gradients through ``Simulator.rollout``.
+runs optax on bounded gait parameters with gradients through ``Simulator.rollout`` (exact
+reverse mode) or of the Gaussian-smoothed loss (antithetic perturbations, forward rollouts only),
+for losses that are jagged on small scales, as on SCM ground.
 """
 
 from __future__ import annotations
@@ -361,14 +363,37 @@ def make_gait_optimizer(
     learning_rate: float = 0.05,
     checkpoint: bool = True,
     n_cycles: float | None = None,
+    gradient: str = "analytic",
+    sigma: float = 0.05,
+    pairs: int = 8,
+    seed: int = 0,
 ):
     """Pure optax loop on bounded gait parameters (STYLE §12).
 
     Returns ``(init, train_step, to_gait)``: ``init(gait) -> GaitOptState`` starts from a gait
     (clipped into the bounds), ``train_step(state) -> (state, metrics)`` is one adam step on
     ``loss = −displacement per cycle along the heading`` (jit it), ``to_gait(z)`` maps parameters
-    back to a GaitParams. Gradients flow through the whole rollout (``checkpoint`` rematerialises
-    each log interval to bound memory); ``n_cycles`` as in :func:`displacement_per_cycle`."""
+    back to a GaitParams; ``n_cycles`` as in :func:`displacement_per_cycle`.
+
+    ``gradient`` picks the estimator:
+
+    * ``"analytic"``: reverse mode through the whole rollout (``checkpoint`` rematerialises each
+      log interval to bound memory). Exact for the simulated loss, but on SCM ground that loss is
+      jagged on small scales (nodes entering and leaving footprints, bulldozing): forward mode
+      equals central differences at step 1e-7 while differences at 1e-5 and 1e-3 give other
+      values and even other signs (README, gait optimisation), so over seconds of rollout the
+      exact gradient says little about the trend.
+    * ``"smoothed"``: the gradient of the Gaussian-smoothed loss E[L(z + σε)], estimated with
+      ``pairs`` antithetic pairs, Σ (L(z+σε) − L(z−σε)) ε / (2σ·pairs): 2·pairs + 1 forward
+      rollouts in one vmapped batch, no reverse pass. σ (in the unbounded z space) sets the
+      scale below which the loss's roughness is averaged out. The perturbations come from
+      ``fold_in(PRNGKey(seed), step)``, so a resumed run draws the same ones. ``loss`` is
+      L(z) (the centre), ``smoothed_loss`` the mean over the perturbed rollouts.
+    """
+    if gradient not in ("analytic", "smoothed"):
+        raise ValueError(f"gradient must be 'analytic' or 'smoothed', got {gradient!r}")
+    if gradient == "smoothed" and (sigma <= 0 or pairs < 1):
+        raise ValueError(f"smoothed gradient needs sigma > 0 and pairs >= 1 (got {sigma}, {pairs})")
     sim, params, qpos0 = simulation.sim, simulation.params, simulation.qpos0
     base = params.gait
     opt = optax.adam(learning_rate)
@@ -376,9 +401,9 @@ def make_gait_optimizer(
     def to_gait(z):
         return bounds.to_gait(base, jnp.tanh(z))
 
-    def loss_fn(z):
+    def loss_fn(z, ckpt=checkpoint):
         d, _ = displacement_per_cycle(
-            sim, params._replace(gait=to_gait(z)), qpos0, heading_deg, t_start, checkpoint, n_cycles
+            sim, params._replace(gait=to_gait(z)), qpos0, heading_deg, t_start, ckpt, n_cycles
         )
         return -d
 
@@ -386,12 +411,27 @@ def make_gait_optimizer(
         z = jnp.arctanh(jnp.clip(bounds.from_gait(gait), -0.995, 0.995))
         return GaitOptState(z=z, opt_state=opt.init(z), step=jnp.zeros((), jnp.int32))
 
+    def smoothed_value_and_grad(z, step):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), step)
+        eps = jax.random.normal(key, (pairs, z.shape[0]), z.dtype)
+        zs = jnp.concatenate([z[None], z + sigma * eps, z - sigma * eps])
+        losses = jax.vmap(lambda zz: loss_fn(zz, False))(zs)
+        lp, lm = losses[1 : pairs + 1], losses[pairs + 1 :]
+        diff = jnp.where(jnp.isfinite(lp - lm), lp - lm, 0.0)
+        g = jnp.einsum("k,ki->i", diff, eps) / (2.0 * sigma * pairs)
+        return losses[0], g, jnp.mean(losses[1:])
+
     def train_step(state: GaitOptState):
-        loss, g = jax.value_and_grad(loss_fn)(state.z)
+        if gradient == "analytic":
+            loss, g = jax.value_and_grad(loss_fn)(state.z)
+            extra = {}
+        else:
+            loss, g, sm = smoothed_value_and_grad(state.z, state.step)
+            extra = {"smoothed_loss": sm}
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         updates, opt_state = opt.update(g, state.opt_state, state.z)
         z = optax.apply_updates(state.z, updates)
-        metrics = {"loss": loss, "grad_norm": jnp.linalg.norm(g)}
+        metrics = {"loss": loss, "grad": g, "grad_norm": jnp.linalg.norm(g), **extra}
         return GaitOptState(z=z, opt_state=opt_state, step=state.step + 1), metrics
 
     return init, train_step, to_gait

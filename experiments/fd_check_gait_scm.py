@@ -1,13 +1,14 @@
 """Finite-difference check of the gait-optimiser gradient on SCM seed sand (``--mode medium``).
 
-    python experiments/fd_check_gait_scm.py --out docs/results/gait_opt_scm/fd_check.json
+    python experiments/fd_check_gait_scm.py --gradient analytic --out DIR/fd_check_analytic.json
+    python experiments/fd_check_gait_scm.py --gradient smoothed --out DIR/fd_check_smoothed.json
 
-Takes one adam step from Gait 1 exactly as ``optimize_gait_scm.py --mode medium --lr 0.03``
-(its compile is reused from ``runs/.jax_cache`` when that run has filled it). Adam's first update
-is ``-lr * sign(grad)``, so ``d = Δz / lr`` is the descent direction by the gradient's signs.
-The autodiff slope of the loss along ``d`` is ``-Σ|g_i|``, i.e. between ``-|g|√n`` and
-``-|g|``. The script compares it with central differences of the loss along ``d`` (forward
-rollouts, one vmapped batch) at steps 1e-3 and 1e-2 in tanh-space.
+Computes the optimiser's gradient estimate g at Gait 1 (the first ``train_step`` of
+``optimize_gait_scm.py --mode medium``; its compile is reused from ``runs/.jax_cache``), takes
+the unit descent direction d = −g/|g|, whose predicted slope is −|g|, and compares it with
+central differences of the (unsmoothed) loss along d at several steps (forward rollouts, one
+vmapped batch). A gradient that helps an optimiser gives negative slopes at the steps the
+optimiser takes (adam moves each z by about lr = 0.1).
 """
 
 from __future__ import annotations
@@ -36,7 +37,10 @@ from cobrax.simulate import make_simulation  # noqa: E402
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--lr", type=float, default=0.03)
+    ap.add_argument("--lr", type=float, default=0.1)
+    ap.add_argument("--gradient", choices=["analytic", "smoothed"], default="smoothed")
+    ap.add_argument("--sigma", type=float, default=0.1)
+    ap.add_argument("--pairs", type=int, default=8)
     ap.add_argument("--jax-cache", default="runs/.jax_cache")
     ap.add_argument("--out", default="runs/gait_opt_scm/fd_check.json")
     a = ap.parse_args()
@@ -46,31 +50,40 @@ def main():
     m = MODES["medium"]
     t_start, n = m["t_settle"] + m["t_ramp"], m["train_cycles"]
     s = make_simulation(load_config(CONFIG, overrides(m, n)))
-    init, train_step, to_gait = make_gait_optimizer(s, BOUNDS, 90.0, t_start, a.lr, n_cycles=n)
+    init, train_step, to_gait = make_gait_optimizer(
+        s, BOUNDS, 90.0, t_start, a.lr, n_cycles=n, gradient=a.gradient, sigma=a.sigma,
+        pairs=a.pairs,
+    )  # fmt: skip
     st0 = init(seed_gait(s.params.gait, "gait1"))
     t0 = time.perf_counter()
     st1, mt = jax.jit(train_step)(st0)
     grad_s = time.perf_counter() - t0
-    d = (st1.z - st0.z) / a.lr  # = -sign(grad) after adam's first step
+    g = np.asarray(mt["grad"], np.float64)
+    gn = float(np.linalg.norm(g))
+    d = jnp.asarray(-g / gn, st0.z.dtype)
 
     def loss(z):
         p = s.params._replace(gait=to_gait(z))
         return -displacement_per_cycle(s.sim, p, s.qpos0, 90.0, t_start, False, n)[0]
 
-    eps = jnp.asarray([-1e-2, -1e-3, 1e-3, 1e-2], st0.z.dtype)
+    steps = [1e-3, 1e-2, 3e-2, 1e-1]
+    eps = jnp.asarray([e * sgn for e in steps for sgn in (-1.0, 1.0)], st0.z.dtype)
     t0 = time.perf_counter()
     L = np.asarray(jax.jit(jax.vmap(lambda e: loss(st0.z + e * d)))(eps))
     fwd_s = time.perf_counter() - t0
-    g = float(mt["grad_norm"])
     out = {
+        "gradient": a.gradient,
+        "sigma": a.sigma if a.gradient == "smoothed" else None,
+        "pairs": a.pairs if a.gradient == "smoothed" else None,
         "eps": np.asarray(eps).tolist(),
         "loss": L.tolist(),
         "loss0": float(mt["loss"]),
-        "grad_norm": g,
-        "d": np.round(np.asarray(d), 4).tolist(),
-        "fd_slope_eps1e-3": float((L[2] - L[1]) / 2e-3),
-        "fd_slope_eps1e-2": float((L[3] - L[0]) / 2e-2),
-        "autodiff_slope_range": [-g * float(np.sqrt(d.size)), -g],
+        "grad": g.tolist(),
+        "grad_norm": gn,
+        "predicted_slope": -gn,
+        "fd_slope": {
+            f"{e:g}": float((L[2 * i + 1] - L[2 * i]) / (2 * e)) for i, e in enumerate(steps)
+        },  # noqa: E501
         "grad_step_s": grad_s,
         "fd_forward_s": fwd_s,
     }

@@ -259,6 +259,15 @@ def main():
     ap.add_argument("--quick", action="store_true", help="same as --mode quick")
     ap.add_argument("--steps", type=int, default=None, help="total adam steps (mode default)")
     ap.add_argument("--lr", type=float, default=0.1)
+    ap.add_argument(
+        "--gradient",
+        choices=["analytic", "smoothed"],
+        default="smoothed",
+        help="exact reverse mode, or the gradient of the Gaussian-smoothed loss (forward "
+        "rollouts only; the SCM loss is jagged on small scales, see the module docstring)",
+    )
+    ap.add_argument("--sigma", type=float, default=0.1, help="smoothing scale in z space")
+    ap.add_argument("--pairs", type=int, default=8, help="antithetic pairs per smoothed step")
     ap.add_argument("--heading-deg", type=float, default=90.0, help="degrees from +x")
     ap.add_argument("--out", default="runs/gait_opt_scm")
     ap.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
@@ -295,13 +304,17 @@ def main():
     T0 = time.perf_counter()
 
     init, train_step, to_gait = make_gait_optimizer(
-        s, BOUNDS, a.heading_deg, t_start, a.lr, n_cycles=n_tr
-    )
+        s, BOUNDS, a.heading_deg, t_start, a.lr, n_cycles=n_tr,
+        gradient=a.gradient, sigma=a.sigma, pairs=a.pairs,
+    )  # fmt: skip
     state = init(seed_gait(s.params.gait, "gait1"))
     ts = jax.jit(train_step)
     meta = {
         "mode": mode,
         "lr": a.lr,
+        "gradient": a.gradient,
+        "sigma": a.sigma if a.gradient == "smoothed" else None,
+        "pairs": a.pairs if a.gradient == "smoothed" else None,
         "heading_deg": a.heading_deg,
         "overrides": ov,
         "bounds": {k: list(v) for k, v in BOUNDS.__dict__.items()},
@@ -330,6 +343,7 @@ def main():
                 "step": k,
                 "loss": loss,
                 "grad_norm": float(mt["grad_norm"]),
+                **({"smoothed_loss": float(mt["smoothed_loss"])} if "smoothed_loss" in mt else {}),
                 "wall_s": time.perf_counter() - t_train,
             }
         )
@@ -394,6 +408,9 @@ def main():
         "t_start_s": t_start,
         "heading_deg": a.heading_deg,
         "lr": a.lr,
+        "gradient": meta["gradient"],
+        "sigma": meta["sigma"],
+        "pairs": meta["pairs"],
         "train_wall_s": train_wall,
         "eval_wall_s": eval_wall,
     }
