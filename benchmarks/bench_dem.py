@@ -8,8 +8,10 @@ step rate of the seed tumbling case (configs/tumble_dem.yaml: default bed with t
 
 Beds are **lattice-only** (not settled): HCP lattices at pitch 2.45 × scale (just above the clump
 extent 2.42 × scale, so clumps start almost touching) with random orientations, under 24°-tilted
-gravity, seed material (E = 1e8, h = 5e-6). This measures step throughput with a realistic
-neighbour count, not a settled bed's contact network; no CPU settling of 1M grains is needed.
+gravity, seed material (E = 1e8, h = 5e-6). Such a lattice has almost no neighbours (measured:
+at most 1 candidate per sphere), but the step evaluates the contact law on all K slots of every
+sphere whether filled or not, so its cost per step is set by K, not by the occupancy: timing at
+the K a settled bed needs (``--K``) measures the production step without settling 1M grains.
 Timing: one frame to compile and reallocate capacities, then ``--steps`` steps timed.
 
 The seed case builds the default config's domain (5 × 1 m) filled to the settled bed height
@@ -17,7 +19,7 @@ The seed case builds the default config's domain (5 × 1 m) filled to the settle
 (wheel contacts included); from the rate it estimates the wall time of the 14 s seed run
 (drop + drive, and an upper bound for settling at ``bed.settle_time``).
 
-Writes benchmarks/results/dem_<device>.json (device, jax version, dtype, per-size clump-steps/s,
+Writes benchmarks/results/dem_<device>.json or --out (device, jax version, dtype, per-size and per-K clump-steps/s,
 sphere count, neighbour capacity K, cell window W, and the seed-case estimate).
 """
 
@@ -95,15 +97,18 @@ def _time(model, params, state, steps: int):
     }
 
 
-def bench(n: int, steps: int) -> dict:
-    model, params, state = make_case(n)
+def bench(n: int, steps: int, K: int = 32) -> dict:
+    model, params, state = make_case(n, K=K)
     return _time(model, params, state, steps)[1]
 
 
-def bench_seed(steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45) -> dict:
-    """Step rate of the seed case (default config) on a lattice bed filled to ``depth``."""
+def bench_seed(steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13) -> dict:
+    """Step rate of the seed case (default config, neighbour capacity ``K``) on a lattice bed
+    filled to ``depth``."""
     with open(cfg_path) as fh:
-        cfg = tumble.validate_config(yaml.safe_load(fh))
+        raw = yaml.safe_load(fh)
+    raw["simulation"]["K"] = int(K)  # a lattice has no contacts: K=auto would size K to none
+    cfg = tumble.validate_config(raw)
     g, d = cfg["grains"], cfg["domain"]
     tmpl = clumps.get_template(g["template"], g["scale"])
     pos, quat = bedmod.fill_hcp(
@@ -140,6 +145,14 @@ def main(argv=None):
     ap.add_argument("--seed-depth", type=float, default=0.3)
     ap.add_argument("--no-seed", action="store_true", help="skip the seed-case timing")
     ap.add_argument("--quick", action="store_true", help="tiny CPU run (2k clumps, 80 steps)")
+    ap.add_argument(
+        "--K",
+        default="13,32",
+        help="neighbour capacities to time (each size, each K; the seed case uses the first). "
+        "13 is what K=auto gives a settled seed-grain bed at the default skin (at most 7 "
+        "candidates per sphere: ceil(1.5 * 7) + 2); 32 was the old fixed default",
+    )
+    ap.add_argument("--out", default=None, help="JSON path (default results/dem_<device>.json)")
     args = ap.parse_args(argv)
     if args.quick:
         args.sizes, args.steps, args.seed_steps = [2000], 80, 40
@@ -149,17 +162,19 @@ def main(argv=None):
     hdr = ("clumps", 10), ("spheres", 10), ("K", 4), ("W", 4), ("steps", 6), ("s", 8)
     print(" ".join(f"{h:>{w}}" for h, w in hdr), f"{'clump-steps/s':>14}")
     rows = []
+    Ks = [int(k) for k in args.K.split(",")]
     for n in args.sizes:
-        r = bench(n, args.steps)
-        rows.append(r)
-        print(
-            f"{r['clumps']:>10} {r['spheres']:>10} {r['K']:>4} {r['W']:>4} {r['steps']:>6} "
-            f"{r['seconds']:>8.2f} {r['clump_steps_per_s']:>14.3e}",
-            flush=True,
-        )
+        for K in Ks:
+            r = bench(n, args.steps, K)
+            rows.append(r)
+            print(
+                f"{r['clumps']:>10} {r['spheres']:>10} {r['K']:>4} {r['W']:>4} {r['steps']:>6} "
+                f"{r['seconds']:>8.2f} {r['clump_steps_per_s']:>14.3e}",
+                flush=True,
+            )
     seed = None
     if not args.no_seed:
-        seed = bench_seed(args.seed_steps, 0.1 if args.quick else args.seed_depth)
+        seed = bench_seed(args.seed_steps, 0.1 if args.quick else args.seed_depth, K=Ks[0])
         print(
             f"seed case ({seed['config']}, lattice depth {seed['lattice_depth']} m, wheel on): "
             f"{seed['clumps']} clumps, K={seed['K']}, {seed['steps_per_s']:.1f} steps/s = "
@@ -178,9 +193,8 @@ def main(argv=None):
         "results": rows,
         "seed_case": seed,
     }
-    d = os.path.join(HERE, "results")
-    os.makedirs(d, exist_ok=True)
-    path = os.path.join(d, f"dem_{name}.json")
+    path = args.out or os.path.join(HERE, "results", f"dem_{name}.json")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:
         json.dump(out, fh, indent=2)
     print(f"wrote {path}")

@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# Device call B (session 3): calibration wall time (256 starts, 5 s, SCM) and the smoothed-gradient
-# gait optimisation (medium mode) on the GPU. Usage on the device: bash benchmarks/gpu_session3b.sh OUTDIR
+# Device call B (session 3): DEM clump-steps/s against the neighbour capacity K (cost = a + b K)
+# and the seed-case estimate at K = 13 (what K=auto picks on a settled bed), then the rigid
+# gradient cost (forward vs value-and-grad, flat and sqrt checkpointing).
+# Usage on the device: bash benchmarks/gpu_session3b.sh OUTDIR
 set -u
 OUT=${1:-benchmarks/results}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
-timeout 300 python3 benchmarks/bench_calibrate.py --starts 256 --duration 5 --steps 6 --out /tmp/cal
-cp /tmp/cal/bench_calibrate.json /tmp/cal/calibration.json "$OUT/" 2>/dev/null
-timeout 270 python3 experiments/optimize_gait_scm.py --mode medium --gradient smoothed --pairs 16 \
-  --steps 20 --jax-cache '' --out /tmp/gait
-for f in gait_opt.json learning_curve.png optimized_gait.yaml; do cp /tmp/gait/$f "$OUT/gait_$f"; done
+timeout 200 python3 benchmarks/bench_dem.py --sizes 200000 --K 8,13,16,32 --no-seed \
+  --out "$OUT/dem_k_gpu.json"
+timeout 150 python3 benchmarks/bench_dem.py --sizes 25000,1000000 --K 13 --out "$OUT/dem_gpu.json"
+timeout 230 python3 -m cobrax bench --terrains none --batches 4096 --grad rigid --grad-batch 1024 \
+  --grad-duration 5 --grad-checkpoints none,sqrt --out "$OUT/bench_grad_gpu.json"

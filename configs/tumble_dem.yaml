@@ -43,7 +43,8 @@ simulation:
   rebuild_every: 40            # steps between neighbour-list rebuilds (seed CD frequency)
   v_cap: 20.0                  # m/s, velocity cap
   v_err: 35.0                  # m/s, error flag above this
-  K: 32                        # neighbour slots per sphere (grown automatically on overflow)
+  K: auto                      # neighbour slots per sphere: auto = 1.5 x the most candidates of any
+                               # sphere in the bed + 2 (grown automatically on overflow)
   W: 12                        # cell window (grown automatically on overflow)
   skin: null                   # m; null = max(0.1 r_sphere, 2 * 3 m/s * rebuild_every * dt)
 output:

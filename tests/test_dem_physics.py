@@ -156,6 +156,29 @@ def test_bed_preparation_and_reload(small_bed):
     assert bedmod.load_bed(d / "bed.npz").meta["n_clumps"] == bed.n_clumps
 
 
+def test_fit_capacity_sizes_K_to_the_bed(small_bed):
+    """K = max(8, ceil(1.5 c_max) + 2) with c_max the most candidates of any sphere (brute force,
+    at the run's skin), the slots come back empty, and a state with history is refused."""
+    from cobrax.dem.neighbors import brute_force_neighbors
+
+    cfg, bed, _ = small_bed
+    model, params, state, _ = tumble.setup(cfg, bed)
+    xs, *_ = sim.sphere_kinematics(model, params, state)
+    r = np.broadcast_to(np.asarray(params.radius)[None], (bed.n_clumps, 3)).reshape(-1)
+    ref = brute_force_neighbors(np.asarray(xs), r, np.asarray(sim.owners(model)), model.skin)
+    c_max = max(len(x) for x in ref)
+    fit, st = sim.fit_capacity(model, params, state)
+    assert fit.K == max(8, math.ceil(1.5 * c_max) + 2)
+    assert st.nbr.shape == (model.n_spheres, fit.K) and st.pair_xi.shape == (
+        model.n_spheres,
+        fit.K,
+        3,
+    )
+    assert np.all(np.asarray(st.nbr) == model.n_spheres)
+    with pytest.raises(ValueError, match="history"):
+        sim.fit_capacity(model, params, sim.rebuild(model, params, state))
+
+
 def _tilt(cfg, bed, slope, n_frames):
     """The settled bed under gravity tilted by ``slope`` (no wheel: it is parked 1 km above the
     bed, so the compiled step is the one run_tumble uses). Returns positions after every frame."""
@@ -267,3 +290,7 @@ def test_config_validation_names_the_field():
         tumble.validate_config({"wheel": {"colour": 1}})
     with pytest.raises(ValueError, match="materials.terrain.mu"):
         tumble.validate_config({"materials": {"terrain": {"mu": -1}}})
+    for bad in (0, 2.5, "many", True):
+        with pytest.raises(ValueError, match="simulation.K"):
+            tumble.validate_config({"simulation": {"K": bad}})
+    assert tumble.validate_config({})["simulation"]["K"] == "auto"

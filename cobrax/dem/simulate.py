@@ -481,6 +481,45 @@ def grow_state(s: DEMState, K_new: int) -> DEMState:
     )
 
 
+def fit_capacity(
+    model: DEMModel,
+    params: DEMParams,
+    state: DEMState,
+    margin: float = 1.5,
+    k_min: int = 8,
+    k_probe: int = 64,
+) -> tuple[DEMModel, DEMState]:
+    """Size the neighbour capacity K to the bed: one neighbour build at the state's positions with
+    a generous probe capacity gives the largest candidate count c_max of any sphere, and
+    K = max(k_min, ceil(margin · c_max) + 2). Every sphere–sphere slot costs the full contact law
+    each step whether it holds a neighbour or not, so K sets the step's cost; a settled bed of
+    seed grains at the default skin has c_max = 7 (mean 2.2), where the old fixed K = 32 did
+    4.5× the needed work. Contacts added later (the wheel pressing in) overflow K, and
+    :func:`run_frames` grows it and replays the frame, as before.
+
+    Only for a state without contact history (fresh from :func:`init_state`); returns the new
+    model and the state with empty slots of the new capacity."""
+    ns = model.n_spheres
+    if ns == 0:
+        return model, state
+    if bool(jnp.any(state.nbr < ns)):
+        raise ValueError("fit_capacity needs a state without contact history (from init_state)")
+    xs, *_ = sphere_kinematics(model, params, state)
+    r_s = jnp.broadcast_to(params.radius[None], (model.n_clumps, model.template.n_spheres))
+    _, _, _, c_max = build_neighbors(
+        model.grid, xs, r_s.reshape(-1), owners(model), model.skin, max(k_probe, model.K),
+        model.W, model.build_chunk,
+    )  # fmt: skip
+    K = max(int(k_min), int(np.ceil(margin * int(c_max))) + 2)
+    new = model.replace(K=K)
+    z = jnp.zeros((), state.pair_xi.dtype)
+    return new, state._replace(
+        nbr=jnp.full((ns, K), ns, jnp.int32),
+        pair_xi=jnp.broadcast_to(z, (ns, K, 3)),
+        pair_age=jnp.broadcast_to(z, (ns, K)),
+    )
+
+
 def reallocate(model: DEMModel, s: DEMState, flags: Flags, r_max: float, min_rebuild: int = 5):
     """Host-side reallocation after an overflow: grow K and/or W by the observed maxima × 1.25.
     After a skin violation, rebuild twice as often when ``rebuild_every`` is even and ≥ 2 ×

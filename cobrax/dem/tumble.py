@@ -78,7 +78,7 @@ DEFAULTS: dict = {
         "rebuild_every": 40,
         "v_cap": 20.0,
         "v_err": 35.0,
-        "K": 32,
+        "K": "auto",
         "W": 12,
         "skin": None,
     },
@@ -89,7 +89,7 @@ _POSITIVE = {
     "grains": ("scale", "density"),
     "wheel": ("radius", "width", "mass"),
     "bed": ("fill_height", "spacing_factor", "settle_time", "settle_dt", "settle_rebuild_every"),
-    "simulation": ("g", "dt", "duration", "rebuild_every", "v_cap", "v_err", "K", "W"),
+    "simulation": ("g", "dt", "duration", "rebuild_every", "v_cap", "v_err", "W"),
     "output": ("fps", "snapshot_every", "checkpoint_every"),
 }
 
@@ -144,6 +144,9 @@ def validate_config(cfg: dict) -> dict:
             isinstance(sk, (int, float)) and not isinstance(sk, bool) and sk > 0
         ):
             raise ValueError(f"{sec}.{key} must be null or > 0 (got {sk!r})")
+    k = out["simulation"]["K"]
+    if k != "auto" and not (isinstance(k, int) and not isinstance(k, bool) and k > 0):
+        raise ValueError(f"simulation.K must be 'auto' or a positive integer (got {k!r})")
     if out["bed"]["settle_min_time"] < 0:
         raise ValueError("bed.settle_min_time must be >= 0")
     if not 0 <= out["simulation"]["slope_deg"] < 90:
@@ -160,6 +163,10 @@ def validate_config(cfg: dict) -> dict:
     make_materials(out["materials"], out["pairs"])  # value checks with field names
     get_template(out["grains"]["template"], out["grains"]["scale"])
     return out
+
+
+# Starting capacity while settling a lattice (grown on overflow as the bed compacts).
+_K_SETTLE = 16
 
 
 def _bed_request(cfg) -> dict:
@@ -203,7 +210,7 @@ def load_or_prepare_bed(cfg: dict, progress: bool = True) -> tuple[bedmod.Bed, b
             min_time=b["settle_min_time"],
             rebuild_every=int(b["settle_rebuild_every"]),
             skin=b["settle_skin"],
-            K=int(cfg["simulation"]["K"]),
+            K=_K_SETTLE if cfg["simulation"]["K"] == "auto" else int(cfg["simulation"]["K"]),
             W=int(cfg["simulation"]["W"]),
         )
 
@@ -226,7 +233,7 @@ def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
         bed.n_clumps,
         (d["length"], d["width"]),
         grid_h,
-        K=max(int(sc["K"]), int(bed.meta.get("K", 0))),
+        K=_K_SETTLE if sc["K"] == "auto" else max(int(sc["K"]), int(bed.meta.get("K", 0))),
         W=max(int(sc["W"]), int(bed.meta.get("W", 0))),
         skin=skin,
         rebuild_every=N,
@@ -248,6 +255,8 @@ def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
     z_c = wheel_clear_height(tmpl, bed, x0, 0.5 * d["width"], w["radius"], w["width"])
     wpos = [x0, 0.5 * d["width"], max(z_c, z_s + w["radius"]) + w["drop_height"]]
     state = sim.init_state(model, bed.pos, bed.quat, wheel=wheel_state(wpos, dtype), dtype=dtype)
+    if sc["K"] == "auto":
+        model, state = sim.fit_capacity(model, params, state)
     return model, params, state, z_s
 
 
