@@ -5,11 +5,16 @@
     python experiments/optimize_gait_scm.py --mode full     # GPU: 9 x 8 m, 4 cycles, 40 steps
 
 Loss = −(COM displacement along the heading per gait cycle) over the first ``train_cycles`` whole
-cycles after the settle + ramp (end of the window from the gait's own frequency). optax adam on
+cycles after the settle + ramp (end of the window from the gait's own frequency). The gradient is
+by default that of the Gaussian-smoothed loss (``--gradient smoothed``: ``--pairs`` antithetic
+perturbations of scale ``--sigma`` in z, forward rollouts in one vmapped batch), because the exact
+reverse-mode gradient (``--gradient analytic``) of this SCM loss is dominated by its small-scale
+roughness (README, "Exact is not the same as useful"; ``fd_check_gait_scm.py``). optax adam on
 unbounded parameters z with gait = GaitBounds.to_gait(tanh(z)): amplitudes, frequency, phase step
 and per-joint offsets inside :data:`BOUNDS`, whose amplitude and frequency ranges contain both
 seed gaits (Gait 1 = 40°/20°/0.4 Hz, Gait 2 = 60°/30°/0.3 Hz) and go no higher than their maxima.
-Starts from Gait 1. Rollouts are rematerialised per log interval (``jax.checkpoint``).
+Starts from Gait 1. Analytic-gradient rollouts are rematerialised per log interval
+(``jax.checkpoint``).
 
 Gait 1, Gait 2 and the optimised gait are then evaluated by one vmapped forward rollout of the same
 simulator (same grid, dt, settle and ramp) on a longer horizon of ``eval_cycles`` whole cycles of
