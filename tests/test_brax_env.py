@@ -107,16 +107,22 @@ def small_sim():
     )
 
 
-def test_gait_optimizer_reduces_loss(small_sim):
+@pytest.fixture(scope="module")
+def analytic_opt(small_sim):
+    """(init, jitted train_step, to_gait) of the reverse-mode optimiser, compiled once."""
+    init, train_step, to_gait = make_gait_optimizer(
+        small_sim, GaitBounds(freq=(1.0, 1.0)), 90.0, 0.1, learning_rate=0.2, checkpoint=False
+    )
+    return init, jax.jit(train_step), to_gait
+
+
+def test_gait_optimizer_reduces_loss(small_sim, analytic_opt):
     """A few adam steps on bounded gait parameters (gradients through a 0.4 s rollout of a
     6-link robot, to keep compile time small) reduce −displacement per cycle by a clear margin
     (measured: 0.013 → −0.244 in 4 steps; asserted: a drop of at least 0.1)."""
     s = small_sim
-    init, train_step, to_gait = make_gait_optimizer(
-        s, GaitBounds(freq=(1.0, 1.0)), 90.0, 0.1, learning_rate=0.2, checkpoint=False
-    )
+    init, ts, to_gait = analytic_opt
     st = init(s.params.gait)
-    ts = jax.jit(train_step)
     losses = []
     for _ in range(4):
         st, m = ts(st)
@@ -136,30 +142,27 @@ def test_gait_optimizer_reduces_loss(small_sim):
     np.testing.assert_allclose(float(d), (com[25, 1] - com[10, 1]) / (t[25] - t[10]), rtol=1e-4)
 
 
-def test_smoothed_gradient_matches_analytic_on_smooth_ground(small_sim):
+def test_smoothed_gradient_matches_analytic_on_smooth_ground(small_sim, analytic_opt):
     """On rigid ground the loss is smooth, so at a small smoothing scale the antithetic estimator
     of the smoothed gradient agrees with reverse mode (cosine and norm, 128 pairs; its error
-    shrinks as sqrt(dim / pairs)); and a few smoothed steps reduce the loss as well."""
+    shrinks as sqrt(dim / pairs)), and smoothed adam steps reduce the loss as well."""
     s, b = small_sim, GaitBounds(freq=(1.0, 1.0))
-    init, step_a, _ = make_gait_optimizer(s, b, 90.0, 0.1, 0.2, checkpoint=False)
+    init, step_a, _ = analytic_opt
     init_s, step_s, _ = make_gait_optimizer(
         s, b, 90.0, 0.1, 0.2, checkpoint=False, gradient="smoothed", sigma=1e-3, pairs=128
     )
+    step_s = jax.jit(step_s)
     st = init(s.params.gait)
-    _, ma = jax.jit(step_a)(st)
-    _, ms = jax.jit(step_s)(st)
+    _, ma = step_a(st)
+    st, ms = step_s(init_s(s.params.gait))
     ga, gs = np.asarray(ma["grad"]), np.asarray(ms["grad"])
     cos = ga @ gs / (np.linalg.norm(ga) * np.linalg.norm(gs))
     assert cos > 0.85, (cos, ga, gs)
     assert 0.6 < np.linalg.norm(gs) / np.linalg.norm(ga) < 1.6
     assert float(ms["loss"]) == pytest.approx(float(ma["loss"]), rel=1e-3)  # vmapped, float32
-
-    init_s, step_s, _ = make_gait_optimizer(
-        s, b, 90.0, 0.1, 0.2, checkpoint=False, gradient="smoothed", sigma=0.1, pairs=4
-    )
-    ts, st, losses = jax.jit(step_s), init_s(s.params.gait), []
-    for _ in range(4):
-        st, m = ts(st)
+    losses = [float(ms["loss"])]
+    for _ in range(3):
+        st, m = step_s(st)
         losses.append(float(m["loss"]))
     assert np.all(np.isfinite(losses)) and np.isfinite(float(m["smoothed_loss"]))
     assert losses[-1] < losses[0] - 0.1, losses
