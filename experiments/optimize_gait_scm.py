@@ -69,11 +69,16 @@ BOUNDS = GaitBounds(
 )
 SEEDS = {"gait1": (40.0, 20.0, 0.4), "gait2": (60.0, 30.0, 0.3)}  # pitch°, yaw°, Hz
 SLIP_EPS = 0.01  # m/s; 0 = Chrono's exact shear direction, whose gradients explode after ~1 s
-SCM_SMALL = (
-    "terrain.scm={soil: seed_sand, size: [3.0, 3.0], center: [0.85, 0.9], spacing: 0.02, "
-    "window: 16, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
-    "iterations: 2, rings: 3}}"
+_SCM = (
+    "terrain.scm={{soil: seed_sand, size: [{sx}, {sy}], center: [0.85, {cy}], spacing: 0.02, "
+    "window: 16, bulldozing: {{enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
+    "iterations: 2, rings: 3}}}}"
 )
+# Training grid 3 x 3 m (CPU cost). The evaluation runs longer, and a fast gait leaves that grid,
+# so it uses 4 x 5 m with the same node positions (origin (-1.15, -0.6) vs (-0.65, -0.6), whole
+# nodes apart): identical dynamics while the robot is on the smaller grid.
+SCM_SMALL = _SCM.format(sx=3.0, sy=3.0, cy=0.9)
+SCM_SMALL_EVAL = _SCM.format(sx=4.0, sy=5.0, cy=1.9)
 MODES = {
     "quick": dict(small=True, t_settle=0.25, t_ramp=0.25, train_cycles=1, eval_cycles=1, steps=3),
     "medium": dict(small=True, t_settle=0.25, t_ramp=0.25, train_cycles=2, eval_cycles=3, steps=6),
@@ -81,7 +86,7 @@ MODES = {
 }
 
 
-def overrides(m: dict, cycles: int) -> list[str]:
+def overrides(m: dict, cycles: int, evaluation: bool = False) -> list[str]:
     """Config overrides for a rollout long enough for ``cycles`` whole cycles of the slowest
     gait inside the bounds (plus two log samples)."""
     t_start = m["t_settle"] + m["t_ramp"]
@@ -95,7 +100,8 @@ def overrides(m: dict, cycles: int) -> list[str]:
         "output.plot=false",
     ]
     # bounded rollout tangents over several seconds (cobrax.soil.scm: shear direction)
-    return o + ([SCM_SMALL] if m["small"] else []) + [f"terrain.scm.slip_eps={SLIP_EPS}"]
+    grid = [SCM_SMALL_EVAL if evaluation else SCM_SMALL] if m["small"] else []
+    return o + grid + [f"terrain.scm.slip_eps={SLIP_EPS}"]
 
 
 def seed_gait(base, name: str):
@@ -362,7 +368,7 @@ def main():
 
     # the same simulator, longer horizon, for all three gaits (each at its own frequency)
     t_ev = time.perf_counter()
-    ov_ev = overrides(m, n_ev)
+    ov_ev = overrides(m, n_ev, evaluation=True)
     s_ev = make_simulation(load_config(CONFIG, ov_ev))
     base = s_ev.params.gait
     gaits = {
