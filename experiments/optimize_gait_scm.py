@@ -343,6 +343,7 @@ def main():
 
     bar = tqdm(range(start, steps), initial=start, total=steps, desc="adam", unit="step")
     t_train = time.perf_counter()
+    wall0 = hist[-1]["wall_s"] if hist else 0.0  # training time of earlier (resumed) chunks
     for k in bar:
         z_before = state.z
         state, mt = ts(state)
@@ -355,14 +356,14 @@ def main():
                 "loss": loss,
                 "grad_norm": float(mt["grad_norm"]),
                 **({"smoothed_loss": float(mt["smoothed_loss"])} if "smoothed_loss" in mt else {}),
-                "wall_s": time.perf_counter() - t_train,
+                "wall_s": wall0 + time.perf_counter() - t_train,
             }
         )
         bar.set_postfix(disp=f"{-loss:+.4f} m/cyc", grad=f"{float(mt['grad_norm']):.3g}")
         save_ckpt(ocp, mngr, k + 1, state, best_z, best_loss, {**meta, "history": hist})
     bar.close()
     mngr.close()
-    train_wall = time.perf_counter() - t_train
+    train_wall = hist[-1]["wall_s"] if hist else 0.0  # cumulative over resumed chunks
     best = to_gait(best_z)  # the best evaluated parameters
     gsec = gait_to_yaml_dict(best)
 
