@@ -19,8 +19,8 @@ The seed case builds the default config's domain (5 × 1 m) filled to the settle
 (wheel contacts included); from the rate it estimates the wall time of the 14 s seed run
 (drop + drive, and an upper bound for settling at ``bed.settle_time``).
 
-Writes benchmarks/results/dem_<device>.json or --out (device, jax version, dtype, per-size and per-K clump-steps/s,
-sphere count, neighbour capacity K, cell window W, and the seed-case estimate).
+Writes benchmarks/results/dem_<device>.json or --out (device, jax version, dtype, clump-steps/s
+per size and K, sphere count, neighbour capacity K, cell window W, and the seed-case estimate).
 """
 
 from __future__ import annotations
