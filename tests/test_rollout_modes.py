@@ -13,8 +13,9 @@ def test_segment_length():
     assert [segment_length(n) for n in (1, 7, 30, 100, 500, 2500)] == [1, 1, 5, 10, 20, 50]
 
 
-@pytest.mark.parametrize("mode", [True, "sqrt"])
-def test_flat_equals_checkpointed(mode):
+@pytest.fixture(scope="module")
+def flat():
+    """The simulation, its initial state and the flat rollout (compiled once for both modes)."""
     s = make_simulation(
         load_config(
             "configs/sidewinding_rigid.yaml",
@@ -29,7 +30,12 @@ def test_flat_equals_checkpointed(mode):
         )
     )
     st = s.sim.init(s.params, s.qpos0)
-    f1, a = jax.jit(lambda p, x: s.sim.rollout(p, x))(s.params, st)
+    return s, st, jax.jit(lambda p, x: s.sim.rollout(p, x))(s.params, st)
+
+
+@pytest.mark.parametrize("mode", [True, "sqrt"])
+def test_flat_equals_checkpointed(flat, mode):
+    s, st, (f1, a) = flat
     f2, b = jax.jit(lambda p, x: s.sim.rollout(p, x, checkpoint=mode))(s.params, st)
     # the same arithmetic compiled into different loop structures: XLA may fuse and reorder
     # differently, so allow rounding (float64), amplified by the stiff contact and servo gains
