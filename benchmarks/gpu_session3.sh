@@ -8,7 +8,7 @@ OUT=${1:-benchmarks/results}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 timeout 230 python3 benchmarks/bench_calibrate.py --starts 256 --duration 5 --steps 6 --out /tmp/cal
-cp /tmp/cal/bench_calibrate.json "$OUT/" 2>/dev/null
+cp /tmp/cal/bench_calibrate.json /tmp/cal/calibration.json "$OUT/" 2>/dev/null
 timeout 100 python3 benchmarks/bench_dem.py --sizes 200000 --K 13,32 --no-seed --out "$OUT/dem_k_gpu.json"
 timeout 120 python3 -m cobrax bench --terrains native,scm --batches 4096 \
   --steps 1000 --scm-batches 4096 --scm-steps 500 --out "$OUT/bench_scm_gpu.json"

@@ -862,6 +862,9 @@ def calibrate(
             "flagged invalid in calibration.json (ground_check)",
             stacklevel=2,
         )
+    report["convergence"] = conv = convergence(history, final, best)
+    if not conv["confirmed"]:
+        warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
     res = CalibrationResult(
         pset.names, theta, sigma, sl, interval, ana["identifiable"], theta_starts, final, best,
         history, theta0, ana, r_all[best], fitted, wall, report,
@@ -871,6 +874,44 @@ def calibrate(
             _plot(os.path.join(out_dir, "fit.png"), res, targets)
         io.write_json(os.path.join(out_dir, "calibration.json"), report)
     return res
+
+
+def convergence(history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01):
+    """Is the best start's end point the minimum the intervals assume? Two checks: the number of
+    starts whose final loss is within ``near`` (relative) of the best, and the best start's
+    relative loss decrease over its last ``window`` iterations. ``confirmed`` when at least two
+    starts agree and the decrease is at most ``stall``. The Laplace intervals are local: an
+    unconverged or single-basin fit can put the truth outside them (measured on SCM over 5 s with
+    2 starts and 6 LM steps: the loss at the truth, 2.20e-6 m², was below the estimate's 2.85e-6,
+    and the truth lay outside the 2σ interval of φ and k). ``history`` (steps, S) are the losses
+    before each step, ``final`` (S,) after the last."""
+    final = np.asarray(final, np.float64)
+    seq = np.append(np.asarray(history, np.float64).reshape(-1, final.size)[:, best], final[best])
+    seq = seq[np.isfinite(seq)]
+    k = min(window, seq.size - 1)
+    lb = float(final[best])
+    change = float((seq[-1 - k] - lb) / lb) if k > 0 and lb > 0 else None
+    n_near = int(np.sum(final <= (1.0 + near) * lb))
+    ok = n_near >= 2 and change is not None and change <= stall
+    why = []
+    if n_near < 2:
+        why.append(f"only {n_near} of {final.size} starts ended within {near:.0%} of the best loss")
+    if change is None or change > stall:
+        why.append(
+            "the loss was still falling"
+            + (f" ({change:.1%} over the last {k} iterations)" if change is not None else "")
+        )
+    note = (
+        "the best start looks converged and is confirmed by another start"
+        if ok
+        else "the best estimate is not confirmed as the minimum ("
+        + "; ".join(why)
+        + "): its 2σ intervals assume it is; run more --starts or --steps"
+    )
+    return dict(
+        confirmed=bool(ok), starts_near_best=n_near, near=near, last_rel_decrease=change,
+        window=k, stall=stall, note=note,
+    )  # fmt: skip
 
 
 def _fitted(r, targets, components):

@@ -21,7 +21,13 @@ import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
-from cobrax.calibrate import calibrate, head_positions, identifiability, prepare_target
+from cobrax.calibrate import (
+    calibrate,
+    convergence,
+    head_positions,
+    identifiability,
+    prepare_target,
+)
 from cobrax.config import load_config
 from cobrax.recording import RecordingError, Trajectory, synthesize, write_tum
 from cobrax.reparam import resolve
@@ -114,6 +120,20 @@ def test_noisy_truth_inside_two_sigma(problem):
         assert not np.isfinite(sl) or sl > 1.0, (k, sl)  # 2σ interval wider than e^±2
     assert res.report["best_rmse_m"] == pytest.approx(sigma, rel=0.3)
     assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(sigma**2, rel=0.4)
+
+
+def test_convergence_check():
+    """Confirmed only when a second start agrees with the best and the best has stopped falling;
+    otherwise the note says which check failed (NaN rows of an unfinished history are skipped)."""
+    h = np.array([[4.0, 9.0], [2.0, 5.0], [1.5, 3.0], [1.001, 1.2], [1.0, 1.05]])
+    c = convergence(h, np.array([1.0, 1.05]), 0)
+    assert c["confirmed"] and c["starts_near_best"] == 2
+    c = convergence(h, np.array([1.0, 3.0]), 0)
+    assert not c["confirmed"] and "only 1 of 2 starts" in c["note"]
+    c = convergence(h[:3], np.array([1.0, 1.0]), 0)  # 2.0 -> 1.5 -> 1.0: still falling
+    assert not c["confirmed"] and "still falling" in c["note"]
+    c = convergence(np.vstack([h, [np.nan, np.nan]]), np.array([1.0, 1.05]), 0)
+    assert c["confirmed"]
 
 
 def test_identifiability_on_a_known_jacobian():
