@@ -879,8 +879,9 @@ def calibrate(
 def convergence(history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01):
     """Is the best start's end point the minimum the intervals assume? Two checks: the number of
     starts whose final loss is within ``near`` (relative) of the best, and the best start's
-    relative loss decrease over its last ``window`` iterations. ``confirmed`` when at least two
-    starts agree and the decrease is at most ``stall``. The Laplace intervals are local: an
+    loss decrease over its last ``window`` iterations as a fraction of its whole decrease (so a
+    noise-free fit that reaches rounding level counts as converged). ``confirmed`` when at least
+    two starts agree and that fraction is at most ``stall``. The Laplace intervals are local: an
     unconverged or single-basin fit can put the truth outside them (measured on SCM over 5 s with
     2 starts and 6 LM steps: the loss at the truth, 2.20e-6 m², was below the estimate's 2.85e-6,
     and the truth lay outside the 2σ interval of φ and k). ``history`` (steps, S) are the losses
@@ -890,8 +891,11 @@ def convergence(history, final, best: int, near: float = 0.1, window: int = 2, s
     seq = seq[np.isfinite(seq)]
     k = min(window, seq.size - 1)
     lb = float(final[best])
-    change = float((seq[-1 - k] - lb) / lb) if k > 0 and lb > 0 else None
-    n_near = int(np.sum(final <= (1.0 + near) * lb))
+    total = float(seq[0] - lb) if seq.size else 0.0
+    change = float((seq[-1 - k] - lb) / total) if k > 0 and total > 0 else (0.0 if k else None)
+    # losses under 1e-9 of the starting loss are rounding level: equal for this purpose
+    floor = 1e-9 * float(seq[0]) if seq.size else 0.0
+    n_near = int(np.sum(final <= max((1.0 + near) * lb, floor)))
     ok = n_near >= 2 and change is not None and change <= stall
     why = []
     if n_near < 2:
@@ -899,7 +903,11 @@ def convergence(history, final, best: int, near: float = 0.1, window: int = 2, s
     if change is None or change > stall:
         why.append(
             "the loss was still falling"
-            + (f" ({change:.1%} over the last {k} iterations)" if change is not None else "")
+            + (
+                f" (by {change:.1%} of its total decrease over the last {k} iterations)"
+                if change is not None
+                else ""
+            )
         )
     note = (
         "the best start looks converged and is confirmed by another start"

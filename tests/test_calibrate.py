@@ -134,6 +134,9 @@ def test_convergence_check():
     assert not c["confirmed"] and "still falling" in c["note"]
     c = convergence(np.vstack([h, [np.nan, np.nan]]), np.array([1.0, 1.05]), 0)
     assert c["confirmed"]
+    # a noise-free fit: both starts at rounding level, the last steps tiny against the total
+    c = convergence([[1e-3, 2e-3], [1e-6, 1e-5], [1e-12, 1e-11]], np.array([1e-20, 1e-19]), 0)
+    assert c["confirmed"], c
 
 
 def test_identifiability_on_a_known_jacobian():
