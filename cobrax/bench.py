@@ -319,6 +319,13 @@ def plot_throughput(rows: Sequence[dict], path: str, title: str = "") -> None:
             ax.loglog(b, v, style, marker="o", label=label)
     ax.set_xlabel("batch (worlds)")
     ax.set_ylabel("env-steps/s")
+    _finish(fig, ax, title, path)
+
+
+def _finish(fig, ax, title: str, path: str) -> None:
+    """Title, log grid and legend, then save (atomically) and close: the end of every bench plot."""
+    import matplotlib.pyplot as plt
+
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
@@ -347,12 +354,7 @@ def plot_memory(rows: Sequence[dict], path: str, title: str = "") -> None:
             ax.loglog(h, m, marker="o", label=label)
     ax.set_xlabel("horizon (s)")
     ax.set_ylabel("MiB per variant (value and gradient)")
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    _finish(fig, ax, title, path)
 
 
 def run_bench(

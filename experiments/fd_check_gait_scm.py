@@ -83,7 +83,7 @@ def main():
         "predicted_slope": -gn,
         "fd_slope": {
             f"{e:g}": float((L[2 * i + 1] - L[2 * i]) / (2 * e)) for i, e in enumerate(steps)
-        },  # noqa: E501
+        },
         "grad_step_s": grad_s,
         "fd_forward_s": fwd_s,
     }

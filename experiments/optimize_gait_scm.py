@@ -76,7 +76,8 @@ _SCM = (
 )
 # Training grid 3 x 3 m (CPU cost). The evaluation runs longer, and a fast gait leaves that grid,
 # so it uses 4 x 5 m with the same node positions (origin (-1.15, -0.6) vs (-0.65, -0.6), whole
-# nodes apart): identical dynamics while the robot is on the smaller grid.
+# nodes apart): the same dynamics while the robot is on the smaller grid, up to float32 rounding
+# (measured: the seed gaits' displacement per cycle agrees to 3e-4 m between the two grids).
 SCM_SMALL = _SCM.format(sx=3.0, sy=3.0, cy=0.9)
 SCM_SMALL_EVAL = _SCM.format(sx=4.0, sy=5.0, cy=1.9)
 MODES = {
