@@ -197,11 +197,11 @@ def rebuild(model: DEMModel, p: DEMParams, s: DEMState) -> DEMState:
     ns = model.n_spheres
     if ns == 0:
         return s
-    xs, *_ = sphere_kinematics(model, p, s)
+    xs, _, _, _, r_s, _ = sphere_kinematics(model, p, s)
     nbr, ovf, covf, maxc = build_neighbors(
         model.grid,
         xs,
-        jnp.broadcast_to(p.radius[None], (model.n_clumps, model.template.n_spheres)).reshape(-1),
+        r_s,
         owners(model),
         model.skin,
         model.K,
@@ -493,8 +493,8 @@ def fit_capacity(
     a generous probe capacity gives the largest candidate count c_max of any sphere, and
     K = max(k_min, ceil(margin · c_max) + 2). Every sphere–sphere slot costs the full contact law
     each step whether it holds a neighbour or not, so K sets the step's cost; a settled bed of
-    seed grains at the default skin has c_max = 7 (mean 2.2), where the old fixed K = 32 did
-    4.5× the needed work. Contacts added later (the wheel pressing in) overflow K, and
+    seed grains at the default skin has c_max = 7 (mean 2.2), so K = 13, where the old fixed
+    K = 32 did 2.5× the slot work. Contacts added later (the wheel pressing in) overflow K, and
     :func:`run_frames` grows it and replays the frame, as before.
 
     Only for a state without contact history (fresh from :func:`init_state`); returns the new
@@ -504,11 +504,10 @@ def fit_capacity(
         return model, state
     if bool(jnp.any(state.nbr < ns)):
         raise ValueError("fit_capacity needs a state without contact history (from init_state)")
-    xs, *_ = sphere_kinematics(model, params, state)
-    r_s = jnp.broadcast_to(params.radius[None], (model.n_clumps, model.template.n_spheres))
+    xs, _, _, _, r_s, _ = sphere_kinematics(model, params, state)
     _, _, _, c_max = build_neighbors(
-        model.grid, xs, r_s.reshape(-1), owners(model), model.skin, max(k_probe, model.K),
-        model.W, model.build_chunk,
+        model.grid, xs, r_s, owners(model), model.skin, max(k_probe, model.K), model.W,
+        model.build_chunk,
     )  # fmt: skip
     K = max(int(k_min), int(np.ceil(margin * int(c_max))) + 2)
     new = model.replace(K=K)
