@@ -60,7 +60,8 @@ def dense_reference(level, sigma, origin, touched_core, V, angle, ff, W, d, iter
     return level
 
 
-def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume():
+@pytest.mark.parametrize("index", [False, True], ids=["slice", "index"])
+def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume(index):
     rng = np.random.default_rng(0)
     ny = nx = 48
     W, rings, iters, d = 10, 2, 3, 0.02
@@ -76,7 +77,7 @@ def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume():
     V = np.array([0.02, 0.01, 0.03])
     ref = dense_reference(level, sigma, origin, touched, V, 25.0, 1.0, W, d, iters, rings)
     new, new0 = jax.jit(lambda *a: bulldoze(*a, nx=nx, ny=ny, window=W, spacing=d,
-                                            iterations=iters, rings=rings))(
+                                            iterations=iters, rings=rings, index=index))(
         jnp.asarray(level), jnp.asarray(level), jnp.asarray(sigma), jnp.asarray(origin),
         jnp.asarray(touched), jnp.asarray(V), 25.0, 1.0)  # fmt: skip
     np.testing.assert_allclose(np.asarray(new), ref, atol=1e-14)
@@ -100,6 +101,7 @@ def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume():
         spacing=d,
         iterations=iters,
         rings=rings,
+        index=index,
     )
     assert abs(float(jnp.sum(ero)) - level.sum()) < 1e-13
     assert float(jnp.max(jnp.abs(ero - level))) > 1e-3
@@ -139,3 +141,34 @@ def test_dragged_capsule_leaves_rut_with_berms():
     # Total change = -(compaction) only: erosion and raises are conservative, so the soil lost is
     # what was not displaced plastically (elastic part of the frozen rut); it stays small.
     assert abs(dl.sum()) < 0.25 * np.abs(dl).sum()
+
+
+def test_window_transfers_give_the_same_rollout():
+    """terrain.scm.window_transfer: per-node indices and whole slices move the same windows, so a
+    dragged capsule (bulldozing on, windows over the edge of a small grid) leaves the same soil
+    and feels the same force under both (float64, 400 steps)."""
+    d = 0.02
+    out = {}
+    for transfer in ("slice", "index"):
+        model, params = make_scm({"size": [0.6, 0.5], "spacing": d, "window": 14,
+                                  "bulldozing": {"enabled": True},
+                                  "window_transfer": transfer}, 1, dtype=F64)  # fmt: skip
+        assert model.transfer == transfer
+        out[transfer] = jax.jit(
+            lambda p, model=model: run_single_body(
+                model, p, radius=0.03, half_length=0.07, rot=horizontal_capsule_rot(F64),
+                x0=-0.05, y0=d / 2, z0=0.03, mass=0.5, dt=1e-3, n_steps=400, speed=0.1,
+                settle_time=0.1,
+            )
+        )(params)  # fmt: skip
+    (ta, sa), (tb, sb) = out["slice"], out["index"]
+    assert float(jnp.max(jnp.abs(sa.level - sa.level0))) > 1e-3  # the soil was worked
+    for a, b in zip(jax.tree.leaves((ta, sa)), jax.tree.leaves((tb, sb))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+
+
+def test_window_transfer_config_is_validated():
+    from cobrax.soil.config import SCMConfig
+
+    with pytest.raises(ValueError, match="terrain.scm.window_transfer: expected one of auto"):
+        SCMConfig.from_dict({"window_transfer": "fast"})

@@ -58,19 +58,20 @@ def edge_ownership(dor, size):
 
 
 def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle, flow_factor, *,
-             nx, ny, window, spacing, iterations, rings):  # fmt: skip
+             nx, ny, window, spacing, iterations, rings, index=False):  # fmt: skip
     """Apply boundary raise and erosion; returns new (level, level0), grid arrays (ny, nx).
 
     sigma: (ny, nx) this step's pressure; origin: (nb, 2) core window origins (ix, iy);
     touched_core: (nb, W, W) nodes touched by each body in its core window; dsp_sum: (nb,)
-    sum of this step's plastic sinkage increments over them.
+    sum of this step's plastic sinkage increments over them. index: move windows by per-node
+    indices instead of slices (:func:`cobrax.soil.windows.use_index`).
     """
     P = rings + 2
     Q = rings + 1
     Wd = window + 2 * P
     dor = origin - P
     ve = windows.inside(dor - Q, Wd + 2 * Q, (ny, nx))
-    T_e = (windows.gather(sigma, dor - Q, Wd + 2 * Q) > 0) & ve
+    T_e = (windows.gather(sigma, dor - Q, Wd + 2 * Q, index=index) > 0) & ve
     B_e = dilate4(T_e) & ~T_e & ve
     D_e = B_e
     for _ in range(rings):
@@ -84,8 +85,8 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     nB = jnp.sum(Bb, axis=(1, 2))
     rise = flow_factor * dsp_sum / jnp.maximum(nB, 1).astype(level.dtype)
     dh = jnp.where(Bb, rise[:, None, None], 0.0)
-    level = windows.add(level, dor, dh)
-    level0 = windows.add(level0, dor, dh)
+    level = windows.add(level, dor, dh, index=index)
+    level0 = windows.add(level0, dor, dh, index=index)
 
     own_h, own_v = edge_ownership(dor, Wd)
     free = valid & ~T
@@ -93,7 +94,7 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     act_v = own_v & free[:, :-1, :] & free[:, 1:, :] & (D[:, :-1, :] | D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
     for _ in range(iterations):
-        h = windows.gather(level, dor, Wd)
+        h = windows.gather(level, dor, Wd, index=index)
         dyh = h[:, :, :-1] - h[:, :, 1:]
         fh = jnp.where(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0, 0.0)
         dyv = h[:, :-1, :] - h[:, 1:, :]
@@ -101,6 +102,6 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
         delta = jnp.zeros_like(h)
         delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
         delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
-        level = windows.add(level, dor, delta)
-        level0 = windows.add(level0, dor, delta)
+        level = windows.add(level, dor, delta, index=index)
+        level0 = windows.add(level0, dor, delta, index=index)
     return level, level0

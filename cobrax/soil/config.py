@@ -9,6 +9,7 @@ Example dict (every key optional)::
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
                     "iterations": 2, "rings": 3},
      "window": 16, "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
+     "window_transfer": "auto",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
 
@@ -21,6 +22,9 @@ direction has a derivative ~ tau / |v_t| at low slip, which makes forward/revers
 of a rollout grow without bound after ~1-2 s of sidewinding; 0.01 m/s keeps them bounded over
 4 s (measured against finite differences) at the price of a weaker shear force below 1 cm/s.
 Use it for gradient work over long horizons (calibration, gait optimisation).
+``window_transfer`` picks how the per-body windows move between the grid and the node law:
+"slice" (one start index per window), "index" (per-node indices) or "auto" (default: index on
+accelerators, slices on CPU, the faster of the two on each as measured; same results).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cobrax.soil.params import FIELDS, get_preset
+from cobrax.soil.windows import TRANSFERS
 
 _SURFACE_KINDS = ("flat", "incline", "heightmap")
 
@@ -193,6 +198,7 @@ class SCMConfig:
     sharpness: float | None = None
     slip_eps: float = 0.0
     test_height: float = 0.1
+    window_transfer: str = "auto"
     regions: tuple[SoilRegion, ...] = ()
     fields: tuple[tuple[str, str], ...] = ()
 
@@ -223,6 +229,12 @@ class SCMConfig:
             kw["slip_eps"] = _num(d["slip_eps"], f"{path}.slip_eps", nonneg=True)
         if "test_height" in d:
             kw["test_height"] = _num(d["test_height"], f"{path}.test_height", positive=True)
+        if "window_transfer" in d:
+            v = d["window_transfer"]
+            if v not in TRANSFERS:
+                raise ValueError(f"{path}.window_transfer: expected one of "
+                                 f"{', '.join(TRANSFERS)}, got {v!r}")  # fmt: skip
+            kw["window_transfer"] = v
         if "regions" in d:
             if not isinstance(d["regions"], list | tuple):
                 raise ValueError(f"{path}.regions: expected a list")

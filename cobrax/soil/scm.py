@@ -218,7 +218,8 @@ class SCMModel:
     surface: the undeformed surface kind; spatial_fields: soil fields stored per node;
     bulldozing / iterations / rings: bulldozing switches; sharpness: None (exact law) or the
     sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface;
-    slip_eps: shear-direction regularisation in m/s (0: exact).
+    slip_eps: shear-direction regularisation in m/s (0: exact); transfer: how windows move
+    between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`).
     """
 
     nx: int
@@ -236,6 +237,7 @@ class SCMModel:
     sharpness: float | None = None
     test_height: float = 0.1
     slip_eps: float = 0.0
+    transfer: str = "auto"
 
     @property
     def n_bodies(self) -> int:
@@ -293,9 +295,10 @@ class SCMModel:
         if half_extents is None:
             half_extents = jnp.zeros((nb, 3), dtype)
         origin = self._origins(kin.center)
+        ix = windows.use_index(self.transfer)
 
         def win(a):
-            return windows.gather(a, origin, W, in_grid=True)
+            return windows.gather(a, origin, W, in_grid=True, index=ix)
 
         lev, lev0 = win(state.level), win(state.level0)
         sp_w, sy_w, j_w = win(state.sp), win(state.sy), win(state.j)
@@ -339,14 +342,16 @@ class SCMModel:
         touched = res.sigma > 0  # Chrono's bulldozing "touched" test (damping included)
 
         def add(a, new, old):
-            return windows.add(a, origin, new - old, in_grid=True)
+            return windows.add(a, origin, new - old, in_grid=True, index=ix)
 
         level = add(state.level, res.level, lev)
         sp = add(state.sp, res.sp, sp_w)
         sy = add(state.sy, res.sy, sy_w)
         j = add(state.j, res.j, j_w)
-        sigma = windows.add(windows.set_zero(state.sigma, state.origin, W), origin, res.sigma, True)
-        tau = windows.add(windows.set_zero(state.tau, state.origin, W), origin, res.tau, True)
+        sigma = windows.set_zero(state.sigma, state.origin, W, index=ix)
+        sigma = windows.add(sigma, origin, res.sigma, in_grid=True, index=ix)
+        tau = windows.set_zero(state.tau, state.origin, W, index=ix)
+        tau = windows.add(tau, origin, res.tau, in_grid=True, index=ix)
 
         # Overflow: footprint outside the window / grid while within test height of the soil.
         over = jnp.zeros((), jnp.int32)
@@ -373,7 +378,7 @@ class SCMModel:
                 level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
                 nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
-                rings=self.rings,
+                rings=self.rings, index=ix,
             )  # fmt: skip
 
         out = TerrainOutput(
@@ -511,6 +516,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         surface=surf, spatial_fields=spatial, bulldozing=cfg.bulldozing.enabled,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
+        transfer=cfg.window_transfer,
     )  # fmt: skip
     return model, SCMParams(soil=soil, surface=sp)
 

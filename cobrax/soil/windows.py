@@ -15,8 +15,14 @@ Windows may hang over the grid edge (the bulldozing windows around a body near t
 * :func:`add` drops the updates of nodes outside the grid (callers give them zero weight).
 
 ``in_grid=True`` declares that every window lies inside the grid (the SCM core windows, whose
-origins are clipped): the local shift is skipped. A window larger than the grid (tiny test
-grids) falls back to the per-node index form, with the same results.
+origins are clipped): the local shift is skipped. ``index=True`` uses the per-node index form
+instead of slices, with the same results; so does a window larger than the grid (tiny test
+grids).
+
+Which form is faster depends on the backend, measured on the SCM sidewinding benchmark (batch
+4096 on an H100, batch 8 on a 2-core CPU; BENCHMARKS.md): slices are 2.4x faster than per-node
+indices on XLA:CPU, and 1.7x slower on the H100. :func:`use_index` resolves the SCM config's
+``window_transfer`` ("auto": index on accelerators, slices on CPU).
 """
 
 from __future__ import annotations
@@ -63,10 +69,23 @@ def _node_index(origin, size, shape):
     )
 
 
-def gather(grid, origin, size: int, in_grid: bool = False):
+TRANSFERS = ("auto", "slice", "index")
+
+
+def use_index(transfer: str) -> bool:
+    """Whether the window transfer ``transfer`` ("auto" | "slice" | "index") moves windows by
+    per-node indices; "auto" does on any backend but CPU (resolved when the step is traced)."""
+    if transfer not in TRANSFERS:
+        raise ValueError(f"window transfer {transfer!r}: expected one of {', '.join(TRANSFERS)}")
+    if transfer == "auto":
+        return jax.default_backend() != "cpu"
+    return transfer == "index"
+
+
+def gather(grid, origin, size: int, in_grid: bool = False, index: bool = False):
     """(nb, size, size) windows of ``grid`` (ny, nx); window b covers rows
     origin[b, 1] + [0, size) and columns origin[b, 0] + [0, size), clipped to the edge."""
-    if size > min(grid.shape):
+    if index or size > min(grid.shape):
         r, c = _node_index(origin, size, grid.shape)
         return grid[r, c]
     start, shift = _clipped(origin, size, grid.shape)
@@ -83,11 +102,11 @@ def gather(grid, origin, size: int, in_grid: bool = False):
     return jax.vmap(one)(win, shift)
 
 
-def add(grid, origin, updates, in_grid: bool = False):
+def add(grid, origin, updates, in_grid: bool = False, index: bool = False):
     """``grid`` with ``updates`` (nb, size, size) added at the windows (overlaps add up);
     updates at nodes outside the grid are dropped."""
     size = updates.shape[-1]
-    if size > min(grid.shape):
+    if index or size > min(grid.shape):
         ok = inside(origin, size, grid.shape)
         rr, cc = _node_index(origin, size, grid.shape)
         return grid.at[rr, cc].add(jnp.where(ok, updates, 0).astype(grid.dtype))
@@ -104,8 +123,11 @@ def add(grid, origin, updates, in_grid: bool = False):
     )
 
 
-def set_zero(grid, origin, size: int):
+def set_zero(grid, origin, size: int, index: bool = False):
     """``grid`` with the (in-grid) windows set to 0."""
+    if index or size > min(grid.shape):
+        rr, cc = _node_index(origin, size, grid.shape)
+        return grid.at[rr, cc].set(jnp.zeros((), grid.dtype))
     start, _ = _clipped(origin, size, grid.shape)
     z = jnp.zeros((origin.shape[0], size, size), grid.dtype)
     return lax.scatter(grid, start, z, _SCATTER, mode=lax.GatherScatterMode.CLIP)
