@@ -2,6 +2,7 @@
 
     python experiments/sidewinding_terrains.py --quick      # CPU, ~2 min: 6 s of gait, small grid
     python experiments/sidewinding_terrains.py              # full: 12 s of gait, 9 x 8 m grid
+                                                             # (CPU ~2 min; docs/figures/full/)
 
 All gaits of one terrain run as one vmapped batch. Writes ``OUT/sidewinding.json`` (metrics per
 terrain and gait) and figures: head paths (raw and per cycle), link × time contact maps,
