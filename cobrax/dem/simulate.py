@@ -174,14 +174,21 @@ def init_state(
     )
 
 
+def _rotate(rot, v):
+    """rot (..., 3, 3) @ v (..., 3) as an elementwise multiply and a 3-term sum, not a batched
+    ``dot_general``: a dot with a batch of 10^5–10^6 3 × 3 matrices is a poor fit for a GEMM
+    library call and does not fuse with its neighbours."""
+    return jnp.sum(rot * v[..., None, :], axis=-1)
+
+
 def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
     """World sphere centres xs (Ns, 3), lever arms arm = xs − X_owner (Ns, 3), owner linear and
     world angular velocities (Ns, 3) each, radii (Ns,), and the clump rotations (Nc, 3, 3)."""
     nc, S = model.n_clumps, model.template.n_spheres
     rot = quat_to_mat(s.quat)
-    arm = jnp.einsum("cij,sj->csi", rot, p.local)
+    arm = _rotate(rot[:, None], p.local[None])  # (Nc, S, 3)
     xs = (s.pos[:, None, :] + arm).reshape(-1, 3)
-    w = jnp.einsum("cij,cj->ci", rot, s.omega)
+    w = _rotate(rot, s.omega)
     v_s = jnp.broadcast_to(s.vel[:, None, :], (nc, S, 3)).reshape(-1, 3)
     w_s = jnp.broadcast_to(w[:, None, :], (nc, S, 3)).reshape(-1, 3)
     r_s = jnp.broadcast_to(p.radius[None, :], (nc, S)).reshape(-1)
@@ -395,7 +402,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     vel_err = jnp.any(speed > p.v_err)
     vel = vel * jnp.minimum(1.0, p.v_cap / jnp.maximum(speed, 1e-30))[:, None]
     inertia = p.clump_inertia
-    tau_b = jnp.einsum("cji,cj->ci", rot, t_c)
+    tau_b = _rotate(jnp.swapaxes(rot, -1, -2), t_c)  # body frame: Rᵀ τ
     if model.gyroscopic:
         tau_b = tau_b - _cross(s.omega, inertia * s.omega)
     alpha = tau_b / inertia
