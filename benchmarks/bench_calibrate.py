@@ -39,6 +39,9 @@ def main(argv=None):
     ap.add_argument("--starts", type=int, default=256)
     ap.add_argument("--duration", type=float, default=5.0, help="seconds of sidewinding")
     ap.add_argument("--steps", type=int, default=10, help="LM iterations")
+    ap.add_argument(
+        "--keep", type=int, default=None, help="screen the starts by loss, optimise the KEEP best"
+    )
     ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
@@ -65,7 +68,8 @@ def main(argv=None):
     t_truth = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = calibrate(
-        [prepare_target(sim, rec)], PARAMS, starts=a.starts, steps=a.steps, optimizer="lm",
+        [prepare_target(sim, rec)], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
+        optimizer="lm",
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
     wall = time.perf_counter() - t0
@@ -78,6 +82,7 @@ def main(argv=None):
         "rel_error": {n: float(abs(v / tv - 1)) for n, v, tv in zip(pset.names, res.theta, truth)},
         "identifiable": dict(zip(pset.names, np.asarray(res.identifiable).tolist())),
         "starts": a.starts,
+        "keep": a.keep,
         "lm_iterations": a.steps,
         "duration_s": a.duration,
         "grid_size_m": [sx, sy],
@@ -88,9 +93,12 @@ def main(argv=None):
         "calibrate_reported_wall_s": res.wall_time_s,
         "best_rmse_m": res.report.get("best_rmse_m"),
         "loss_first_last": [float(np.min(res.history[0])), float(np.min(res.history[-1]))],
+        "convergence": res.report.get("convergence"),
+        "timing": res.report["settings"].get("timing"),
     }
     write_json(os.path.join(a.out, "bench_calibrate.json"), out)
-    print({k: out[k] for k in ("device", "starts", "calibrate_wall_s", "fit", "rel_error")})
+    print({k: out[k] for k in ("device", "starts", "keep", "calibrate_wall_s", "fit", "rel_error")})
+    print("convergence:", out["convergence"], "timing:", out["timing"])
 
 
 if __name__ == "__main__":

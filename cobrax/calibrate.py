@@ -337,6 +337,12 @@ def _compiled(targets, pset, mode, comps, grad):
         return r, J, flags
 
     jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
+
+    def loss_fwd(u, data):
+        r = _residual(u, data, fwd)
+        return jnp.sum(r * r) / r.shape[0]
+
+    loss_only = jax.jit(jax.vmap(loss_fwd, in_axes=(0, None)))  # screening: no tangents
     if grad == "forward":
 
         def loss_grad(u, data):
@@ -352,7 +358,7 @@ def _compiled(targets, pset, mode, comps, grad):
             return jnp.sum(r * r) / r.shape[0]
 
         loss_grad = jax.jit(jax.vmap(jax.value_and_grad(loss1), in_axes=(0, None)))
-    fns = (loss_grad, jac)
+    fns = (loss_grad, jac, loss_only)
     # the Simulator objects are kept alive with the entry so their ids are not reused
     _CACHE[key] = (fns, sims)
     return fns
@@ -626,6 +632,7 @@ def calibrate(
     param_names,
     *,
     starts: int = 4,
+    keep: int | None = None,
     steps: int = 100,
     lr: float = 0.05,
     seed: int = 0,
@@ -653,7 +660,12 @@ def calibrate(
             (prepared with :func:`prepare_target`). All must use the same terrain model; each
             target's base parameters (gait, other ground params) come from its own config.
         param_names: list or comma-separated string of :mod:`cobrax.reparam` names.
-        starts: S, multi-start size (vmapped).  steps: total optimiser iterations.  lr: step.
+        starts: multi-start size: initial guesses drawn (vmapped).
+        keep: screen the starts first: evaluate the loss at every initial guess (forward
+            rollouts only, no tangents: ~1/(P+1) of an LM iteration) and optimise only the
+            ``keep`` lowest (None: all ``starts``). The screening is saved beside the
+            checkpoints, so a resumed run keeps the same starts.
+        steps: total optimiser iterations.  lr: step.
         seed: draws the initial guesses (start 0 is the configs' nominal values when
             ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
         init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
@@ -678,10 +690,13 @@ def calibrate(
     """
     t_wall = time.perf_counter()
     targets = _as_targets(targets)
-    counts = dict(starts=starts, steps=steps, checkpoint_every=checkpoint_every)
+    keep = starts if keep is None else keep
+    counts = dict(starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every)
     for nm, v in counts.items():
         if not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+    if keep > starts:
+        raise ValueError(f"keep must be <= starts ({starts}), got {keep}")
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be > 0, got {lr}")
     if align_mode not in _N_ALIGN:
@@ -724,7 +739,8 @@ def calibrate(
     pset.check_inside(theta0)
     u0 = pset.to_raw(theta0)
     settings = dict(
-        starts=int(starts), steps=int(steps), lr=float(lr), seed=int(seed), optimizer=optimizer,
+        starts=int(starts), keep=int(keep), steps=int(steps), lr=float(lr), seed=int(seed),
+        optimizer=optimizer,
         align_mode=align_mode, components=components, grad=grad, init_spread=float(init_spread),
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
         theta0=theta0.tolist(),
@@ -754,14 +770,19 @@ def calibrate(
     dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
     dtype = jax.tree.leaves(dtype)[0].dtype
     data = _target_data(targets, dtype)
-    loss_grad, jac = _compiled(targets, pset, align_mode, _COMPS[components], grad)
+    loss_grad, jac, loss_only = _compiled(targets, pset, align_mode, _COMPS[components], grad)
     update = _make_update(opt) if opt is not None else None
+    screening = None
+    if keep < starts:
+        screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
+        kept = np.asarray(screening["kept"])
+        theta0, u0 = theta0[kept], u0[kept]
     u = jnp.asarray(u0, dtype)
     state = TrainState(
         u,
         jax.vmap(opt.init)(u) if opt is not None else _lm_init(u),
         jnp.asarray(0, jnp.int32),
-        jnp.full((steps, starts), jnp.nan, dtype),
+        jnp.full((steps, keep), jnp.nan, dtype),
     )
     if out_dir is not None:
         import orbax.checkpoint as ocp
@@ -862,6 +883,13 @@ def calibrate(
             "flagged invalid in calibration.json (ground_check)",
             stacklevel=2,
         )
+    if screening is not None:
+        report["screening"] = dict(
+            screening,
+            note="the loss at every initial guess (theta0 of all starts, settings.theta0); the "
+            "kept starts (indices into them) were optimised; theta0/final_losses/best_start "
+            "refer to the kept starts",
+        )
     report["convergence"] = conv = convergence(history, final, best)
     if not conv["confirmed"]:
         warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
@@ -874,6 +902,27 @@ def calibrate(
             _plot(os.path.join(out_dir, "fit.png"), res, targets)
         io.write_json(os.path.join(out_dir, "calibration.json"), report)
     return res
+
+
+def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:
+    """Loss at every initial guess and the ``keep`` lowest (stable order, NaN last). Saved to
+    (and on resume read from) ``DIR/checkpoints/screening.json``, so a resumed run optimises the
+    same starts even where the device's float sums are not bit-reproducible."""
+    path = os.path.join(_ckpt_dir(out_dir), "screening.json") if out_dir is not None else None
+    if restored and path is not None and os.path.isfile(path):
+        with open(path) as f:
+            return json.load(f)
+    losses = np.asarray(loss_only(jnp.asarray(u0, dtype), data), np.float64)
+    order = np.argsort(np.where(np.isfinite(losses), losses, np.inf), kind="stable")
+    out = dict(
+        candidates=int(len(losses)),
+        kept=[int(i) for i in order[:keep]],
+        candidate_losses=[float(v) if np.isfinite(v) else None for v in losses],
+    )
+    if path is not None:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        io.write_json(path, out)
+    return out
 
 
 def convergence(history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01):

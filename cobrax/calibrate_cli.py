@@ -106,6 +106,7 @@ def _calibrate(args):
         prepared,
         args.params,
         starts=args.starts,
+        keep=args.keep,
         steps=args.steps,
         lr=args.lr,
         seed=args.seed,
@@ -157,6 +158,12 @@ def add_parsers(subparsers) -> None:
     )
     c.add_argument("--params", required=True, help="comma-separated names, e.g. kphi,n,c,phi,k")
     c.add_argument("--starts", type=int, default=4)
+    c.add_argument(
+        "--keep",
+        type=int,
+        help="evaluate the loss at all --starts initial guesses (forward only) and optimise "
+        "the KEEP best (default: all)",
+    )
     c.add_argument("--steps", type=int, default=100)
     c.add_argument("--lr", type=float, default=0.05)
     c.add_argument("--seed", type=int, default=0)

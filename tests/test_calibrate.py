@@ -169,8 +169,13 @@ def test_identifiability_on_a_known_jacobian():
 def test_resume_equals_uninterrupted(problem, tmp_path):
     sim, recording = problem
     rec = recording(0.0, 3)
-    kw = dict(optimizer="adam", lr=0.05, steps=3, checkpoint_every=1, plot=False)
+    # keep=1: the 2 initial guesses are screened by their loss and the better one is optimised
+    kw = dict(optimizer="adam", lr=0.05, steps=3, checkpoint_every=1, plot=False, keep=1)
     full = _fit(sim, rec, out_dir=str(tmp_path / "a"), **kw)
+    sc = full.report["screening"]
+    assert sc["candidates"] == 2 and sc["kept"] == [int(np.argmin(sc["candidate_losses"]))]
+    assert full.theta_starts.shape == (1, 3) and full.history.shape == (3, 1)
+    np.testing.assert_allclose(full.theta0[0], full.report["settings"]["theta0"][sc["kept"][0]])
     assert _fit(sim, rec, out_dir=str(tmp_path / "b"), max_steps_this_run=2, **kw) is None
     assert not os.path.exists(tmp_path / "b" / "calibration.json")
     with pytest.raises(ValueError, match="resume"):
@@ -178,6 +183,9 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
     resumed = _fit(sim, rec, out_dir=str(tmp_path / "b"), resume=True, **kw)
     np.testing.assert_array_equal(resumed.theta_starts, full.theta_starts)
     np.testing.assert_array_equal(resumed.history, full.history)
+    assert resumed.report["screening"] == sc
+    with pytest.raises(ValueError, match="keep must be <= starts"):
+        _fit(sim, rec, keep=3)
 
 
 def _bad_tum(path, text):
