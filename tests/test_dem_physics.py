@@ -260,6 +260,70 @@ def test_wheel_on_dem_bed_descends_less_than_rigid_R6(wheel_run):
     assert summ["distance"] < summ["rigid_distance_omega_r_t"]
 
 
+def _wheel_on_held_grains(cfg, bed, hold_pose, t_drop, t_drive):
+    """The wheel dropped with its spin locked (ω = 0) for ``t_drop`` s, then driven at ω = π/4
+    for ``t_drive`` s, on the small bed at 24° with the grains held: ``hold_pose`` True puts
+    every clump back to its settled pose at rest after each step (a rigid bumpy floor of grains);
+    False only stops the clumps rotating (they translate freely). Returns the wheel x per step."""
+    import jax
+    import jax.numpy as jnp
+
+    model, params, state, _ = tumble.setup(cfg, bed)
+    pos0, q0 = state.pos, state.quat
+    z = jnp.zeros_like(state.vel)
+    n_drop, n_drive = round(t_drop / DT), round(t_drive / DT)
+    N = model.rebuild_every
+    assert n_drop % N == 0 and n_drive % N == 0
+
+    def run(p, s, n_chunks):
+        def one(s, _):
+            s, _ = sim.step(model, p, s)
+            s = s._replace(
+                pos=jnp.where(hold_pose, pos0, s.pos), vel=jnp.where(hold_pose, z, s.vel),
+                quat=q0, omega=z,
+            )  # fmt: skip
+            return s, s.wheel.pos[0]
+
+        def chunk(s, _):
+            return jax.lax.scan(one, sim.rebuild(model, p, s), None, length=N)
+
+        s, x = jax.lax.scan(chunk, s, None, length=n_chunks)
+        return s, x.reshape(-1)
+
+    run = jax.jit(run, static_argnums=2)
+    drop = params._replace(wheel=params.wheel._replace(omega=jnp.zeros_like(params.wheel.omega)))
+    s, x1 = run(drop, state, n_drop // N)
+    s, x2 = run(params, s, n_drive // N)
+    f = jax.device_get(s.flags)
+    assert not (f.nbr_overflow or f.cell_overflow or f.vel_error)
+    return np.concatenate([np.asarray(x1), np.asarray(x2)]), n_drop
+
+
+@pytest.mark.parametrize("hold_pose", [True, False], ids=["grains_pinned", "grain_spin_locked"])
+def test_wheel_on_held_grains_sticks_and_rolls_omega_r_t(small_bed, wheel_run, hold_pose):
+    """R6 diagnosis: the wheel–grain contact is right and the excess descent on the small bed comes
+    from the grains rolling under the wheel. On the same settled bed at 24° (wheel-terrain μ =
+    0.67 > tan 24°), with the grains pinned, or only kept from rotating, the wheel with its spin
+    locked settles into the grains and stops (measured: it slides 1.5 cm pinned, 0.5 cm
+    spin-locked, then < 0.5 mm/s), and driven at ω = π/4 it descends ωRt within 3 % (measured
+    −1.5 % pinned, +1.5 % spin-locked over 0.5 s). With the grains free (the
+    run_tumble drop phase of ``wheel_run``) the same wheel with its spin locked slides > 2 cm in
+    0.3 s (measured 7.6 cm; 0.2–0.5 m/s in 9 runs): the clumps under it stick to the rim and roll
+    down-slope (ω_y ≈ 5–10 rad/s) like bearings, and rolling resistance (C_rr|F_n| per contact)
+    is far below the m g sin 24° the wheel needs held back."""
+    cfg, bed, _ = small_bed
+    x, n_drop = _wheel_on_held_grains(cfg, bed, hold_pose, 0.5, 0.5)
+    x0 = cfg["wheel"]["x0"]
+    last = round(0.1 / DT)
+    assert x[n_drop - 1] - x0 < 0.025  # settles into the grains
+    assert abs(x[n_drop - 1] - x[n_drop - 1 - last]) < 1e-3  # and stops (< 1 cm/s)
+    d = x[-1] - x[n_drop - 1]
+    assert d == pytest.approx(math.pi / 4 * 0.2 * 0.5, rel=0.03)
+    log = np.load(wheel_run[2] / "log.npz", allow_pickle=False)["log"]
+    drop = log[log[:, 0] <= 0]
+    assert drop[-1, 1] - x0 > 0.02  # free grains: the spin-locked wheel slides
+
+
 def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path):
     """Stop run_tumble after 2 of 3 frames (drop 1, drive 2), resume from the checkpoint: the log
     and final wheel state equal those of an uninterrupted run (same compiled program, restored
