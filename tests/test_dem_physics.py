@@ -308,9 +308,11 @@ def test_wheel_on_held_grains_sticks_and_rolls_omega_r_t(small_bed, wheel_run, h
     spin-locked, then < 0.5 mm/s), and driven at ω = π/4 it descends ωRt within 3 % (measured
     −1.5 % pinned, +1.5 % spin-locked over 0.5 s). With the grains free (the
     run_tumble drop phase of ``wheel_run``) the same wheel with its spin locked slides > 2 cm in
-    0.3 s (measured 7.6 cm; 0.2–0.5 m/s in 9 runs): the clumps under it stick to the rim and roll
-    down-slope (ω_y ≈ 5–10 rad/s) like bearings, and rolling resistance (C_rr|F_n| per contact)
-    is far below the m g sin 24° the wheel needs held back."""
+    0.3 s (measured 7.9 cm; 0.20–0.50 m/s late in the drop in 6 runs of
+    experiments/r6_dem_diagnosis.py from other x0, with and without a pre-tilt): the clumps under
+    it stick to the rim and roll down-slope (ω_y mostly 2–10 rad/s) like bearings, and rolling
+    resistance (C_rr|F_n| per contact) is far below the m g sin 24° the wheel needs held back
+    (docs/results/r6_dem_diagnosis.md)."""
     cfg, bed, _ = small_bed
     x, n_drop = _wheel_on_held_grains(cfg, bed, hold_pose, 0.5, 0.5)
     x0 = cfg["wheel"]["x0"]
