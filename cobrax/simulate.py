@@ -19,7 +19,7 @@ from cobrax.contact.rigid import RigidGround, RigidParams
 from cobrax.gait import make_gait, read_command_csv
 from cobrax.robot import build_robot, initial_qpos, model_from_urdf
 from cobrax.rollout import Log, SimParams, Simulator
-from cobrax.summary import plot_summary, summarize
+from cobrax.summary import FORCE_BOUND_WEIGHTS, plot_summary, summarize
 
 
 class Simulation(NamedTuple):
@@ -123,6 +123,17 @@ def make_simulation(cfg: Config) -> Simulation:
     return Simulation(sim, SimParams(gait=gait, table=table, ground=gparams), qpos0, cfg)
 
 
+def robot_weight(simulation: Simulation) -> float:
+    """The robot's weight (N): total body mass × |gravity| of its MuJoCo model."""
+    m = simulation.sim.robot.mj_model
+    return float(np.sum(m.body_mass) * np.linalg.norm(m.opt.gravity))
+
+
+def force_bound(simulation: Simulation) -> float:
+    """Divergence bound on a link's normal force (N) for :func:`cobrax.summary.summarize`."""
+    return FORCE_BOUND_WEIGHTS * robot_weight(simulation)
+
+
 def sim_surface_height(ground, params, xy):
     surf = getattr(ground, "surface", None)
     sp = getattr(params, "surface", None)
@@ -175,7 +186,12 @@ def write_outputs(
     cfg = simulation.cfg
     g = cfg.gait
     freq = g.resolved()[2] if not g.csv else None
-    summary = summarize(log, t_start=g.t_settle + (g.t_ramp if not g.csv else 0.0), freq=freq)
+    summary = summarize(
+        log,
+        t_start=g.t_settle + (g.t_ramp if not g.csv else 0.0),
+        freq=freq,
+        force_bound=force_bound(simulation),
+    )
     summary.update(
         name=cfg.name,
         terrain=cfg.terrain.model,

@@ -4,14 +4,31 @@ from __future__ import annotations
 
 import numpy as np
 
+FORCE_BOUND_WEIGHTS = 5.0
+"""Default divergence bound on any link's normal force, in robot weights (see :func:`summarize`)."""
 
-def summarize(log, *, t_start: float, freq: float | None, penetration_bound: float = 0.2):
+
+def summarize(
+    log,
+    *,
+    t_start: float,
+    freq: float | None,
+    penetration_bound: float = 0.2,
+    force_bound: float | None = None,
+):
     """Metrics over the locomotion phase t >= t_start (after settling).
 
     net displacement of the head (xy and xyz), mean speed, displacement per gait cycle
     (|Δxy| / number of cycles), heading of the net displacement (deg from +x), per-link peak and
-    mean normal force, per-link contact duty factor, and a divergence verdict (NaN/Inf state or
-    penetration beyond ``penetration_bound``) with its reason.
+    mean normal force, per-link contact duty factor, and a divergence verdict (NaN/Inf state,
+    penetration beyond ``penetration_bound`` (m), or a link normal force beyond ``force_bound``
+    (N; None: not checked)) with its reason.
+
+    The force bound catches the instability that stays finite: a ground much stiffer than the
+    time step resolves (measured: SCM seed sand with K_φ = 2e6 at dt = 1 ms, n = 0.6) makes the
+    robot chatter, with link forces of 550–3250 N (10–55 weights of the 6 kg robot) and a
+    contact duty factor of 0.05, while every other variant of the same sweep stayed under 46 N.
+    Callers pass :data:`FORCE_BOUND_WEIGHTS` × the robot's weight.
     """
     t = np.asarray(log.t)
     head = np.asarray(log.xpos)[:, 0, :]
@@ -31,6 +48,12 @@ def summarize(log, *, t_start: float, freq: float | None, penetration_bound: flo
     elif np.nanmax(pen) > penetration_bound:
         i = int(np.flatnonzero(np.max(pen, axis=1) > penetration_bound)[0])
         reason = f"penetration {np.max(pen[i]):.3f} m > {penetration_bound} m at t = {t[i]:.3f} s"
+    elif force_bound is not None and np.nanmax(peak) > force_bound:
+        i = int(np.flatnonzero(np.max(peak, axis=1) > force_bound)[0])
+        reason = (
+            f"link normal force {np.max(peak[i]):.0f} N > {force_bound:.0f} N at t = {t[i]:.3f} s "
+            "(contact unstable: ground too stiff for this time step; lower sim.dt)"
+        )
     sel = t >= t_start - 1e-9
     if not np.any(sel):
         sel = np.ones_like(t, bool)

@@ -8,7 +8,7 @@ radians, ...). The variants are stacked on the varied leaves (:func:`cobrax.batc
 and run through one ``jax.jit(vmap(rollout))`` program in fixed-size chunks: the last chunk is
 padded by repeating its last variant and the padded rows are dropped, so every chunk reuses the
 same compiled program. Each world is summarised on the host (:func:`cobrax.summary.summarize`),
-so a world that diverges (NaN/Inf or penetration past the bound, or a ground model's
+so a world that diverges (NaN/Inf, penetration or a link force past its bound, or a ground model's
 ``counters`` non-zero at the end: SCM footprints that left their window or the grid) is flagged in
 its own row and cannot change another world's numbers.
 
@@ -455,11 +455,12 @@ def run_sweep(
         progress: tqdm bar over chunks.  mesh: a ``Mesh`` with a ``"batch"`` axis (default: all
             devices).  spec: how the variations were made (meta and plot kind).
         plot_metric: one of :data:`NUMERIC_METRICS`, plotted in ``sweep.png``.
-        penetration_bound: divergence threshold (m) for :func:`summarize`.
+        penetration_bound: divergence threshold (m) for :func:`summarize`; the link-force bound
+            is :data:`cobrax.summary.FORCE_BOUND_WEIGHTS` robot weights.
 
     Everything is validated before any work; errors are ConfigError (a ValueError).
     """
-    from cobrax.simulate import Simulation, make_simulation
+    from cobrax.simulate import Simulation, force_bound, make_simulation
 
     t_wall = time.perf_counter()
     if plot_metric not in NUMERIC_METRICS:
@@ -468,6 +469,7 @@ def run_sweep(
         )
     simulation = cfg if isinstance(cfg, Simulation) else make_simulation(cfg)
     cfg = simulation.cfg
+    f_bound = force_bound(simulation)
     sim, params, qpos0 = simulation.sim, simulation.params, simulation.qpos0
     resolved, n = resolve(params, variations)
     names = list(variations)
@@ -522,6 +524,7 @@ def run_sweep(
                     t_start=float(t_start[i]),
                     freq=None if freq[i] is None else float(freq[i]),
                     penetration_bound=penetration_bound,
+                    force_bound=f_bound,
                 )
             diag = {k: int(v[i - lo]) for k, v in counts.items()}
             if any(diag.values()) and not s["diverged"]:  # as simulate.write_outputs does

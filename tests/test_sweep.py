@@ -190,3 +190,35 @@ def test_chunk_choice(simulation):
     assert src == "memory estimate" and c % 4 == 0 and 4 <= c <= 8192
     c_small, _ = choose_chunk(10**6, 4, None, world, 80e6)
     assert c_small < c
+
+
+def test_summarize_flags_a_chattering_world(simulation):
+    """A world whose link forces stay finite but far exceed the robot's weight (a ground too stiff
+    for the time step) is flagged by the force bound, with the time and a remedy; below the bound,
+    and with no bound given, it is not."""
+    from types import SimpleNamespace
+
+    from cobrax.summary import summarize
+
+    n, links = 50, 12
+    t = np.arange(n) * 0.02
+    peak = np.full((n, links), 20.0)
+    peak[30, 4] = 900.0
+    log = SimpleNamespace(
+        t=t,
+        xpos=np.zeros((n, links, 3)),
+        normal_force=np.full((n, links), 5.0),
+        peak_normal=peak,
+        in_contact=np.ones((n, links)),
+        penetration=np.zeros((n, links)),
+        com=np.zeros((n, 3)),
+    )
+    s = summarize(log, t_start=0.0, freq=None, force_bound=300.0)
+    assert s["diverged"] and "900 N > 300 N at t = 0.600 s" in s["divergence_reason"]
+    assert "sim.dt" in s["divergence_reason"]
+    assert not summarize(log, t_start=0.0, freq=None, force_bound=1000.0)["diverged"]
+    assert not summarize(log, t_start=0.0, freq=None)["diverged"]
+    from cobrax.simulate import force_bound, robot_weight
+
+    assert robot_weight(simulation) == pytest.approx(6.0 * 9.81, rel=0.02)  # SPEC: 6 kg robot
+    assert force_bound(simulation) == pytest.approx(5 * robot_weight(simulation))
