@@ -24,11 +24,12 @@ def summarize(
     penetration beyond ``penetration_bound`` (m), or a link normal force beyond ``force_bound``
     (N; None: not checked)) with its reason.
 
-    The force bound catches the instability that stays finite: a ground much stiffer than the
-    time step resolves (measured: SCM seed sand with K_φ = 2e6 at dt = 1 ms, n = 0.6) makes the
-    robot chatter, with link forces of 550–3250 N (10–55 weights of the 6 kg robot) and a
-    contact duty factor of 0.05, while every other variant of the same sweep stayed under 46 N.
-    Callers pass :data:`FORCE_BOUND_WEIGHTS` × the robot's weight.
+    The force bound catches a failure that stays finite: a ground model outside its valid range
+    makes the robot chatter (measured: SCM seed sand with K_φ raised to 2e6, next to its elastic
+    K = 2.5e6, so the node law stays elastic to 0.57 m of sinkage: link forces of 550–3250 N,
+    10–55 weights of the 6 kg robot, contact duty 0.05, at dt = 1 ms and worse at 0.25 ms, while
+    every other variant of the same sweep stayed under 46 N). Callers pass
+    :data:`FORCE_BOUND_WEIGHTS` × the robot's weight.
     """
     t = np.asarray(log.t)
     head = np.asarray(log.xpos)[:, 0, :]
@@ -52,7 +53,7 @@ def summarize(
         i = int(np.flatnonzero(np.max(peak, axis=1) > force_bound)[0])
         reason = (
             f"link normal force {np.max(peak[i]):.0f} N > {force_bound:.0f} N at t = {t[i]:.3f} s "
-            "(contact unstable: ground too stiff for this time step; lower sim.dt)"
+            "(the robot chatters: check the ground parameters, e.g. SCM K >> K_phi, or sim.dt)"
         )
     sel = t >= t_start - 1e-9
     if not np.any(sel):

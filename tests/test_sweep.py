@@ -193,9 +193,9 @@ def test_chunk_choice(simulation):
 
 
 def test_summarize_flags_a_chattering_world(simulation):
-    """A world whose link forces stay finite but far exceed the robot's weight (a ground too stiff
-    for the time step) is flagged by the force bound, with the time and a remedy; below the bound,
-    and with no bound given, it is not."""
+    """A world whose link forces stay finite but far exceed the robot's weight (a chattering
+    robot) is flagged by the force bound, with the time and what to check; below the bound, and
+    with no bound given, it is not."""
     from types import SimpleNamespace
 
     from cobrax.summary import summarize
@@ -215,7 +215,7 @@ def test_summarize_flags_a_chattering_world(simulation):
     )
     s = summarize(log, t_start=0.0, freq=None, force_bound=300.0)
     assert s["diverged"] and "900 N > 300 N at t = 0.600 s" in s["divergence_reason"]
-    assert "sim.dt" in s["divergence_reason"]
+    assert "chatters" in s["divergence_reason"]
     assert not summarize(log, t_start=0.0, freq=None, force_bound=1000.0)["diverged"]
     assert not summarize(log, t_start=0.0, freq=None)["diverged"]
     from cobrax.simulate import force_bound, robot_weight
