@@ -175,10 +175,10 @@ def init_state(
 
 
 def _rotate(rot, v):
-    """rot (..., 3, 3) @ v (..., 3) as an elementwise multiply and a 3-term sum, not a batched
-    ``dot_general``: a dot with a batch of 10^5–10^6 3 × 3 matrices is a poor fit for a GEMM
-    library call and does not fuse with its neighbours."""
-    return jnp.sum(rot * v[..., None, :], axis=-1)
+    """rot (..., 3, 3) @ v (..., 3). A batched ``dot_general``; the elementwise form
+    (multiply, 3-term sum) measured 5 % slower on XLA:CPU (3,325 clumps, K = 13); on a GPU the
+    two are not compared yet (``benchmarks/profile_kernels.py --what dem`` shows the kernels)."""
+    return jnp.einsum("...ij,...j->...i", rot, v)
 
 
 def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
