@@ -71,7 +71,8 @@ def problem():
 def _fit(sim, rec, **kw):
     kw.setdefault("optimizer", "lm")
     kw.setdefault("steps", 6)
-    return calibrate([prepare_target(sim, rec)], NAMES, starts=2, seed=0, progress=False, **kw)
+    kw.setdefault("starts", 2)
+    return calibrate([prepare_target(sim, rec)], NAMES, seed=0, progress=False, **kw)
 
 
 def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
@@ -169,13 +170,16 @@ def test_identifiability_on_a_known_jacobian():
 def test_resume_equals_uninterrupted(problem, tmp_path):
     sim, recording = problem
     rec = recording(0.0, 3)
-    # keep=1: the 2 initial guesses are screened by their loss and the better one is optimised
-    kw = dict(optimizer="adam", lr=0.05, steps=3, checkpoint_every=1, plot=False, keep=1)
+    # keep=2 of 3: the initial guesses are screened by their loss and the 2 best are optimised
+    # (2 starts, as the other fits here, so the compiled 2-start programs are reused)
+    kw = dict(optimizer="adam", lr=0.05, steps=3, checkpoint_every=1, plot=False, starts=3, keep=2)
     full = _fit(sim, rec, out_dir=str(tmp_path / "a"), **kw)
     sc = full.report["screening"]
-    assert sc["candidates"] == 2 and sc["kept"] == [int(np.argmin(sc["candidate_losses"]))]
-    assert full.theta_starts.shape == (1, 3) and full.history.shape == (3, 1)
-    np.testing.assert_allclose(full.theta0[0], full.report["settings"]["theta0"][sc["kept"][0]])
+    assert sc["candidates"] == 3
+    assert sc["kept"] == [int(i) for i in np.argsort(sc["candidate_losses"])[:2]]
+    assert full.theta_starts.shape == (2, 3) and full.history.shape == (3, 2)
+    for j, i in enumerate(sc["kept"]):
+        np.testing.assert_allclose(full.theta0[j], full.report["settings"]["theta0"][i])
     assert _fit(sim, rec, out_dir=str(tmp_path / "b"), max_steps_this_run=2, **kw) is None
     assert not os.path.exists(tmp_path / "b" / "calibration.json")
     with pytest.raises(ValueError, match="resume"):
@@ -185,7 +189,7 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
     np.testing.assert_array_equal(resumed.history, full.history)
     assert resumed.report["screening"] == sc
     with pytest.raises(ValueError, match="keep must be <= starts"):
-        _fit(sim, rec, keep=3)
+        _fit(sim, rec, keep=3)  # 2 starts
 
 
 def _bad_tum(path, text):
