@@ -34,14 +34,13 @@ def _check(config, duration, names, rel_step, rtol):
         return log.xpos[-1, 0, 0] + log.xpos[-1, 0, 1]
 
     theta0 = jnp.stack([jnp.asarray(get_leaf(base, n), jnp.float64) for n in names])
-    f = jax.jit(loss)
     g = np.asarray(jax.jit(jax.grad(loss))(theta0))
     assert np.all(np.isfinite(g))
-    fd = np.zeros(len(names))
-    for i in range(len(names)):
-        h = rel_step * abs(float(theta0[i]))
-        e = jnp.zeros(len(names)).at[i].set(h)
-        fd[i] = (float(f(theta0 + e)) - float(f(theta0 - e))) / (2 * h)
+    # the 2P central-difference points in one vmapped rollout (one compile, one batched run)
+    h = rel_step * np.abs(np.asarray(theta0))
+    E = np.diag(h)
+    vals = np.asarray(jax.jit(jax.vmap(loss))(jnp.concatenate([theta0 + E, theta0 - E])))
+    fd = (vals[: len(names)] - vals[len(names) :]) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=rtol)
     assert np.all(np.abs(fd) > 0)  # every parameter matters over this horizon
     return s

@@ -30,10 +30,13 @@ def test_forward_derivative_over_2s_matches_fd(x64):
         return log.xpos[-1, 0, 1] - log.xpos[0, 0, 1]
 
     a0 = jnp.asarray(get_leaf(s.params, "gait.amp_yaw"))
-    _, d_ad = jax.jit(lambda a: jax.jvp(lateral, (a,), (jnp.ones_like(a),)))(a0)
-    f = jax.jit(lateral)
     eps = 1e-7  # the loss is piecewise smooth (nodes enter/leave footprints): a small step
-    d_fd = (f(a0 + eps) - f(a0 - eps)) / (2 * eps)
+    # one compiled, vmapped jvp gives the derivative at a0 and the primal values at a0 ± eps
+    val, der = jax.jit(jax.vmap(lambda a: jax.jvp(lateral, (a,), (jnp.ones_like(a),))))(
+        jnp.stack([a0, a0 + eps, a0 - eps])
+    )
+    d_ad = der[0]
+    d_fd = (val[1] - val[2]) / (2 * eps)
     assert np.isfinite(float(d_ad)) and abs(float(d_ad)) < 10.0
     assert float(d_ad) == pytest.approx(float(d_fd), rel=1e-3, abs=1e-4)
 
