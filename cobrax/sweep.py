@@ -45,6 +45,7 @@ from jax.sharding import PartitionSpec as P
 from cobrax import io
 from cobrax.batch import batched_rollout, get_leaf, make_batch, set_leaf
 from cobrax.config import Config, ConfigError, to_dict
+from cobrax.soil.params import NONPASSIVE_WARN, nonpassive_sinkage
 from cobrax.summary import summarize
 
 BATCH = "batch"
@@ -426,6 +427,27 @@ def _timing(simulation, resolved: dict[str, np.ndarray], n: int):
     return leaf("t_settle") + leaf("t_ramp"), list(leaf("freq"))
 
 
+def _nonpassive(simulation, resolved: dict[str, np.ndarray], n: int):
+    """Per-variant sinkage (m) below which Chrono's SCM node law is not passive
+    (:func:`cobrax.soil.params.nonpassive_sinkage`, the largest over the grid for spatial soil),
+    or None when the terrain is not SCM with ``node_law: chrono``."""
+    t = simulation.cfg.terrain
+    if t.model != "scm" or (t.scm or {}).get("node_law", "chrono") != "chrono":
+        return None
+    p = simulation.params
+
+    def leaf(name):
+        path = f"ground.soil.{name}"
+        v = resolved[path] if path in resolved else np.asarray(get_leaf(p, path))[None]
+        v = np.asarray(v, np.float64)
+        return np.broadcast_to(v.reshape(v.shape[0], -1), (n, max(v[0].size, 1)))
+
+    K_phi, K, nn = leaf("K_phi"), leaf("K"), leaf("n")
+    w = max(K_phi.shape[1], K.shape[1], nn.shape[1])
+    b = [np.broadcast_to(x, (n, w)) for x in (K_phi, K, nn)]
+    return np.max(nonpassive_sinkage(*b), axis=1)
+
+
 def run_sweep(
     cfg,
     variations: dict[str, Any],
@@ -497,6 +519,17 @@ def run_sweep(
         shard_tree = set_leaf(shard_tree, p, bat)
     q0 = _put(np.asarray(qpos0), rep)
     t_start, freq = _timing(simulation, resolved, n)
+    s_np = _nonpassive(simulation, resolved, n)
+    n_np = 0 if s_np is None else int(np.sum(s_np > NONPASSIVE_WARN))
+    if n_np:
+        i = int(np.argmax(s_np))
+        warnings.warn(
+            f"{n_np} of {n} variants have soil on which Chrono's SCM node law is not passive below "
+            f"{NONPASSIVE_WARN * 1e3:.0f} mm of sinkage (worst: variant {i}, "
+            f"{s_np[i]:.3g} m; K_phi s^n > K s, see cobrax.soil.params.nonpassive_sinkage): such "
+            "worlds can chatter. Raise K with K_phi, or set terrain.scm.node_law: passive.",
+            stacklevel=2,
+        )  # fmt: skip
     writer = jax.process_index() == 0 and out_dir is not None
 
     def launch(k):
@@ -530,6 +563,11 @@ def run_sweep(
             if any(diag.values()) and not s["diverged"]:  # as simulate.write_outputs does
                 s["diverged"] = True
                 s["divergence_reason"] = f"ground model overflow: {diag}"
+            if s["diverged"] and s_np is not None and s_np[i] > NONPASSIVE_WARN:
+                s["divergence_reason"] += (
+                    f"; Chrono's node law is not passive below {s_np[i]:.3g} m of sinkage on this "
+                    "soil (terrain.scm.node_law: passive, or K >> K_phi)"
+                )
             row = {"variant": i, **{k: float(columns[k][i]) for k in names}}
             row.update(flatten_summary(s))
             rows.append(row)
@@ -588,6 +626,7 @@ def run_sweep(
             (n_chunks - 1) * chunk * sim.n_steps / sum(chunk_s[1:]) if n_chunks > 1 else None
         ),
         "n_diverged": sum(r["diverged"] for r in rows),
+        "n_nonpassive_soil": n_np,  # variants where Chrono's node law is an energy source > 1 mm
         "plot_metric": plot_metric,
         "best": _best(rows, plot_metric),
         "config": to_dict(cfg) if isinstance(cfg, Config) else None,

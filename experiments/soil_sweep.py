@@ -9,6 +9,13 @@ modulus, log-spaced), ``ground.soil.phi_deg`` (Mohr-Coulomb friction angle) and 
 (the yaw amplitude of Gait 1; pitch amplitude and frequency stay at the mode's values). All other
 soil parameters are seed sand's (``configs/sidewinding_scm.yaml``).
 
+The SCM node law is ``passive`` by default (``--node-law chrono`` for Chrono's): with seed sand's
+elastic K = 2.5e6 the K_phi range reaches the region where Chrono's law sets the Bekker pressure
+above the elastic trial (K s < K_phi s^n, n = 0.6: below 1.8 mm of sinkage at K_phi = 2e5 and
+0.57 m at 2e6), which makes it an energy source: every K_phi = 2e6 world chattered with link
+forces of 10-55 robot weights. The passive law caps the plastic branch at the elastic trial and
+equals Chrono's law wherever K s > K_phi s^n (see :func:`cobrax.soil.scm.node_law`).
+
 Modes:
 
 * ``--quick``: seed sand on a 2.4 x 1.2 m grid at 4 cm (window 8, no bulldozing), Gait 1 at
@@ -96,15 +103,18 @@ def soil_sweep(
     chunk: int | None = None,
     progress: bool = True,
     command: str | None = None,
+    node_law: str = "passive",
 ) -> dict:
     """Run the sweep; returns ``{"rows": [...], "summary": {...}}`` and, with ``out``, writes the
-    CSV, the figures and the JSON summary there (the JSON last)."""
+    CSV, the figures and the JSON summary there (the JSON last). node_law: the SCM per-node law
+    (``terrain.scm.node_law``; see the module docstring for why the default is "passive")."""
     t0 = time.perf_counter()
     grid = grid or default_grid(quick, n)
     if set(grid) != set(NAMES):
         raise ValueError(f"grid: expected the names {NAMES}, got {sorted(grid)}")
     grid = {k: [float(x) for x in grid[k]] for k in NAMES}
-    overrides = (QUICK_SETS if quick else FULL_SETS) + list(sets or [])
+    overrides = (QUICK_SETS if quick else FULL_SETS) + [f"terrain.scm.node_law={node_law}"]
+    overrides += list(sets or [])
     simulation = make_simulation(load_config(CONFIG, overrides))
     spec = SweepSpec(grid=grid)
     rows, meta = run_sweep(
@@ -218,6 +228,9 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=None, help="worlds per compiled call")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="extra config override (repeatable)")  # fmt: skip
+    ap.add_argument("--node-law", choices=("passive", "chrono"), default="passive",
+                    help="SCM per-node law (default passive; chrono is an energy source on "
+                         "the stiff end of the K_phi range with seed sand's K)")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if a.n < 1:
@@ -226,7 +239,7 @@ def main(argv=None):
     cmd = "python experiments/soil_sweep.py " + " ".join(shlex.quote(x) for x in argv)
     res = soil_sweep(
         a.quick, a.out, n=a.n, sets=a.set, chunk=a.chunk, progress=not a.no_progress,
-        command=cmd.strip(),
+        command=cmd.strip(), node_law=a.node_law,
     )  # fmt: skip
     s = res["summary"]
     d = s["metrics"]["displacement_per_cycle"]

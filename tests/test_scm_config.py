@@ -22,6 +22,7 @@ from cobrax.soil import SCMConfig, get_preset, make_scm, memory_report, preset_n
         ({"surface": {"kind": "wavy"}}, "terrain.scm.surface.kind"),
         ({"regions": [{"box": [1, 0, 0, 1]}]}, "terrain.scm.regions[0].box"),
         ({"fields": {"R2": "x.npy"}}, "terrain.scm.fields.R2"),
+        ({"node_law": "bekker"}, "terrain.scm.node_law"),
     ],
 )
 def test_config_errors_name_the_field(d, field):
@@ -69,3 +70,32 @@ def test_spatial_soil_incline_and_memory(tmp_path):
     with pytest.raises(ValueError, match=r"fields\.K_phi"):
         np.save(f, np.ones((3, 3)))
         make_scm({"size": [0.6, 0.4], "fields": {"K_phi": str(f)}}, 1)
+
+
+def test_nonpassive_soil_warns_at_build_and_in_sweeps():
+    """Chrono's node law with K_phi s^n > K s over more than 1 mm of sinkage (README: the
+    K_phi = 2e6 chatter) warns when the terrain is built, naming the fix; the passive law and
+    seed sand (57 um) do not; a sweep counts and flags such variants."""
+    import warnings
+
+    from cobrax.config import load_config
+    from cobrax.simulate import make_simulation
+    from cobrax.soil.params import nonpassive_sinkage
+    from cobrax.sweep import _nonpassive
+
+    assert float(nonpassive_sinkage(2e6, 2.5e6, 0.6)) == pytest.approx(0.8**2.5, rel=1e-12)
+    assert float(nonpassive_sinkage(2e6, 2.5e6, 1.1)) == 0.0
+    base = {"size": [0.4, 0.4], "window": 8}
+    with pytest.warns(UserWarning, match=r"terrain\.scm: .*not passive below 0\.572 m.*node_law"):
+        make_scm({**base, "overrides": {"K_phi": 2e6}}, 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_scm({**base, "overrides": {"K_phi": 2e6}, "node_law": "passive"}, 1)
+        make_scm(base, 1)
+    cfg = load_config("configs/sidewinding_scm.yaml",
+                      overrides=["terrain.scm.size=[1.0,1.0]", "sim.duration=0.1"])  # fmt: skip
+    sim = make_simulation(cfg)
+    s = _nonpassive(sim, {"ground.soil.K_phi": np.array([5e4, 2e6, 2e6])}, 3)
+    np.testing.assert_allclose(s, [0.02**2.5, 0.8**2.5, 0.8**2.5], rtol=1e-6)
+    s = _nonpassive(sim, {}, 2)
+    np.testing.assert_allclose(s, [0.02**2.5] * 2, rtol=1e-6)

@@ -17,8 +17,9 @@ F64 = jnp.float64
 pytestmark = pytest.mark.usefixtures("x64")  # conftest: float64, restored after
 
 
-def reference(soil, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt):
-    """Chrono's loop, written out node by node with if statements."""
+def reference(soil, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt, passive=False):
+    """Chrono's loop, written out node by node with if statements (passive: the plastic pressure
+    is capped at the elastic trial)."""
     Kphi, Kc, n, c, phi, k, K, R = (
         float(getattr(soil, f)) for f in ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")
     )
@@ -37,7 +38,8 @@ def reference(soil, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt):
         jn = j.flat[i] + vt.flat[i] * dt
         out["j"].flat[i] = jn
         if sig > sy.flat[i]:
-            sig = (Kc * oob.flat[i] + Kphi) * s**n if s > 0 else 0.0
+            bek = (Kc * oob.flat[i] + Kphi) * s**n if s > 0 else 0.0
+            sig = min(bek, sig) if passive else bek
             out["sy"].flat[i] = sig
             out["sp"].flat[i] = s - sig / K
         sig += R * (-vn.flat[i])
@@ -60,17 +62,21 @@ def random_state(rng, shape):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("preset", ["seed_sand", "chrono_lete", "wong_heavy_clay_wes_25"])
-def test_node_law_matches_numpy_loop(preset):
+@pytest.mark.parametrize(
+    "preset,passive",
+    [("seed_sand", False), ("chrono_lete", False), ("wong_heavy_clay_wes_25", False),
+     ("wong_heavy_clay_wes_25", True), ("seed_sand", True)],
+)  # fmt: skip
+def test_node_law_matches_numpy_loop(preset, passive):
     rng = np.random.default_rng(0)
     soil = soil_params(preset, dtype=F64)
     st = random_state(rng, (40, 50))
     dt = 1e-3
     fn = jax.jit(lambda a: node_law(soil, a["hit"], a["z_hit"], a["level"], a["level0"],
                                     a["sp"], a["sy"], a["j"], a["ca"], a["vn"], a["vt"],
-                                    a["oob"], dt))  # fmt: skip
+                                    a["oob"], dt, passive=passive))  # fmt: skip
     res = fn({k: jnp.asarray(v) for k, v in st.items()})
-    ref, sigma, tau = reference(soil, dt=dt, **st)
+    ref, sigma, tau = reference(soil, dt=dt, passive=passive, **st)
     # Both branches are hit (plastic, elastic reload, skipped): guard against a vacuous test.
     loaded = np.asarray(res.weight) > 0
     assert 0.2 < loaded.mean() < 0.8
@@ -81,10 +87,57 @@ def test_node_law_matches_numpy_loop(preset):
     np.testing.assert_allclose(np.asarray(res.tau), tau, rtol=1e-11, atol=1e-8)
 
 
-def _one(soil, s, sp, sy, j=0.0, vn=0.0, vt=0.0, oob=0.0, dt=1e-3):
+def _one(soil, s, sp, sy, j=0.0, vn=0.0, vt=0.0, oob=0.0, dt=1e-3, passive=False):
     a = lambda x: jnp.asarray(x, F64)
     return node_law(soil, jnp.asarray(True), a(-s), a(0.0), a(0.0), a(sp), a(sy), a(j),
-                    a(1.0), a(vn), a(vt), a(oob), dt)  # fmt: skip
+                    a(1.0), a(vn), a(vt), a(oob), dt, passive=passive)  # fmt: skip
+
+
+def _cycle_work(soil, s1, passive, n=400):
+    """Net work per unit area (J/m^2) done on one node driven 0 -> s1 -> -s1 (R = 0), by the
+    trapezoid rule over the node law's pressure, all steps in one vmapped-free scan."""
+    path = jnp.concatenate([jnp.linspace(0.0, s1, n), jnp.linspace(s1, -s1, 2 * n)[1:]])
+
+    def step(c, s):
+        sp, sy = c
+        r = _one(soil, s, sp, sy, passive=passive)
+        return (r.sp, r.sy), r.sigma
+
+    _, sig = jax.lax.scan(step, (jnp.zeros((), F64), jnp.zeros((), F64)), path)
+    return float(jnp.sum(0.5 * (sig[1:] + sig[:-1]) * jnp.diff(path)))
+
+
+@pytest.mark.parametrize("K_phi,K", [(2e6, 2.5e6), (5e4, 2.5e6), (1.56e6, 4e7)])
+def test_passive_law_never_returns_more_work_than_it_took(K_phi, K):
+    """Diagnosis of the K_phi = 2e6 chatter (README): where K s < K_phi s^n (n < 1) Chrono's law
+    sets sigma = Bekker above the elastic trial, s_p < 0, and a load/unload cycle gives back more
+    work than it took; :func:`nonpassive_sinkage` predicts where. The passive law never does
+    (up to the trapezoid rule's error at the contact kink, ~K ds^2)."""
+    from cobrax.soil.params import nonpassive_sinkage
+
+    soil = soil_params("seed_sand", dtype=F64, R=0.0, K_phi=K_phi, K=K, n=0.6)
+    s_star = float(nonpassive_sinkage(K_phi, K, 0.6))
+    for s1 in (0.02 * s_star, 0.5 * s_star, 2.0 * s_star, 1e-3, 2e-2):
+        w_passive = _cycle_work(soil, s1, passive=True)
+        w_chrono = _cycle_work(soil, s1, passive=False)
+        assert w_passive >= -1e-5 * K * s1**2, (s1, w_passive)  # trapezoid error at the kink
+        if s1 <= 0.5 * s_star:  # the whole cycle inside the non-passive range: an energy source
+            assert w_chrono < 0.0, (s1, w_chrono)
+        if s1 >= 20 * s_star:  # far outside it the two laws give (almost) the same work
+            assert w_chrono == pytest.approx(w_passive, rel=0.05)
+
+
+def test_passive_law_equals_chrono_outside_the_nonpassive_range():
+    soil = soil_params("seed_sand", dtype=F64)  # s* = 57 um
+    for s, sp, sy in ((0.01, 0.0, 0.0), (0.02, 0.005, 3e3), (0.015, 0.012, 4e4)):
+        a, b = _one(soil, s, sp, sy), _one(soil, s, sp, sy, passive=True)
+        for f in ("sigma", "sp", "sy", "tau"):
+            assert float(getattr(a, f)) == float(getattr(b, f))
+    # Inside it the passive law stays on the elastic line and s_p stays put.
+    r = _one(soil, 2e-5, 0.0, 0.0, passive=True)
+    assert float(r.sigma) == pytest.approx(float(soil.K) * 2e-5, rel=1e-12)
+    assert float(r.sp) == 0.0
+    assert float(_one(soil, 2e-5, 0.0, 0.0).sp) < 0.0  # Chrono's quirk: negative plastic sinkage
 
 
 def test_unload_reload_follows_K_then_rejoins_bekker():

@@ -9,7 +9,7 @@ Example dict (every key optional)::
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
                     "iterations": 2, "rings": 3},
      "window": 16, "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
-     "window_transfer": "auto",
+     "window_transfer": "auto", "node_law": "chrono",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
 
@@ -25,6 +25,11 @@ Use it for gradient work over long horizons (calibration, gait optimisation).
 ``window_transfer`` picks how the per-body windows move between the grid and the node law:
 "slice" (one start index per window), "index" (per-node indices) or "auto" (default: index on
 accelerators, slices on CPU, the faster of the two on each as measured; same results).
+``node_law``: "chrono" (default, Chrono's per-node law) or "passive" (its plastic branch capped
+at the elastic trial so plastic sinkage never decreases). They differ only where
+K s < K_phi s^n (n < 1): below (K_phi/K)^(1/(1-n)) of sinkage Chrono's law is an energy source
+(56 um for seed sand; 0.57 m for K_phi = 2e6 with seed sand's K = 2.5e6, where a resting robot
+chatters with forces of tens of body weights). Building such a terrain with "chrono" warns.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from cobrax.soil.params import FIELDS, get_preset
 from cobrax.soil.windows import TRANSFERS
 
 _SURFACE_KINDS = ("flat", "incline", "heightmap")
+NODE_LAWS = ("chrono", "passive")
 
 
 def _num(v, path, positive=False, nonneg=False):
@@ -199,6 +205,7 @@ class SCMConfig:
     slip_eps: float = 0.0
     test_height: float = 0.1
     window_transfer: str = "auto"
+    node_law: str = "chrono"
     regions: tuple[SoilRegion, ...] = ()
     fields: tuple[tuple[str, str], ...] = ()
 
@@ -235,6 +242,12 @@ class SCMConfig:
                 raise ValueError(f"{path}.window_transfer: expected one of "
                                  f"{', '.join(TRANSFERS)}, got {v!r}")  # fmt: skip
             kw["window_transfer"] = v
+        if "node_law" in d:
+            v = d["node_law"]
+            if v not in NODE_LAWS:
+                raise ValueError(f"{path}.node_law: expected one of "
+                                 f"{', '.join(NODE_LAWS)}, got {v!r}")  # fmt: skip
+            kw["node_law"] = v
         if "regions" in d:
             if not isinstance(d["regions"], list | tuple):
                 raise ValueError(f"{path}.regions: expected a list")

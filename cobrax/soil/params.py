@@ -197,6 +197,36 @@ def soil_params(preset: str = "seed_sand", dtype=None, path: str = "soil", **ove
     return SoilParams(**{f: jnp.asarray(values[f], dtype) for f in FIELDS})
 
 
+NONPASSIVE_WARN = 1e-3  # m: warn when Chrono's law is non-passive below this much sinkage
+
+
+def nonpassive_sinkage(K_phi, K, n):
+    """Sinkage (m) below which Chrono's node law is not passive: s* = (K_phi/K)^(1/(1-n)) for
+    n < 1 (there K_phi s^n > K s, the first loading sets s_p < 0 and an unload/reload cycle
+    returns more work than it took; CHRONO_SCM.md 2.4 item 8), 0 for n >= 1. K is clamped to
+    max(K, K_phi) as Chrono does. K_c/b adds to K_phi, so this is a lower bound. Elementwise."""
+    K_phi, K, n = (np.asarray(x, dtype=float) for x in (K_phi, K, n))
+    K = np.maximum(K, K_phi)
+    with np.errstate(divide="ignore", over="ignore"):
+        s = (K_phi / K) ** (1.0 / np.where(n < 1.0, 1.0 - n, 1.0))
+    return np.where(n < 1.0, s, 0.0)
+
+
+def nonpassive_message(K_phi, K, n, path: str = "terrain.scm") -> str | None:
+    """A warning text when :func:`nonpassive_sinkage` exceeds :data:`NONPASSIVE_WARN` for any
+    element of the (broadcast) parameters, else None."""
+    s = nonpassive_sinkage(K_phi, K, n)
+    if not np.any(s > NONPASSIVE_WARN):
+        return None
+    i = np.unravel_index(np.argmax(s), s.shape) if s.ndim else ()
+    kp, kk, nn = (float(np.broadcast_to(np.asarray(x, float), s.shape)[i]) for x in (K_phi, K, n))
+    return (f"{path}: with K_phi = {kp:.3g}, K = {max(kk, kp):.3g}, n = {nn:.3g} Chrono's node law "
+            f"is not passive below {float(s[i]):.3g} m of sinkage (Bekker K_phi s^n exceeds the "
+            f"elastic line K s, so every load/unload cycle returns more work than it took and a "
+            f"resting robot can chatter); raise K well above K_phi "
+            f"(terrain.scm.overrides.K) or set terrain.scm.node_law: passive")  # fmt: skip
+
+
 def stack_soil(params: list[SoilParams]) -> SoilParams:
     """Stack several SoilParams along a new leading axis (for ``jax.vmap`` over variants)."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *params)

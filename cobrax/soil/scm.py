@@ -73,6 +73,7 @@ K_phi, K_c, n, c, phi, k, K, R):
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -86,7 +87,13 @@ from cobrax.mathx import safe_norm, safe_pow
 from cobrax.soil import bulldozing as bz
 from cobrax.soil import windows
 from cobrax.soil.config import SCMConfig
-from cobrax.soil.params import FIELDS, SoilParams, check_soil_values, get_preset
+from cobrax.soil.params import (
+    FIELDS,
+    SoilParams,
+    check_soil_values,
+    get_preset,
+    nonpassive_message,
+)
 from cobrax.soil.raycast import KINDS, MISS, footprint_aabb, in_window, ray_body
 
 TEST_DOWN = 0.4  # Chrono: test_offset_down 0.5 m minus test_offset_up 0.1 m below the surface
@@ -171,7 +178,7 @@ class NodeResult(NamedTuple):
 
 
 def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt,
-             sharpness=None) -> NodeResult:  # fmt: skip
+             sharpness=None, passive=False) -> NodeResult:  # fmt: skip
     """Chrono's per-node update (CHRONO_SCM.md 2.4, steps 2-11), elementwise on broadcastable
     arrays. hit: bool, node hit by its owner body; z_hit: hit z; level/level0/sp/sy/j: node state;
     ca = n0.z; vn = v.N; vt = |v_t|; oob = 1/b of the node's patch; dt step.
@@ -180,11 +187,20 @@ def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt,
     skip if sigma_t < 0; else level = z_hit, j += vt dt and
     if sigma_t > sigma_y: sigma = (K_c oob + K_phi) s*^n, sigma_y = sigma, s_p = s* - sigma/K
     else: sigma = sigma_t;  then sigma += R (-vn);  tau = (c + sigma tan phi)(1 - exp(-j/k)).
+
+    passive=True (config ``terrain.scm.node_law: passive``) caps the plastic branch at the elastic
+    trial, sigma = min(Bekker, sigma_t), so s_p never decreases. Chrono's law (passive=False)
+    sets sigma = Bekker even where Bekker exceeds sigma_t, i.e. wherever K s < (K_c/b + K_phi)
+    s^n (n < 1, s below :func:`cobrax.soil.params.nonpassive_sinkage`): s_p then falls below
+    zero and a load/unload cycle returns more work than it took (the node is an energy source).
+    With K >> K_phi that region is microscopic (56 um for seed sand) and both laws agree.
     """
     K = jnp.maximum(soil.K, soil.K_phi)
     s = ca * (level0 - z_hit)
     sig_t = K * (s - sp)
     bek = (soil.K_c * oob + soil.K_phi) * safe_pow(s, soil.n)
+    if passive:
+        bek = jnp.minimum(bek, jnp.maximum(sig_t, 0.0))
     if sharpness is None:
         w = (hit & (sig_t >= 0.0)).astype(s.dtype)
         plastic = sig_t > sy
@@ -219,7 +235,9 @@ class SCMModel:
     bulldozing / iterations / rings: bulldozing switches; sharpness: None (exact law) or the
     sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface;
     slip_eps: shear-direction regularisation in m/s (0: exact); transfer: how windows move
-    between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`).
+    between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`);
+    node_law: "chrono" (Chrono's per-node law) or "passive" (its plastic branch capped at the
+    elastic trial, :func:`node_law`).
     """
 
     nx: int
@@ -238,6 +256,7 @@ class SCMModel:
     test_height: float = 0.1
     slip_eps: float = 0.0
     transfer: str = "auto"
+    node_law: str = "chrono"
 
     @property
     def n_bodies(self) -> int:
@@ -332,7 +351,8 @@ class SCMModel:
 
         res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
                        N[..., 2], vn, vt,
-                       patch.oob[:, None, None], dt, self.sharpness)  # fmt: skip
+                       patch.oob[:, None, None], dt, self.sharpness,
+                       self.node_law == "passive")  # fmt: skip
         Ac = d * d
         F = Ac * (res.sigma[..., None] * N + res.tau[..., None] * T)
         force = jnp.sum(F, axis=(1, 2))
@@ -516,8 +536,11 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         surface=surf, spatial_fields=spatial, bulldozing=cfg.bulldozing.enabled,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
-        transfer=cfg.window_transfer,
+        transfer=cfg.window_transfer, node_law=cfg.node_law,
     )  # fmt: skip
+    msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
+    if msg and cfg.node_law == "chrono":
+        warnings.warn(msg, stacklevel=2)
     return model, SCMParams(soil=soil, surface=sp)
 
 
