@@ -84,6 +84,7 @@ from cobrax.recording import (
 )
 from cobrax.reparam import describe, resolve
 from cobrax.simulate import Simulation
+from cobrax.soil.params import nonpassive_message
 
 __all__ = [
     "Target",
@@ -883,6 +884,16 @@ def calibrate(
             "flagged invalid in calibration.json (ground_check)",
             stacklevel=2,
         )
+    msg = _nonpassive_at(targets, pset, theta)
+    report["soil_check"] = dict(
+        passive=msg is None,
+        note="SCM with node_law chrono: whether the best estimate keeps Chrono's node law passive "
+        "beyond 1 mm of sinkage (cobrax.soil.params.nonpassive_sinkage); false means the fitted "
+        "soil is an energy source and the fit may be exploiting it",
+        message=msg,
+    )
+    if msg is not None:
+        warnings.warn(f"calibration: at the best estimate {msg}", stacklevel=2)
     if screening is not None:
         report["screening"] = dict(
             screening,
@@ -902,6 +913,19 @@ def calibrate(
             _plot(os.path.join(out_dir, "fit.png"), res, targets)
         io.write_json(os.path.join(out_dir, "calibration.json"), report)
     return res
+
+
+def _nonpassive_at(targets, pset, theta) -> str | None:
+    """:func:`cobrax.soil.params.nonpassive_message` for the first SCM target with Chrono's node
+    law, its soil set to the estimate θ; None if passive or not SCM."""
+    for t in targets:
+        tc = t.simulation.cfg.terrain
+        if tc.model != "scm" or (tc.scm or {}).get("node_law", "chrono") != "chrono":
+            continue
+        soil = pset.apply(t.simulation.params.ground, jnp.asarray(theta)).soil
+        return nonpassive_message(np.asarray(soil.K_phi), np.asarray(soil.K), np.asarray(soil.n),
+                                  "terrain.scm")  # fmt: skip
+    return None
 
 
 def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:

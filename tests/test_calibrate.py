@@ -87,6 +87,7 @@ def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
         assert res.identifiable[j]
     assert res.report["best_rmse_m"] < 1e-5
     assert res.report["ground_check"] == {**res.report["ground_check"], "valid": True}
+    assert res.report["soil_check"]["passive"] is True  # seed-sand-like truth: s* ~ 0.1 mm
     ident = res.report["identifiability"]
     for k in WEAK:
         assert not res.identifiable[res.names.index(k)], k
