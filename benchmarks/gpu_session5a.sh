@@ -13,7 +13,8 @@ timeout 90 python3 -m cobrax bench --terrains scm --batches 4096 --scm-batches 4
   --scm-steps 500 --set terrain.scm.window_transfer=index --out "$OUT/bench_scm_index.json" \
   2>&1 | grep '"terrain"'
 for run in cold warm; do
-  timeout 170 python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 --steps 10 \
+  lim=170; [ $run = warm ] && lim=120
+  timeout $lim python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 --steps 10 \
     --out /tmp/cal_$run 2>&1 | grep -v Warn | tr '\r' '\n' | grep -v 'it/s\]$' | tail -6
   mkdir -p "$OUT/cal_$run"
   cp /tmp/cal_$run/bench_calibrate.json /tmp/cal_$run/calibration.json /tmp/cal_$run/fit.png \
