@@ -26,9 +26,10 @@ def summarize(
 
     The force bound catches a failure that stays finite: a ground model outside its valid range
     makes the robot chatter (measured: SCM seed sand with K_φ raised to 2e6, next to its elastic
-    K = 2.5e6, so the node law stays elastic to 0.57 m of sinkage: link forces of 550–3250 N,
-    10–55 weights of the 6 kg robot, contact duty 0.05, at dt = 1 ms and worse at 0.25 ms, while
-    every other variant of the same sweep stayed under 46 N). Callers pass
+    K = 2.5e6, where Chrono's node law is an energy source below 0.57 m of sinkage
+    (:func:`cobrax.soil.params.nonpassive_sinkage`): link forces of 550–3250 N, 10–55 weights of
+    the 6 kg robot, contact duty 0.05, at dt = 1 ms and worse at 0.25 ms, while every other
+    variant of the same sweep stayed under 46 N). Callers pass
     :data:`FORCE_BOUND_WEIGHTS` × the robot's weight.
     """
     t = np.asarray(log.t)
