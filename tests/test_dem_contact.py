@@ -225,3 +225,33 @@ def test_hertz_collision_time():
         ref = float(contact.hertz_collision_time(m, 0.01, E, v0))
         assert tc == pytest.approx(ref, rel=0.01)
         assert e == pytest.approx(1.0, rel=0.005)  # elastic: energy kept to O(h)
+
+
+def test_rotate_forms_give_the_same_step():
+    """``DEMModel.rotate``: the elementwise rotations (an option for the GPU, BENCHMARKS.md) give
+    the same trajectory as the batched dot to rounding, on overlapping, spinning clumps."""
+    tmpl = clumps.get_template("triangular_flat", 0.02)
+    rng = np.random.default_rng(3)
+    pos = np.array([[x, y, z] for x in (0, 0.03) for y in (0, 0.03) for z in (0.02, 0.045)])
+    pos = pos + rng.normal(0, 0.002, pos.shape)
+    quat = rng.normal(size=(8, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    omega = rng.normal(0, 5, (8, 3))
+    grid = sim.Grid.covering([-0.2, -0.2, 0], [0.3, 0.3, 0.2], 0.04)
+    p = sim.make_params(tmpl, _mats(E=1e7, crr=0.05), 2600.0, 1e-5,
+                        sim.tilted_gravity(9.8, 10.0, dtype=F64),
+                        sim.box_planes(0.5, 0.5, dtype=F64), wheel_params(dtype=F64),
+                        dtype=F64)  # fmt: skip
+    out = {}
+    for how in sim.ROTATES:
+        model = sim.DEMModel(8, tmpl, grid, K=16, W=4, skin=0.003, rebuild_every=20, rotate=how)
+        s = sim.init_state(model, pos, quat, omega=omega, dtype=F64)
+        s1, _ = sim.advance_jit(model, 3)(p, s)
+        out[how] = s1
+    a, b = out["dot"], out["elementwise"]
+    assert float(jnp.max(jnp.abs(a.pos[:, 2] - pos[:, 2]))) > 1e-4  # it moved
+    for f in ("pos", "vel", "quat", "omega"):
+        np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)),
+                                   rtol=1e-9, atol=1e-12)  # fmt: skip
+    with pytest.raises(ValueError, match="rotate 'matmul'"):
+        sim._rotate(jnp.eye(3), jnp.ones(3), "matmul")

@@ -42,7 +42,9 @@ class DEMModel:
     sphere), W (cell window), skin (neighbour-list margin, m), rebuild_every (steps between
     rebuilds), n_planes, wheel (whether the analytic wheel exists), gyroscopic (add −ω×Iω to
     the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
-    build_chunk (spheres per batch in the neighbour build).
+    build_chunk (spheres per batch in the neighbour build), rotate (how the per-clump 3 × 3
+    rotations are applied, :func:`_rotate`: "dot", a batched ``dot_general``, or
+    "elementwise", multiply and 3-term sums; same numbers).
     """
 
     n_clumps: int
@@ -56,6 +58,7 @@ class DEMModel:
     wheel: bool = False
     gyroscopic: bool = False
     build_chunk: int = 32768
+    rotate: str = "dot"
 
     @property
     def n_spheres(self) -> int:
@@ -174,11 +177,20 @@ def init_state(
     )
 
 
-def _rotate(rot, v):
-    """rot (..., 3, 3) @ v (..., 3). A batched ``dot_general``; the elementwise form
-    (multiply, 3-term sum) measured 5 % slower on XLA:CPU (3,325 clumps, K = 13); on a GPU the
-    two are not compared yet (``benchmarks/profile_kernels.py --what dem`` shows the kernels)."""
-    return jnp.einsum("...ij,...j->...i", rot, v)
+ROTATES = ("dot", "elementwise")
+
+
+def _rotate(rot, v, how: str = "dot"):
+    """rot (..., 3, 3) @ v (..., 3). "dot": a batched ``dot_general``; "elementwise": multiply
+    and a 3-term sum, measured 5 % slower on XLA:CPU (3,325 clumps, K = 13). On the H100 the
+    profile (BENCHMARKS.md, session 5) found 63 % of the step in the torque reduction whose
+    output takes the component-major layout the ``dot_general`` consumer asks for; whether the
+    elementwise form avoids that is for ``benchmarks/profile_kernels.py --rotate`` to show."""
+    if how == "dot":
+        return jnp.einsum("...ij,...j->...i", rot, v)
+    if how == "elementwise":
+        return jnp.sum(rot * v[..., None, :], axis=-1)
+    raise ValueError(f"rotate {how!r}: expected one of {ROTATES}")
 
 
 def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
@@ -186,9 +198,9 @@ def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
     world angular velocities (Ns, 3) each, radii (Ns,), and the clump rotations (Nc, 3, 3)."""
     nc, S = model.n_clumps, model.template.n_spheres
     rot = quat_to_mat(s.quat)
-    arm = _rotate(rot[:, None], p.local[None])  # (Nc, S, 3)
+    arm = _rotate(rot[:, None], p.local[None], model.rotate)  # (Nc, S, 3)
     xs = (s.pos[:, None, :] + arm).reshape(-1, 3)
-    w = _rotate(rot, s.omega)
+    w = _rotate(rot, s.omega, model.rotate)
     v_s = jnp.broadcast_to(s.vel[:, None, :], (nc, S, 3)).reshape(-1, 3)
     w_s = jnp.broadcast_to(w[:, None, :], (nc, S, 3)).reshape(-1, 3)
     r_s = jnp.broadcast_to(p.radius[None, :], (nc, S)).reshape(-1)
@@ -402,7 +414,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     vel_err = jnp.any(speed > p.v_err)
     vel = vel * jnp.minimum(1.0, p.v_cap / jnp.maximum(speed, 1e-30))[:, None]
     inertia = p.clump_inertia
-    tau_b = _rotate(jnp.swapaxes(rot, -1, -2), t_c)  # body frame: Rᵀ τ
+    tau_b = _rotate(jnp.swapaxes(rot, -1, -2), t_c, model.rotate)  # body frame: Rᵀ τ
     if model.gyroscopic:
         tau_b = tau_b - _cross(s.omega, inertia * s.omega)
     alpha = tau_b / inertia
