@@ -161,6 +161,10 @@ def run(simulation: Simulation, snapshots: bool = False):
         k = _segments(sim.n_log)
         seg = dataclasses.replace(sim, n_log=sim.n_log // k)
         roll = jax.jit(seg.rollout)
+        # Each segment's output state is committed to the device, while init leaves a few leaves
+        # uncommitted; commit them all (where mjx.make_data put the data), or the second segment
+        # compiles the same program again for the changed input placement.
+        state = jax.device_put(state, state.data.qvel.sharding)
         logs = []
         for _ in range(k):
             state, log = roll(params, state)
