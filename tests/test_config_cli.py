@@ -71,7 +71,9 @@ def test_cli_export_model(tmp_path):
 
 
 def test_cli_simulate_writes_outputs(tmp_path):
-    """The console script end to end on a short rollout (separate process, as a user runs it)."""
+    """The console script end to end on a short rollout (separate process, as a user runs it), of
+    a 6-link, 5-joint robot: compile time grows with the number of links (MJX unrolls the body
+    tree) and the outputs do not depend on it."""
     out = tmp_path / "run"
     r = subprocess.run(
         [
@@ -84,6 +86,12 @@ def test_cli_simulate_writes_outputs(tmp_path):
             "0.3",
             "--set",
             "sim.log_rate=100",
+            "--set",
+            "robot.n_links=6",
+            "--set",
+            "robot.length=0.85",
+            "--set",
+            "robot.mass=3.0",
             "--out",
             str(out),
         ],
@@ -97,4 +105,4 @@ def test_cli_simulate_writes_outputs(tmp_path):
     head = np.loadtxt(out / "head.csv", delimiter=",", skiprows=1)
     assert head.shape == (30, 8)
     with np.load(out / "rollout.npz", allow_pickle=False) as z:
-        assert z["wrench"].shape == (30, 12, 6)
+        assert z["wrench"].shape == (30, 6, 6)

@@ -75,8 +75,13 @@ def rigid_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scm_run(tmp_path_factory):
+    """A 0.4 s SCM run of a 6-link, 5-joint robot (compile time grows with the number of links:
+    MJX unrolls the body tree, SCM loops over the bodies; the renderer reads any robot)."""
     out = tmp_path_factory.mktemp("render_scm")
-    cfg = load_config("configs/sidewinding_scm.yaml", SCM_SMALL + MOVING + ["sim.duration=0.4"])
+    small = ["robot.n_links=6", "robot.length=0.85", "robot.mass=3.0"]
+    cfg = load_config(
+        "configs/sidewinding_scm.yaml", SCM_SMALL + small + MOVING + ["sim.duration=0.4"]
+    )
     simulate(cfg, str(out))
     return out
 

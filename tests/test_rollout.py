@@ -68,7 +68,14 @@ def test_sidewinding_rigid_consistent_direction(sidewind):
 
 
 def test_vmap_equals_loop():
-    s = _sim(**{"sim.duration": 0.4, "sim.log_rate": 100, "gait.t_settle": 0.0, "gait.t_ramp": 0.1})
+    """A batch of 3 worlds (a ground and a gait leaf varied) equals 3 single rollouts. On a 6-link,
+    5-joint robot: compile time grows with the number of links (MJX unrolls the body tree) and
+    batching does not depend on it."""
+    small = {"robot.n_links": 6, "robot.length": 0.85, "robot.mass": 3.0}
+    s = _sim(
+        **small,
+        **{"sim.duration": 0.4, "sim.log_rate": 100, "gait.t_settle": 0.0, "gait.t_ramp": 0.1},
+    )
     vals = {
         "ground.mu_s": np.array([0.3, 0.5, 0.8]),
         "gait.amp_yaw": np.deg2rad([10.0, 20.0, 35.0]),

@@ -8,6 +8,10 @@ from cobrax.config import load_config
 from cobrax.rollout import segment_length
 from cobrax.simulate import make_simulation
 
+# A 6-link, 5-joint robot: compile time grows with the number of links (MJX unrolls the body
+# tree) and the rollout modes' loop structure does not depend on it.
+SMALL = ["robot.n_links=6", "robot.length=0.85", "robot.mass=3.0"]
+
 
 def test_segment_length():
     assert [segment_length(n) for n in (1, 7, 30, 100, 500, 2500)] == [1, 1, 5, 10, 20, 50]
@@ -19,7 +23,8 @@ def flat():
     s = make_simulation(
         load_config(
             "configs/sidewinding_rigid.yaml",
-            [
+            SMALL
+            + [
                 "sim.duration=0.3",
                 "sim.log_rate=100",
                 "gait.t_settle=0.0",

@@ -1,7 +1,10 @@
-"""experiments/soil_sweep.py in its quick configuration, shrunk to 2 x 1 x 2 variants and 1 s:
-finite displacement per cycle for every variant, one CSV row per variant in grid order, the
-JSON summary written last and its statistics matching the rows. And a sweep flags SCM worlds
-whose footprint left the grid."""
+"""experiments/soil_sweep.py in its quick configuration, shrunk to 2 x 1 x 2 variants, 1 s and a
+6-link robot: finite displacement per cycle for every variant, one CSV row per variant in grid
+order, the JSON summary written last and its statistics matching the rows. And a sweep flags SCM
+worlds whose footprint left the grid.
+
+Both sweeps run a 6-link, 5-joint robot: compile and trace time grow with the number of links
+(MJX unrolls the body tree, SCM loops over the bodies) and neither check depends on it."""
 
 import importlib.util
 import json
@@ -12,6 +15,7 @@ import numpy as np
 from cobrax.sweep import read_csv
 
 _PATH = os.path.join(os.path.dirname(__file__), "..", "experiments", "soil_sweep.py")
+SMALL = ["robot.n_links=6", "robot.length=0.85", "robot.mass=3.0"]
 
 
 def _module():
@@ -25,7 +29,7 @@ def test_quick_soil_sweep_writes_one_row_per_variant(tmp_path):
     ss = _module()
     grid = {ss.AMP: [15.0, 30.0], ss.KPHI: [5e4], ss.PHI: [22.0, 34.0]}
     res = ss.soil_sweep(
-        quick=True, out=str(tmp_path), grid=grid, sets=["sim.duration=1.0"], progress=False,
+        quick=True, out=str(tmp_path), grid=grid, sets=SMALL + ["sim.duration=1.0"], progress=False,
         command="test",
     )  # fmt: skip
     rows = res["rows"]
@@ -48,14 +52,14 @@ def test_quick_soil_sweep_writes_one_row_per_variant(tmp_path):
 
 
 def test_sweep_flags_worlds_off_the_scm_grid():
-    """The robot (head at x = 0, tail at x ≈ 1.6 m) on a grid ending at x = 0.6 m: its tail links
+    """The robot (head at x = 0, tail at x ≈ 0.8 m) on a grid ending at x = 0.6 m: its tail links
     are off the grid, so every world is flagged by the SCM counters (``run_sweep`` reads
     ``SCMGround.counters`` of the final state) even though nothing blows up."""
     from cobrax.config import load_config
     from cobrax.simulate import make_simulation
     from cobrax.sweep import run_sweep
 
-    sets = ["sim.duration=0.2", "sim.log_rate=50", "gait.t_settle=0.1", "gait.t_ramp=0.1",
+    sets = SMALL + ["sim.duration=0.2", "sim.log_rate=50", "gait.t_settle=0.1", "gait.t_ramp=0.1",
             "terrain.scm={soil: seed_sand, size: [1.2, 0.8], center: [0.0, 0.0], spacing: 0.04, "
             "window: 8, bulldozing: {enabled: false}}"]  # fmt: skip
     sim = make_simulation(load_config("configs/sidewinding_scm.yaml", sets))

@@ -25,7 +25,10 @@ from cobrax.sweep import (
 )
 
 CFG = "configs/sidewinding_rigid.yaml"
-SETS = [
+# The compiled sweeps run a 6-link, 5-joint robot: compile time grows with the number of links
+# (MJX unrolls the body tree) and the sweep machinery does not depend on it.
+SMALL = ["robot.n_links=6", "robot.length=0.85", "robot.mass=3.0"]
+SETS = SMALL + [
     "sim.duration=0.4",
     "sim.log_rate=50",
     "gait.t_settle=0.0",
@@ -220,5 +223,7 @@ def test_summarize_flags_a_chattering_world(simulation):
     assert not summarize(log, t_start=0.0, freq=None)["diverged"]
     from cobrax.simulate import force_bound, robot_weight
 
-    assert robot_weight(simulation) == pytest.approx(6.0 * 9.81, rel=0.02)  # SPEC: 6 kg robot
-    assert force_bound(simulation) == pytest.approx(5 * robot_weight(simulation))
+    full = make_simulation(load_config(CFG, SETS[len(SMALL) :]))  # the config's robot
+    assert robot_weight(full) == pytest.approx(6.0 * 9.81, rel=0.02)  # SPEC: 6 kg robot
+    assert force_bound(full) == pytest.approx(5 * robot_weight(full))
+    assert robot_weight(simulation) == pytest.approx(3.0 * 9.81, rel=0.02)  # the 6-link one
