@@ -25,3 +25,39 @@ def x64():
     jax.config.update("jax_enable_x64", True)
     yield
     jax.config.update("jax_enable_x64", old)
+
+
+# Seconds per file in a full `pytest -n 2 --dist loadfile` run (2-core CPU machine, measured). With
+# --dist loadfile, xdist hands out whole files in collection order; heaviest first (longest
+# processing time first) lets the two workers finish together instead of one idling while the
+# other runs a heavy file last. Files not listed are light and go last, in name order.
+FILE_SECONDS = {
+    "test_gradients.py": 145,
+    "test_notebooks.py": 128,
+    "test_calibrate.py": 81,
+    "test_brax_env.py": 72,
+    "test_seed_findings.py": 60,
+    "test_scm_tangents.py": 53,
+    "test_dem_physics.py": 51,
+    "test_sweep.py": 46,
+    "test_rollout.py": 45,
+    "test_rollout_modes.py": 37,
+    "test_soil_sweep.py": 30,
+    "test_scm_robot.py": 25,
+    "test_scm_plate.py": 24,
+    "test_tumbling_findings.py": 23,
+    "test_scm_bulldozing.py": 13,
+    "test_render.py": 12,
+    "test_config_cli.py": 10,
+    "test_bench.py": 9,
+}
+
+
+def pytest_configure(config):
+    # xdist's default for --dist loadfile reorders files by their number of tests; keep ours
+    if getattr(config.option, "loadscopereorder", None):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable within a file
