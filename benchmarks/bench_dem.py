@@ -94,15 +94,18 @@ def _time(model, params, state, steps: int):
         "clump_steps_per_s": model.n_clumps * nsteps / dt,
         "sphere_steps_per_s": model.n_spheres * nsteps / dt,
         "error": err,
+        "reduce": model.reduce,
     }
 
 
-def bench(n: int, steps: int, K: int = 32) -> dict:
+def bench(n: int, steps: int, K: int = 32, reduce: str = "fused") -> dict:
     model, params, state = make_case(n, K=K)
-    return _time(model, params, state, steps)[1]
+    return _time(model.replace(reduce=reduce), params, state, steps)[1]
 
 
-def bench_seed(steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13) -> dict:
+def bench_seed(
+    steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13, reduce="fused"
+) -> dict:
     """Step rate of the seed case (default config, neighbour capacity ``K``) on a lattice bed
     filled to ``depth``."""
     with open(cfg_path) as fh:
@@ -116,7 +119,7 @@ def bench_seed(steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45,
     )
     bed = bedmod.Bed(pos, quat, {"lattice_only": True})
     model, params, state, z_s = tumble.setup(cfg, bed)
-    model, row = _time(model, params, state, steps)
+    model, row = _time(model.replace(reduce=reduce), params, state, steps)
     sc, b = cfg["simulation"], cfg["bed"]
     run_steps = (sc["drop_time"] + sc["duration"]) / sc["dt"]
     settle_steps = b["settle_time"] / b["settle_dt"]
@@ -152,6 +155,8 @@ def main(argv=None):
         "13 is what K=auto gives a settled seed-grain bed at the default skin (at most 7 "
         "candidates per sphere: ceil(1.5 * 7) + 2); 32 was the old fixed default",
     )
+    ap.add_argument("--reduce", default="fused", help="DEMModel.reduce form of the force and "
+                    "torque sums: fused, barrier or rows")  # fmt: skip
     ap.add_argument("--out", default=None, help="JSON path (default results/dem_<device>.json)")
     args = ap.parse_args(argv)
     if args.quick:
@@ -165,7 +170,7 @@ def main(argv=None):
     Ks = [int(k) for k in args.K.split(",")]
     for n in args.sizes:
         for K in Ks:
-            r = bench(n, args.steps, K)
+            r = bench(n, args.steps, K, args.reduce)
             rows.append(r)
             print(
                 f"{r['clumps']:>10} {r['spheres']:>10} {r['K']:>4} {r['W']:>4} {r['steps']:>6} "
@@ -174,7 +179,8 @@ def main(argv=None):
             )
     seed = None
     if not args.no_seed:
-        seed = bench_seed(args.seed_steps, 0.1 if args.quick else args.seed_depth, K=Ks[0])
+        seed = bench_seed(args.seed_steps, 0.1 if args.quick else args.seed_depth, K=Ks[0],
+                          reduce=args.reduce)  # fmt: skip
         print(
             f"seed case ({seed['config']}, lattice depth {seed['lattice_depth']} m, wheel on): "
             f"{seed['clumps']} clumps, K={seed['K']}, {seed['steps_per_s']:.1f} steps/s = "
@@ -188,6 +194,7 @@ def main(argv=None):
         "platform": dev.platform,
         "jax": jax.__version__,
         "dtype": "float32",
+        "reduce": args.reduce,
         "quick": args.quick,
         "beds": "lattice-only (HCP pitch 2.45 x scale, random orientations, not settled)",
         "results": rows,

@@ -86,14 +86,14 @@ def profile(fn, args, out: str, name: str) -> dict:
     return tab
 
 
-def dem_case(n: int, K: int, rotate: str = "dot"):
+def dem_case(n: int, K: int, reduce: str = "fused"):
     import bench_dem as bd
 
     from cobrax.dem import simulate as sim
 
     model, params, state = bd.make_case(n, K=K)
     model, state, _ = sim.run_frames(model, params, state, 1, 1)
-    model = model.replace(rotate=rotate)
+    model = model.replace(reduce=reduce)
     fn = jax.jit(
         lambda p, s: jax.lax.scan(lambda x, _: sim.step(model, p, x), s, None, length=40)[0]
     )
@@ -115,8 +115,9 @@ def main(argv=None):
     ap.add_argument("--what", default="dem,scm")
     ap.add_argument("--dem-clumps", type=int, default=200_000)
     ap.add_argument("--K", type=int, default=13)
-    ap.add_argument("--rotate", default="dot", help="DEM rotations: dot, elementwise or both "
-                    "(comma-separated: one profile each, kernels_dem_<rotate>.json)")  # fmt: skip
+    ap.add_argument("--reduce", default="fused", help="DEM force/torque reduction forms "
+                    "(fused, barrier, rows; comma-separated: one profile each, "
+                    "kernels_dem_<form>.json)")  # fmt: skip
     ap.add_argument("--scm-batch", type=int, default=4096)
     ap.add_argument("--scm-steps", type=int, default=200)
     ap.add_argument("--out", default="runs/profile_kernels")
@@ -124,9 +125,9 @@ def main(argv=None):
     os.makedirs(a.out, exist_ok=True)
     for what in a.what.split(","):
         if what == "dem":
-            rotates = a.rotate.split(",")
-            for how in rotates:
-                name = "dem" if rotates == ["dot"] else f"dem_{how}"
+            forms = a.reduce.split(",")
+            for how in forms:
+                name = "dem" if forms == ["fused"] else f"dem_{how}"
                 profile(*dem_case(a.dem_clumps, a.K, how), a.out, name)
         elif what == "scm":
             profile(*scm_case(a.scm_batch, a.scm_steps), a.out, "scm")

@@ -227,9 +227,10 @@ def test_hertz_collision_time():
         assert e == pytest.approx(1.0, rel=0.005)  # elastic: energy kept to O(h)
 
 
-def test_rotate_forms_give_the_same_step():
-    """``DEMModel.rotate``: the elementwise rotations (an option for the GPU, BENCHMARKS.md) give
-    the same trajectory as the batched dot to rounding, on overlapping, spinning clumps."""
+def test_reduce_forms_give_the_same_step():
+    """``DEMModel.reduce``: the three forms of the slot/sphere force and torque sums (options for
+    the GPU kernels, BENCHMARKS.md) give the same trajectory to rounding, on overlapping,
+    spinning clumps on a floor, and the same forward-mode tangent."""
     tmpl = clumps.get_template("triangular_flat", 0.02)
     rng = np.random.default_rng(3)
     pos = np.array([[x, y, z] for x in (0, 0.03) for y in (0, 0.03) for z in (0.02, 0.045)])
@@ -243,15 +244,27 @@ def test_rotate_forms_give_the_same_step():
                         sim.box_planes(0.5, 0.5, dtype=F64), wheel_params(dtype=F64),
                         dtype=F64)  # fmt: skip
     out = {}
-    for how in sim.ROTATES:
-        model = sim.DEMModel(8, tmpl, grid, K=16, W=4, skin=0.003, rebuild_every=20, rotate=how)
+    for how in sim.REDUCES:
+        model = sim.DEMModel(8, tmpl, grid, K=16, W=4, skin=0.003, rebuild_every=20, reduce=how)
         s = sim.init_state(model, pos, quat, omega=omega, dtype=F64)
-        s1, _ = sim.advance_jit(model, 3)(p, s)
-        out[how] = s1
-    a, b = out["dot"], out["elementwise"]
+        run = sim.advance_jit(model, 3)
+        s1, _ = run(p, s)
+
+        # tangent of the final heights w.r.t. Young's modulus (the DEM sensitivity path)
+        def z_of(E, run=run, s=s):
+            return run(p._replace(mat=p.mat._replace(E=E)), s)[0].pos[:, 2]
+
+        dz = jax.jvp(z_of, (p.mat.E,), (jnp.ones_like(p.mat.E),))[1]
+        out[how] = s1, dz
+    a, da = out["fused"]
     assert float(jnp.max(jnp.abs(a.pos[:, 2] - pos[:, 2]))) > 1e-4  # it moved
-    for f in ("pos", "vel", "quat", "omega"):
-        np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)),
-                                   rtol=1e-9, atol=1e-12)  # fmt: skip
-    with pytest.raises(ValueError, match="rotate 'matmul'"):
-        sim._rotate(jnp.eye(3), jnp.ones(3), "matmul")
+    assert float(jnp.max(jnp.abs(a.omega - omega))) > 1e-3  # torques acted
+    assert float(jnp.max(jnp.abs(da))) > 0
+    for how in ("barrier", "rows"):
+        b, db = out[how]
+        for f in ("pos", "vel", "quat", "omega"):
+            np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)),
+                                       rtol=1e-9, atol=1e-12, err_msg=f"{how} {f}")  # fmt: skip
+        np.testing.assert_allclose(np.asarray(db), np.asarray(da), rtol=1e-7, atol=1e-20)
+    with pytest.raises(ValueError, match="reduce 'matmul'"):
+        sim._sum_slots(jnp.ones((1, 1, 3)), jnp.ones((1, 1, 3)), jnp.ones((1, 1, 3)), "matmul")

@@ -42,9 +42,9 @@ class DEMModel:
     sphere), W (cell window), skin (neighbour-list margin, m), rebuild_every (steps between
     rebuilds), n_planes, wheel (whether the analytic wheel exists), gyroscopic (add −ω×Iω to
     the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
-    build_chunk (spheres per batch in the neighbour build), rotate (how the per-clump 3 × 3
-    rotations are applied, :func:`_rotate`: "dot", a batched ``dot_general``, or
-    "elementwise", multiply and 3-term sums; same numbers).
+    build_chunk (spheres per batch in the neighbour build), reduce (how contact forces and
+    torques are summed over slots and spheres, :func:`_sum_slots`: "fused", "barrier" or
+    "rows"; same numbers, different GPU kernels).
     """
 
     n_clumps: int
@@ -58,7 +58,7 @@ class DEMModel:
     wheel: bool = False
     gyroscopic: bool = False
     build_chunk: int = 32768
-    rotate: str = "dot"
+    reduce: str = "fused"
 
     @property
     def n_spheres(self) -> int:
@@ -177,20 +177,40 @@ def init_state(
     )
 
 
-ROTATES = ("dot", "elementwise")
+REDUCES = ("fused", "barrier", "rows")
 
 
-def _rotate(rot, v, how: str = "dot"):
-    """rot (..., 3, 3) @ v (..., 3). "dot": a batched ``dot_general``; "elementwise": multiply
-    and a 3-term sum, measured 5 % slower on XLA:CPU (3,325 clumps, K = 13). On the H100 the
-    profile (BENCHMARKS.md, session 5) found 63 % of the step in the torque reduction whose
-    output takes the component-major layout the ``dot_general`` consumer asks for; whether the
-    elementwise form avoids that is for ``benchmarks/profile_kernels.py --rotate`` to show."""
-    if how == "dot":
-        return jnp.einsum("...ij,...j->...i", rot, v)
-    if how == "elementwise":
-        return jnp.sum(rot * v[..., None, :], axis=-1)
-    raise ValueError(f"rotate {how!r}: expected one of {ROTATES}")
+def _rotate(rot, v):
+    """rot (..., 3, 3) @ v (..., 3), a batched ``dot_general``. (An elementwise form was
+    measured on the H100 in session 6: the same kernels, the same time.)"""
+    return jnp.einsum("...ij,...j->...i", rot, v)
+
+
+def _sum_slots(r, f, g, how: str):
+    """Σ_m f and Σ_m r × g over the slot axis 1 of (N, M, 3) arrays: a sphere's contact force
+    and torque. ``how`` picks the form XLA sees (same numbers; the H100 profile of session 5
+    found 63 % of the step in the fused slot-and-sphere torque reduction, a loop fusion that
+    nests two reductions with a component-major output):
+
+    * "fused": ``sum(cross(r, g), 1)``, left to XLA's fusion;
+    * "barrier": the same, with the sums materialised (``lax.optimization_barrier``) so that
+      the sphere → clump reduction cannot be fused into them;
+    * "rows": per-component (N, M) products summed over their own last axis, stacked after.
+    """
+    if how == "rows":
+        fs = [jnp.sum(f[..., i], axis=1) for i in range(3)]
+        r0, r1, r2 = r[..., 0], r[..., 1], r[..., 2]
+        g0, g1, g2 = g[..., 0], g[..., 1], g[..., 2]
+        ts = [
+            jnp.sum(r1 * g2 - r2 * g1, axis=1),
+            jnp.sum(r2 * g0 - r0 * g2, axis=1),
+            jnp.sum(r0 * g1 - r1 * g0, axis=1),
+        ]
+        return jnp.stack(fs, axis=-1), jnp.stack(ts, axis=-1)
+    if how not in REDUCES:
+        raise ValueError(f"reduce {how!r}: expected one of {REDUCES}")
+    sums = jnp.sum(f, axis=1), jnp.sum(_cross(r, g), axis=1)
+    return jax.lax.optimization_barrier(sums) if how == "barrier" else sums
 
 
 def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
@@ -198,9 +218,9 @@ def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
     world angular velocities (Ns, 3) each, radii (Ns,), and the clump rotations (Nc, 3, 3)."""
     nc, S = model.n_clumps, model.template.n_spheres
     rot = quat_to_mat(s.quat)
-    arm = _rotate(rot[:, None], p.local[None], model.rotate)  # (Nc, S, 3)
+    arm = _rotate(rot[:, None], p.local[None])  # (Nc, S, 3)
     xs = (s.pos[:, None, :] + arm).reshape(-1, 3)
-    w = _rotate(rot, s.omega, model.rotate)
+    w = _rotate(rot, s.omega)
     v_s = jnp.broadcast_to(s.vel[:, None, :], (nc, S, 3)).reshape(-1, 3)
     w_s = jnp.broadcast_to(w[:, None, :], (nc, S, 3)).reshape(-1, 3)
     r_s = jnp.broadcast_to(p.radius[None, :], (nc, S)).reshape(-1)
@@ -295,8 +315,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             h,
             active,
         )
-        f_s = jnp.sum(pp.force, axis=1)
-        t_s = jnp.sum(_cross(r_a, pp.force + pp.roll), axis=1)
+        f_s, t_s = _sum_slots(r_a, pp.force, pp.force + pp.roll, model.reduce)
 
         # sphere–plane
         pn = p.plane_normal[None, :, :]
@@ -324,8 +343,8 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             c.crr,
             h,
         )
-        f_s = f_s + jnp.sum(wp.force, axis=1)
-        t_s = t_s + jnp.sum(_cross(r_a, wp.force + wp.roll), axis=1)
+        f_w, t_w = _sum_slots(r_a, wp.force, wp.force + wp.roll, model.reduce)
+        f_s, t_s = f_s + f_w, t_s + t_w
     else:
         f_s = t_s = jnp.zeros((0, 3), dtype)
         pp = ContactOut(None, None, None, s.pair_xi, s.pair_age)
@@ -405,6 +424,8 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         f_wheel, wheel = zero3, wh
 
     # clump reduction and extended-Taylor integration (DEM.md §1.1)
+    if model.reduce == "barrier":
+        f_s, t_s = jax.lax.optimization_barrier((f_s, t_s))
     f_c = jnp.sum(f_s.reshape(nc, S, 3), axis=1)
     t_c = jnp.sum(t_s.reshape(nc, S, 3), axis=1)
     acc = f_c / m_c + p.gravity
@@ -414,7 +435,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     vel_err = jnp.any(speed > p.v_err)
     vel = vel * jnp.minimum(1.0, p.v_cap / jnp.maximum(speed, 1e-30))[:, None]
     inertia = p.clump_inertia
-    tau_b = _rotate(jnp.swapaxes(rot, -1, -2), t_c, model.rotate)  # body frame: Rᵀ τ
+    tau_b = _rotate(jnp.swapaxes(rot, -1, -2), t_c)  # body frame: Rᵀ τ
     if model.gyroscopic:
         tau_b = tau_b - _cross(s.omega, inertia * s.omega)
     alpha = tau_b / inertia
