@@ -156,7 +156,7 @@ def main(argv=None):
         "candidates per sphere: ceil(1.5 * 7) + 2); 32 was the old fixed default",
     )
     ap.add_argument("--reduce", default="fused", help="DEMModel.reduce form of the force and "
-                    "torque sums: fused, barrier or rows")  # fmt: skip
+                    "torque sums: fused, rows or flat")  # fmt: skip
     ap.add_argument("--out", default=None, help="JSON path (default results/dem_<device>.json)")
     args = ap.parse_args(argv)
     if args.quick:

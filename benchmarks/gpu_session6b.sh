@@ -6,13 +6,13 @@ set -u
 OUT=${1:-benchmarks/results}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
-timeout 240 python3 benchmarks/profile_kernels.py --what dem --reduce fused,barrier,rows \
+timeout 240 python3 benchmarks/profile_kernels.py --what dem --reduce fused,rows,flat \
   --out "$OUT/prof" 2>&1 | grep -v Warn | grep -A8 "^=="
 rm -rf "$OUT"/prof/trace_*
 BEST=$(python3 - "$OUT/prof" <<'PY'
 import json, sys, os
 w = {}
-for f in ("fused", "barrier", "rows"):
+for f in ("fused", "rows", "flat"):
     p = os.path.join(sys.argv[1], f"kernels_dem_{f}.json")
     if os.path.exists(p):
         w[f] = json.load(open(p))["wall_s_untraced"]

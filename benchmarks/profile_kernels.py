@@ -116,7 +116,7 @@ def main(argv=None):
     ap.add_argument("--dem-clumps", type=int, default=200_000)
     ap.add_argument("--K", type=int, default=13)
     ap.add_argument("--reduce", default="fused", help="DEM force/torque reduction forms "
-                    "(fused, barrier, rows; comma-separated: one profile each, "
+                    "(fused, rows, flat; comma-separated: one profile each, "
                     "kernels_dem_<form>.json)")  # fmt: skip
     ap.add_argument("--scm-batch", type=int, default=4096)
     ap.add_argument("--scm-steps", type=int, default=200)

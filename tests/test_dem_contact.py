@@ -260,11 +260,11 @@ def test_reduce_forms_give_the_same_step():
     assert float(jnp.max(jnp.abs(a.pos[:, 2] - pos[:, 2]))) > 1e-4  # it moved
     assert float(jnp.max(jnp.abs(a.omega - omega))) > 1e-3  # torques acted
     assert float(jnp.max(jnp.abs(da))) > 0
-    for how in ("barrier", "rows"):
+    for how in ("rows", "flat"):
         b, db = out[how]
         for f in ("pos", "vel", "quat", "omega"):
             np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)),
                                        rtol=1e-9, atol=1e-12, err_msg=f"{how} {f}")  # fmt: skip
         np.testing.assert_allclose(np.asarray(db), np.asarray(da), rtol=1e-7, atol=1e-20)
     with pytest.raises(ValueError, match="reduce 'matmul'"):
-        sim._sum_slots(jnp.ones((1, 1, 3)), jnp.ones((1, 1, 3)), jnp.ones((1, 1, 3)), "matmul")
+        sim._clump_sums([(jnp.ones((3, 1, 3)),) * 3], 1, 3, "matmul")

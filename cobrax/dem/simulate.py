@@ -43,8 +43,8 @@ class DEMModel:
     rebuilds), n_planes, wheel (whether the analytic wheel exists), gyroscopic (add −ω×Iω to
     the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
     build_chunk (spheres per batch in the neighbour build), reduce (how contact forces and
-    torques are summed over slots and spheres, :func:`_sum_slots`: "fused", "barrier" or
-    "rows"; same numbers, different GPU kernels).
+    torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows" or
+    "flat"; same numbers, different GPU kernels).
     """
 
     n_clumps: int
@@ -177,7 +177,7 @@ def init_state(
     )
 
 
-REDUCES = ("fused", "barrier", "rows")
+REDUCES = ("fused", "rows", "flat")
 
 
 def _rotate(rot, v):
@@ -186,31 +186,43 @@ def _rotate(rot, v):
     return jnp.einsum("...ij,...j->...i", rot, v)
 
 
-def _sum_slots(r, f, g, how: str):
-    """Σ_m f and Σ_m r × g over the slot axis 1 of (N, M, 3) arrays: a sphere's contact force
-    and torque. ``how`` picks the form XLA sees (same numbers; the H100 profile of session 5
-    found 63 % of the step in the fused slot-and-sphere torque reduction, a loop fusion that
-    nests two reductions with a component-major output):
+def _clump_sums(groups, nc: int, S: int, how: str):
+    """Force Σ f and torque Σ r × g on each clump from its spheres' contact slots.
 
-    * "fused": ``sum(cross(r, g), 1)``, left to XLA's fusion;
-    * "barrier": the same, with the sums materialised (``lax.optimization_barrier``) so that
-      the sphere → clump reduction cannot be fused into them;
-    * "rows": per-component (N, M) products summed over their own last axis, stacked after.
+    ``groups``: (r, f, g) triples of (Ns, M_k, 3) arrays (lever arm from the clump centre,
+    force, force + rolling moment force), one per contact kind; Ns = nc·S. Returns (nc, 3) each.
+    ``how`` picks the form XLA sees (same numbers):
+
+    * "fused": per-sphere sums ``sum(cross(r, g), 1)`` then a sum over the S spheres, left
+      to XLA's fusion — on the H100 (session 5) one loop fusion nesting both reductions with a
+      component-major output was 63 % of the step;
+    * "rows": per-component (Ns, M) products summed over the slots, stacked, then the sphere
+      sum — still one nested loop fusion, in row layout (1.5× faster step, session 6);
+    * "flat": per-component products of all slots of a clump's spheres as (nc, S·M) rows, one
+      row reduction each (a reduction root, no nesting), materialised before stacking.
     """
-    if how == "rows":
-        fs = [jnp.sum(f[..., i], axis=1) for i in range(3)]
-        r0, r1, r2 = r[..., 0], r[..., 1], r[..., 2]
-        g0, g1, g2 = g[..., 0], g[..., 1], g[..., 2]
-        ts = [
-            jnp.sum(r1 * g2 - r2 * g1, axis=1),
-            jnp.sum(r2 * g0 - r0 * g2, axis=1),
-            jnp.sum(r0 * g1 - r1 * g0, axis=1),
-        ]
-        return jnp.stack(fs, axis=-1), jnp.stack(ts, axis=-1)
+    r, f, g = (jnp.concatenate(x, axis=1) if len(x) > 1 else x[0] for x in zip(*groups))
+    if how == "fused":
+        f_s, t_s = jnp.sum(f, axis=1), jnp.sum(_cross(r, g), axis=1)
+        return jnp.sum(f_s.reshape(nc, S, 3), axis=1), jnp.sum(t_s.reshape(nc, S, 3), axis=1)
     if how not in REDUCES:
         raise ValueError(f"reduce {how!r}: expected one of {REDUCES}")
-    sums = jnp.sum(f, axis=1), jnp.sum(_cross(r, g), axis=1)
-    return jax.lax.optimization_barrier(sums) if how == "barrier" else sums
+    r0, r1, r2 = r[..., 0], r[..., 1], r[..., 2]
+    g0, g1, g2 = g[..., 0], g[..., 1], g[..., 2]
+    parts = (
+        f[..., 0],
+        f[..., 1],
+        f[..., 2],
+        r1 * g2 - r2 * g1,
+        r2 * g0 - r0 * g2,
+        r0 * g1 - r1 * g0,
+    )
+    if how == "rows":
+        sph = [jnp.sum(x, axis=1) for x in parts]
+        f_s, t_s = jnp.stack(sph[:3], axis=-1), jnp.stack(sph[3:], axis=-1)
+        return jnp.sum(f_s.reshape(nc, S, 3), axis=1), jnp.sum(t_s.reshape(nc, S, 3), axis=1)
+    sums = jax.lax.optimization_barrier([jnp.sum(x.reshape(nc, -1), axis=1) for x in parts])
+    return jnp.stack(sums[:3], axis=-1), jnp.stack(sums[3:], axis=-1)
 
 
 def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
@@ -315,7 +327,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             h,
             active,
         )
-        f_s, t_s = _sum_slots(r_a, pp.force, pp.force + pp.roll, model.reduce)
+        groups = [(r_a, pp.force, pp.force + pp.roll)]
 
         # sphere–plane
         pn = p.plane_normal[None, :, :]
@@ -343,10 +355,9 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             c.crr,
             h,
         )
-        f_w, t_w = _sum_slots(r_a, wp.force, wp.force + wp.roll, model.reduce)
-        f_s, t_s = f_s + f_w, t_s + t_w
+        groups.append((r_a, wp.force, wp.force + wp.roll))
     else:
-        f_s = t_s = jnp.zeros((0, 3), dtype)
+        groups = []
         pp = ContactOut(None, None, None, s.pair_xi, s.pair_age)
         wp = ContactOut(None, None, None, s.wall_xi, s.wall_age)
 
@@ -381,8 +392,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             c.crr,
             h,
         )
-        f_s = f_s + ww.force
-        t_s = t_s + _cross(r_a, ww.force + ww.roll)
+        groups.append((r_a[:, None], ww.force[:, None], (ww.force + ww.roll)[:, None]))
         f_grain_on_wheel = -jnp.sum(ww.force, axis=0)
         n_wc = jnp.sum(delta_w > 0).astype(dtype)
         wheel_xi, wheel_age = ww.xi, ww.age
@@ -424,10 +434,10 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         f_wheel, wheel = zero3, wh
 
     # clump reduction and extended-Taylor integration (DEM.md §1.1)
-    if model.reduce == "barrier":
-        f_s, t_s = jax.lax.optimization_barrier((f_s, t_s))
-    f_c = jnp.sum(f_s.reshape(nc, S, 3), axis=1)
-    t_c = jnp.sum(t_s.reshape(nc, S, 3), axis=1)
+    if groups:
+        f_c, t_c = _clump_sums(groups, nc, S, model.reduce)
+    else:
+        f_c = t_c = jnp.zeros((nc, 3), dtype)
     acc = f_c / m_c + p.gravity
     pos = s.pos + h * (s.vel + 0.5 * h * acc)
     vel = s.vel + h * acc
