@@ -94,17 +94,17 @@ def _time(model, params, state, steps: int):
         "clump_steps_per_s": model.n_clumps * nsteps / dt,
         "sphere_steps_per_s": model.n_spheres * nsteps / dt,
         "error": err,
-        "reduce": model.reduce,
+        "reduce": sim.reduce_form(model.reduce),
     }
 
 
-def bench(n: int, steps: int, K: int = 32, reduce: str = "fused") -> dict:
+def bench(n: int, steps: int, K: int = 32, reduce: str = "auto") -> dict:
     model, params, state = make_case(n, K=K)
     return _time(model.replace(reduce=reduce), params, state, steps)[1]
 
 
 def bench_seed(
-    steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13, reduce="fused"
+    steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13, reduce="auto"
 ) -> dict:
     """Step rate of the seed case (default config, neighbour capacity ``K``) on a lattice bed
     filled to ``depth``."""
@@ -155,8 +155,8 @@ def main(argv=None):
         "13 is what K=auto gives a settled seed-grain bed at the default skin (at most 7 "
         "candidates per sphere: ceil(1.5 * 7) + 2); 32 was the old fixed default",
     )
-    ap.add_argument("--reduce", default="fused", help="DEMModel.reduce form of the force and "
-                    "torque sums: fused, rows or flat")  # fmt: skip
+    ap.add_argument("--reduce", default="auto", help="DEMModel.reduce form of the force and "
+                    "torque sums: auto, fused, rows or flat")  # fmt: skip
     ap.add_argument("--out", default=None, help="JSON path (default results/dem_<device>.json)")
     args = ap.parse_args(argv)
     if args.quick:

@@ -86,7 +86,7 @@ def profile(fn, args, out: str, name: str) -> dict:
     return tab
 
 
-def dem_case(n: int, K: int, reduce: str = "fused"):
+def dem_case(n: int, K: int, reduce: str = "auto"):
     import bench_dem as bd
 
     from cobrax.dem import simulate as sim
@@ -115,8 +115,8 @@ def main(argv=None):
     ap.add_argument("--what", default="dem,scm")
     ap.add_argument("--dem-clumps", type=int, default=200_000)
     ap.add_argument("--K", type=int, default=13)
-    ap.add_argument("--reduce", default="fused", help="DEM force/torque reduction forms "
-                    "(fused, rows, flat; comma-separated: one profile each, "
+    ap.add_argument("--reduce", default="auto", help="DEM force/torque reduction forms "
+                    "(auto, fused, rows, flat; comma-separated: one profile each, "
                     "kernels_dem_<form>.json)")  # fmt: skip
     ap.add_argument("--scm-batch", type=int, default=4096)
     ap.add_argument("--scm-steps", type=int, default=200)
@@ -127,7 +127,7 @@ def main(argv=None):
         if what == "dem":
             forms = a.reduce.split(",")
             for how in forms:
-                name = "dem" if forms == ["fused"] else f"dem_{how}"
+                name = "dem" if forms == ["auto"] else f"dem_{how}"
                 profile(*dem_case(a.dem_clumps, a.K, how), a.out, name)
         elif what == "scm":
             profile(*scm_case(a.scm_batch, a.scm_steps), a.out, "scm")

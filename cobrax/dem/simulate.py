@@ -43,8 +43,9 @@ class DEMModel:
     rebuilds), n_planes, wheel (whether the analytic wheel exists), gyroscopic (add −ω×Iω to
     the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
     build_chunk (spheres per batch in the neighbour build), reduce (how contact forces and
-    torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows" or
-    "flat"; same numbers, different GPU kernels).
+    torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows", "flat"
+    or "auto", which is "fused" on the CPU and "flat" elsewhere — the fastest of each, measured
+    in session 6; same numbers, different kernels).
     """
 
     n_clumps: int
@@ -58,7 +59,7 @@ class DEMModel:
     wheel: bool = False
     gyroscopic: bool = False
     build_chunk: int = 32768
-    reduce: str = "fused"
+    reduce: str = "auto"
 
     @property
     def n_spheres(self) -> int:
@@ -177,13 +178,20 @@ def init_state(
     )
 
 
-REDUCES = ("fused", "rows", "flat")
+REDUCES = ("auto", "fused", "rows", "flat")
 
 
 def _rotate(rot, v):
     """rot (..., 3, 3) @ v (..., 3), a batched ``dot_general``. (An elementwise form was
     measured on the H100 in session 6: the same kernels, the same time.)"""
     return jnp.einsum("...ij,...j->...i", rot, v)
+
+
+def reduce_form(how: str) -> str:
+    """The form "auto" stands for on this backend: "fused" on the CPU, "flat" elsewhere."""
+    if how == "auto":
+        return "fused" if jax.default_backend() == "cpu" else "flat"
+    return how
 
 
 def _clump_sums(groups, nc: int, S: int, how: str):
@@ -200,8 +208,13 @@ def _clump_sums(groups, nc: int, S: int, how: str):
       sum — still one nested loop fusion, in row layout (1.5× faster step, session 6);
     * "flat": per-component products of all slots of a clump's spheres as (nc, S·M) rows, one
       row reduction each (a reduction root, no nesting), materialised before stacking.
+
+    H100, 185k clumps, K = 13, 40 steps (session 6; all three with the contact groups
+    concatenated, which alone took "fused" from 308 to 164 ms): fused 164 ms, rows 171 ms,
+    flat 134 ms. On this repository's 2-core CPU (3,325 clumps): fused 1.3× faster than flat.
     """
     r, f, g = (jnp.concatenate(x, axis=1) if len(x) > 1 else x[0] for x in zip(*groups))
+    how = reduce_form(how)
     if how == "fused":
         f_s, t_s = jnp.sum(f, axis=1), jnp.sum(_cross(r, g), axis=1)
         return jnp.sum(f_s.reshape(nc, S, 3), axis=1), jnp.sum(t_s.reshape(nc, S, 3), axis=1)
