@@ -579,9 +579,13 @@ def run_sweep(
         bar = tqdm(total=n_chunks, desc=f"sweep {n} variants", unit="chunk", dynamic_ncols=True)
     t_run = time.perf_counter()
     chunk_s: list[float] = []  # wall time per chunk as collected (the first includes compiling)
+    t_first = None  # compilation + the first chunk, waited for before the next is dispatched
     pending = None
     for k in range(n_chunks + 1):
         nxt = launch(k) if k < n_chunks else None  # dispatch ahead: one chunk in flight
+        if k == 0:
+            jax.block_until_ready(nxt[2])
+            t_first = time.perf_counter() - t_run
         if pending is not None:
             collect(*pending)
             chunk_s.append(time.perf_counter() - t_run - sum(chunk_s))
@@ -620,10 +624,14 @@ def run_sweep(
         "steps_per_world": sim.n_steps,
         "run_time_s": run_s,  # all chunks, compilation included
         "wall_time_s": time.perf_counter() - t_wall,
+        # as collected: with a chunk in flight, a collection can wait for the next chunk too
+        # (measured on an H100: its results come back behind the next chunk's work), so only
+        # sums of these are meaningful
         "chunk_times_s": chunk_s,
-        # throughput after compilation: chunks 2.. (None with a single chunk)
+        "first_chunk_s": t_first,  # compilation + the first chunk
+        # throughput after compilation: chunks 2.. incl. host-side summaries (None with one chunk)
         "world_steps_per_s": (
-            (n_chunks - 1) * chunk * sim.n_steps / sum(chunk_s[1:]) if n_chunks > 1 else None
+            (n_chunks - 1) * chunk * sim.n_steps / (run_s - t_first) if n_chunks > 1 else None
         ),
         "n_diverged": sum(r["diverged"] for r in rows),
         "n_nonpassive_soil": n_np,  # variants where Chrono's node law is an energy source > 1 mm
