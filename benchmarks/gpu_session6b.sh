@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Session 6, second device call (#6): profile the three DEMModel.reduce forms of the slot/sphere
+# Session 6, second device call (#6; rerun after the component-first rewrite): profile the three DEMModel.reduce forms of the slot/sphere
 # force and torque sums (185k clumps, K = 13), then time the fastest at 25k/200k/1M clumps and
 # the seed case with bench_dem.py.   Usage on the device: bash benchmarks/gpu_session6b.sh OUT
 set -u

@@ -66,8 +66,14 @@ def _tumble(args):
         from cobrax.dem.tumble import run_tumble
 
         out = args.out or raw.get("output", {}).get("dir", "runs/tumble_dem")
-        summary = run_tumble(raw, out, duration=args.duration, progress=not args.quiet)
+        summary = run_tumble(
+            raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
+        )
+        if not summary.get("complete", True):
+            print("stopped early with a checkpoint; rerun the same command to resume")
     else:
+        if args.max_wall is not None:
+            raise ConfigError("--max-wall: only for the DEM case (model: dem)")
         from cobrax.tumbling import run_rigid_tumble
 
         out = args.out or raw.get("output", {}).get("dir", "runs/tumble_rigid")
@@ -224,6 +230,13 @@ def build_parser():
     t.add_argument("--out")
     t.add_argument("--set", action="append", metavar="KEY=VALUE")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument(
+        "--max-wall",
+        type=float,
+        metavar="S",
+        help="DEM: stop after the frame that ends S seconds in, leaving a checkpoint; rerun the "
+        "same command to resume",
+    )
     t.set_defaults(fn=_tumble)
     w = sub.add_parser(
         "sweep",

@@ -347,6 +347,14 @@ def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path)
     assert la.shape == lb.shape == (3, len(tumble.LOG_COLUMNS))
     np.testing.assert_allclose(lb, la, rtol=0, atol=1e-6)
     assert rest["distance"] == pytest.approx(full["distance"], abs=1e-6)
+    # a wall-clock budget (``--max-wall``) stops after the first frame past it, resumable too
+    cut = tumble.run_tumble(cfg, tmp_path / "c", progress=False, max_wall_s=1e-6)
+    assert not cut["complete"] and (tmp_path / "c" / "checkpoint.npz").exists()
+    rest = tumble.run_tumble(cfg, tmp_path / "c", progress=False)
+    assert rest["complete"] and rest["resumed_from_frame"] == 1
+    np.testing.assert_allclose(np.load(tmp_path / "c" / "log.npz")["log"], la, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="max_wall_s"):
+        tumble.run_tumble(cfg, tmp_path / "d", progress=False, max_wall_s=0)
 
 
 def test_config_validation_names_the_field():

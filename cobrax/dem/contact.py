@@ -50,8 +50,8 @@ class ContactOut(NamedTuple):
     age: jax.Array
 
 
-def _dot(a, b):
-    return jnp.sum(a * b, axis=-1)
+def _dot0(a, b):
+    return jnp.sum(a * b, axis=0)
 
 
 def _sqrt_pos(x, mask):
@@ -81,12 +81,29 @@ def hertz_mindlin(
     xi: (..., 3) tangential history; age: (...,) contact age; R: (...,) R*; m: (...,) m*;
     E, G, beta, mu, crr: pair coefficients (broadcastable); h: time step; active: (...,) bool
     mask of real contact slots (padding slots give zero). Returns :class:`ContactOut`.
+
+    The same law as :func:`hertz_mindlin_soa`, with the vector components last.
     """
+    cf = lambda v: jnp.moveaxis(v, -1, 0)  # noqa: E731
+    cl = lambda v: jnp.moveaxis(v, 0, -1)  # noqa: E731
+    o = hertz_mindlin_soa(delta, cf(n), cf(v_rel), cf(rot_a), cf(rot_b), cf(xi), age, R, m, E,
+                          G, beta, mu, crr, h, active)  # fmt: skip
+    return ContactOut(cl(o.force), cl(o.roll), o.fn, cl(o.xi), o.age)
+
+
+def hertz_mindlin_soa(
+    delta, n, v_rel, rot_a, rot_b, xi, age, R, m, E, G, beta, mu, crr, h, active=True
+):
+    """:func:`hertz_mindlin` with the vector components *first*: n, v_rel, rot_a, rot_b, xi are
+    (3, ...) against (...,) scalars, and so are the force, roll and xi returned. This is the form
+    the DEM step uses: each component is then a contiguous (...) array, and per-component work
+    needs no transposes (on the H100, session 6, the component-last step spent ~20 % of its time
+    transposing slot arrays between the two layouts)."""
     contact = (delta > 0.0) & active
-    vn = _dot(v_rel, n)
-    vt = v_rel - vn[..., None] * n
+    vn = _dot0(v_rel, n)
+    vt = v_rel - vn * n
     xi = xi + h * vt
-    xi = xi - _dot(xi, n)[..., None] * n
+    xi = xi - _dot0(xi, n) * n
     age = age + h
 
     a = _sqrt_pos(R * delta, contact)  # contact radius √(R*δ)
@@ -94,37 +111,36 @@ def hertz_mindlin(
     kn = (2.0 / 3.0) * sn
     gn = 2.0 * jnp.sqrt(5.0 / 6.0) * beta * _sqrt_pos(sn * m, contact)
     fn = kn * delta + gn * vn
-    f_normal = fn[..., None] * n
+    f_normal = fn * n
     fn_abs = jnp.abs(fn)
 
     tcol = collision_time(E, beta, R, m)
     v_rot = rot_b - rot_a
-    vr = safe_norm(v_rot)
+    vr = safe_norm(v_rot, axis=0)
     use_roll = (crr > 0.0) & (age > tcol) & (vr > TINY) & contact
     inv_vr = jnp.where(use_roll, 1.0 / jnp.where(use_roll, vr, 1.0), 0.0)
-    roll = v_rot * (inv_vr * crr * fn_abs)[..., None]
+    roll = v_rot * (inv_vr * crr * fn_abs)
 
     kt = 8.0 * G * a
     gt = -2.0 * jnp.sqrt(5.0 / 6.0) * beta * _sqrt_pos(m * kt, contact)
-    ft_vec = -kt[..., None] * xi - gt[..., None] * vt
-    ft = safe_norm(ft_vec)
+    ft_vec = -kt * xi - gt * vt
+    ft = safe_norm(ft_vec, axis=0)
     ft_max = fn_abs * mu
     capped = (ft > ft_max) & (ft > TINY)
     scale = jnp.where(capped, ft_max / jnp.where(capped, ft, 1.0), 1.0)
-    ft_vec = ft_vec * scale[..., None]
+    ft_vec = ft_vec * scale
     kt_safe = jnp.where(contact, kt, 1.0)
-    xi_rev = -(ft_vec + gt[..., None] * vt) / kt_safe[..., None]
+    xi_rev = -(ft_vec + gt * vt) / kt_safe
     use_t = (mu > 0.0) & contact
-    xi = jnp.where((capped & use_t)[..., None], xi_rev, xi)
-    ft_vec = jnp.where((use_t & (ft > TINY))[..., None], ft_vec, 0.0)
+    xi = jnp.where(capped & use_t, xi_rev, xi)
+    ft_vec = jnp.where(use_t & (ft > TINY), ft_vec, 0.0)
 
-    force = jnp.where(contact[..., None], f_normal + ft_vec, 0.0)
-    zero3 = jnp.zeros_like(xi)
+    force = jnp.where(contact, f_normal + ft_vec, 0.0)
     return ContactOut(
         force=force,
-        roll=jnp.where(contact[..., None], roll, 0.0),
+        roll=jnp.where(contact, roll, 0.0),
         fn=jnp.where(contact, fn, 0.0),
-        xi=jnp.where(contact[..., None], xi, zero3),
+        xi=jnp.where(contact, xi, 0.0),
         age=jnp.where(contact, age, 0.0),
     )
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax.dem.clumps import ClumpTemplate, quat_exp, quat_mul, quat_to_mat
-from cobrax.dem.contact import ContactOut, hertz_mindlin
+from cobrax.dem.contact import hertz_mindlin, hertz_mindlin_soa
 from cobrax.dem.materials import BOUNDARY, TERRAIN, WHEEL, MaterialParams, pair_coeffs
 from cobrax.dem.neighbors import Grid, build_neighbors, remap_history
 from cobrax.dem.wheel import WheelParams, WheelState, cylinder_sdf
@@ -197,45 +197,43 @@ def reduce_form(how: str) -> str:
 def _clump_sums(groups, nc: int, S: int, how: str):
     """Force Σ f and torque Σ r × g on each clump from its spheres' contact slots.
 
-    ``groups``: (r, f, g) triples of (Ns, M_k, 3) arrays (lever arm from the clump centre,
-    force, force + rolling moment force), one per contact kind; Ns = nc·S. Returns (nc, 3) each.
-    ``how`` picks the form XLA sees (same numbers):
+    ``groups``: (r, f, g) triples of component-first (3, Ns, M_k) arrays (lever arm from the
+    clump centre, force, force + rolling moment force), one per contact kind; Ns = nc·S.
+    Returns (nc, 3) each. ``how`` picks the form XLA sees (same numbers):
 
-    * "fused": per-sphere sums ``sum(cross(r, g), 1)`` then a sum over the S spheres, left
-      to XLA's fusion — on the H100 (session 5) one loop fusion nesting both reductions with a
-      component-major output was 63 % of the step;
-    * "rows": per-component (Ns, M) products summed over the slots, stacked, then the sphere
-      sum — still one nested loop fusion, in row layout (1.5× faster step, session 6);
-    * "flat": per-component products of all slots of a clump's spheres as (nc, S·M) rows, one
-      row reduction each (a reduction root, no nesting), materialised before stacking.
+    * "fused": per-sphere sums ``sum(cross(r, g), slots)`` then a sum over the S spheres, left
+      to XLA's fusion — on the H100 (session 5, component-last arrays) one loop fusion nesting
+      both reductions with a component-major output was 63 % of the step;
+    * "rows": per-component slot sums, then the sphere sum — a nested loop fusion in row
+      layout (1.5× faster step than fused, session 6, component-last);
+    * "flat": per component, the products of all slots of a clump's spheres as one (nc, S·M)
+      row, one row reduction each (a reduction root, no nesting), materialised before stacking.
 
-    H100, 185k clumps, K = 13, 40 steps (session 6; all three with the contact groups
-    concatenated, which alone took "fused" from 308 to 164 ms): fused 164 ms, rows 171 ms,
-    flat 134 ms. On this repository's 2-core CPU (3,325 clumps): fused 1.3× faster than flat.
+    H100, 185k clumps, K = 13, 40 steps (session 6, component-last arrays; concatenating the
+    contact groups alone took "fused" from 308 to 164 ms): fused 164 ms, rows 171 ms, flat
+    134 ms. On this repository's 2-core CPU (3,325 clumps): fused 1.3× faster than flat.
     """
-    r, f, g = (jnp.concatenate(x, axis=1) if len(x) > 1 else x[0] for x in zip(*groups))
+    r, f, g = (jnp.concatenate(x, axis=2) if len(x) > 1 else x[0] for x in zip(*groups))
     how = reduce_form(how)
-    if how == "fused":
-        f_s, t_s = jnp.sum(f, axis=1), jnp.sum(_cross(r, g), axis=1)
-        return jnp.sum(f_s.reshape(nc, S, 3), axis=1), jnp.sum(t_s.reshape(nc, S, 3), axis=1)
     if how not in REDUCES:
         raise ValueError(f"reduce {how!r}: expected one of {REDUCES}")
-    r0, r1, r2 = r[..., 0], r[..., 1], r[..., 2]
-    g0, g1, g2 = g[..., 0], g[..., 1], g[..., 2]
-    parts = (
-        f[..., 0],
-        f[..., 1],
-        f[..., 2],
-        r1 * g2 - r2 * g1,
-        r2 * g0 - r0 * g2,
-        r0 * g1 - r1 * g0,
-    )
+    if how == "fused":
+        f_s, t_s = jnp.sum(f, axis=2), jnp.sum(_cross0(r, g), axis=2)  # (3, Ns)
+        f_c, t_c = jnp.sum(f_s.reshape(3, nc, S), axis=2), jnp.sum(t_s.reshape(3, nc, S), axis=2)
+        return f_c.T, t_c.T
+    parts = (*f, *_cross0(r, g))
     if how == "rows":
-        sph = [jnp.sum(x, axis=1) for x in parts]
-        f_s, t_s = jnp.stack(sph[:3], axis=-1), jnp.stack(sph[3:], axis=-1)
-        return jnp.sum(f_s.reshape(nc, S, 3), axis=1), jnp.sum(t_s.reshape(nc, S, 3), axis=1)
-    sums = jax.lax.optimization_barrier([jnp.sum(x.reshape(nc, -1), axis=1) for x in parts])
+        sums = [jnp.sum(jnp.sum(x, axis=1).reshape(nc, S), axis=1) for x in parts]
+    else:
+        sums = jax.lax.optimization_barrier([jnp.sum(x.reshape(nc, -1), axis=1) for x in parts])
     return jnp.stack(sums[:3], axis=-1), jnp.stack(sums[3:], axis=-1)
+
+
+def _cross0(a, b):
+    """a × b for component-first (3, ...) arrays."""
+    return jnp.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def sphere_kinematics(model: DEMModel, p: DEMParams, s: DEMState):
@@ -304,31 +302,35 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     m_c = p.clump_mass
     zero3 = jnp.zeros(3, dtype)
 
+    groups = []  # component-first (3, Ns, M) slot arrays (r_a, force, force + roll)
     if ns > 0:
+        # Slot work is component-first (3, Ns, K) (hertz_mindlin_soa); the state keeps the
+        # histories component-last, and XLA's layout assignment makes the moves free.
+        xs_c, arm_c, v_c, w_c = xs.T, arm.T, v_s.T, w_s.T
         # sphere–sphere (both-sided dense slots)
         j = s.nbr
         active = j < ns
-        take = lambda a: jnp.take(a, j, axis=0, mode="fill", fill_value=0)
-        xj, armj, vj, wj, rj = take(xs), take(arm), take(v_s), take(w_s), take(r_s)
-        d = xs[:, None, :] - xj
-        dist = safe_norm(d)
-        nrm = d / jnp.where(dist > 0, dist, 1.0)[..., None]
+        take = lambda a: jnp.take(a, j, axis=-1, mode="fill", fill_value=0)  # noqa: E731
+        xj, armj, vj, wj, rj = take(xs_c), take(arm_c), take(v_c), take(w_c), take(r_s)
+        d = xs_c[:, :, None] - xj
+        dist = safe_norm(d, axis=0)
+        nrm = d / jnp.where(dist > 0, dist, 1.0)
         delta = r_s[:, None] + rj - dist
-        lever = (r_s[:, None] - 0.5 * delta)[..., None] * nrm
-        r_a = arm[:, None, :] - lever
-        r_b = (xs[:, None, :] - lever - xj) + armj
-        rot_a = _cross(w_s[:, None, :], r_a)
-        rot_b = _cross(wj, r_b)
-        v_rel = v_s[:, None, :] + rot_a - vj - rot_b
+        lever = (r_s[:, None] - 0.5 * delta) * nrm
+        r_a = arm_c[:, :, None] - lever
+        r_b = (xs_c[:, :, None] - lever - xj) + armj
+        rot_a = _cross0(w_c[:, :, None], r_a)
+        rot_b = _cross0(wj, r_b)
+        v_rel = v_c[:, :, None] + rot_a - vj - rot_b
         r_eff = r_s[:, None] * rj / jnp.where(active, r_s[:, None] + rj, 1.0)
         c = pair_coeffs(p.mat, TERRAIN, TERRAIN)
-        pp = hertz_mindlin(
+        pp = hertz_mindlin_soa(
             delta,
             nrm,
             v_rel,
             rot_a,
             rot_b,
-            s.pair_xi,
+            jnp.moveaxis(s.pair_xi, -1, 0),
             s.pair_age,
             r_eff,
             0.5 * m_c,
@@ -340,24 +342,25 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             h,
             active,
         )
-        groups = [(r_a, pp.force, pp.force + pp.roll)]
+        groups.append((r_a, pp.force, pp.force + pp.roll))
+        pair_xi = jnp.moveaxis(pp.xi, 0, -1)
 
         # sphere–plane
-        pn = p.plane_normal[None, :, :]
-        dist_p = jnp.sum((xs[:, None, :] - p.plane_point[None]) * pn, axis=-1)
+        pn = p.plane_normal.T[:, None, :]  # (3, 1, P)
+        dist_p = jnp.sum((xs_c[:, :, None] - p.plane_point.T[:, None, :]) * pn, axis=0)
         delta_p = r_s[:, None] - dist_p
-        n_p = jnp.broadcast_to(pn, (ns, model.n_planes, 3))
-        r_a = arm[:, None, :] - (r_s[:, None] - 0.5 * delta_p)[..., None] * n_p
-        rot_a = _cross(w_s[:, None, :], r_a)
-        v_rel = v_s[:, None, :] + rot_a
+        n_p = jnp.broadcast_to(pn, (3, ns, model.n_planes))
+        r_a = arm_c[:, :, None] - (r_s[:, None] - 0.5 * delta_p) * n_p
+        rot_a = _cross0(w_c[:, :, None], r_a)
+        v_rel = v_c[:, :, None] + rot_a
         c = pair_coeffs(p.mat, TERRAIN, BOUNDARY)
-        wp = hertz_mindlin(
+        wp = hertz_mindlin_soa(
             delta_p,
             n_p,
             v_rel,
             rot_a,
             jnp.zeros_like(rot_a),
-            s.wall_xi,
+            jnp.moveaxis(s.wall_xi, -1, 0),
             s.wall_age,
             r_s[:, None],
             m_c,
@@ -369,10 +372,9 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             h,
         )
         groups.append((r_a, wp.force, wp.force + wp.roll))
+        pair_age, wall_xi, wall_age = pp.age, jnp.moveaxis(wp.xi, 0, -1), wp.age
     else:
-        groups = []
-        pp = ContactOut(None, None, None, s.pair_xi, s.pair_age)
-        wp = ContactOut(None, None, None, s.wall_xi, s.wall_age)
+        pair_xi, pair_age, wall_xi, wall_age = s.pair_xi, s.pair_age, s.wall_xi, s.wall_age
 
     # sphere–wheel and wheel–floor
     wh, wpar = s.wheel, p.wheel
@@ -380,21 +382,21 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     if model.wheel and ns > 0:
         dist_w, n_w = cylinder_sdf(xs, wh.pos, wpar.radius, wpar.width)
         delta_w = r_s - dist_w
-        lev = (r_s - 0.5 * delta_w)[:, None] * n_w
-        r_a = arm - lev
-        r_b = xs - lev - wh.pos
-        rot_a = _cross(w_s, r_a)
-        rot_b = _cross(w_wheel[None, :], r_b)
-        v_rel = v_s + rot_a - wh.vel[None, :] - rot_b
+        lev = (r_s - 0.5 * delta_w) * n_w.T
+        r_a = arm_c - lev
+        r_b = xs_c - lev - wh.pos[:, None]
+        rot_a = _cross0(w_c, r_a)
+        rot_b = _cross0(w_wheel[:, None], r_b)
+        v_rel = v_c + rot_a - wh.vel[:, None] - rot_b
         c = pair_coeffs(p.mat, TERRAIN, WHEEL)
         m_eff = m_c * wpar.mass / (m_c + wpar.mass)
-        ww = hertz_mindlin(
+        ww = hertz_mindlin_soa(
             delta_w,
-            n_w,
+            n_w.T,
             v_rel,
             rot_a,
             rot_b,
-            s.wheel_xi,
+            s.wheel_xi.T,
             s.wheel_age,
             r_s,
             m_eff,
@@ -405,10 +407,10 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
             c.crr,
             h,
         )
-        groups.append((r_a[:, None], ww.force[:, None], (ww.force + ww.roll)[:, None]))
-        f_grain_on_wheel = -jnp.sum(ww.force, axis=0)
+        groups.append((r_a[:, :, None], ww.force[:, :, None], (ww.force + ww.roll)[:, :, None]))
+        f_grain_on_wheel = -jnp.sum(ww.force, axis=1)
         n_wc = jnp.sum(delta_w > 0).astype(dtype)
-        wheel_xi, wheel_age = ww.xi, ww.age
+        wheel_xi, wheel_age = ww.xi.T, ww.age
     else:
         f_grain_on_wheel = zero3
         n_wc = jnp.zeros((), dtype)
@@ -473,10 +475,10 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         vel,
         omega,
         s.nbr,
-        pp.xi,
-        pp.age,
-        wp.xi,
-        wp.age,
+        pair_xi,
+        pair_age,
+        wall_xi,
+        wall_age,
         wheel_xi,
         wheel_age,
         s.ref_x,

@@ -312,7 +312,14 @@ LOG_COLUMNS = (
 
 
 def run_tumble(
-    cfg: dict, out_dir, duration=None, progress=True, resume=True, *, stop_after=None
+    cfg: dict,
+    out_dir,
+    duration=None,
+    progress=True,
+    resume=True,
+    *,
+    stop_after=None,
+    max_wall_s=None,
 ) -> dict:
     """Run the DEM tumbling case; returns the summary dict (also written to summary.json).
 
@@ -322,7 +329,11 @@ def run_tumble(
     grid and capacities, so the resumed run is identical to an uninterrupted one).
     ``stop_after``: stop after this many frames *in this call* and leave a checkpoint (for
     wall-clock-limited jobs; call again to continue). The summary then has ``complete`` False.
+    ``max_wall_s``: the same, after the first frame that ends this many seconds after the call
+    started (bed preparation included).
     """
+    if max_wall_s is not None and not max_wall_s > 0:
+        raise ValueError(f"max_wall_s must be > 0 (got {max_wall_s})")
     cfg = validate_config(cfg)
     if duration is not None:
         if not duration > 0:
@@ -423,6 +434,8 @@ def run_tumble(
             ]
         )
         frame += 1
+        if max_wall_s is not None and time.time() - t_wall > max_wall_s:
+            stop_at = frame  # out of wall time: checkpoint below, the next call resumes
         if frame % snap_every == 0 or frame == total:
             _atomic_savez(
                 os.path.join(snap_dir, f"snap_{frame:05d}.npz"),
