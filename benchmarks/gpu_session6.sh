@@ -6,6 +6,8 @@
 #    in 225 s in session 5);
 # 3. the full 4096-variant soil sweep (#7), passive node law.
 # Usage on the device: bash benchmarks/gpu_session6.sh OUT
+# (Run in session 6 with the soil sweep as a call of its own. --rotate was removed after this run:
+# the elementwise form measured the same; profile_kernels.py now takes --reduce, gpu_session6b.sh.)
 set -u
 OUT=${1:-benchmarks/results}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
