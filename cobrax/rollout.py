@@ -19,6 +19,7 @@ MJX's constraint solver and contacts are disabled in the model, so this is diffe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -153,83 +154,64 @@ class Simulator:
         interval k (step k·log_every) with the ground output of that step; ``peak_normal`` is
         the maximum normal force over the interval.
 
-        ``checkpoint`` picks how reverse mode stores the trajectory (all give the same numbers):
+        The loop is a scan over log intervals of a scan over the interval's steps; each step is
+        rematerialised in reverse mode (``jax.checkpoint`` on the step: its residuals are its
+        input state, not the ~1400 intermediates of an MJX step, which a scan would otherwise
+        stack and unstack every step). ``checkpoint`` picks how much of the trajectory reverse
+        mode keeps beyond that (all give the same numbers):
 
-        * ``False``: one flat ``lax.scan`` over steps writing each sample into a preallocated log
-          (cheapest to compile and to differentiate; reverse-mode memory ∝ n_steps residuals).
-        * ``True``: a scan over log intervals of a scan over steps, each interval rematerialised
-          in the backward pass (``jax.checkpoint``): memory ∝ n_log states + log_every residuals,
-          one extra forward pass of compute.
-        * ``"sqrt"``: the log intervals grouped into G ≈ √n_log segments, each segment and each
-          interval inside it rematerialised: memory ∝ (G + n_log/G) states + log_every residuals,
-          i.e. grows as √horizon; two extra forward passes of compute.
+        * ``False``: every step's input state (memory ∝ n_steps states; one extra forward pass).
+        * ``True``: each log interval rematerialised too: memory ∝ n_log + log_every states,
+          two extra forward passes.
+        * ``"sqrt"``: the log intervals grouped into G ≈ √n_log segments, each segment
+          rematerialised: memory ∝ G + (n_log/G)·log_every states, i.e. grows as √horizon; two
+          extra forward passes.
         """
-        if checkpoint == "sqrt":
-            return self._rollout_sqrt(params, state)
-        if checkpoint is True:
-            return self._rollout_nested(params, state)
-        if checkpoint is not False:
+        if checkpoint not in (False, True, "sqrt"):
             raise ValueError(f"checkpoint must be False, True or 'sqrt', got {checkpoint!r}")
-        L = self.log_every
-
-        def first_sample():
-            _, out, d = self._step(params, state)
-            return self._sample(d, out, out.normal_force)
-
-        spec = jax.eval_shape(first_sample)
-        log0 = jax.tree.map(lambda x: jnp.zeros((self.n_log,) + x.shape, x.dtype), spec)
-
-        def body(carry, i):
-            st, log, peak = carry
-            new, out, d_now = self._step(params, st)
-            k = i // L
-            first = (i % L) == 0
-            peak = jnp.where(first, out.normal_force, jnp.maximum(peak, out.normal_force))
-            sample = self._sample(d_now, out, peak)
-
-            def put(buf, x):
-                old = jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False)
-                return jax.lax.dynamic_update_index_in_dim(buf, jnp.where(first, x, old), k, 0)
-
-            log = jax.tree.map(put, log, sample)
-            log = log._replace(
-                peak_normal=jax.lax.dynamic_update_index_in_dim(log.peak_normal, peak, k, 0)
-            )
-            return (new, log, peak), None
-
-        peak0 = jnp.zeros(spec.peak_normal.shape, spec.peak_normal.dtype)
-        (final, log, _), _ = jax.lax.scan(body, (state, log0, peak0), jnp.arange(self.n_steps))
-        return final, log
-
-    def _rollout_nested(self, params: SimParams, state: SimState):
-        interval = jax.checkpoint(lambda st, _: self._interval(params, st))
-        return jax.lax.scan(interval, state, None, length=self.n_log)
-
-    def _interval(self, params: SimParams, st: SimState):
-        """One log interval: (state after log_every steps, sample at its start)."""
-
-        def inner(carry, _):
-            s, peak = carry
-            new, out = self.step(params, s)
-            return (new, jnp.maximum(peak, out.normal_force)), None
-
-        new, out, d_now = self._step(params, st)
-        (new, peak), _ = jax.lax.scan(
-            inner, (new, out.normal_force), None, length=self.log_every - 1
-        )
-        return new, self._sample(d_now, out, peak)
-
-    def _rollout_sqrt(self, params: SimParams, state: SimState):
+        interval = self._interval_fn(params)
+        if checkpoint is True:
+            interval = jax.checkpoint(interval, prevent_cse=False)
+        if checkpoint != "sqrt":
+            return jax.lax.scan(interval, state, None, length=self.n_log)
         n = self.n_log
         seg = segment_length(n)
-        interval = jax.checkpoint(lambda st, _: self._interval(params, st))
 
-        @jax.checkpoint
+        @partial(jax.checkpoint, prevent_cse=False)
         def segment(st, _):
             return jax.lax.scan(interval, st, None, length=seg)
 
         final, log = jax.lax.scan(segment, state, None, length=n // seg)
         return final, jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), log)
+
+    def _step_sample(self, params: SimParams, st: SimState) -> tuple[SimState, Log]:
+        """One step and the sample of its start (``peak_normal``: this step's normal force)."""
+        new, out, d_now = self._step(params, st)
+        return new, self._sample(d_now, out, out.normal_force)
+
+    def _interval_fn(self, params: SimParams):
+        """scan body ``(state, _) -> (state after log_every steps, sample at its start)``.
+
+        One step body per interval (the sample of the first step is selected into the carry),
+        so the program holds the MJX step once per loop level rather than twice."""
+        step = jax.checkpoint(lambda st: self._step_sample(params, st), prevent_cse=False)
+
+        def body(carry, i):
+            s, sample = carry
+            new, smp = step(s)
+            first = i == 0
+            peak = jnp.maximum(sample.peak_normal, smp.peak_normal)
+            sample = jax.tree.map(lambda a, b: jnp.where(first, a, b), smp, sample)
+            sample = sample._replace(peak_normal=jnp.where(first, smp.peak_normal, peak))
+            return (new, sample), None
+
+        def interval(st, _):
+            spec = jax.eval_shape(step, st)[1]
+            sample0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), spec)
+            (new, sample), _ = jax.lax.scan(body, (st, sample0), jnp.arange(self.log_every))
+            return new, sample
+
+        return interval
 
 
 def segment_length(n: int) -> int:

@@ -1,6 +1,7 @@
 """The flat rollout and the checkpointed rollouts (per interval, √ schedule) give the same log."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -55,3 +56,64 @@ def test_flat_equals_checkpointed(flat, mode):
     np.testing.assert_allclose(np.asarray(f1.data.qpos), np.asarray(f2.data.qpos), atol=1e-12)
     # sample k is taken at step k·log_every
     np.testing.assert_allclose(np.asarray(a.t), np.arange(30) * 0.01, atol=1e-6)
+
+
+def _count(jaxpr, name: str) -> int:
+    """Occurrences of primitive ``name`` in a jaxpr and all its sub-jaxprs."""
+    n = 0
+    for e in jaxpr.eqns:
+        n += e.primitive.name == name
+        for v in e.params.values():
+            for sub in v if isinstance(v, tuple | list) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    n += _count(inner, name)
+    return n
+
+
+@pytest.mark.parametrize("mode", [False, True, "sqrt"])
+def test_rollout_holds_one_step(flat, mode):
+    """Every schedule's program holds the MJX step once (two Cholesky factorisations: the mass
+    matrix and the Euler integrator's M + dt·D), not once per loop level or peeled first step:
+    the step is most of the program, so copies multiply compile time."""
+    s, st, _ = flat
+    one = _count(jax.make_jaxpr(lambda p, x: s.sim.step(p, x))(s.params, st).jaxpr, "cholesky")
+    assert one == 2
+    jp = jax.make_jaxpr(lambda p, x: s.sim.rollout(p, x, checkpoint=mode))(s.params, st)
+    assert _count(jp.jaxpr, "cholesky") == one
+
+
+def test_gradient_same_for_every_schedule():
+    """Reverse mode through every checkpoint schedule equals forward mode (jacfwd, which no
+    checkpoint touches) of a loss on the log and the final state."""
+    s = make_simulation(
+        load_config(
+            "configs/sidewinding_rigid.yaml",
+            SMALL
+            + [
+                "sim.duration=0.06",
+                "sim.log_rate=100",
+                "gait.t_settle=0.0",
+                "gait.t_ramp=0.05",
+                "output.plot=false",
+                "sim.dtype=float64",
+            ],
+        )
+    )
+    assert s.sim.n_log == 6 and segment_length(6) == 2  # √ schedule: 3 segments of 2 intervals
+    theta0 = jnp.stack([s.params.ground.mu_s, s.params.ground.k])
+
+    def loss(theta, mode):
+        p = s.params._replace(ground=s.params.ground._replace(mu_s=theta[0], k=theta[1]))
+        final, log = s.sim.rollout(p, s.sim.init(p, s.qpos0), checkpoint=mode)
+        return (
+            log.xpos[-1, 0, 0]
+            + 1e-3 * jnp.sum(log.peak_normal * jnp.arange(6.0)[:, None])
+            + final.data.qvel[0]
+        )
+
+    ref = jax.jit(jax.jacfwd(lambda th: loss(th, False)))(theta0)
+    assert np.all(np.isfinite(ref)) and np.all(ref != 0)
+    for mode in (False, True, "sqrt"):
+        g = jax.jit(jax.grad(lambda th, mode=mode: loss(th, mode)))(theta0)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(ref), rtol=1e-7, err_msg=str(mode))
