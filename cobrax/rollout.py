@@ -154,25 +154,30 @@ class Simulator:
         interval k (step k·log_every) with the ground output of that step; ``peak_normal`` is
         the maximum normal force over the interval.
 
-        The loop is a scan over log intervals of a scan over the interval's steps; each step is
-        rematerialised in reverse mode (``jax.checkpoint`` on the step: its residuals are its
-        input state, not the ~1400 intermediates of an MJX step, which a scan would otherwise
-        stack and unstack every step). ``checkpoint`` picks how much of the trajectory reverse
-        mode keeps beyond that (all give the same numbers):
+        Each step is rematerialised in reverse mode (``jax.checkpoint`` on the step: its residual
+        is its input state, not the ~1400 intermediates of an MJX step that a scan would otherwise
+        stack every step and unstack in the backward pass). ``checkpoint`` picks how much of the
+        trajectory reverse mode keeps beyond that (all give the same numbers):
 
-        * ``False``: every step's input state (memory ∝ n_steps states; one extra forward pass).
-        * ``True``: each log interval rematerialised too: memory ∝ n_log + log_every states,
-          two extra forward passes.
+        * ``False``: one flat ``lax.scan`` over steps writing each sample into a preallocated log
+          (the forward program of throughput runs); reverse mode keeps every step's input state
+          (memory ∝ n_steps states) and runs one extra forward pass.
+        * ``True``: a scan over log intervals of a scan over steps, each interval rematerialised
+          too: memory ∝ n_log + log_every states, two extra forward passes.
         * ``"sqrt"``: the log intervals grouped into G ≈ √n_log segments, each segment
           rematerialised: memory ∝ G + (n_log/G)·log_every states, i.e. grows as √horizon; two
           extra forward passes.
+
+        Each program holds the MJX step once (the step is most of the program: copies multiply
+        compile time).
         """
         if checkpoint not in (False, True, "sqrt"):
             raise ValueError(f"checkpoint must be False, True or 'sqrt', got {checkpoint!r}")
+        if checkpoint is False:
+            return self._rollout_flat(params, state)
         interval = self._interval_fn(params)
         if checkpoint is True:
             interval = jax.checkpoint(interval, prevent_cse=False)
-        if checkpoint != "sqrt":
             return jax.lax.scan(interval, state, None, length=self.n_log)
         n = self.n_log
         seg = segment_length(n)
@@ -184,6 +189,38 @@ class Simulator:
         final, log = jax.lax.scan(segment, state, None, length=n // seg)
         return final, jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), log)
 
+    def _rollout_flat(self, params: SimParams, state: SimState):
+        L = self.log_every
+        step = self._remat_step(params)
+        spec = jax.eval_shape(step, state)[1]
+        log0 = jax.tree.map(lambda x: jnp.zeros((self.n_log,) + x.shape, x.dtype), spec)
+
+        def body(carry, i):
+            st, log, peak = carry
+            new, sample = step(st)
+            k = i // L
+            first = (i % L) == 0
+            peak = jnp.where(first, sample.peak_normal, jnp.maximum(peak, sample.peak_normal))
+
+            def put(buf, x):
+                old = jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False)
+                return jax.lax.dynamic_update_index_in_dim(buf, jnp.where(first, x, old), k, 0)
+
+            log = jax.tree.map(put, log, sample)
+            log = log._replace(
+                peak_normal=jax.lax.dynamic_update_index_in_dim(log.peak_normal, peak, k, 0)
+            )
+            return (new, log, peak), None
+
+        peak0 = jnp.zeros(spec.peak_normal.shape, spec.peak_normal.dtype)
+        (final, log, _), _ = jax.lax.scan(body, (state, log0, peak0), jnp.arange(self.n_steps))
+        return final, log
+
+    def _remat_step(self, params: SimParams):
+        """``state -> (next state, sample)``, rematerialised in reverse mode (inside a scan, so
+        no ``prevent_cse`` barrier)."""
+        return jax.checkpoint(lambda st: self._step_sample(params, st), prevent_cse=False)
+
     def _step_sample(self, params: SimParams, st: SimState) -> tuple[SimState, Log]:
         """One step and the sample of its start (``peak_normal``: this step's normal force)."""
         new, out, d_now = self._step(params, st)
@@ -194,7 +231,7 @@ class Simulator:
 
         One step body per interval (the sample of the first step is selected into the carry),
         so the program holds the MJX step once per loop level rather than twice."""
-        step = jax.checkpoint(lambda st: self._step_sample(params, st), prevent_cse=False)
+        step = self._remat_step(params)
 
         def body(carry, i):
             s, sample = carry
