@@ -342,7 +342,7 @@ def plot_memory(rows: Sequence[dict], path: str, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    names = {False: "none (flat scan)", True: "per log interval", "sqrt": "√ schedule"}
+    names = {False: "flat scan (steps remat.)", True: "per log interval", "sqrt": "√ schedule"}
     for ck, label in names.items():
         pts = sorted(
             (r["duration_s"], r["total_bytes_per_variant"] / 2**20)
