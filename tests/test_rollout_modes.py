@@ -83,9 +83,12 @@ def test_rollout_holds_one_step(flat, mode):
     assert _count(jp.jaxpr, "cholesky") == one
 
 
-def test_gradient_same_for_every_schedule():
-    """Reverse mode through every checkpoint schedule equals forward mode (jacfwd, which no
-    checkpoint touches) of a loss on the log and the final state."""
+def test_sqrt_schedule_gradient_matches_finite_differences():
+    """Reverse mode through the √ schedule (segments of log intervals of rematerialised steps:
+    every checkpoint level this module has) equals central finite differences of the plain
+    forward rollout, float64, for a loss on the log and the final state. (The flat schedule's
+    gradient is checked against finite differences in ``test_gradients.py``; ``True`` is the
+    √ schedule's inner level. One gradient compile keeps this test cheap.)"""
     s = make_simulation(
         load_config(
             "configs/sidewinding_rigid.yaml",
@@ -102,6 +105,7 @@ def test_gradient_same_for_every_schedule():
     )
     assert s.sim.n_log == 6 and segment_length(6) == 2  # √ schedule: 3 segments of 2 intervals
     theta0 = jnp.stack([s.params.ground.mu_s, s.params.ground.k])
+    scale = np.abs(np.asarray(theta0))
 
     def loss(theta, mode):
         p = s.params._replace(ground=s.params.ground._replace(mu_s=theta[0], k=theta[1]))
@@ -112,8 +116,10 @@ def test_gradient_same_for_every_schedule():
             + final.data.qvel[0]
         )
 
-    ref = jax.jit(jax.jacfwd(lambda th: loss(th, False)))(theta0)
-    assert np.all(np.isfinite(ref)) and np.all(ref != 0)
-    for mode in (False, True, "sqrt"):
-        g = jax.jit(jax.grad(lambda th, mode=mode: loss(th, mode)))(theta0)
-        np.testing.assert_allclose(np.asarray(g), np.asarray(ref), rtol=1e-7, err_msg=str(mode))
+    h = 1e-5 * scale
+    pts = np.concatenate([np.diag(h), -np.diag(h)]) + np.asarray(theta0)  # (4, 2): ±h per param
+    vals = np.asarray(jax.jit(jax.vmap(lambda th: loss(th, False)))(jnp.asarray(pts)))
+    fd = (vals[:2] - vals[2:]) / (2 * h)
+    assert np.all(np.isfinite(fd)) and np.all(fd != 0)
+    g = jax.jit(jax.grad(lambda th: loss(th, "sqrt")))(theta0)
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5)
