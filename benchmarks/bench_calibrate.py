@@ -38,7 +38,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--starts", type=int, default=256)
     ap.add_argument("--duration", type=float, default=5.0, help="seconds of sidewinding")
-    ap.add_argument("--steps", type=int, default=10, help="LM iterations")
+    ap.add_argument("--steps", type=int, default=10, help="most LM iterations")
+    ap.add_argument("--tol", type=float, default=1e-4, help="LM convergence tolerance (0: all)")
     ap.add_argument(
         "--keep", type=int, default=None, help="screen the starts by loss, optimise the KEEP best"
     )
@@ -69,7 +70,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     res = calibrate(
         [prepare_target(sim, rec)], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
-        optimizer="lm",
+        tol=a.tol, optimizer="lm",
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
     wall = time.perf_counter() - t0
@@ -83,7 +84,10 @@ def main(argv=None):
         "identifiable": dict(zip(pset.names, np.asarray(res.identifiable).tolist())),
         "starts": a.starts,
         "keep": a.keep,
-        "lm_iterations": a.steps,
+        "lm_steps_max": a.steps,
+        "lm_tol": a.tol,
+        "lm_iterations": res.report["iterations"],
+        "stop_reason": res.report["stop_reason"],
         "duration_s": a.duration,
         "grid_size_m": [sx, sy],
         "recording_rate_hz": 30.0,

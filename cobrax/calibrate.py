@@ -13,7 +13,12 @@ L(θ) = Σ_i ‖r_i‖² / N, N = Σ_i M_i·|comps|.
 
 Optimisation. θ = g(u) by a bounded reparameterisation (log for moduli, sigmoid for n, φ, μ);
 Levenberg–Marquardt (``optimizer="lm"``, default) or optax (adam, ...) runs on u for S starts at
-once (``jax.vmap`` over the starts axis).
+once (``jax.vmap`` over the starts axis). LM (:func:`_lm_update`) accepts a point by the gain
+ratio ρ = actual / predicted loss reduction and updates its damping by Nielsen's rule, bounds
+each step by a trust region (|Δu_j| ≤ 0.5, enforced by raising λ, :func:`_lm_step`), and stops
+a start once it meets ``tol`` (relative loss change, scaled gradient or step); the run ends
+when every optimised start has converged or after ``steps`` iterations (``stop_reason`` and
+``iterations`` in the report).
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
 and one jitted optax update per iteration. Gradients:
 
@@ -391,45 +396,134 @@ class TrainState(NamedTuple):
 
 
 class LMState(NamedTuple):
-    """Levenberg–Marquardt state per start: the last accepted point's raw parameters ``u``
-    (P,), normal matrix ``A = JᵀJ`` (P, P), ``b = Jᵀr`` (P,), loss ``L`` () and damping
-    ``lam`` ()."""
+    """Levenberg–Marquardt state per start (leading axis S in :class:`TrainState`): the last
+    accepted point's raw parameters ``u`` (P,), normal matrix ``A = JᵀJ`` (P, P), ``b = Jᵀr``
+    (P,) and loss ``L`` (); the damping ``lam`` () and Nielsen's rejection factor ``nu`` (); the
+    step ``du`` (P,) proposed from ``u`` and its predicted loss reduction ``pred`` (); ``conv``
+    () int32 1 once the start met the tolerance (it then stays at ``u``); ``reason`` () int32
+    (:data:`LM_REASONS`); ``iters`` () int32 iterations the start was live."""
 
     u: jax.Array
     A: jax.Array
     b: jax.Array
     L: jax.Array
     lam: jax.Array
+    nu: jax.Array
+    du: jax.Array
+    pred: jax.Array
+    conv: jax.Array
+    reason: jax.Array
+    iters: jax.Array
+
+
+#: per-start stopping reasons of :func:`_lm_update` (``LMState.reason``)
+LM_REASONS = {
+    0: None,
+    1: "ftol: an accepted step changed the loss by <= tol (relative), actual and predicted",
+    2: "gtol: the residual is orthogonal to every Jacobian column (|cos| <= tol)",
+    3: "xtol: the next step is <= tol in every raw parameter (relative change of theta)",
+}
+_LAM0 = 1e-3  # initial damping, relative to the Marquardt-scaled (unit-diagonal) normal matrix
+_LAM_MAX = 1e20
+_MAX_STEP = 0.5  # trust-region bound on |du_j| in raw units (a factor e^0.5 for log parameters)
 
 
 def _lm_init(u):
     p = u.shape[-1]
     z = jnp.zeros_like(u[..., 0])
-    return LMState(u, jnp.zeros(u.shape + (p,), u.dtype), jnp.zeros_like(u), z + jnp.inf, z + 1e-2)
+    i = jnp.zeros(u.shape[:-1], jnp.int32)
+    return LMState(
+        u, jnp.zeros(u.shape + (p,), u.dtype), jnp.zeros_like(u), z + jnp.inf, z + _LAM0,
+        z + 2.0, jnp.zeros_like(u), z, i, i, i,
+    )  # fmt: skip
+
+
+def _lm_step(A, b, lam, max_step=_MAX_STEP):
+    """The damped Gauss–Newton step du = −(A + λ D)⁻¹ b, D = diag A (+ 1e-6 tr A / P, Marquardt
+    scaling), with the trust-region bound ‖du‖_∞ ≤ ``max_step``: where the step at ``lam``
+    exceeds it, λ is raised (bisection in log λ) to the smallest value found whose step fits.
+    The step therefore stays a Levenberg–Marquardt step (a model minimiser on an ellipsoid, so
+    its predicted reduction is positive) rather than a clipped one, and a direction without
+    information (A's row ≈ 0) cannot throw a parameter to its bound while the identified
+    directions keep their Gauss–Newton step. Returns (du (P,), λ used ())."""
+    p = b.shape[0]
+    d = jnp.diag(A) + 1e-6 * jnp.trace(A) / p + 1e-300
+    s = 1.0 / jnp.sqrt(d)
+    w, V = jnp.linalg.eigh(s[:, None] * A * s[None, :])
+    w = jnp.maximum(w, 0.0)
+    c = V.T @ (s * b)
+
+    def step(lam_):
+        return -s * (V @ (c / (w + lam_)))
+
+    def size(lam_):
+        return jnp.max(jnp.abs(step(lam_)))
+
+    # |du_j| <= s_j ‖c‖ / λ, so at λ_hi the step fits: the bisection's invariant
+    hi = jnp.maximum(lam, jnp.max(s) * jnp.linalg.norm(c) / max_step)
+
+    def bisect(_, lh):
+        lo, hi = lh
+        mid = jnp.sqrt(lo * hi)
+        fits = size(mid) <= max_step
+        return jnp.where(fits, lo, mid), jnp.where(fits, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, 60, bisect, (lam, hi))
+    lam_used = jnp.where(size(lam) <= max_step, lam, hi)
+    return step(lam_used), lam_used
 
 
 @jax.jit
-def _lm_update(state: TrainState, r, J, max_step=0.5):
+def _lm_update(state: TrainState, r, J, tol=1e-4):
     """One pure Levenberg–Marquardt iteration for all starts from the residual r (S, N) and
-    Jacobian J (S, N, P) at ``state.u``: accept the point if its loss is lower than the last
-    accepted one (then λ /= 3), else return to that point (λ *= 4); step
-    Δu = −(A + λ (diag A + 1e-6 tr A / P)) ⁻¹ b from the accepted point, each component clipped
-    to ±``max_step`` (raw units: a factor e for log parameters), so a direction without
-    information (A's row ≈ 0) cannot throw a parameter to its bound."""
+    Jacobian J (S, N, P) evaluated at ``state.u`` (the points proposed last iteration).
+
+    Per start (``jax.vmap``): the gain ratio ρ = (L_acc − L) / pred compares the actual loss
+    reduction with the one the Gauss–Newton model predicted for the step taken. ρ > 0 accepts
+    the point, and Nielsen's rule (1999) updates the damping, λ ← λ·max(1/3, 1 − (2ρ − 1)³),
+    ν ← 2; otherwise the start returns to its accepted point with λ ← λ·ν, ν ← 2ν. The next
+    step is :func:`_lm_step` (Marquardt scaling, trust-region bound). Convergence (any of, with
+    ``tol``): an accepted step whose actual and predicted relative loss reductions are both
+    ≤ tol (ftol); every |cos| between the residual and a Jacobian column ≤ tol (gtol, MINPACK's
+    scaled gradient); the next step ≤ tol in every raw parameter (xtol). A converged start
+    stays at its accepted point (later evaluations repeat it) and its state is frozen; the
+    caller stops when every start has converged."""
 
     def one(u, lm, r, J):
         n = r.shape[0]
         L = jnp.sum(r * r) / n
-        ok = L < lm.L
+        live = lm.conv == 0
+        first = ~jnp.isfinite(lm.L)
+        rho = (lm.L - L) / jnp.where(lm.pred > 0, lm.pred, 1.0)
+        rho = jnp.where(lm.pred > 0, rho, -jnp.inf)
+        ok = jnp.isfinite(L) & (first | ((L < lm.L) & (rho > 0)))
         A = jnp.where(ok, J.T @ J, lm.A)
         b = jnp.where(ok, J.T @ r, lm.b)
         ua = jnp.where(ok, u, lm.u)
         La = jnp.where(ok, L, lm.L)
-        lam = jnp.where(ok, lm.lam / 3.0, lm.lam * 4.0)
-        p = u.shape[0]
-        d = jnp.diag(A) + 1e-6 * jnp.trace(A) / p + 1e-300
-        du = jnp.clip(-jnp.linalg.solve(A + lam * jnp.diag(d), b), -max_step, max_step)
-        return ua + du, LMState(ua, A, b, La, lam), L
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        lam = jnp.where(ok, jnp.where(first, lm.lam, lm.lam * shrink), lm.lam * lm.nu)
+        lam = jnp.clip(lam, 1e-12, _LAM_MAX)
+        nu = jnp.where(ok, 2.0, jnp.minimum(2.0 * lm.nu, 2.0**30))
+        du, lam = _lm_step(A, b, lam)
+        pred = -(2.0 * (b @ du) + du @ (A @ du)) / n
+        # convergence tests
+        scale = jnp.maximum(lm.L, 1e-300)
+        ftol = ok & ~first & (lm.L - L <= tol * scale) & (lm.pred <= tol * scale)
+        rr = n * La
+        colsq = jnp.diag(A)
+        cos = jnp.where(colsq > 0, jnp.abs(b) / jnp.sqrt(colsq * rr + 1e-300), 0.0)
+        gtol = jnp.isfinite(La) & (jnp.max(cos) <= tol)
+        xtol = jnp.isfinite(La) & (jnp.max(jnp.abs(du)) <= tol)
+        done = ftol | gtol | xtol
+        reason = jnp.where(ftol, 1, jnp.where(gtol, 2, jnp.where(xtol, 3, 0))).astype(jnp.int32)
+        du = jnp.where(done, 0.0, du)
+        new = LMState(
+            ua, A, b, La, lam, nu, du, jnp.where(done, 0.0, pred), done.astype(jnp.int32),
+            reason, lm.iters + 1,
+        )  # fmt: skip
+        new = jax.tree.map(lambda a, o: jnp.where(live, a, o), new, lm)
+        return new.u + new.du, new, L
 
     u, lm, L = jax.vmap(one)(state.u, state.opt_state, r, J)
     history = state.history.at[state.step].set(L)
@@ -635,6 +729,7 @@ def calibrate(
     starts: int = 4,
     keep: int | None = None,
     steps: int = 100,
+    tol: float = 1e-4,
     lr: float = 0.05,
     seed: int = 0,
     optimizer: str = "lm",
@@ -666,7 +761,12 @@ def calibrate(
             rollouts only, no tangents: ~1/(P+1) of an LM iteration) and optimise only the
             ``keep`` lowest (None: all ``starts``). The screening is saved beside the
             checkpoints, so a resumed run keeps the same starts.
-        steps: total optimiser iterations.  lr: step.
+        steps: most optimiser iterations.  lr: step (optax optimizers).
+        tol: Levenberg–Marquardt convergence tolerance (:func:`_lm_update`: relative loss
+            change of an accepted step, |cos| of the residual with each Jacobian column, largest
+            raw step). A start that meets it stops moving; the run stops when every optimised
+            start has converged (``report["stop_reason"] == "converged"``), else after ``steps``
+            (``"max_steps"``). 0 disables the test. The optax optimizers ignore it.
         seed: draws the initial guesses (start 0 is the configs' nominal values when
             ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
         init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
@@ -684,7 +784,8 @@ def calibrate(
         progress: tqdm bar with the best loss.  plot: write ``fit.png``.
 
     Returns:
-        :class:`CalibrationResult`, or None when stopped early by ``max_steps_this_run``.
+        :class:`CalibrationResult`, or None when stopped by ``max_steps_this_run`` before the
+        run finished (all ``steps`` done or every start converged).
 
     Everything is validated before any work and before anything is written: ValueError for
     bad names/arguments, RecordingError for bad recordings or quality rejections.
@@ -700,6 +801,8 @@ def calibrate(
         raise ValueError(f"keep must be <= starts ({starts}), got {keep}")
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be > 0, got {lr}")
+    if not (tol >= 0 and math.isfinite(tol)):
+        raise ValueError(f"tol must be a number >= 0, got {tol}")
     if align_mode not in _N_ALIGN:
         raise ValueError(f"align_mode must be one of {sorted(_N_ALIGN)}, got {align_mode!r}")
     if components not in _COMPS:
@@ -740,7 +843,8 @@ def calibrate(
     pset.check_inside(theta0)
     u0 = pset.to_raw(theta0)
     settings = dict(
-        starts=int(starts), keep=int(keep), steps=int(steps), lr=float(lr), seed=int(seed),
+        starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), lr=float(lr),
+        seed=int(seed),
         optimizer=optimizer,
         align_mode=align_mode, components=components, grad=grad, init_spread=float(init_spread),
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
@@ -804,35 +908,62 @@ def calibrate(
 
         bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
     t_iter = []
-    for it in range(done0, end):
+    last = None  # (u, r, J, flags) of the last LM evaluation
+
+    def all_converged(st):
+        return update is None and bool(np.all(np.asarray(st.opt_state.conv) != 0))
+
+    it = done0
+    while it < end and not all_converged(state):
         t_it = time.perf_counter()
         if update is None:
-            state = _lm_update(state, *jac(state.u, data)[:2])
+            u_eval = state.u
+            r, J, fl = jac(u_eval, data)
+            state = _lm_update(state, r, J, tol)
+            last = (u_eval, r, J, fl)
         else:
             loss, g = loss_grad(state.u, data)
             state = update(state, loss, g)
         jax.block_until_ready(state.u)
         t_iter.append(time.perf_counter() - t_it)
+        it += 1
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it])):.4e}")
-        if mngr is not None and ((it + 1) % checkpoint_every == 0 or it + 1 == end):
-            mngr.save(it + 1, args=ocp.args.StandardSave(_to_host(state)))
+            bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it - 1])):.4e}")
+        stop_now = all_converged(state)
+        if mngr is not None and (it % checkpoint_every == 0 or it == end or stop_now):
+            mngr.save(it, args=ocp.args.StandardSave(_to_host(state)))
     if bar is not None:
         bar.close()
     if mngr is not None:
         mngr.wait_until_finished()
         mngr.close()
-    if int(state.step) < steps:
+    converged_all = all_converged(state)
+    if int(state.step) < steps and not converged_all:
         return None
+    n_done = int(state.step)
 
-    # final evaluation of every start (one call of the compiled Jacobian function)
-    r_all, Ju_all, flags_all = jac(state.u, data)
+    # final evaluation of every start (one call of the compiled Jacobian function, none where
+    # the last iteration already evaluated these points: every start converged on acceptance)
+    u_fin = state.u
+    if last is not None and np.array_equal(np.asarray(last[0]), np.asarray(u_fin)):
+        r_all, Ju_all, flags_all = last[1:]
+    else:
+        r_all, Ju_all, flags_all = jac(u_fin, data)
+    if update is None:
+        # LM: a start still moving ends at its last proposal only if that improved on its last
+        # accepted point; otherwise it reports (and is evaluated at) the accepted point
+        lm = state.opt_state
+        Lf = np.sum(np.asarray(r_all, np.float64) ** 2, 1) / r_all.shape[1]
+        back = ~(Lf < np.asarray(lm.L, np.float64)) & (np.asarray(lm.conv) == 0)
+        if back.any():
+            u_fin = jnp.where(jnp.asarray(back)[:, None], lm.u, u_fin)
+            r_all, Ju_all, flags_all = jac(u_fin, data)
     r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
-    u_best = np.asarray(state.u[best], np.float64)
+    u_best = np.asarray(u_fin[best], np.float64)
     theta = np.asarray(pset.to_physical(jnp.asarray(u_best)))
     dl = np.asarray(pset.dlogtheta_du(jnp.asarray(u_best)))
     J_log = Ju_all[best] / dl[None, :]
@@ -853,8 +984,8 @@ def calibrate(
     interval = np.clip(interval, lo_b[:, None], hi_b[:, None])
     with np.errstate(invalid="ignore"):
         sigma = theta * sl
-    theta_starts = np.asarray(pset.to_physical(state.u), np.float64)
-    history = np.asarray(state.history, np.float64)
+    theta_starts = np.asarray(pset.to_physical(u_fin), np.float64)
+    history = np.asarray(state.history, np.float64)[:n_done]
     fitted = _fitted(r_all[best], targets, components)
     wall = time.perf_counter() - t_wall
     settings = dict(
@@ -902,6 +1033,24 @@ def calibrate(
             "refer to the kept starts",
         )
     report["convergence"] = conv = convergence(history, final, best)
+    report["iterations"] = n_done
+    report["stop_reason"] = "converged" if converged_all else "max_steps"
+    stop = dict(
+        reason=report["stop_reason"],
+        iterations=n_done,
+        steps=int(steps),
+        tol=float(tol),
+        note="converged: every optimised start met the tolerance and the run stopped early; "
+        "max_steps: the iteration budget ran out first (per_start says which starts had "
+        "converged, after how many iterations and why)",
+    )
+    if update is None:
+        lm = state.opt_state
+        stop["per_start"] = [
+            dict(converged=bool(c), iterations=int(k), reason=LM_REASONS[int(w)])
+            for c, k, w in zip(np.asarray(lm.conv), np.asarray(lm.iters), np.asarray(lm.reason))
+        ]
+    report["stop"] = stop
     if not conv["confirmed"]:
         warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
     res = CalibrationResult(

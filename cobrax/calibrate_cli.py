@@ -108,6 +108,7 @@ def _calibrate(args):
         starts=args.starts,
         keep=args.keep,
         steps=args.steps,
+        tol=args.tol,
         lr=args.lr,
         seed=args.seed,
         optimizer=args.optimizer,
@@ -125,6 +126,7 @@ def _calibrate(args):
         return 0
     rep = res.report
     print(json.dumps({"parameters": rep["parameters"], "best_loss": rep["best_loss"]}, indent=2))
+    print(f"stopped after {rep['iterations']} iterations: {rep['stop_reason']}")
     bad = rep["identifiability"]["unidentifiable_parameters"]
     if bad:
         print(f"unidentifiable from these data: {', '.join(bad)}")
@@ -164,7 +166,16 @@ def add_parsers(subparsers) -> None:
         help="evaluate the loss at all --starts initial guesses (forward only) and optimise "
         "the KEEP best (default: all)",
     )
-    c.add_argument("--steps", type=int, default=100)
+    c.add_argument("--steps", type=int, default=100, help="most LM/optimizer iterations")
+    c.add_argument(
+        "--tol",
+        type=float,
+        default=1e-4,
+        help="LM convergence tolerance: a start stops when an accepted step changes the loss by "
+        "<= TOL (relative), the residual's |cos| with every Jacobian column is <= TOL, or the "
+        "next step is <= TOL in every raw parameter; the run stops when all kept starts have "
+        "(0: run all --steps)",
+    )
     c.add_argument("--lr", type=float, default=0.05)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument(

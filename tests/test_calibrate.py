@@ -173,7 +173,8 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
     rec = recording(0.0, 3)
     # keep=2 of 3: the initial guesses are screened by their loss and the 2 best are optimised
     # (2 starts, as the other fits here, so the compiled 2-start programs are reused)
-    kw = dict(optimizer="adam", lr=0.05, steps=3, checkpoint_every=1, plot=False, starts=3, keep=2)
+    # LM, so the checkpoint carries its whole per-start state (damping, ν, proposed step, flags)
+    kw = dict(steps=3, checkpoint_every=1, plot=False, starts=3, keep=2)
     full = _fit(sim, rec, out_dir=str(tmp_path / "a"), **kw)
     sc = full.report["screening"]
     assert sc["candidates"] == 3
@@ -188,6 +189,7 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
     resumed = _fit(sim, rec, out_dir=str(tmp_path / "b"), resume=True, **kw)
     np.testing.assert_array_equal(resumed.theta_starts, full.theta_starts)
     np.testing.assert_array_equal(resumed.history, full.history)
+    assert resumed.report["stop"] == full.report["stop"]
     assert resumed.report["screening"] == sc
     with pytest.raises(ValueError, match="keep must be <= starts"):
         _fit(sim, rec, keep=3)  # 2 starts

@@ -1,0 +1,103 @@
+"""The Levenberg–Marquardt update of cobrax.calibrate on analytic least-squares problems (no
+rollouts): convergence to the known minimum in few iterations, the per-start stopping test,
+frozen converged starts and the trust-region step bound."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cobrax.calibrate import LM_REASONS, TrainState, _lm_init, _lm_step, _lm_update
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
+def _run(res_jac, u0, steps, tol=1e-8):
+    """Drive _lm_update as calibrate does: evaluate at state.u, update, stop when all
+    converged. Returns (state, iterations run)."""
+    u = jnp.asarray(u0, jnp.float64)
+    state = TrainState(
+        u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((steps, len(u)), jnp.nan)
+    )
+    for it in range(steps):
+        if np.all(np.asarray(state.opt_state.conv)):
+            return state, it
+        r, J = jax.vmap(res_jac)(state.u)
+        state = _lm_update(state, r, J, tol)
+    return state, steps
+
+
+def _rosenbrock(u):
+    r = jnp.stack([10.0 * (u[1] - u[0] ** 2), 1.0 - u[0]])
+    return r, jax.jacfwd(lambda v: jnp.stack([10.0 * (v[1] - v[0] ** 2), 1.0 - v[0]]))(u)
+
+
+def test_rosenbrock_converges_to_the_minimum():
+    u0 = [[-1.2, 1.0], [2.0, -1.0], [0.5, 3.0]]  # the classic start and two others, vmapped
+    state, n = _run(_rosenbrock, u0, 60)
+    lm = state.opt_state
+    assert n < 40, n  # measured: 22 iterations (all three starts)
+    assert np.all(np.asarray(lm.conv) == 1)
+    np.testing.assert_allclose(np.asarray(lm.u), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.u), np.asarray(lm.u))  # converged: not moving
+    assert all(LM_REASONS[int(k)] for k in np.asarray(lm.reason))
+    # accepted losses only fall: the running minimum of the history is the accepted loss
+    h = np.asarray(state.history)[:n]
+    assert np.all(np.diff(np.minimum.accumulate(h, 0), axis=0) <= 0)
+    assert np.all(np.asarray(lm.iters) <= n)
+
+
+def test_linear_least_squares_in_few_iterations():
+    """r = M u − y: Gauss–Newton is exact, so LM reaches the lstsq solution in a few steps (the
+    damping only shortens the first) and stops on its own."""
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(40, 4))
+    y = M @ np.array([0.3, -0.2, 0.1, 0.4]) + 0.01 * rng.normal(size=40)
+    sol = np.linalg.lstsq(M, y, rcond=None)[0]
+    Mj, yj = jnp.asarray(M), jnp.asarray(y)
+    state, n = _run(lambda u: (Mj @ u - yj, Mj), np.zeros((2, 4)) + [[0.0], [0.2]], 20, tol=1e-6)
+    assert n <= 6, n
+    np.testing.assert_allclose(np.asarray(state.opt_state.u), np.stack([sol, sol]), atol=1e-5)
+
+
+def test_converged_start_is_frozen_while_another_moves():
+    """Start 0 sits at the minimum (gtol at once); start 1 is far: start 0's state and point
+    stay unchanged over the iterations start 1 still needs."""
+    state, n = _run(_rosenbrock, [[1.0, 1.0], [-1.2, 1.0]], 60)
+    lm = state.opt_state
+    assert int(lm.iters[0]) == 1 and int(lm.reason[0]) == 2  # gtol on the first evaluation
+    assert int(lm.iters[1]) > 5 and n == int(lm.iters[1])
+    np.testing.assert_array_equal(np.asarray(state.u[0]), [1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(state.history)[:n, 0], 0.0)
+
+
+def test_tol_zero_never_stops_early_on_a_noisy_problem():
+    rng = np.random.default_rng(1)
+    M = jnp.asarray(rng.normal(size=(30, 2)))
+    y = jnp.asarray(rng.normal(size=30))
+    state, n = _run(lambda u: (M @ u - y, M), np.zeros((1, 2)), 8, tol=0.0)
+    assert n == 8 and int(state.opt_state.conv[0]) == 0
+
+
+def test_trust_region_bound_keeps_identified_step():
+    """A column without information (1e-8) next to an identified one: the undamped step along
+    the flat one is 1e8; the bound raises λ until every |du_j| ≤ 0.5, and the identified
+    component keeps (nearly) its Gauss–Newton step 0.3 instead of being scaled down with it."""
+    J = jnp.asarray([[1.0, 0.0], [0.0, 1e-8]])
+    r = jnp.asarray([-0.3, -1.0])
+    du, lam = _lm_step(J.T @ J, J.T @ r, jnp.asarray(1e-3))
+    du = np.asarray(du)
+    assert np.max(np.abs(du)) <= 0.5 + 1e-12
+    assert np.abs(du[1]) > 0.4  # the bound is active, not overshot by the bisection
+    assert du[0] == pytest.approx(0.3, rel=0.1)
+    assert float(lam) > 1e-3
+    # inside the bound: λ is left alone and the step is the plain damped GN step
+    du, lam = _lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
+    assert float(lam) == pytest.approx(1e-3)
+    np.testing.assert_allclose(np.asarray(du), np.array([0.1, -0.2]) / (1 + 1e-3), rtol=1e-5)
