@@ -447,7 +447,7 @@ def _lm_step(A, b, lam, max_step=_MAX_STEP):
     information (A's row ≈ 0) cannot throw a parameter to its bound while the identified
     directions keep their Gauss–Newton step. Returns (du (P,), λ used ())."""
     p = b.shape[0]
-    d = jnp.diag(A) + 1e-6 * jnp.trace(A) / p + 1e-300
+    d = jnp.diag(A) + 1e-6 * jnp.trace(A) / p + jnp.finfo(A.dtype).tiny
     s = 1.0 / jnp.sqrt(d)
     w, V = jnp.linalg.eigh(s[:, None] * A * s[None, :])
     w = jnp.maximum(w, 0.0)
@@ -491,6 +491,7 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
 
     def one(u, lm, r, J):
         n = r.shape[0]
+        tiny = jnp.finfo(r.dtype).tiny
         L = jnp.sum(r * r) / n
         live = lm.conv == 0
         first = ~jnp.isfinite(lm.L)
@@ -508,11 +509,11 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         du, lam = _lm_step(A, b, lam)
         pred = -(2.0 * (b @ du) + du @ (A @ du)) / n
         # convergence tests
-        scale = jnp.maximum(lm.L, 1e-300)
+        scale = jnp.maximum(lm.L, tiny)
         ftol = ok & ~first & (lm.L - L <= tol * scale) & (lm.pred <= tol * scale)
         rr = n * La
         colsq = jnp.diag(A)
-        cos = jnp.where(colsq > 0, jnp.abs(b) / jnp.sqrt(colsq * rr + 1e-300), 0.0)
+        cos = jnp.where(colsq > 0, jnp.abs(b) / jnp.sqrt(colsq * rr + tiny), 0.0)
         gtol = jnp.isfinite(La) & (jnp.max(cos) <= tol)
         xtol = jnp.isfinite(La) & (jnp.max(jnp.abs(du)) <= tol)
         done = ftol | gtol | xtol
@@ -654,7 +655,8 @@ class CalibrationResult:
         sigma: (P,) 1σ in physical units (delta method, θ·σ_log).  sigma_log: (P,) 1σ of log θ.
         interval: (P, 2) 2σ interval θ·exp(∓2σ_log).  identifiable: (P,) bools.
         theta_starts: (S, P) final estimate of every start.  final_losses: (S,).
-        best_start: index of the best start.  history: (steps, S) loss per iteration.
+        best_start: index of the best start.  history: (iterations, S) loss per iteration
+            run (fewer rows than ``steps`` when LM stopped early).
         theta0: (S, P) initial guesses.  analysis: :func:`identifiability`'s dict.
         residual: (N,) at the optimum.  fitted: list over targets of (M, 3) aligned simulated
             head positions at the optimum.  wall_time_s: time of this call.  report: the dict

@@ -14,6 +14,7 @@ mu_s and v_crit, and the report must flag that direction. One problem structure 
 once for the module (the forward-mode Jacobian program, ~70 s of the file's time).
 """
 
+import json
 import os
 
 import jax
@@ -47,6 +48,7 @@ NAMES = "mu_s,mu_d,v_crit"
 TRUTH = np.array([0.6, 0.4, 1e-3])
 IDENT = ["mu_d"]
 WEAK = ["mu_s", "v_crit"]
+STEPS_MAX = 15  # LM iteration budget of the noise-free fit, which must stop before it
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +79,7 @@ def _fit(sim, rec, **kw):
 
 def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
     sim, recording = problem
-    res = _fit(sim, recording(0.0, 1), out_dir=str(tmp_path))
+    res = _fit(sim, recording(0.0, 1), out_dir=str(tmp_path), steps=STEPS_MAX)
     est = res.as_dict()
     nominal = res.theta0[0]
     assert np.all(np.abs(nominal[:2] / TRUTH[:2] - 1) >= 0.15)  # not started at the truth
@@ -97,7 +99,18 @@ def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
     assert any(set(WEAK) <= set(d["combination"]) for d in dirs), dirs
     assert all(abs(d["combination"].get("mu_d", 0.0)) < 0.2 for d in dirs), dirs
     assert os.path.isfile(tmp_path / "calibration.json") and os.path.isfile(tmp_path / "fit.png")
-    assert len(res.report["final_losses"]) == 2 and len(res.report["loss_history"]) == 6
+    # LM's per-start test (tol 1e-4) stops the run before the iteration budget
+    rep = res.report
+    assert rep["stop_reason"] == "converged", rep["stop"]
+    n = rep["iterations"]
+    assert n < STEPS_MAX and rep["stop"]["iterations"] == n
+    assert len(rep["final_losses"]) == 2 and len(rep["loss_history"]) == n == res.history.shape[0]
+    per = rep["stop"]["per_start"]
+    assert (
+        all(p["converged"] and p["reason"] for p in per) and max(p["iterations"] for p in per) == n
+    )
+    with open(tmp_path / "calibration.json") as f:
+        assert json.load(f)["stop_reason"] == "converged"
 
 
 def test_noisy_truth_inside_two_sigma(problem):

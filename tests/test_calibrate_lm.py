@@ -42,7 +42,7 @@ def test_rosenbrock_converges_to_the_minimum():
     u0 = [[-1.2, 1.0], [2.0, -1.0], [0.5, 3.0]]  # the classic start and two others, vmapped
     state, n = _run(_rosenbrock, u0, 60)
     lm = state.opt_state
-    assert n < 40, n  # measured: 22 iterations (all three starts)
+    assert n < 40, n  # measured: 26 iterations (the slowest of the three starts)
     assert np.all(np.asarray(lm.conv) == 1)
     np.testing.assert_allclose(np.asarray(lm.u), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(state.u), np.asarray(lm.u))  # converged: not moving
@@ -101,3 +101,25 @@ def test_trust_region_bound_keeps_identified_step():
     du, lam = _lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
     assert float(lam) == pytest.approx(1e-3)
     np.testing.assert_allclose(np.asarray(du), np.array([0.1, -0.2]) / (1 + 1e-3), rtol=1e-5)
+
+
+def test_float32_linear_problem_stops_at_default_tol():
+    """As the GPU bench runs (float32, tol 1e-4): no NaN from the tiny constants, a stop."""
+    rng = np.random.default_rng(2)
+    M = jnp.asarray(rng.normal(size=(50, 3)), jnp.float32)
+    y = M @ jnp.asarray([0.2, -0.1, 0.3], jnp.float32) + jnp.asarray(
+        0.01 * rng.normal(size=50), jnp.float32
+    )
+    u = jnp.zeros((2, 3), jnp.float32).at[1].set(0.4)
+    state = TrainState(
+        u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((20, 2), jnp.nan, jnp.float32)
+    )
+    for _ in range(20):
+        if np.all(np.asarray(state.opt_state.conv)):
+            break
+        state = _lm_update(state, *jax.vmap(lambda v: (M @ v - y, M))(state.u), 1e-4)
+    lm = state.opt_state
+    assert lm.u.dtype == jnp.float32 and np.all(np.asarray(lm.conv) == 1), lm
+    assert int(state.step) <= 8
+    sol = np.linalg.lstsq(np.asarray(M, np.float64), np.asarray(y, np.float64), rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(lm.u), np.stack([sol, sol]), atol=1e-3)
