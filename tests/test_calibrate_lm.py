@@ -42,7 +42,7 @@ def test_rosenbrock_converges_to_the_minimum():
     u0 = [[-1.2, 1.0], [2.0, -1.0], [0.5, 3.0]]  # the classic start and two others, vmapped
     state, n = _run(_rosenbrock, u0, 60)
     lm = state.opt_state
-    assert n < 40, n  # measured: 26 iterations (the slowest of the three starts)
+    assert n < 40, n  # measured: 30 iterations (the classic start; the others 9)
     assert np.all(np.asarray(lm.conv) == 1)
     np.testing.assert_allclose(np.asarray(lm.u), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(state.u), np.asarray(lm.u))  # converged: not moving
@@ -87,19 +87,33 @@ def test_tol_zero_never_stops_early_on_a_noisy_problem():
 
 def test_trust_region_bound_keeps_identified_step():
     """A column without information (1e-8) next to an identified one: the undamped step along
-    the flat one is 1e8; the bound raises λ until every |du_j| ≤ 0.5, and the identified
-    component keeps (nearly) its Gauss–Newton step 0.3 instead of being scaled down with it."""
+    the flat one is 1e8; the box cuts it to |du| = 0.5 while the identified component keeps
+    its Gauss–Newton step 0.3 (raising λ until the step fits, or scaling the whole step,
+    would shrink it with the flat one)."""
     J = jnp.asarray([[1.0, 0.0], [0.0, 1e-8]])
     r = jnp.asarray([-0.3, -1.0])
-    du, lam = _lm_step(J.T @ J, J.T @ r, jnp.asarray(1e-3))
-    du = np.asarray(du)
+    du = np.asarray(_lm_step(J.T @ J, J.T @ r, jnp.asarray(1e-3)))
     assert np.max(np.abs(du)) <= 0.5 + 1e-12
-    assert np.abs(du[1]) > 0.4  # the bound is active, not overshot by the bisection
-    assert du[0] == pytest.approx(0.3, rel=0.1)
-    assert float(lam) > 1e-3
-    # inside the bound: λ is left alone and the step is the plain damped GN step
-    du, lam = _lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
-    assert float(lam) == pytest.approx(1e-3)
+    assert np.abs(du[1]) == pytest.approx(0.5)
+    assert du[0] == pytest.approx(0.3 / (1 + 1e-3), rel=1e-4)
+    # coupled: with u_1 fixed at its bound, u_0's best value is not its unboxed one (clipping
+    # would keep that); the active-set step re-solves it: u_0 = −(b_0 + H_01·0.5) / H_00
+    # (unboxed step ≈ (0.1, 1.0); clipped: (0.1, 0.5); boxed optimum: (0.35, 0.5))
+    A = jnp.asarray([[1.0, 0.5], [0.5, 1.0]])
+    b = jnp.asarray([-0.6, -1.05])
+    du = np.asarray(_lm_step(A, b, jnp.asarray(0.0)))
+    assert du[1] == pytest.approx(0.5)
+    assert du[0] == pytest.approx((0.6 - 0.5 * 0.5) / (1 + 1e-6), rel=1e-6)
+    # a correlated pair (a sloppy combination): the step stays a descent direction of the
+    # Gauss–Newton model and within the bound
+    J = jnp.asarray([[1.0, 1.0], [1.0, 1.0 + 1e-6], [0.5, 0.5]])
+    r = jnp.asarray([-0.2, 0.1, -0.3])
+    A, b = J.T @ J, J.T @ r
+    du = _lm_step(A, b, jnp.asarray(1e-3))
+    assert float(jnp.max(jnp.abs(du))) <= 0.5 + 1e-12
+    assert float(2 * b @ du + du @ A @ du) < 0  # predicted reduction > 0
+    # inside the bound: the plain damped Gauss–Newton step
+    du = _lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
     np.testing.assert_allclose(np.asarray(du), np.array([0.1, -0.2]) / (1 + 1e-3), rtol=1e-5)
 
 
