@@ -401,7 +401,8 @@ class LMState(NamedTuple):
     (P,) and loss ``L`` (); the damping ``lam`` () and Nielsen's rejection factor ``nu`` (); the
     step ``du`` (P,) proposed from ``u`` and its predicted loss reduction ``pred`` (); ``conv``
     () int32 1 once the start met the tolerance (it then stays at ``u``); ``reason`` () int32
-    (:data:`LM_REASONS`); ``iters`` () int32 iterations the start was live."""
+    (:data:`LM_REASONS`); ``iters`` () int32 iterations the start was live; ``radius`` () the
+    trust-region box half-width (≤ ``_MAX_STEP``)."""
 
     u: jax.Array
     A: jax.Array
@@ -414,6 +415,7 @@ class LMState(NamedTuple):
     conv: jax.Array
     reason: jax.Array
     iters: jax.Array
+    radius: jax.Array
 
 
 #: per-start stopping reasons of :func:`_lm_update` (``LMState.reason``)
@@ -434,7 +436,7 @@ def _lm_init(u):
     i = jnp.zeros(u.shape[:-1], jnp.int32)
     return LMState(
         u, jnp.zeros(u.shape + (p,), u.dtype), jnp.zeros_like(u), z + jnp.inf, z + _LAM0,
-        z + 2.0, jnp.zeros_like(u), z, i, i, i,
+        z + 2.0, jnp.zeros_like(u), z, i, i, i, z + _MAX_STEP,
     )  # fmt: skip
 
 
@@ -483,7 +485,8 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     Per start (``jax.vmap``): the gain ratio ρ = (L_acc − L) / pred compares the actual loss
     reduction with the one the Gauss–Newton model predicted for the step taken. ρ > 0 accepts
     the point, and Nielsen's rule (1999) updates the damping, λ ← λ·max(1/3, 1 − (2ρ − 1)³),
-    ν ← 2; otherwise the start returns to its accepted point with λ ← λ·ν, ν ← 2ν. The next
+    ν ← 2; otherwise the start returns to its accepted point with λ ← λ·ν, ν ← 2ν and the box
+    radius is halved (doubled back up to 0.5 on acceptance). The next
     step is :func:`_lm_step` (Marquardt scaling, box trust region).
     Convergence (any of, with
     ``tol``): an accepted step whose actual and predicted relative loss reductions are both
@@ -509,7 +512,11 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         lam = jnp.where(ok, jnp.where(first, lm.lam, lm.lam * shrink), lm.lam * lm.nu)
         lam = jnp.clip(lam, 1e-12, _LAM_MAX)
         nu = jnp.where(ok, 2.0, jnp.minimum(2.0 * lm.nu, 2.0**30))
-        du = _lm_step(A, b, lam)
+        # trust-region radius: halved on a rejection (a step pinned at the box's corner does
+        # not shrink with λ, measured: six identical rejected trials on SCM), doubled back
+        # towards _MAX_STEP on an acceptance
+        radius = jnp.where(ok, jnp.minimum(2.0 * lm.radius, _MAX_STEP), 0.5 * lm.radius)
+        du = _lm_step(A, b, lam, radius)
         pred = -(2.0 * (b @ du) + du @ (A @ du)) / n
         # convergence tests
         scale = jnp.maximum(lm.L, tiny)
@@ -524,7 +531,7 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         du = jnp.where(done, 0.0, du)
         new = LMState(
             ua, A, b, La, lam, nu, du, jnp.where(done, 0.0, pred), done.astype(jnp.int32),
-            reason, lm.iters + 1,
+            reason, lm.iters + 1, radius,
         )  # fmt: skip
         new = jax.tree.map(lambda a, o: jnp.where(live, a, o), new, lm)
         return new.u + new.du, new, L

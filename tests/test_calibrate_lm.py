@@ -42,7 +42,7 @@ def test_rosenbrock_converges_to_the_minimum():
     u0 = [[-1.2, 1.0], [2.0, -1.0], [0.5, 3.0]]  # the classic start and two others, vmapped
     state, n = _run(_rosenbrock, u0, 60)
     lm = state.opt_state
-    assert n < 40, n  # measured: 30 iterations (the classic start; the others 9)
+    assert n < 40, n  # measured: 25 iterations (the classic start; the others 9)
     assert np.all(np.asarray(lm.conv) == 1)
     np.testing.assert_allclose(np.asarray(lm.u), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(state.u), np.asarray(lm.u))  # converged: not moving
@@ -137,3 +137,22 @@ def test_float32_linear_problem_stops_at_default_tol():
     assert int(state.step) <= 8
     sol = np.linalg.lstsq(np.asarray(M, np.float64), np.asarray(y, np.float64), rcond=None)[0]
     np.testing.assert_allclose(np.asarray(lm.u), np.stack([sol, sol]), atol=1e-3)
+
+
+def test_rejection_returns_halves_the_box_and_raises_damping():
+    """A worse trial is rejected: the start goes back to its accepted point, the next step is
+    bounded by half the box (a step pinned at the box would not shrink with λ alone), λ·ν."""
+    u = jnp.zeros((1, 1))
+    state = TrainState(u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+    J = jnp.asarray([[[-1.0]]])
+    state = _lm_update(state, jnp.asarray([[1.0]]), J, 1e-4)  # accepted; GN step 1 → box 0.5
+    assert float(state.u[0, 0]) == pytest.approx(0.5)
+    lam0 = float(state.opt_state.lam[0])
+    state = _lm_update(state, jnp.asarray([[2.0]]), J, 1e-4)  # worse: rejected
+    lm = state.opt_state
+    assert float(lm.u[0, 0]) == 0.0 and float(lm.L[0]) == 1.0
+    assert float(lm.radius[0]) == pytest.approx(0.25) and float(state.u[0, 0]) == pytest.approx(
+        0.25
+    )
+    assert float(lm.lam[0]) == pytest.approx(2 * lam0) and float(lm.nu[0]) == 4.0
+    assert int(lm.conv[0]) == 0
