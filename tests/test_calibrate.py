@@ -48,7 +48,7 @@ NAMES = "mu_s,mu_d,v_crit"
 TRUTH = np.array([0.6, 0.4, 1e-3])
 IDENT = ["mu_d"]
 WEAK = ["mu_s", "v_crit"]
-STEPS_MAX = 25  # LM iteration budget of the noise-free fit, which must stop before it
+STEPS_MAX = 25  # LM budget of the noise-free fit, which must stop before it (measured: 16)
 
 
 @pytest.fixture(scope="module")
