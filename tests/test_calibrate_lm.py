@@ -1,0 +1,158 @@
+"""The Levenberg–Marquardt update of cobrax.calibrate on analytic least-squares problems (no
+rollouts): convergence to the known minimum in few iterations, the per-start stopping test,
+frozen converged starts and the trust-region step bound."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cobrax.calibrate import LM_REASONS, TrainState, _lm_init, _lm_step, _lm_update
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
+def _run(res_jac, u0, steps, tol=1e-8):
+    """Drive _lm_update as calibrate does: evaluate at state.u, update, stop when all
+    converged. Returns (state, iterations run)."""
+    u = jnp.asarray(u0, jnp.float64)
+    state = TrainState(
+        u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((steps, len(u)), jnp.nan)
+    )
+    for it in range(steps):
+        if np.all(np.asarray(state.opt_state.conv)):
+            return state, it
+        r, J = jax.vmap(res_jac)(state.u)
+        state = _lm_update(state, r, J, tol)
+    return state, steps
+
+
+def _rosenbrock(u):
+    r = jnp.stack([10.0 * (u[1] - u[0] ** 2), 1.0 - u[0]])
+    return r, jax.jacfwd(lambda v: jnp.stack([10.0 * (v[1] - v[0] ** 2), 1.0 - v[0]]))(u)
+
+
+def test_rosenbrock_converges_to_the_minimum():
+    u0 = [[-1.2, 1.0], [2.0, -1.0], [0.5, 3.0]]  # the classic start and two others, vmapped
+    state, n = _run(_rosenbrock, u0, 60)
+    lm = state.opt_state
+    assert n < 40, n  # measured: 25 iterations (the classic start; the others 9)
+    assert np.all(np.asarray(lm.conv) == 1)
+    np.testing.assert_allclose(np.asarray(lm.u), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.u), np.asarray(lm.u))  # converged: not moving
+    assert all(LM_REASONS[int(k)] for k in np.asarray(lm.reason))
+    # accepted losses only fall: the running minimum of the history is the accepted loss
+    h = np.asarray(state.history)[:n]
+    assert np.all(np.diff(np.minimum.accumulate(h, 0), axis=0) <= 0)
+    assert np.all(np.asarray(lm.iters) <= n)
+
+
+def test_linear_least_squares_in_few_iterations():
+    """r = M u − y: Gauss–Newton is exact, so LM reaches the lstsq solution in a few steps (the
+    damping only shortens the first) and stops on its own."""
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(40, 4))
+    y = M @ np.array([0.3, -0.2, 0.1, 0.4]) + 0.01 * rng.normal(size=40)
+    sol = np.linalg.lstsq(M, y, rcond=None)[0]
+    Mj, yj = jnp.asarray(M), jnp.asarray(y)
+    state, n = _run(lambda u: (Mj @ u - yj, Mj), np.zeros((2, 4)) + [[0.0], [0.2]], 20, tol=1e-6)
+    assert n <= 6, n
+    np.testing.assert_allclose(np.asarray(state.opt_state.u), np.stack([sol, sol]), atol=1e-5)
+
+
+def test_converged_start_is_frozen_while_another_moves():
+    """Start 0 sits at the minimum (gtol at once); start 1 is far: start 0's state and point
+    stay unchanged over the iterations start 1 still needs."""
+    state, n = _run(_rosenbrock, [[1.0, 1.0], [-1.2, 1.0]], 60)
+    lm = state.opt_state
+    assert int(lm.iters[0]) == 1 and int(lm.reason[0]) == 2  # gtol on the first evaluation
+    assert int(lm.iters[1]) > 5 and n == int(lm.iters[1])
+    np.testing.assert_array_equal(np.asarray(state.u[0]), [1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(state.history)[:n, 0], 0.0)
+
+
+def test_tol_zero_never_stops_early_on_a_noisy_problem():
+    rng = np.random.default_rng(1)
+    M = jnp.asarray(rng.normal(size=(30, 2)))
+    y = jnp.asarray(rng.normal(size=30))
+    state, n = _run(lambda u: (M @ u - y, M), np.zeros((1, 2)), 8, tol=0.0)
+    assert n == 8 and int(state.opt_state.conv[0]) == 0
+
+
+def test_trust_region_bound_keeps_identified_step():
+    """A column without information (1e-8) next to an identified one: the undamped step along
+    the flat one is 1e8; the box cuts it to |du| = 0.5 while the identified component keeps
+    its Gauss–Newton step 0.3 (raising λ until the step fits, or scaling the whole step,
+    would shrink it with the flat one)."""
+    J = jnp.asarray([[1.0, 0.0], [0.0, 1e-8]])
+    r = jnp.asarray([-0.3, -1.0])
+    du = np.asarray(_lm_step(J.T @ J, J.T @ r, jnp.asarray(1e-3)))
+    assert np.max(np.abs(du)) <= 0.5 + 1e-12
+    assert np.abs(du[1]) == pytest.approx(0.5)
+    assert du[0] == pytest.approx(0.3 / (1 + 1e-3), rel=1e-4)
+    # coupled: with u_1 fixed at its bound, u_0's best value is not its unboxed one (clipping
+    # would keep that); the active-set step re-solves it: u_0 = −(b_0 + H_01·0.5) / H_00
+    # (unboxed step ≈ (0.1, 1.0); clipped: (0.1, 0.5); boxed optimum: (0.35, 0.5))
+    A = jnp.asarray([[1.0, 0.5], [0.5, 1.0]])
+    b = jnp.asarray([-0.6, -1.05])
+    du = np.asarray(_lm_step(A, b, jnp.asarray(0.0)))
+    assert du[1] == pytest.approx(0.5)
+    assert du[0] == pytest.approx((0.6 - 0.5 * 0.5) / (1 + 1e-6), rel=1e-6)
+    # a correlated pair (a sloppy combination): the step stays a descent direction of the
+    # Gauss–Newton model and within the bound
+    J = jnp.asarray([[1.0, 1.0], [1.0, 1.0 + 1e-6], [0.5, 0.5]])
+    r = jnp.asarray([-0.2, 0.1, -0.3])
+    A, b = J.T @ J, J.T @ r
+    du = _lm_step(A, b, jnp.asarray(1e-3))
+    assert float(jnp.max(jnp.abs(du))) <= 0.5 + 1e-12
+    assert float(2 * b @ du + du @ A @ du) < 0  # predicted reduction > 0
+    # inside the bound: the plain damped Gauss–Newton step
+    du = _lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
+    np.testing.assert_allclose(np.asarray(du), np.array([0.1, -0.2]) / (1 + 1e-3), rtol=1e-5)
+
+
+def test_float32_linear_problem_stops_at_default_tol():
+    """As the GPU bench runs (float32, tol 1e-4): no NaN from the tiny constants, a stop."""
+    rng = np.random.default_rng(2)
+    M = jnp.asarray(rng.normal(size=(50, 3)), jnp.float32)
+    y = M @ jnp.asarray([0.2, -0.1, 0.3], jnp.float32) + jnp.asarray(
+        0.01 * rng.normal(size=50), jnp.float32
+    )
+    u = jnp.zeros((2, 3), jnp.float32).at[1].set(0.4)
+    state = TrainState(
+        u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((20, 2), jnp.nan, jnp.float32)
+    )
+    for _ in range(20):
+        if np.all(np.asarray(state.opt_state.conv)):
+            break
+        state = _lm_update(state, *jax.vmap(lambda v: (M @ v - y, M))(state.u), 1e-4)
+    lm = state.opt_state
+    assert lm.u.dtype == jnp.float32 and np.all(np.asarray(lm.conv) == 1), lm
+    assert int(state.step) <= 8
+    sol = np.linalg.lstsq(np.asarray(M, np.float64), np.asarray(y, np.float64), rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(lm.u), np.stack([sol, sol]), atol=1e-3)
+
+
+def test_rejection_returns_halves_the_box_and_raises_damping():
+    """A worse trial is rejected: the start goes back to its accepted point, the next step is
+    bounded by half the box (a step pinned at the box would not shrink with λ alone), λ·ν."""
+    u = jnp.zeros((1, 1))
+    state = TrainState(u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+    J = jnp.asarray([[[-1.0]]])
+    state = _lm_update(state, jnp.asarray([[1.0]]), J, 1e-4)  # accepted; GN step 1 → box 0.5
+    assert float(state.u[0, 0]) == pytest.approx(0.5)
+    lam0 = float(state.opt_state.lam[0])
+    state = _lm_update(state, jnp.asarray([[2.0]]), J, 1e-4)  # worse: rejected
+    lm = state.opt_state
+    assert float(lm.u[0, 0]) == 0.0 and float(lm.L[0]) == 1.0
+    assert float(lm.radius[0]) == pytest.approx(0.25) and float(state.u[0, 0]) == pytest.approx(
+        0.25
+    )
+    assert float(lm.lam[0]) == pytest.approx(2 * lam0) and float(lm.nu[0]) == 4.0
+    assert int(lm.conv[0]) == 0
