@@ -10,11 +10,11 @@ OUT=${1:-benchmarks/results}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
-timeout 190 python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 --steps 15 \
+timeout 170 python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 --steps 12 \
   --tol 1e-4 --out /tmp/cal_tol 2>&1 | grep -v Warn | tr '\r' '\n' | grep -v 'it/s\]$' | tail -8
 mkdir -p "$OUT/cal_tol"
 cp /tmp/cal_tol/bench_calibrate.json /tmp/cal_tol/calibration.json /tmp/cal_tol/fit.png \
   "$OUT/cal_tol/" 2>/dev/null
-timeout 150 python3 -m cobrax bench --terrains rigid --batches 16384 --steps 1000 \
+timeout 110 python3 -m cobrax bench --terrains rigid --batches 256 --steps 200 \
   --grad rigid --grad-batch 256 --grad-duration 1 --grad-checkpoints none \
   --out "$OUT/bench_grad_remat.json" 2>&1 | grep -v Warn | grep '^{'
