@@ -1044,7 +1044,8 @@ def calibrate(
             "kept starts (indices into them) were optimised; theta0/final_losses/best_start "
             "refer to the kept starts",
         )
-    report["convergence"] = conv = convergence(history, final, best)
+    best_conv = bool(np.asarray(state.opt_state.conv)[best] != 0) if update is None else None
+    report["convergence"] = conv = convergence(history, final, best, best_converged=best_conv)
     report["iterations"] = n_done
     report["stop_reason"] = "converged" if converged_all else "max_steps"
     stop = dict(
@@ -1110,7 +1111,9 @@ def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:
     return out
 
 
-def convergence(history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01):
+def convergence(
+    history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01, best_converged=None
+):
     """Is the best start's end point the minimum the intervals assume? Two checks: the number of
     starts whose final loss is within ``near`` (relative) of the best, and the best start's
     loss decrease over its last ``window`` iterations as a fraction of its whole decrease (so a
@@ -1119,7 +1122,9 @@ def convergence(history, final, best: int, near: float = 0.1, window: int = 2, s
     unconverged or single-basin fit can put the truth outside them (measured on SCM over 5 s with
     2 starts and 6 LM steps: the loss at the truth, 2.20e-6 m², was below the estimate's 2.85e-6,
     and the truth lay outside the 2σ interval of φ and k). ``history`` (steps, S) are the losses
-    before each step, ``final`` (S,) after the last."""
+    before each step, ``final`` (S,) after the last. ``best_converged``: whether the LM's own
+    per-start test (``tol``) stopped the best start; if so, the loss counts as no longer falling
+    whatever its last decrease (a noise-free fit can still gain 10 % per step near 1e-9 m²)."""
     final = np.asarray(final, np.float64)
     seq = np.append(np.asarray(history, np.float64).reshape(-1, final.size)[:, best], final[best])
     seq = seq[np.isfinite(seq)]
@@ -1130,11 +1135,12 @@ def convergence(history, final, best: int, near: float = 0.1, window: int = 2, s
     # losses under 1e-9 of the starting loss are rounding level: equal for this purpose
     floor = 1e-9 * float(seq[0]) if seq.size else 0.0
     n_near = int(np.sum(final <= max((1.0 + near) * lb, floor)))
-    ok = n_near >= 2 and change is not None and change <= stall
+    settled = bool(best_converged) or (change is not None and change <= stall)
+    ok = n_near >= 2 and settled
     why = []
     if n_near < 2:
         why.append(f"only {n_near} of {final.size} starts ended within {near:.0%} of the best loss")
-    if change is None or change > stall:
+    if not settled:
         why.append(
             "the loss was still falling"
             + (
@@ -1152,7 +1158,7 @@ def convergence(history, final, best: int, near: float = 0.1, window: int = 2, s
     )
     return dict(
         confirmed=bool(ok), starts_near_best=n_near, near=near, last_rel_decrease=change,
-        window=k, stall=stall, note=note,
+        window=k, stall=stall, best_converged=best_converged, note=note,
     )  # fmt: skip
 
 

@@ -147,6 +147,11 @@ def test_convergence_check():
     assert not c["confirmed"] and "only 1 of 2 starts" in c["note"]
     c = convergence(h[:3], np.array([1.0, 1.0]), 0)  # 2.0 -> 1.5 -> 1.0: still falling
     assert not c["confirmed"] and "still falling" in c["note"]
+    # ... unless the LM's own tolerance test stopped the best start
+    c = convergence(h[:3], np.array([1.0, 1.0]), 0, best_converged=True)
+    assert c["confirmed"] and c["best_converged"]
+    c = convergence(h[:3], np.array([1.0, 3.0]), 0, best_converged=True)  # not a second start
+    assert not c["confirmed"] and "still falling" not in c["note"]
     c = convergence(np.vstack([h, [np.nan, np.nan]]), np.array([1.0, 1.05]), 0)
     assert c["confirmed"]
     # a noise-free fit: both starts at rounding level, the last steps tiny against the total
