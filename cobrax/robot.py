@@ -24,6 +24,7 @@ its constraint solver disabled and no ground geometry: every terrain force enter
 
 from __future__ import annotations
 
+import copy
 import os
 import tempfile
 from dataclasses import dataclass
@@ -307,6 +308,27 @@ class Robot:
         )
 
 
+def fold_damping(m: mujoco.MjModel) -> mujoco.MjModel:
+    """The same dynamics with one mass-matrix factorisation per step instead of two.
+
+    MuJoCo's Euler integrator treats joint damping D implicitly: it factorises M + h·D and solves
+    (M + h·D) q̈ = f_smooth, after the forward pass has already factorised M for the smooth
+    acceleration M⁻¹ f_smooth, which the integrator then discards. With no constraints (the
+    robot's model disables them: every ground force is applied as a body wrench), M is used for
+    nothing else, so adding h·D to the armature (the diagonal of M) and disabling the
+    integrator's damping step gives the same q̈ from a single factorisation. Returns a copy;
+    the physical model (export, MuJoCo C references) stays as it is."""
+    if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
+        raise ValueError("fold_damping needs a model with constraints disabled")
+    if m.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+        raise ValueError("fold_damping is for the Euler integrator")
+    f = copy.copy(m)
+    if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP):
+        f.dof_armature[:] = m.dof_armature + m.opt.timestep * m.dof_damping
+        f.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    return f
+
+
 def build_robot(cfg: RobotConfig, mj_model: mujoco.MjModel | None = None) -> Robot:
     cfg.validate()
     m = mj_model if mj_model is not None else model_from_config(cfg)
@@ -319,7 +341,7 @@ def build_robot(cfg: RobotConfig, mj_model: mujoco.MjModel | None = None) -> Rob
     return Robot(
         cfg=cfg,
         mj_model=m,
-        mjx_model=mjx.put_model(m),
+        mjx_model=mjx.put_model(fold_damping(m)),
         link_body=link_body,
         link_geom=link_geom,
         root_body=np.asarray(m.body_rootid)[link_body],

@@ -124,6 +124,9 @@ class Simulator:
         d = d.replace(xfrc_applied=xfrc, ctrl=target)
         d = mjx.fwd_actuation(m, d)
         d = mjx.fwd_acceleration(m, d)
+        # no constraints: q̈ = (M + h·D)⁻¹ f_smooth, the implicit-damping Euler acceleration, as
+        # the model's armature holds h·D (robot.fold_damping) and the integrator's own damping
+        # step (a second factorisation) is off
         d = d.replace(qacc=d.qacc_smooth)
         d_now = d
         d = mjx.euler(m, d)

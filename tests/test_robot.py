@@ -1,5 +1,7 @@
 """The COBRA model: MJCF vs URDF, MJX vs MuJoCo C, inertia, export."""
 
+import copy
+
 import mujoco
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from cobrax.robot import (
     build_robot,
     capsule_inertia,
     export_model,
+    fold_damping,
     initial_qpos,
     model_from_config,
     model_from_urdf,
@@ -96,3 +99,33 @@ def test_mjx_matches_mujoco_c(x64):
         np.testing.assert_allclose(
             np.asarray(getattr(dx, f)), getattr(d, f), rtol=1e-9, atol=1e-9, err_msg=f
         )
+
+
+def test_fold_damping_same_dynamics(x64):
+    """The simulator's MJX model folds h·D into the armature (one mass-matrix factorisation per
+    step instead of two): MJX on the folded model (float64) follows MuJoCo C on the physical model,
+    with its implicit Euler damping, to 1e-9 over 100 steps with applied wrenches and moving
+    joints; the physical model is left unchanged."""
+    import jax
+
+    m = model_from_config(RobotConfig())
+    f = fold_damping(m)
+    assert m.dof_damping[6:].min() > 0  # the hinges are damped: the fold changes something
+    np.testing.assert_allclose(f.dof_armature, m.dof_armature + m.opt.timestep * m.dof_damping)
+    assert not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    assert f.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    d = _random_state(m, np.random.default_rng(2))
+    dx = mjx.put_data(f, _random_state(f, np.random.default_rng(2)))
+    mx, step = mjx.put_model(f), jax.jit(mjx.step)
+    for _ in range(100):
+        mujoco.mj_step(m, d)
+        dx = step(mx, dx)
+    assert np.abs(d.qvel).max() > 0.1
+    for name in ("qpos", "qvel", "xpos", "xquat"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(dx, name)), getattr(d, name), rtol=1e-9, atol=1e-9, err_msg=name
+        )
+    c = copy.copy(m)
+    c.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    with pytest.raises(ValueError, match="constraints disabled"):
+        fold_damping(c)

@@ -73,12 +73,12 @@ def _count(jaxpr, name: str) -> int:
 
 @pytest.mark.parametrize("mode", [False, True, "sqrt"])
 def test_rollout_holds_one_step(flat, mode):
-    """Every schedule's program holds the MJX step once (two Cholesky factorisations: the mass
-    matrix and the Euler integrator's M + dt·D), not once per loop level or peeled first step:
-    the step is most of the program, so copies multiply compile time."""
+    """Every schedule's program holds the MJX step once (one Cholesky factorisation, of
+    M + dt·D: ``robot.fold_damping``), not once per loop level or peeled first step: the step
+    is most of the program, so copies multiply compile time."""
     s, st, _ = flat
     one = _count(jax.make_jaxpr(lambda p, x: s.sim.step(p, x))(s.params, st).jaxpr, "cholesky")
-    assert one == 2
+    assert one == 1
     jp = jax.make_jaxpr(lambda p, x: s.sim.rollout(p, x, checkpoint=mode))(s.params, st)
     assert _count(jp.jaxpr, "cholesky") == one
 
