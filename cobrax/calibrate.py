@@ -926,7 +926,8 @@ def calibrate(
         return update is None and bool(np.all(np.asarray(st.opt_state.conv) != 0))
 
     it = done0
-    while it < end and not all_converged(state):
+    stop_now = all_converged(state)
+    while it < end and not stop_now:
         t_it = time.perf_counter()
         if update is None:
             u_eval = state.u
@@ -950,7 +951,7 @@ def calibrate(
     if mngr is not None:
         mngr.wait_until_finished()
         mngr.close()
-    converged_all = all_converged(state)
+    converged_all = stop_now
     if int(state.step) < steps and not converged_all:
         return None
     n_done = int(state.step)

@@ -267,4 +267,4 @@ def test_reduce_forms_give_the_same_step():
                                        rtol=1e-9, atol=1e-12, err_msg=f"{how} {f}")  # fmt: skip
         np.testing.assert_allclose(np.asarray(db), np.asarray(da), rtol=1e-7, atol=1e-20)
     with pytest.raises(ValueError, match="reduce 'matmul'"):
-        sim._clump_sums([(jnp.ones((3, 1, 3)),) * 3], 1, 3, "matmul")
+        sim._clump_sums([(jnp.ones((3, 3, 1)),) * 3], 1, 3, "matmul")  # (3, Ns, M)

@@ -209,9 +209,10 @@ def _clump_sums(groups, nc: int, S: int, how: str):
     * "flat": per component, the products of all slots of a clump's spheres as one (nc, S·M)
       row, one row reduction each (a reduction root, no nesting), materialised before stacking.
 
-    H100, 185k clumps, K = 13, 40 steps (session 6, component-last arrays; concatenating the
-    contact groups alone took "fused" from 308 to 164 ms): fused 164 ms, rows 171 ms, flat
-    134 ms. On this repository's 2-core CPU (3,325 clumps): fused 1.3× faster than flat.
+    H100, 185k clumps, K = 13, 40 steps (session 6; concatenating the contact groups alone
+    took "fused" from 308 to 164 ms): component-last arrays fused 164 ms, rows 171 ms, flat
+    134 ms; component-first (this code) fused 225 ms, rows 161 ms, flat 84 ms. On this
+    repository's 2-core CPU (3,325 clumps): fused 1.3× faster than flat.
     """
     r, f, g = (jnp.concatenate(x, axis=2) if len(x) > 1 else x[0] for x in zip(*groups))
     how = reduce_form(how)
