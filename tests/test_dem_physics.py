@@ -352,6 +352,8 @@ def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path)
     assert not cut["complete"] and (tmp_path / "c" / "checkpoint.npz").exists()
     rest = tumble.run_tumble(cfg, tmp_path / "c", progress=False)
     assert rest["complete"] and rest["resumed_from_frame"] == 1
+    # the run's wall time adds up over the calls
+    assert rest["wall_time_total_s"] > rest["wall_time_s"] + 0.5 * cut["wall_time_s"]
     np.testing.assert_allclose(np.load(tmp_path / "c" / "log.npz")["log"], la, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="max_wall_s"):
         tumble.run_tumble(cfg, tmp_path / "d", progress=False, max_wall_s=0)

@@ -356,6 +356,7 @@ def run_tumble(
     treedef = jax.tree_util.tree_structure(state)
     rows: list = []
     start_frame = 0
+    wall_before = 0.0  # wall time of the earlier calls of a resumed run
     if resume and os.path.exists(ckpt_path):
         with np.load(ckpt_path, allow_pickle=False) as z:
             if str(z["cfg_hash"]) == cfg_hash:
@@ -375,6 +376,7 @@ def run_tumble(
                 state = jax.tree_util.tree_unflatten(treedef, leaves)
                 rows = [list(r) for r in np.asarray(z["log"])]
                 start_frame = int(z["frame"])
+                wall_before = float(z["wall_s"]) if "wall_s" in z.files else 0.0
     total = n_drop + n_drive
     x0d = None
     bar = None
@@ -458,6 +460,7 @@ def run_tumble(
                 grid_cell=np.asarray(model.grid.cell_size),
                 grid_dims=np.asarray(model.grid.dims),
                 frame=np.asarray(frame),
+                wall_s=np.asarray(wall_before + time.time() - t_wall),
                 log=np.asarray(rows, np.float64),
                 **{f"s{i}": np.asarray(a) for i, a in enumerate(leaves)},
             )
@@ -504,12 +507,15 @@ def run_tumble(
         "complete": frame >= total and error is None,
         "frames": frame,
         "wall_time_s": time.time() - t_wall,
+        "wall_time_total_s": wall_before + time.time() - t_wall,
         "resumed_from_frame": start_frame,
         "jax_backend": jax.default_backend(),
         "config": cfg,
     }
-    with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+    tmp = os.path.join(out_dir, "summary.json.tmp")
+    with open(tmp, "w") as fh:
         json.dump(summary, fh, indent=2)
+    os.replace(tmp, os.path.join(out_dir, "summary.json"))
     _plots(out_dir, log, w)
     if frame >= total and error is None and os.path.exists(ckpt_path):
         os.remove(ckpt_path)
