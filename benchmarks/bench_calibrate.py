@@ -41,6 +41,12 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=10, help="most LM iterations")
     ap.add_argument("--tol", type=float, default=1e-4, help="LM convergence tolerance (0: all)")
     ap.add_argument(
+        "--stop",
+        choices=["all", "best"],
+        default="all",
+        help="run-level stop rule: all starts converged, or the best one (worse basins left)",
+    )
+    ap.add_argument(
         "--keep", type=int, default=None, help="screen the starts by loss, optimise the KEEP best"
     )
     ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
@@ -70,7 +76,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     res = calibrate(
         [prepare_target(sim, rec)], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
-        tol=a.tol, optimizer="lm",
+        tol=a.tol, stop=a.stop, optimizer="lm",
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
     wall = time.perf_counter() - t0
@@ -86,6 +92,7 @@ def main(argv=None):
         "keep": a.keep,
         "lm_steps_max": a.steps,
         "lm_tol": a.tol,
+        "stop_rule": a.stop,
         "lm_iterations": res.report["iterations"],
         "stop_reason": res.report["stop_reason"],
         "duration_s": a.duration,

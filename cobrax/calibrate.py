@@ -17,8 +17,11 @@ once (``jax.vmap`` over the starts axis). LM (:func:`_lm_update`) accepts a poin
 ratio ρ = actual / predicted loss reduction and updates its damping by Nielsen's rule, bounds
 each step by a box trust region (|Δu_j| ≤ 0.5, active-set solution, :func:`_lm_step`),
 stops a start once it meets ``tol`` (relative loss change, scaled gradient or step); the run ends
-when every optimised start has converged or after ``steps`` iterations (``stop_reason`` and
-``iterations`` in the report).
+when every optimised start has converged (``stop="all"``), or with ``stop="best"`` as soon as
+the lowest-loss start has converged and every start still moving is at least ``basin_ratio``
+times worse (:func:`_run_should_stop`), or after ``steps`` iterations (``stop_reason`` and
+``iterations`` in the report). All starts run in one vmapped program, so an iteration costs the
+same however many are still moving: the ``"best"`` rule stops paying for starts in worse basins.
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
 and one jitted optax update per iteration. Gradients:
 
@@ -64,6 +67,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 import os
 import time
 import warnings
@@ -493,7 +497,7 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     ≤ tol (ftol); every |cos| between the residual and a Jacobian column ≤ tol (gtol, MINPACK's
     scaled gradient); the next step ≤ tol in every raw parameter (xtol). A converged start
     stays at its accepted point (later evaluations repeat it) and its state is frozen; the
-    caller stops when every start has converged."""
+    caller's stop rule (:func:`_run_should_stop`) reads ``conv`` and ``L``."""
 
     def one(u, lm, r, J):
         n = r.shape[0]
@@ -539,6 +543,38 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     u, lm, L = jax.vmap(one)(state.u, state.opt_state, r, J)
     history = state.history.at[state.step].set(L)
     return TrainState(u, lm, state.step + 1, history)
+
+
+#: run-level stop rules of :func:`calibrate` (``stop=``)
+STOP_RULES = ("all", "best")
+#: settings a run config written before ``stop``/``basin_ratio`` existed implied (resume)
+_SETTINGS_BEFORE_STOP_RULE = dict(stop="all", basin_ratio=2.0)
+
+
+def _run_should_stop(conv, L, rule: str = "all", basin_ratio: float = 2.0) -> str | None:
+    """The run-level stop decision of the LM loop from the per-start convergence flags ``conv``
+    (S,) (``LMState.conv``, non-zero = converged and frozen) and accepted-point losses ``L`` (S,)
+    (``LMState.L``; NaN/±inf count as the worst loss, +inf).
+
+    ``"converged"`` when every start has converged (either rule). With ``rule="best"`` also
+    ``"best_converged"`` when the lowest loss L_b is finite, a start with that loss has
+    converged, and every start still moving has L ≥ ``basin_ratio``·L_b: a moving start closer
+    than that could still overtake the best, so the run waits for it (or for its convergence);
+    one further away is in a worse basin and not worth more iterations. Otherwise None (go on).
+    Pure, host-side (numpy)."""
+    conv = np.asarray(conv) != 0
+    if conv.size and bool(np.all(conv)):
+        return "converged"
+    if rule != "best" or not conv.any():
+        return None
+    L = np.asarray(L, np.float64)
+    L = np.where(np.isfinite(L), L, np.inf)
+    lb = float(np.min(L))
+    if not math.isfinite(lb) or not bool(np.any(conv & (L == lb))):
+        return None
+    if bool(np.any(L[~conv] < basin_ratio * lb)):
+        return None
+    return "best_converged"
 
 
 def _optimizer(name: str, lr: float) -> optax.GradientTransformation | None:
@@ -742,6 +778,8 @@ def calibrate(
     keep: int | None = None,
     steps: int = 100,
     tol: float = 1e-4,
+    stop: str = "all",
+    basin_ratio: float = 2.0,
     lr: float = 0.05,
     seed: int = 0,
     optimizer: str = "lm",
@@ -776,9 +814,22 @@ def calibrate(
         steps: most optimiser iterations.  lr: step (optax optimizers).
         tol: Levenberg–Marquardt convergence tolerance (:func:`_lm_update`: relative loss
             change of an accepted step, |cos| of the residual with each Jacobian column, largest
-            raw step). A start that meets it stops moving; the run stops when every optimised
-            start has converged (``report["stop_reason"] == "converged"``), else after ``steps``
-            (``"max_steps"``). 0 disables the test. The optax optimizers ignore it.
+            raw step). A start that meets it stops moving; the run stops early by ``stop``,
+            else after ``steps`` (``report["stop_reason"] == "max_steps"``). 0 disables the
+            test. The optax optimizers ignore it.
+        stop: the run-level stop rule (LM only; :func:`_run_should_stop`). ``"all"``: stop when
+            every optimised start has converged (``stop_reason == "converged"``). ``"best"``:
+            also stop as soon as the start with the lowest accepted loss (NaN/inf worst) has
+            converged and every start still moving has a loss ≥ ``basin_ratio`` × the best's
+            (``"best_converged"``; ``"converged"`` when all have): a moving start within that
+            factor could still overtake the best, so the run waits for it. The still-moving
+            starts are then reported at their last accepted points (their pending proposals
+            are not evaluated). Every start costs the same per iteration (one vmapped program),
+            so ``"best"`` stops paying for starts in worse basins; the best estimate is the same
+            as with ``"all"`` unless a worse start would later have overtaken it. The optax
+            optimizers have no per-start convergence: ``"best"`` is a ValueError there.
+        basin_ratio: the factor of ``stop="best"`` (a finite number > 1; on the mean-square
+            loss, so 2 is √2 in RMSE).
         seed: draws the initial guesses (start 0 is the configs' nominal values when
             ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
         init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
@@ -792,17 +843,23 @@ def calibrate(
         resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
         checkpoint_every: iterations between checkpoints.
         max_steps_this_run: stop after this many iterations in this call (a checkpoint is saved;
-            returns None unless all ``steps`` are done) — for time-limited jobs and tests.
+            returns None unless all ``steps`` are done or the ``stop`` rule is met) — for
+            time-limited jobs and tests.
         progress: tqdm bar with the best loss.  plot: write ``fit.png``.
 
     Returns:
         :class:`CalibrationResult`, or None when stopped by ``max_steps_this_run`` before the
-        run finished (all ``steps`` done or every start converged).
+        run finished (all ``steps`` done or the ``stop`` rule met).
 
     Everything is validated before any work and before anything is written: ValueError for
     bad names/arguments, RecordingError for bad recordings or quality rejections.
     """
     t_wall = time.perf_counter()
+    if not isinstance(stop, str) or stop not in STOP_RULES:
+        raise ValueError(f"stop must be one of {list(STOP_RULES)}, got {stop!r}")
+    ok_ratio = isinstance(basin_ratio, numbers.Real) and not isinstance(basin_ratio, bool)
+    if not (ok_ratio and math.isfinite(basin_ratio) and basin_ratio > 1):
+        raise ValueError(f"basin_ratio must be a finite number > 1, got {basin_ratio!r}")
     targets = _as_targets(targets)
     keep = starts if keep is None else keep
     counts = dict(starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every)
@@ -826,6 +883,11 @@ def calibrate(
     opt = _optimizer(optimizer, lr)
     if opt is None and grad != "forward":
         raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
+    if opt is not None and stop != "all":
+        raise ValueError(
+            f"stop={stop!r} needs optimizer 'lm' (per-start convergence); optimizer {optimizer!r} "
+            f"has none: use stop='all'"
+        )
     models = {t.simulation.cfg.terrain.model for t in targets}
     if len(models) != 1:
         raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
@@ -855,8 +917,8 @@ def calibrate(
     pset.check_inside(theta0)
     u0 = pset.to_raw(theta0)
     settings = dict(
-        starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), lr=float(lr),
-        seed=int(seed),
+        starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), stop=stop,
+        basin_ratio=float(basin_ratio), lr=float(lr), seed=int(seed),
         optimizer=optimizer,
         align_mode=align_mode, components=components, grad=grad, init_spread=float(init_spread),
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
@@ -877,6 +939,9 @@ def calibrate(
         if have:
             with open(cfg_path) as f:
                 old = json.load(f)
+            # a run checkpointed before the stop rule existed ran under today's defaults
+            for k, v in _SETTINGS_BEFORE_STOP_RULE.items():
+                old.get("settings", {}).setdefault(k, v)
             if old != json.loads(json.dumps(run_cfg, default=io._json_default)):
                 raise ValueError(
                     f"{out_dir}: cannot resume: the run configuration (parameters, settings, "
@@ -922,11 +987,14 @@ def calibrate(
     t_iter = []
     last = None  # (u, r, J, flags) of the last LM evaluation
 
-    def all_converged(st):
-        return update is None and bool(np.all(np.asarray(st.opt_state.conv) != 0))
+    def run_stop(st):  # the stop rule's reason, or None to go on (optax: never early)
+        if update is not None:
+            return None
+        return _run_should_stop(st.opt_state.conv, st.opt_state.L, stop, basin_ratio)
 
     it = done0
-    stop_now = all_converged(state)
+    stop_reason = run_stop(state)
+    stop_now = stop_reason is not None
     while it < end and not stop_now:
         t_it = time.perf_counter()
         if update is None:
@@ -943,7 +1011,8 @@ def calibrate(
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it - 1])):.4e}")
-        stop_now = all_converged(state)
+        stop_reason = run_stop(state)
+        stop_now = stop_reason is not None
         if mngr is not None and (it % checkpoint_every == 0 or it == end or stop_now):
             mngr.save(it, args=ocp.args.StandardSave(_to_host(state)))
     if bar is not None:
@@ -951,19 +1020,22 @@ def calibrate(
     if mngr is not None:
         mngr.wait_until_finished()
         mngr.close()
-    converged_all = stop_now
-    if int(state.step) < steps and not converged_all:
+    if int(state.step) < steps and not stop_now:
         return None
     n_done = int(state.step)
 
     # final evaluation of every start (one call of the compiled Jacobian function, none where
     # the last iteration already evaluated these points: every start converged on acceptance)
     u_fin = state.u
+    if stop_reason == "best_converged":
+        # the still-moving starts end at their accepted points, on which the rule judged them:
+        # their pending proposals are not evaluated (none at all where each accepted its last)
+        u_fin = state.opt_state.u
     if last is not None and np.array_equal(np.asarray(last[0]), np.asarray(u_fin)):
         r_all, Ju_all, flags_all = last[1:]
     else:
         r_all, Ju_all, flags_all = jac(u_fin, data)
-    if update is None:
+    if update is None and stop_reason != "best_converged":
         # LM: a start still moving ends at its last proposal only if that improved on its last
         # accepted point; otherwise it reports (and is evaluated at) the accepted point
         lm = state.opt_state
@@ -1048,23 +1120,28 @@ def calibrate(
     best_conv = bool(np.asarray(state.opt_state.conv)[best] != 0) if update is None else None
     report["convergence"] = conv = convergence(history, final, best, best_converged=best_conv)
     report["iterations"] = n_done
-    report["stop_reason"] = "converged" if converged_all else "max_steps"
-    stop = dict(
+    report["stop_reason"] = stop_reason or "max_steps"
+    stop_rep = dict(
         reason=report["stop_reason"],
         iterations=n_done,
         steps=int(steps),
         tol=float(tol),
+        stop=stop,
+        basin_ratio=float(basin_ratio),
         note="converged: every optimised start met the tolerance and the run stopped early; "
-        "max_steps: the iteration budget ran out first (per_start says which starts had "
-        "converged, after how many iterations and why)",
+        "best_converged (stop='best' only): the start with the lowest accepted loss met the "
+        "tolerance and every start still moving had a loss >= basin_ratio times the best's (a "
+        "worse basin), so the run stopped early without them (they are reported at their last "
+        "accepted points); max_steps: the iteration budget ran out first (per_start says which "
+        "starts had converged, after how many iterations and why)",
     )
     if update is None:
         lm = state.opt_state
-        stop["per_start"] = [
+        stop_rep["per_start"] = [
             dict(converged=bool(c), iterations=int(k), reason=LM_REASONS[int(w)])
             for c, k, w in zip(np.asarray(lm.conv), np.asarray(lm.iters), np.asarray(lm.reason))
         ]
-    report["stop"] = stop
+    report["stop"] = stop_rep
     if not conv["confirmed"]:
         warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
     res = CalibrationResult(

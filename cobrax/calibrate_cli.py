@@ -109,6 +109,8 @@ def _calibrate(args):
         keep=args.keep,
         steps=args.steps,
         tol=args.tol,
+        stop=args.stop,
+        basin_ratio=args.basin_ratio,
         lr=args.lr,
         seed=args.seed,
         optimizer=args.optimizer,
@@ -174,7 +176,26 @@ def add_parsers(subparsers) -> None:
         help="LM convergence tolerance: a start stops when an accepted step changes the loss by "
         "<= TOL (relative), the residual's |cos| with every Jacobian column is <= TOL, or the "
         "next step is <= TOL in every raw parameter; the run stops when all kept starts have "
-        "(0: run all --steps)",
+        "(0: run all --steps; see also --stop)",
+    )
+    c.add_argument(
+        "--stop",
+        choices=["all", "best"],
+        default="all",
+        help="run-level stop rule (LM only). all: stop when every kept start has converged. "
+        "best: also stop as soon as the start with the lowest loss has converged and every "
+        "start still moving has a loss >= --basin-ratio times the best's (taken to be in worse "
+        "basins; every start costs the same per iteration), so a moving start closer than "
+        "that is waited for; a slow start that would have ended lower is missed. Recorded "
+        "for --resume",
+    )
+    c.add_argument(
+        "--basin-ratio",
+        type=float,
+        default=2.0,
+        metavar="R",
+        help="--stop best: a still-moving start whose (mean-square) loss is >= R times the best "
+        "converged start's no longer keeps the run going (R > 1; default 2)",
     )
     c.add_argument("--lr", type=float, default=0.05)
     c.add_argument("--seed", type=int, default=0)

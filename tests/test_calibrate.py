@@ -213,6 +213,75 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
         _fit(sim, rec, keep=3)  # 2 starts
 
 
+@pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
+def test_stop_best_end_to_end_and_resume_config(problem, tmp_path):
+    """stop='best' through calibrate: start 0 at the truth converges (ftol) after a few
+    iterations while start 1 (mu_d 0.03, far down its slope: >= 10x the loss then) is still
+    descending. 'best' stops there ('best_converged'), 'all' runs the whole budget; the best
+    estimate is the same. The rule is part of the run config: resuming with another stop or
+    basin_ratio is refused; the same rule resumes to the same answer; a run config written
+    before the rule existed resumes as stop='all'."""
+    sim, recording = problem
+    rec = recording(0.002, 8)
+    kw = dict(init=np.array([TRUTH, [0.5, 0.03, 1e-3]]), steps=7, plot=False)
+    best = _fit(sim, rec, stop="best", out_dir=str(tmp_path / "best"), **kw)
+    full = _fit(sim, rec, out_dir=str(tmp_path / "all"), **kw)
+    rb, ra = best.report, full.report
+    assert rb["stop_reason"] == "best_converged" and ra["stop_reason"] == "max_steps"
+    sb = rb["stop"]
+    assert sb["stop"] == "best" and sb["basin_ratio"] == 2.0 and ra["stop"]["stop"] == "all"
+    assert "best_converged" in sb["note"] and rb["settings"]["stop"] == "best"
+    p0, p1 = sb["per_start"]
+    assert p0["converged"] and not p1["converged"]
+    n = rb["iterations"]
+    assert n == p0["iterations"] < ra["iterations"] == 7, (n, ra["iterations"])
+    assert best.best_start == full.best_start == 0
+    np.testing.assert_allclose(best.theta, full.theta, rtol=1e-9)
+    np.testing.assert_allclose(best.sigma_log, full.sigma_log, rtol=1e-6)
+    np.testing.assert_array_equal(best.history, full.history[:n])
+    # the moving start is reported at its accepted point (the lowest loss it evaluated)
+    assert best.final_losses[1] == pytest.approx(np.min(best.history[:, 1]), rel=1e-9)
+    assert best.final_losses[1] >= 2.0 * best.final_losses[0]
+    assert rb["convergence"]["best_converged"] is True
+    # resume: the stop rule must match the checkpointed run config
+    d = str(tmp_path / "best")
+    for other in (dict(stop="all"), dict(stop="best", basin_ratio=3.0)):
+        with pytest.raises(ValueError, match="cannot resume"):
+            _fit(sim, rec, out_dir=d, resume=True, **kw, **other)
+    again = _fit(sim, rec, out_dir=d, resume=True, stop="best", **kw)
+    assert again.report["stop"] == sb
+    np.testing.assert_array_equal(again.theta, best.theta)
+    # a run config from before the stop rule: no stop/basin_ratio, i.e. the 'all' rule
+    cfg_path = tmp_path / "all" / "checkpoints" / "run_config.json"
+    cfg = json.loads(cfg_path.read_text())
+    for k in ("stop", "basin_ratio"):
+        del cfg["settings"][k]
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="cannot resume"):
+        _fit(sim, rec, out_dir=str(tmp_path / "all"), resume=True, stop="best", **kw)
+    again = _fit(sim, rec, out_dir=str(tmp_path / "all"), resume=True, **kw)
+    assert again.report["iterations"] == 7
+    np.testing.assert_array_equal(again.theta, full.theta)
+
+
+def test_stop_rule_arguments_rejected_before_any_work(problem, tmp_path):
+    """Bad stop / basin_ratio are ValueErrors naming the argument before the recording is read
+    (a missing file would be a RecordingError) or anything is written; 'best' needs the LM."""
+    sim, recording = problem
+    out = tmp_path / "out"
+    missing = [(sim, str(tmp_path / "missing.tum"))]
+    for bad in ("first", "ALL", None, 1):
+        with pytest.raises(ValueError, match=r"stop must be one of \['all', 'best'\]"):
+            calibrate(missing, NAMES, stop=bad, out_dir=str(out), progress=False)
+    for bad in (1.0, 0.5, -2.0, float("nan"), float("inf"), "2", True, None):
+        with pytest.raises(ValueError, match="basin_ratio must be a finite number > 1"):
+            calibrate(missing, NAMES, stop="best", basin_ratio=bad, out_dir=str(out))
+    target = prepare_target(sim, recording(0.0, 1))
+    with pytest.raises(ValueError, match="stop='best' needs optimizer 'lm'"):
+        calibrate([target], NAMES, optimizer="adam", stop="best", out_dir=str(out))
+    assert not out.exists()
+
+
 def _bad_tum(path, text):
     path.write_text(text)
     return str(path)

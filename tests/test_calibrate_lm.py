@@ -7,7 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cobrax.calibrate import LM_REASONS, TrainState, _lm_init, _lm_step, _lm_update
+from cobrax.calibrate import (
+    LM_REASONS,
+    TrainState,
+    _lm_init,
+    _lm_step,
+    _lm_update,
+    _run_should_stop,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -18,19 +25,25 @@ def _x64():
     jax.config.update("jax_enable_x64", old)
 
 
-def _run(res_jac, u0, steps, tol=1e-8):
-    """Drive _lm_update as calibrate does: evaluate at state.u, update, stop when all
-    converged. Returns (state, iterations run)."""
+def _run_rule(res_jac, u0, steps, tol=1e-8, rule="all", basin_ratio=2.0):
+    """Drive _lm_update as calibrate does: evaluate at state.u, update, stop when the run-level
+    rule says so (_run_should_stop). Returns (state, iterations run, stop reason or None)."""
     u = jnp.asarray(u0, jnp.float64)
     state = TrainState(
         u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((steps, len(u)), jnp.nan)
     )
-    for it in range(steps):
-        if np.all(np.asarray(state.opt_state.conv)):
-            return state, it
+    for it in range(steps + 1):
+        lm = state.opt_state
+        why = _run_should_stop(lm.conv, lm.L, rule, basin_ratio)
+        if why is not None or it == steps:
+            return state, it, why
         r, J = jax.vmap(res_jac)(state.u)
         state = _lm_update(state, r, J, tol)
-    return state, steps
+
+
+def _run(res_jac, u0, steps, tol=1e-8):
+    """_run_rule with the default rule (stop when every start has converged): (state, n)."""
+    return _run_rule(res_jac, u0, steps, tol)[:2]
 
 
 def _rosenbrock(u):
@@ -156,3 +169,91 @@ def test_rejection_returns_halves_the_box_and_raises_damping():
     )
     assert float(lm.lam[0]) == pytest.approx(2 * lam0) and float(lm.nu[0]) == 4.0
     assert int(lm.conv[0]) == 0
+
+
+# ----------------------------------------------------------------------------- run stop rule
+
+
+def test_run_should_stop_rules():
+    """The run-level decision on (conv, L) arrays: 'all' waits for every start; 'best' stops once
+    the lowest-loss start has converged and every moving start is >= basin_ratio times worse;
+    NaN/inf losses count as the worst; 'converged' wins when both hold."""
+    f = _run_should_stop
+    c = np.array([1, 0, 0], np.int32)
+    far = np.array([1.0, 2.0, 50.0])  # the moving starts at exactly 2x and 50x the best
+    assert f(c, far, "all") is None
+    assert f(c, far, "best") == "best_converged"  # >= basin_ratio: the boundary stops
+    assert f(c, far) is None  # default rule: all
+    assert f(c, [1.0, 1.999, 50.0], "best") is None  # one moving start could still overtake
+    assert f(c, far, "best", basin_ratio=10.0) is None  # 2x is close for a ratio of 10
+    assert f(c, [1.0, 10.0, 50.0], "best", basin_ratio=10.0) == "best_converged"
+    # every start converged: 'converged' under either rule (also when 'best' would hold)
+    for rule in ("all", "best"):
+        assert f([1, 1, 1], far, rule) == "converged"
+        assert f(np.ones(3, bool), [3.0, np.nan, 1.0], rule) == "converged"
+    # the lowest loss is a moving start's: no stop, however a converged one compares
+    assert f([0, 1, 1], [1.0, 5.0, 9.0], "best") is None
+    assert f([0, 1], [1.0, 1.0], "best") is None  # tied with a moving start: wait for it
+    # NaN / inf are the worst loss: they never hold the run (nor can they be the best)
+    for bad in (np.nan, np.inf, -np.inf):
+        assert f(c, [1.0, bad, 3.0], "best") == "best_converged"
+        assert f([0, 1], [bad, 2.0], "best") == "best_converged"
+        assert f([1, 0], [bad, 2.0], "best") is None  # best is the moving one at 2.0
+    # nothing converged / nothing evaluated yet (the initial L is inf)
+    assert f([0, 0], [1.0, 9.0], "best") is None
+    assert f([0, 0], [np.inf, np.inf], "best") is None
+    # an exact fit (loss 0) cannot be beaten: every moving start is 'worse'
+    assert f([1, 0], [0.0, 0.0], "best") == "best_converged"
+    # float32 device arrays as the loop passes them; a single start
+    assert f(jnp.asarray(c), jnp.asarray(far, jnp.float32), "best") == "best_converged"
+    assert f([1], [1.0], "best") == "converged" and f([0], [1.0], "best") is None
+
+
+def _two_basins(u):
+    """f(u) = (u² − 1)² + 0.25 (u − 1)² + 0.01 (/3): the global minimum at u ≈ 1 (loss ≈ 0.0033)
+    and a local one at u ≈ −0.85 (loss ≈ 0.31, ~94x worse)."""
+
+    def res(v):
+        return jnp.stack([v[0] ** 2 - 1.0, 0.5 * (v[0] - 1.0), 0.1 + 0.0 * v[0]])
+
+    return res(u), jax.jacfwd(res)(u)
+
+
+def test_best_rule_stops_when_the_best_converges_and_others_are_worse():
+    """Start 0 near the global minimum converges in a few iterations; start 1 walks (box-bounded
+    steps) into the worse basin. 'best' stops at start 0's convergence with start 1 still moving;
+    'all' runs on until start 1 converges too; the best start's state is the same."""
+    u0 = [[1.05], [-3.0]]
+    s_all, n_all, why_all = _run_rule(_two_basins, u0, 60, tol=1e-10, rule="all")
+    s_best, n_best, why_best = _run_rule(_two_basins, u0, 60, tol=1e-10, rule="best")
+    lm_a, lm_b = s_all.opt_state, s_best.opt_state
+    assert why_all == "converged" and np.all(np.asarray(lm_a.conv) == 1)
+    assert why_best == "best_converged"
+    assert int(lm_b.conv[0]) == 1 and int(lm_b.conv[1]) == 0  # start 1 still moving
+    assert n_best == int(lm_b.iters[0]) < n_all, (n_best, n_all)
+    assert float(lm_b.L[1]) >= 2.0 * float(lm_b.L[0])
+    # the best start is frozen at its converged point in both runs: the same estimate
+    np.testing.assert_array_equal(np.asarray(lm_b.u[0]), np.asarray(lm_a.u[0]))
+    assert float(lm_a.L[0]) < float(lm_a.L[1]) / 2  # 'all' ends with start 0 still the best
+    np.testing.assert_allclose(np.asarray(lm_a.u[0]), 1.0, atol=0.05)
+    np.testing.assert_allclose(np.asarray(lm_a.u[1]), -0.85, atol=0.05)
+
+
+def test_best_rule_waits_for_a_moving_start_within_basin_ratio():
+    """A moving start within basin_ratio of the converged best could still overtake it and keeps
+    the run going: start 0 sits at the minimum (gtol on its first evaluation), start 1 at 1.04 in
+    the same basin starts 1.7x worse, so ratio 2 waits for it while ratio 1.5 does not; and the
+    far basin (~94x) of the test above holds the run under ratio 1000 (as 'all')."""
+    st, n, why = _run_rule(_two_basins, [[1.0], [1.04]], 60, tol=1e-10, rule="best")
+    lm = st.opt_state
+    assert int(lm.iters[0]) == 1 and int(lm.reason[0]) == 2  # start 0 converged at once
+    assert why == "converged" and n == int(lm.iters[1]) > 1, (why, n, lm)
+    np.testing.assert_allclose(np.asarray(lm.u).ravel(), 1.0, atol=1e-6)
+    st, n, why = _run_rule(_two_basins, [[1.0], [1.04]], 60, rule="best", basin_ratio=1.5)
+    lm = st.opt_state
+    assert why == "best_converged" and n == 1 and int(lm.conv[1]) == 0
+    assert 1.5 <= float(lm.L[1] / lm.L[0]) < 2.0
+    u0 = [[1.05], [-3.0]]
+    _, n_all, _ = _run_rule(_two_basins, u0, 60, tol=1e-10, rule="all")
+    st, n, why = _run_rule(_two_basins, u0, 60, tol=1e-10, rule="best", basin_ratio=1e3)
+    assert why == "converged" and n == n_all
