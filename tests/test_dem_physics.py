@@ -63,6 +63,41 @@ def test_clump_on_incline_sticks_below_atan_mu_and_slides_above():
             assert abs(out[sign]) < 1e-3
 
 
+def test_slow_motion_far_from_the_origin_is_not_rounded_away():
+    """Compensated integration (``simulate.kahan_add``) at the seed's step, 5 µs, in float32: a
+    free clump 4 m from the origin (ulp 4.8e-7 m) moving at 1 cm/s and turning at ~0.03 rad/s.
+    A plain float32 update loses every increment here (5e-8 m and ~4e-9 per quaternion
+    component per step): the clump did not move at all. Over 1000 steps pos + pos_lo is
+    v·t to 1e-9 m, and quat + quat_lo the exact rotation q0 ⊗ exp(ω t) (float64) to 1e-8."""
+    tmpl = clumps.get_template("triangular_flat", 0.02)
+    grid = sim.Grid.covering([3, -1, 0], [5, 1, 1.0], 0.04)
+    model = sim.DEMModel(
+        1, tmpl, grid, K=4, W=4, skin=0.003, rebuild_every=40, n_planes=1, gyroscopic=False
+    )
+    h = 5e-6
+    p = sim.make_params(
+        tmpl, _mats(E=1e8), 2600.0, h, np.zeros(3), sim.box_planes(1, 1, walls=False),
+        wheel_params(),
+    )  # fmt: skip
+    q0 = np.array([0.5, -0.5, 0.5, 0.5])
+    v, w = np.array([0.01, -0.004, 0.002]), np.array([0.02, 0.01, -0.03])
+    s = sim.init_state(model, [[4.0, 0.25, 0.5]], [q0], vel=[v], omega=[w])
+    s1, _ = sim.advance_jit(model, 25)(p, s)
+    t = 1000 * h
+    pos = np.asarray(s1.pos, np.float64) + np.asarray(s1.pos_lo, np.float64)
+    np.testing.assert_allclose(pos[0] - [4.0, 0.25, 0.5], v * t, rtol=0, atol=1e-9)
+    th = np.linalg.norm(w) * t
+    dq = np.concatenate([[np.cos(th / 2)], np.sin(th / 2) * w / np.linalg.norm(w)])
+    a, b = q0, dq
+    exact = np.array([
+        a[0] * b[0] - a[1:] @ b[1:],
+        *(a[0] * b[1:] + b[0] * a[1:] + np.cross(a[1:], b[1:])),
+    ])  # fmt: skip
+    quat = np.asarray(s1.quat, np.float64) + np.asarray(s1.quat_lo, np.float64)
+    np.testing.assert_allclose(quat[0], exact, rtol=0, atol=1e-8)
+    assert np.max(np.abs(quat[0] - q0)) > 100 * 1e-8  # the rotation is resolved, not noise
+
+
 def test_wheel_on_rigid_plane_descends_omega_r_t():
     """No grains: the wheel on the floor at 24° with μ = 0.6 > tan 24° cannot slip, so it travels
     ωRt (R6); within 1 % over 2 s (the spin-up transient costs ~1 mm)."""

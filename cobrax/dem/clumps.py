@@ -131,6 +131,18 @@ def quat_exp(rotvec):
     return jnp.concatenate([c[..., None], rotvec * s[..., None]], axis=-1)
 
 
+def quat_expm1(rotvec):
+    """exp(rotvec) − (1, 0, 0, 0) (..., 4), accurate for tiny rotations: the scalar part
+    cos(θ/2) − 1 is −2 sin²(θ/4) (no cancellation), so ``q ⊗ quat_expm1(θ)`` is the small
+    increment that a compensated sum can add to ``q`` (see ``simulate.step``)."""
+    th2 = jnp.sum(rotvec * rotvec, axis=-1)
+    small = th2 < 1e-12
+    th = jnp.sqrt(jnp.where(small, 1.0, th2))
+    s = jnp.where(small, 0.5 - th2 / 48.0, jnp.sin(0.5 * th) / th)
+    c = jnp.where(small, -th2 / 8.0, -2.0 * jnp.sin(0.25 * th) ** 2)
+    return jnp.concatenate([c[..., None], rotvec * s[..., None]], axis=-1)
+
+
 def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     """(n, 4) uniformly random unit quaternions (Shoemake)."""
     u1, u2, u3 = rng.random((3, n))

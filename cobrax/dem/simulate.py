@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cobrax.dem.clumps import ClumpTemplate, quat_exp, quat_mul, quat_to_mat
+from cobrax.dem.clumps import ClumpTemplate, quat_expm1, quat_mul, quat_to_mat
 from cobrax.dem.contact import hertz_mindlin, hertz_mindlin_soa
 from cobrax.dem.materials import BOUNDARY, TERRAIN, WHEEL, MaterialParams, pair_coeffs
 from cobrax.dem.neighbors import Grid, build_neighbors, remap_history
@@ -114,7 +114,9 @@ class DEMState(NamedTuple):
     """pos (Nc, 3), quat (Nc, 4) body→world, vel (Nc, 3), omega (Nc, 3) *body frame* (as DEME's
     omgBar); nbr (Ns, K) int32 (padding = Ns); pair_xi (Ns, K, 3), pair_age (Ns, K);
     wall_xi (Ns, P, 3), wall_age (Ns, P); wheel_xi (Ns, 3), wheel_age (Ns,);
-    ref_x (Ns, 3) sphere positions at the last rebuild; wheel: WheelState; t (); flags."""
+    ref_x (Ns, 3) sphere positions at the last rebuild; wheel: WheelState; t (); flags;
+    pos_lo (Nc, 3), quat_lo (Nc, 4): the rounding remainders of pos and quat (compensated
+    integration, :func:`kahan_add`; the pose is pos + pos_lo, contacts read pos alone)."""
 
     pos: jax.Array
     quat: jax.Array
@@ -131,6 +133,28 @@ class DEMState(NamedTuple):
     wheel: WheelState
     t: jax.Array
     flags: Flags
+    pos_lo: jax.Array
+    quat_lo: jax.Array
+
+
+#: layout version of DEMState/WheelState leaves (checkpoints of another layout are not resumed)
+STATE_LAYOUT = 2
+
+
+def kahan_add(hi, lo, inc):
+    """Compensated (Kahan) sum: (hi', lo') with hi' = fl(hi + (inc + lo)) and lo' its rounding
+    error, so that hi + lo accumulates increments far below ulp(hi).
+
+    Why: at the seed's step (5 µs) a float32 position of 4 m (ulp 4.8e-7 m) loses every
+    increment below 2.4e-7 m, i.e. any motion slower than 4.8 cm/s, and rounds faster ones
+    to whole ulps (a 10 cm/s clump moved 4.6 % short). A settling bed then cannot come to rest:
+    its overlaps do not follow its velocities (measured on the H100, 23k clumps: still 0.16 m/s
+    after 2 s of settling, and the whole 24° bed creeping at 3 cm/s). Forward-mode tangents
+    pass through hi (lo's tangent is 0). XLA does not reassociate float adds, so
+    (t − hi) − y is kept."""
+    y = inc + lo
+    t = hi + y
+    return t, y - (t - hi)
 
 
 class StepAux(NamedTuple):
@@ -175,6 +199,8 @@ def init_state(
         wheel=wheel,
         t=jnp.zeros((), dtype),
         flags=no_flags(),
+        pos_lo=jnp.zeros((nc, 3), dtype),
+        quat_lo=jnp.zeros((nc, 4), dtype),
     )
 
 
@@ -443,9 +469,9 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         f_wheel = f_grain_on_wheel + fw.force
         a_w = f_wheel / wpar.mass + p.gravity
         a_w = a_w.at[1].set(0.0)
-        new_pos = wh.pos + h * (wh.vel + 0.5 * h * a_w)
+        new_pos, new_lo = kahan_add(wh.pos, wh.pos_lo, h * (wh.vel + 0.5 * h * a_w))
         new_vel = (wh.vel + h * a_w).at[1].set(0.0)
-        wheel = WheelState(new_pos, new_vel, wh.angle + h * wpar.omega, fw.xi, fw.age)
+        wheel = WheelState(new_pos, new_vel, wh.angle + h * wpar.omega, fw.xi, fw.age, new_lo)
     else:
         f_wheel, wheel = zero3, wh
 
@@ -455,7 +481,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     else:
         f_c = t_c = jnp.zeros((nc, 3), dtype)
     acc = f_c / m_c + p.gravity
-    pos = s.pos + h * (s.vel + 0.5 * h * acc)
+    pos, pos_lo = kahan_add(s.pos, s.pos_lo, h * (s.vel + 0.5 * h * acc))
     vel = s.vel + h * acc
     speed = safe_norm(vel)
     vel_err = jnp.any(speed > p.v_err)
@@ -465,8 +491,15 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     if model.gyroscopic:
         tau_b = tau_b - _cross(s.omega, inertia * s.omega)
     alpha = tau_b / inertia
-    quat = quat_mul(s.quat, quat_exp(h * (s.omega + 0.5 * h * alpha)))
-    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    # q ⊗ exp(θ) = q + q ⊗ (exp(θ) − 1), summed with compensation; |q| is kept to rounding by
+    # the exact rotation, so it is renormalised only where it has drifted (a per-step division
+    # would add ulp-sized errors every step, the very ones the compensation removes)
+    dq = quat_mul(s.quat, quat_expm1(h * (s.omega + 0.5 * h * alpha)))
+    quat, quat_lo = kahan_add(s.quat, s.quat_lo, dq)
+    qn = jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    drift = jnp.abs(qn - 1.0) > 1e-6
+    quat = jnp.where(drift, quat / qn, quat)
+    quat_lo = jnp.where(drift, 0.0, quat_lo)
     omega = s.omega + h * alpha
 
     flags = s.flags._replace(vel_error=s.flags.vel_error | vel_err)
@@ -486,6 +519,8 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         wheel,
         s.t + h,
         flags,
+        pos_lo,
+        quat_lo,
     )
     return new, StepAux(f_wheel, f_grain_on_wheel, n_wc)
 

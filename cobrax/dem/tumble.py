@@ -351,7 +351,8 @@ def run_tumble(
     n_drive = max(1, int(round(sc["duration"] / frame_dt)))
     snap_every = max(1, int(round(out["snapshot_every"] / frame_dt)))
     ckpt_every = max(1, int(round(out["checkpoint_every"] / frame_dt)))
-    cfg_hash = hashlib.sha1(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+    key = dict(cfg, _state_layout=sim.STATE_LAYOUT)  # a checkpoint of another layout is not resumed
+    cfg_hash = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     ckpt_path = os.path.join(out_dir, "checkpoint.npz")
     treedef = jax.tree_util.tree_structure(state)
     rows: list = []

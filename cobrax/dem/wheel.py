@@ -34,13 +34,15 @@ class WheelParams(NamedTuple):
 
 class WheelState(NamedTuple):
     """pos (3,) centre, vel (3,), angle () accumulated spin angle, xi (3,) and age () the
-    tangential history of the wheel–floor contact."""
+    tangential history of the wheel–floor contact; pos_lo (3,) the rounding remainder of pos
+    (compensated integration, see ``cobrax.dem.simulate.kahan_add``)."""
 
     pos: jax.Array
     vel: jax.Array
     angle: jax.Array
     xi: jax.Array
     age: jax.Array
+    pos_lo: jax.Array
 
 
 def wheel_params(radius=0.20, width=0.12, mass=6.0, omega=jnp.pi / 4, dtype=jnp.float32):
@@ -62,6 +64,7 @@ def wheel_state(pos, dtype=jnp.float32) -> WheelState:
         jnp.zeros((), dtype),
         jnp.zeros(3, dtype),
         jnp.zeros((), dtype),
+        jnp.zeros(3, dtype),
     )
 
 
