@@ -255,6 +255,33 @@ def test_tilted_bed_stays_put_at_24_deg_and_flows_at_50_deg(small_bed):
     assert np.median(dx[z > 0.06]) - np.median(dx[z < 0.03]) > 3e-3
 
 
+def test_settled_bed_far_from_the_origin_stays_settled_at_the_seed_step(small_bed):
+    """The settled small bed moved to x = 4 m (the far end of the seed's 5 m domain) and run at
+    the seed's step, 5 µs, under vertical gravity for 4 × 1000 steps: it keeps settling, its
+    largest clump speed falling as at x = 0 (measured 8.7 → 3.0 mm/s, the same as at x = 0).
+    Before compensated integration (``simulate.kahan_add``) the rounding of float32 positions
+    (ulp 4.8e-7 m) kept it agitated: 8.5, 6.9, 8.2, 8.6 mm/s (and 11 mm/s two frames later)."""
+    cfg, bed, _ = small_bed
+    X = 4.0
+    cfg = {**cfg, "simulation": {**cfg["simulation"], "dt": 5e-6, "slope_deg": 0.0}}
+    model, params, state, _ = tumble.setup(cfg, bed)
+    g = model.grid
+    model = model.replace(grid=sim.Grid((g.origin[0] + X, *g.origin[1:]), g.cell_size, g.dims))
+    shift = np.asarray([X, 0.0, 0.0], np.float32)
+    params = params._replace(plane_point=params.plane_point + shift)
+    state = state._replace(
+        pos=state.pos + shift, wheel=state.wheel._replace(pos=state.wheel.pos.at[2].set(1e3))
+    )
+    vmax = []
+    n_chunks = 1000 // model.rebuild_every
+    _, _, err = sim.run_frames(
+        model, params, state, 4, n_chunks,
+        lambda i, s, a: vmax.append(float(np.linalg.norm(np.asarray(s.vel), axis=1).max())),
+    )  # fmt: skip
+    assert err is None
+    assert vmax[-1] < 0.5 * vmax[0] and vmax[-1] < 5e-3, vmax
+
+
 @pytest.fixture(scope="module")
 def wheel_run(small_bed, tmp_path_factory):
     cfg, _, _ = small_bed
