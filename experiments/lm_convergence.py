@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 import cobrax  # noqa: E402, F401
 from cobrax.calibrate import calibrate, prepare_target, synthetic_recording  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
+from cobrax.io import write_json  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
@@ -70,6 +71,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--noise", type=float, default=0.0)
     ap.add_argument("--tol", type=float, default=None, help="pass to calibrate if supported")
+    ap.add_argument("--stop", default=None, help="run-level stop rule: all | best (LM)")
     ap.add_argument("--label", default="run")
     ap.add_argument("--out", default="runs/lm_convergence")
     a = ap.parse_args(argv)
@@ -85,6 +87,8 @@ def main(argv=None):
     kw = dict(starts=a.starts, keep=a.keep, steps=a.steps, optimizer="lm", seed=0)
     if a.tol is not None and "tol" in inspect.signature(calibrate).parameters:
         kw["tol"] = a.tol
+    if a.stop is not None:
+        kw["stop"] = a.stop
     t0 = time.perf_counter()
     res = calibrate(
         [prepare_target(sim, rec)], PARAMS, out_dir=out_dir, progress=False, plot=False, **kw
@@ -113,8 +117,7 @@ def main(argv=None):
         wall_s=wall,
     )
     os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, f"lm_convergence_{a.label}.json"), "w") as f:
-        json.dump(out, f, indent=1)
+    write_json(os.path.join(a.out, f"lm_convergence_{a.label}.json"), out)
     print(json.dumps({k: out[k] for k in ("rel_error", "iterations_run", "plateau_iteration",
                                           "timing", "stop", "wall_s")}, indent=1))  # fmt: skip
     print("best loss per iteration:", " ".join(f"{v:.3e}" for v in best_seq))
