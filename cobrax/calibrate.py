@@ -428,10 +428,17 @@ LM_REASONS = {
     1: "ftol: an accepted step changed the loss by <= tol (relative), actual and predicted",
     2: "gtol: the residual is orthogonal to every Jacobian column (|cos| <= tol)",
     3: "xtol: the next step is <= tol in every raw parameter (relative change of theta)",
+    4: "stall: the trust region shrank 32-fold (5 net halvings by rejected or poorly "
+    "predicted steps: a noise or non-smooth plateau)",
 }
 _LAM0 = 1e-3  # initial damping, relative to the Marquardt-scaled (unit-diagonal) normal matrix
 _LAM_MAX = 1e20
 _MAX_STEP = 0.5  # trust-region bound on |du_j| in raw units (a factor e^0.5 for log parameters)
+# stall test: a start whose box has shrunk to this (5 net halvings by rejected steps or by
+# accepted ones the model predicted badly, rho < 1/4) stops. Measured on the CPU analog of the headline fit with
+# 2 mm noise: the best start reached its plateau (2.785e-6) at iteration 7 and then spent 12 more
+# halving the box from 0.5 down to xtol's 1e-4, every trial rejected.
+_STALL_RADIUS = _MAX_STEP / 32
 
 
 def _lm_init(u):
@@ -490,12 +497,15 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     reduction with the one the Gauss–Newton model predicted for the step taken. ρ > 0 accepts
     the point, and Nielsen's rule (1999) updates the damping, λ ← λ·max(1/3, 1 − (2ρ − 1)³),
     ν ← 2; otherwise the start returns to its accepted point with λ ← λ·ν, ν ← 2ν and the box
-    radius is halved (doubled back up to 0.5 on acceptance). The next
+    radius is halved. On acceptance the radius doubles (up to 0.5) for ρ > 3/4, halves for
+    ρ < 1/4 and stays otherwise (Nocedal & Wright, Alg. 4.1). The next
     step is :func:`_lm_step` (Marquardt scaling, box trust region).
     Convergence (any of, with
     ``tol``): an accepted step whose actual and predicted relative loss reductions are both
     ≤ tol (ftol); every |cos| between the residual and a Jacobian column ≤ tol (gtol, MINPACK's
-    scaled gradient); the next step ≤ tol in every raw parameter (xtol). A converged start
+    scaled gradient); the next step ≤ tol in every raw parameter (xtol); the box radius, halved
+    on each rejection, has fallen to 1/32 of its maximum (stall: the loss is at a noise or
+    non-smooth plateau the Gauss–Newton model cannot see; off with tol = 0). A converged start
     stays at its accepted point (later evaluations repeat it) and its state is frozen; the
     caller's stop rule (:func:`_run_should_stop`) reads ``conv`` and ``L``."""
 
@@ -519,7 +529,12 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         # trust-region radius: halved on a rejection (a step pinned at the box's corner does
         # not shrink with λ, measured: six identical rejected trials on SCM), doubled back
         # towards _MAX_STEP on an acceptance
-        radius = jnp.where(ok, jnp.minimum(2.0 * lm.radius, _MAX_STEP), 0.5 * lm.radius)
+        # Nocedal & Wright's rule 4.1 on acceptance: a poor model fit (ρ < 1/4) halves the
+        # box too, a good one (ρ > 3/4) doubles it; a noise plateau's tiny gains (ρ ~ 0.01) then
+        # shrink it towards the stall test instead of resetting it
+        grow = jnp.where(rho > 0.75, 2.0, jnp.where(rho < 0.25, 0.5, 1.0))
+        grow = jnp.where(first, 1.0, grow)
+        radius = jnp.where(ok, jnp.minimum(grow * lm.radius, _MAX_STEP), 0.5 * lm.radius)
         du = _lm_step(A, b, lam, radius)
         pred = -(2.0 * (b @ du) + du @ (A @ du)) / n
         # convergence tests
@@ -530,8 +545,11 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         cos = jnp.where(colsq > 0, jnp.abs(b) / jnp.sqrt(colsq * rr + tiny), 0.0)
         gtol = jnp.isfinite(La) & (jnp.max(cos) <= tol)
         xtol = jnp.isfinite(La) & (jnp.max(jnp.abs(du)) <= tol)
-        done = ftol | gtol | xtol
-        reason = jnp.where(ftol, 1, jnp.where(gtol, 2, jnp.where(xtol, 3, 0))).astype(jnp.int32)
+        stall = jnp.isfinite(La) & (radius <= _STALL_RADIUS) & (tol > 0)
+        done = ftol | gtol | xtol | stall
+        reason = jnp.where(
+            ftol, 1, jnp.where(gtol, 2, jnp.where(xtol, 3, jnp.where(stall, 4, 0)))
+        ).astype(jnp.int32)
         du = jnp.where(done, 0.0, du)
         new = LMState(
             ua, A, b, La, lam, nu, du, jnp.where(done, 0.0, pred), done.astype(jnp.int32),

@@ -171,6 +171,43 @@ def test_rejection_returns_halves_the_box_and_raises_damping():
     assert int(lm.conv[0]) == 0
 
 
+def test_start_whose_trials_keep_failing_stops_on_stall():
+    """A Jacobian of the wrong sign (r = u, J = −1, as a bad tangent would give): every trial
+    raises the loss and is rejected. The box halves each time, and after 5 halvings (radius
+    0.5/32) the start stops with reason 4, "stall", at its first point, not after the 13 it
+    would take the box to reach xtol's 1e-4. With tol = 0 (tests off) it never stops."""
+    res = lambda u: (u, -jnp.ones((1, 1), u.dtype))  # noqa: E731
+    state, n = _run(res, [[1.0]], 30, tol=1e-4)
+    lm = state.opt_state
+    assert int(lm.conv[0]) == 1 and LM_REASONS[int(lm.reason[0])].startswith("stall")
+    assert n == 6 and float(lm.u[0, 0]) == 1.0  # 1 evaluation of the start + 5 rejections
+    state, n = _run(res, [[1.0]], 12, tol=0.0)
+    assert n == 12 and int(state.opt_state.conv[0]) == 0
+
+
+def test_poorly_predicted_acceptance_shrinks_the_box():
+    """Nocedal & Wright's radius rule on acceptance: ρ > 3/4 doubles the box (up to 0.5),
+    ρ < 1/4 halves it, between keeps it (a noise plateau's tiny gains then shrink the box
+    towards the stall test instead of resetting it)."""
+    J = jnp.asarray([[[-1.0]]])
+
+    def after(L_new):
+        u = jnp.zeros((1, 1))
+        st = TrainState(u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+        st = _lm_update(st, jnp.asarray([[1.0]]), J, 1e-4)  # first: L = 1, box 0.5
+        st = st._replace(opt_state=st.opt_state._replace(radius=jnp.asarray([0.25])))
+        pred = float(st.opt_state.pred[0])
+        st = _lm_update(st, jnp.asarray([[np.sqrt(L_new)]]), J, 1e-4)
+        return (1.0 - L_new) / pred, float(st.opt_state.radius[0])
+
+    rho, r = after(1.0 - 0.9 * 0.75)  # pred = 0.75 for the 0.5 step from L = 1
+    assert rho > 0.75 and r == pytest.approx(0.5)
+    rho, r = after(1.0 - 0.5 * 0.75)
+    assert 0.25 < rho < 0.75 and r == pytest.approx(0.25)
+    rho, r = after(1.0 - 0.1 * 0.75)
+    assert 0 < rho < 0.25 and r == pytest.approx(0.125)
+
+
 # ----------------------------------------------------------------------------- run stop rule
 
 
