@@ -17,11 +17,12 @@ once (``jax.vmap`` over the starts axis). LM (:func:`_lm_update`) accepts a poin
 ratio ρ = actual / predicted loss reduction and updates its damping by Nielsen's rule, bounds
 each step by a box trust region (|Δu_j| ≤ 0.5, active-set solution, :func:`_lm_step`),
 stops a start once it meets ``tol`` (relative loss change, scaled gradient or step); the run ends
-when every optimised start has converged (``stop="all"``), or with ``stop="best"`` as soon as
-the lowest-loss start has converged and every start still moving is at least ``basin_ratio``
-times worse (:func:`_run_should_stop`), or after ``steps`` iterations (``stop_reason`` and
-``iterations`` in the report). All starts run in one vmapped program, so an iteration costs the
-same however many are still moving: the ``"best"`` rule stops paying for starts in worse basins.
+when every optimised start has converged (``stop="all"``), or with ``stop="best"`` as soon as the
+lowest-loss start has converged and every start still moving is either at least ``basin_ratio``
+times worse or within 10 % of its loss (:func:`_run_should_stop`), or after ``steps`` iterations
+(``stop_reason`` and ``iterations`` in the report). All starts run in one vmapped program, so an
+iteration costs the same however many are still moving: the ``"best"`` rule stops paying for starts
+in worse basins.
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
 and one jitted optax update per iteration. Gradients:
 
@@ -434,10 +435,10 @@ LM_REASONS = {
 _LAM0 = 1e-3  # initial damping, relative to the Marquardt-scaled (unit-diagonal) normal matrix
 _LAM_MAX = 1e20
 _MAX_STEP = 0.5  # trust-region bound on |du_j| in raw units (a factor e^0.5 for log parameters)
-# stall test: a start whose box has shrunk to this (5 net halvings by rejected steps or by
-# accepted ones the model predicted badly, rho < 1/4) stops. Measured on the CPU analog of the headline fit with
-# 2 mm noise: the best start reached its plateau (2.785e-6) at iteration 7 and then spent 12 more
-# halving the box from 0.5 down to xtol's 1e-4, every trial rejected.
+# stall test: a start whose box has shrunk to this (5 net halvings by rejected steps or by accepted
+# ones the model predicted badly, rho < 1/4) stops. Measured on the CPU analog of the headline fit
+# with 2 mm noise: the best start reached its plateau (2.785e-6) at iteration 7 and then spent 12
+# more halving the box from 0.5 down to xtol's 1e-4, every trial rejected.
 _STALL_RADIUS = _MAX_STEP / 32
 
 
@@ -569,17 +570,23 @@ STOP_RULES = ("all", "best")
 _SETTINGS_BEFORE_STOP_RULE = dict(stop="all", basin_ratio=2.0)
 
 
-def _run_should_stop(conv, L, rule: str = "all", basin_ratio: float = 2.0) -> str | None:
+def _run_should_stop(
+    conv, L, rule: str = "all", basin_ratio: float = 2.0, confirm: float = 0.1
+) -> str | None:
     """The run-level stop decision of the LM loop from the per-start convergence flags ``conv``
     (S,) (``LMState.conv``, non-zero = converged and frozen) and accepted-point losses ``L`` (S,)
     (``LMState.L``; NaN/±inf count as the worst loss, +inf).
 
     ``"converged"`` when every start has converged (either rule). With ``rule="best"`` also
     ``"best_converged"`` when the lowest loss L_b is finite, a start with that loss has
-    converged, and every start still moving has L ≥ ``basin_ratio``·L_b: a moving start closer
-    than that could still overtake the best, so the run waits for it (or for its convergence);
-    one further away is in a worse basin and not worth more iterations. Otherwise None (go on).
-    Pure, host-side (numpy)."""
+    converged, and no start still moving has (1 + ``confirm``)·L_b ≤ L < ``basin_ratio``·L_b.
+    A moving start in that band could still overtake the best, so the run waits for it (or for
+    its convergence). One at or beyond ``basin_ratio``·L_b is in a worse basin and not worth
+    more iterations. One within ``confirm`` of L_b has reached the best's loss, within the
+    tolerance that :func:`convergence` counts as confirming it. Measured on the CPU analog of the
+    headline fit with 2 mm noise: the best start stalled at iteration 12, and the second crept
+    on at +2 % of its loss until the budget ran out. Otherwise None (go on). Pure, host-side
+    (numpy)."""
     conv = np.asarray(conv) != 0
     if conv.size and bool(np.all(conv)):
         return "converged"
@@ -590,7 +597,8 @@ def _run_should_stop(conv, L, rule: str = "all", basin_ratio: float = 2.0) -> st
     lb = float(np.min(L))
     if not math.isfinite(lb) or not bool(np.any(conv & (L == lb))):
         return None
-    if bool(np.any(L[~conv] < basin_ratio * lb)):
+    Lm = L[~conv]
+    if bool(np.any((Lm >= (1.0 + confirm) * lb) & (Lm < basin_ratio * lb))):
         return None
     return "best_converged"
 
@@ -839,8 +847,9 @@ def calibrate(
             every optimised start has converged (``stop_reason == "converged"``). ``"best"``:
             also stop as soon as the start with the lowest accepted loss (NaN/inf worst) has
             converged and every start still moving has a loss ≥ ``basin_ratio`` × the best's
-            (``"best_converged"``; ``"converged"`` when all have): a moving start within that
-            factor could still overtake the best, so the run waits for it. The still-moving
+            or within 10 % of it (it then confirms the best) (``"best_converged"``;
+            ``"converged"`` when all have): a moving start between the two could still overtake
+            the best, so the run waits for it. The still-moving
             starts are then reported at their last accepted points (their pending proposals
             are not evaluated). Every start costs the same per iteration (one vmapped program),
             so ``"best"`` stops paying for starts in worse basins; the best estimate is the same
@@ -1149,9 +1158,10 @@ def calibrate(
         note="converged: every optimised start met the tolerance and the run stopped early; "
         "best_converged (stop='best' only): the start with the lowest accepted loss met the "
         "tolerance and every start still moving had a loss >= basin_ratio times the best's (a "
-        "worse basin), so the run stopped early without them (they are reported at their last "
-        "accepted points); max_steps: the iteration budget ran out first (per_start says which "
-        "starts had converged, after how many iterations and why)",
+        "worse basin) or within 10% of it (confirming it), so the run stopped early without "
+        "them (they are reported at their last accepted points); max_steps: the iteration "
+        "budget ran out first (per_start says which starts had converged, after how many "
+        "iterations and why)",
     )
     if update is None:
         lm = state.opt_state

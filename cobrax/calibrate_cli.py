@@ -185,9 +185,9 @@ def add_parsers(subparsers) -> None:
         help="run-level stop rule (LM only). all: stop when every kept start has converged. "
         "best: also stop as soon as the start with the lowest loss has converged and every "
         "start still moving has a loss >= --basin-ratio times the best's (taken to be in worse "
-        "basins; every start costs the same per iteration), so a moving start closer than "
-        "that is waited for; a slow start that would have ended lower is missed. Recorded "
-        "for --resume",
+        "basins; every start costs the same per iteration) or within 10%% of it (confirming "
+        "it), so a moving start in between is waited for; a slow start that would have ended "
+        "lower is missed. Recorded for --resume",
     )
     c.add_argument(
         "--basin-ratio",

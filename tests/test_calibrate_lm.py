@@ -213,8 +213,9 @@ def test_poorly_predicted_acceptance_shrinks_the_box():
 
 def test_run_should_stop_rules():
     """The run-level decision on (conv, L) arrays: 'all' waits for every start; 'best' stops once
-    the lowest-loss start has converged and every moving start is >= basin_ratio times worse;
-    NaN/inf losses count as the worst; 'converged' wins when both hold."""
+    the lowest-loss start has converged and no moving start lies in [1.1, basin_ratio) times the
+    best (within 10 % it confirms the best, beyond basin_ratio it is in a worse basin); NaN/inf
+    losses count as the worst; 'converged' wins when both hold."""
     f = _run_should_stop
     c = np.array([1, 0, 0], np.int32)
     far = np.array([1.0, 2.0, 50.0])  # the moving starts at exactly 2x and 50x the best
@@ -230,7 +231,11 @@ def test_run_should_stop_rules():
         assert f(np.ones(3, bool), [3.0, np.nan, 1.0], rule) == "converged"
     # the lowest loss is a moving start's: no stop, however a converged one compares
     assert f([0, 1, 1], [1.0, 5.0, 9.0], "best") is None
-    assert f([0, 1], [1.0, 1.0], "best") is None  # tied with a moving start: wait for it
+    # a moving start within 10 % of the best (the lowest loss a converged start's) confirms it
+    assert f([1, 0], [1.0, 1.0], "best") == "best_converged"
+    assert f([1, 0], [1.0, 1.099], "best") == "best_converged"
+    assert f([1, 0], [1.0, 1.1], "best") is None  # the band [1.1, 2) holds the run
+    assert f([1, 0], [1.0, 1.05], "best", confirm=0.01) is None
     # NaN / inf are the worst loss: they never hold the run (nor can they be the best)
     for bad in (np.nan, np.inf, -np.inf):
         assert f(c, [1.0, bad, 3.0], "best") == "best_converged"
@@ -279,13 +284,16 @@ def test_best_rule_stops_when_the_best_converges_and_others_are_worse():
 def test_best_rule_waits_for_a_moving_start_within_basin_ratio():
     """A moving start within basin_ratio of the converged best could still overtake it and keeps
     the run going: start 0 sits at the minimum (gtol on its first evaluation), start 1 at 1.04 in
-    the same basin starts 1.7x worse, so ratio 2 waits for it while ratio 1.5 does not; and the
-    far basin (~94x) of the test above holds the run under ratio 1000 (as 'all')."""
+    the same basin starts 1.7x worse, so ratio 2 waits for it while ratio 1.5 does not. It is
+    waited for until it comes within 10 % of the best's loss (it then confirms the best): one
+    more iteration here, at u = 1.0008. The far basin (~94x) of the test above holds the run
+    under ratio 1000 (as 'all')."""
     st, n, why = _run_rule(_two_basins, [[1.0], [1.04]], 60, tol=1e-10, rule="best")
     lm = st.opt_state
     assert int(lm.iters[0]) == 1 and int(lm.reason[0]) == 2  # start 0 converged at once
-    assert why == "converged" and n == int(lm.iters[1]) > 1, (why, n, lm)
-    np.testing.assert_allclose(np.asarray(lm.u).ravel(), 1.0, atol=1e-6)
+    assert why == "best_converged" and n == 2 and int(lm.conv[1]) == 0, (why, n, lm)
+    assert float(lm.L[1] / lm.L[0]) < 1.1
+    np.testing.assert_allclose(np.asarray(lm.u).ravel(), 1.0, atol=1e-3)
     st, n, why = _run_rule(_two_basins, [[1.0], [1.04]], 60, rule="best", basin_ratio=1.5)
     lm = st.opt_state
     assert why == "best_converged" and n == 1 and int(lm.conv[1]) == 0
