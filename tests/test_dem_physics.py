@@ -313,7 +313,8 @@ def test_wheel_on_dem_bed_runs_and_balances_forces(wheel_run):
     reason="R6 is not reproduced at this CPU scale (wheel R / grain d = 5, bed 2.4 grains deep, "
     "3-6 clump spheres under the wheel): those clumps roll/slide with the wheel, which moves "
     "0.22-0.32 m/s down-slope even with its spin locked (drop phase), and driven it covers "
-    "0.343 m in 1 s vs wRt = 0.157 m (slip -1.18) while the bed alone is at rest at 24 deg.",
+    "0.080 m in 0.3 s vs wRt = 0.047 m (slip -0.70) while the bed alone is at rest at 24 deg. "
+    "The seed bed at full scale (H100, 23k clumps) does the same: slip -3.0 over 1.5 s.",
 )
 def test_wheel_on_dem_bed_descends_less_than_rigid_R6(wheel_run):
     """SPEC §7 R6 on the small bed: DEM descent < ωRt. Strict xfail: it documents that the tiny

@@ -78,7 +78,7 @@ def test_dem_run_carries_the_wheel(dem):
 
 def test_r7_dem_com_oscillates_more_than_on_rigid_ground(dem):
     """R7 (vertical oscillation part): the axle bobs on the grains well beyond the 36-gon's
-    ripple on rigid ground (measured 1.7 mm vs 0.28 mm half 5-95 % spread, detrended)."""
+    ripple on rigid ground (measured 1.6 mm vs 0.28 mm half 5-95 % spread, detrended)."""
     ground, d, _ = dem
     assert d["com_height_oscillation"] > 2 * ground["rigid"]["com_height_oscillation"]
 
@@ -86,7 +86,7 @@ def test_r7_dem_com_oscillates_more_than_on_rigid_ground(dem):
 @pytest.mark.xfail(
     strict=True,
     reason=f"not reproduced on the {SMALL_BED}: the clumps roll with the wheel, which covers "
-    "0.28 m in 0.8 s vs omega r t = 0.126 m",
+    "0.21 m in 0.8 s vs omega r t = 0.126 m",
 )
 def test_r6_dem_descends_slower_than_rigid(dem):
     ground, d, _ = dem
@@ -96,7 +96,7 @@ def test_r6_dem_descends_slower_than_rigid(dem):
 @pytest.mark.xfail(
     strict=True,
     reason=f"not reproduced on the {SMALL_BED}: grain-scale impacts give 5 ms-mean peaks of "
-    "82 N on DEM vs 59 N on the seed's rigid law (same 5 ms windows, start-up skipped)",
+    "78 N on DEM vs 59 N on the seed's rigid law (same 5 ms windows, start-up skipped)",
 )
 def test_r7_dem_peak_normal_force_lower_than_rigid(dem):
     ground, d, _ = dem
