@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # R6 study for a later device call (issue 6/7; written in session 7, NOT YET RUN): does the wheel
-# on the seed's DEM slope descend slower than omega*r once grains interlock more? Three short runs
+# on the seed's DEM slope descend slower than omega*r with finer grains? Two short runs
 # on a 2 x 0.6 m slice of the seed domain (configs/tumble_dem.yaml otherwise; settle, 0.5 s drop,
 # then the drive), each bounded by --max-wall, each printing its summary and bed motion:
 #   a) seed grains (scale 0.02, 5,256 clumps in the lattice), as the full-scale run (slip -3.0);
-#   b) the same with terrain C_rr 0.05 -> 0.2 (rolling resistance, which the probe says is what
-#      alone resists the grains rolling under the wheel);
-#   c) half-size grains (scale 0.01, fill 0.4 m: 33,075 clumps, R_wheel/d = 10), as DEM.md 3.7
+#   b) half-size grains (scale 0.01, fill 0.4 m: 33,075 clumps, R_wheel/d = 10), as DEM.md 3.7
 #      step 10 asks (on the CPU half-size grains moved the slip to -0.27).
-# Estimated at ~5e7 clump-steps/s: a) 110 s, b) 110 s, c) 260 s with compile. Usage on the
+# (A higher rolling resistance is not in it: on the small CPU bed C_rr 0.05 / 0.2 / 0.5 gave slip
+# -0.75 / -1.04 / -0.51, no change of sign.) Estimated at ~5e7 clump-steps/s: a) 110 s, b) 370 s
+# with compile. Usage on the
 # device: bash benchmarks/gpu_r6_study.sh OUT
 set -u
 OUT=${1:-/tmp/r6_out}
@@ -31,5 +31,4 @@ run() {  # name duration max_wall extra --set args...
   cp "$dir/summary.json" "$dir/bed_motion.json" "$OUT/$name/"  # 2 files a run: 8 at most come back
 }
 run seed_grains 1.5 100
-run crr02 1.5 100 --set materials.terrain.crr=0.2
-run half_grains 1.0 230 --set grains.scale=0.01 --set bed.fill_height=0.4
+run half_grains 1.5 340 --set grains.scale=0.01 --set bed.fill_height=0.4
