@@ -8,8 +8,7 @@
 #      step 10 asks (on the CPU half-size grains moved the slip to -0.27).
 # (A higher rolling resistance is not in it: on the small CPU bed C_rr 0.05 / 0.2 / 0.5 gave slip
 # -0.75 / -1.04 / -0.51, no change of sign.) Estimated at ~5e7 clump-steps/s: a) 110 s, b) 370 s
-# with compile. Usage on the
-# device: bash benchmarks/gpu_r6_study.sh OUT
+# with compile. Usage on the device: bash benchmarks/gpu_r6_study.sh OUT
 set -u
 OUT=${1:-/tmp/r6_out}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
