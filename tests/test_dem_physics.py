@@ -191,6 +191,18 @@ def test_bed_preparation_and_reload(small_bed):
     assert bedmod.load_bed(d / "bed.npz").meta["n_clumps"] == bed.n_clumps
 
 
+def test_unsettled_bed_is_flagged(small_bed, tmp_path):
+    """A bed whose settling stops at its time bound before every clump is slower than
+    settle_v_tol warns, naming the field, and says so in its metadata (fresh or cached)."""
+    cfg, _, _ = small_bed
+    b = {**cfg["bed"], "cache": str(tmp_path / "b.npz"), "settle_time": 0.01}
+    cfg = tumble.validate_config({**cfg, "bed": {**b, "settle_min_time": 0.005}})
+    for cached in (False, True):
+        with pytest.warns(UserWarning, match="bed.settle_time"):
+            bed, was_cached = tumble.load_or_prepare_bed(cfg, progress=False)
+        assert was_cached is cached and bed.meta["settled"] is False
+
+
 def test_fit_capacity_sizes_K_to_the_bed(small_bed):
     """K = max(8, ceil(1.5 c_max) + 2) with c_max the most candidates of any sphere (brute force,
     at the run's skin), the slots come back empty, and a state with history is refused."""

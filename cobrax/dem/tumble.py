@@ -29,6 +29,7 @@ import json
 import os
 import tempfile
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -214,7 +215,16 @@ def load_or_prepare_bed(cfg: dict, progress: bool = True) -> tuple[bedmod.Bed, b
             W=int(cfg["simulation"]["W"]),
         )
 
-    return bedmod.get_bed(b["cache"], _bed_request(cfg), make)
+    bed, cached = bedmod.get_bed(b["cache"], _bed_request(cfg), make)
+    if bed.meta.get("settled") is False:
+        warnings.warn(
+            f"bed.settle_time: the bed did not settle within {bed.meta.get('settle_time')} s "
+            f"(fastest clump {bed.meta.get('final_max_speed', float('nan')):.3g} m/s, "
+            f"bed.settle_v_tol {b['settle_v_tol']} m/s); the run starts from a moving bed. "
+            f"Raise bed.settle_time (and change bed.cache) to settle it further",
+            stacklevel=2,
+        )
+    return bed, cached
 
 
 def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
