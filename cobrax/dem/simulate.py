@@ -114,7 +114,9 @@ class DEMState(NamedTuple):
     """pos (Nc, 3), quat (Nc, 4) body→world, vel (Nc, 3), omega (Nc, 3) *body frame* (as DEME's
     omgBar); nbr (Ns, K) int32 (padding = Ns); pair_xi (Ns, K, 3), pair_age (Ns, K);
     wall_xi (Ns, P, 3), wall_age (Ns, P); wheel_xi (Ns, 3), wheel_age (Ns,);
-    ref_x (Ns, 3) sphere positions at the last rebuild; wheel: WheelState; t (); flags;
+    ref_x (Ns, 3) sphere positions at the last rebuild; wheel: WheelState; t () the time (a
+    plain float32 sum: past 4 s each 5 µs step adds ~5 % too little or too much; nothing in
+    the physics reads it, the drivers count frames); flags;
     pos_lo (Nc, 3), quat_lo (Nc, 4): the rounding remainders of pos and quat (compensated
     integration, :func:`kahan_add`; the pose is pos + pos_lo, contacts read pos alone)."""
 
