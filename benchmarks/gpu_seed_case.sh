@@ -3,7 +3,8 @@
 # over several device calls: each call resumes from the checkpoint the last one left and stops
 # (with a new checkpoint) after --max-wall seconds. The run directory (settled bed, checkpoint,
 # log, snapshots) lives in runs/seed_case (git-ignored): a warm machine keeps it between calls;
-# for a cold one carry it. The whole directory comes back as OUT/seed_case.tgz.part-* (15 MiB
+# for a cold one carry it (the compressed checkpoint of the 23k-clump bed is ~4.5 MB, so it
+# fits beside .whl in the 64 MiB a call carries). The whole directory comes back as OUT/seed_case.tgz.part-* (15 MiB
 # pieces, under the transfer limits): here, `cat OUT/seed_case.tgz.part-* | tar xzf - -C runs`.
 #   Usage on the device: bash benchmarks/gpu_seed_case.sh OUT [MAX_WALL_S]
 set -u

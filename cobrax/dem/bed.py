@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
 
+from cobrax import io
 from cobrax.dem import simulate as sim
 from cobrax.dem.clumps import ClumpTemplate, random_quaternions
 from cobrax.dem.neighbors import Grid
@@ -65,19 +65,8 @@ class Bed:
 
 
 def save_bed(path, bed: Bed) -> None:
-    """Write atomically (temp file in the same folder, then ``os.replace``)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, pos=bed.pos, quat=bed.quat, meta=np.asarray(json.dumps(bed.meta)))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Write atomically (:func:`cobrax.io.write_npz`: temp file, then rename)."""
+    io.write_npz(os.fspath(path), pos=bed.pos, quat=bed.quat, meta=np.asarray(json.dumps(bed.meta)))
 
 
 def load_bed(path) -> Bed:

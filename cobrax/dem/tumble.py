@@ -27,7 +27,6 @@ import copy
 import hashlib
 import json
 import os
-import tempfile
 import time
 import warnings
 
@@ -35,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cobrax import io
 from cobrax.dem import bed as bedmod
 from cobrax.dem import simulate as sim
 from cobrax.dem.clumps import get_template
@@ -288,20 +288,6 @@ def wheel_clear_height(tmpl, bed: bedmod.Bed, x0, y0, radius, width) -> float:
     return float(np.max(xs[band, 2] + np.sqrt((radius + r[band]) ** 2 - dx[band] ** 2)))
 
 
-def _atomic_savez(path, **arrays):
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 LOG_COLUMNS = (
     "t",
     "x",
@@ -450,7 +436,7 @@ def run_tumble(
         if max_wall_s is not None and time.time() - t_wall > max_wall_s:
             stop_at = frame  # out of wall time: checkpoint below, the next call resumes
         if frame % snap_every == 0 or frame == total:
-            _atomic_savez(
+            io.write_npz(
                 os.path.join(snap_dir, f"snap_{frame:05d}.npz"),
                 t=np.asarray(t),
                 pos=np.asarray(st.pos),
@@ -460,7 +446,7 @@ def run_tumble(
             )
         if frame % ckpt_every == 0 or (frame == stop_at and frame < total):
             leaves = jax.tree_util.tree_leaves(state)
-            _atomic_savez(
+            io.write_npz(
                 ckpt_path,
                 cfg_hash=np.asarray(cfg_hash),
                 K=np.asarray(model.K),
@@ -480,14 +466,8 @@ def run_tumble(
     if bar:
         bar.close()
     log = np.asarray(rows, np.float64).reshape(-1, len(LOG_COLUMNS))
-    _atomic_savez(os.path.join(out_dir, "log.npz"), columns=np.asarray(LOG_COLUMNS), log=log)
-    np.savetxt(
-        os.path.join(out_dir, "log.csv"),
-        log,
-        delimiter=",",
-        header=",".join(LOG_COLUMNS),
-        comments="",
-    )
+    io.write_npz(os.path.join(out_dir, "log.npz"), columns=np.asarray(LOG_COLUMNS), log=log)
+    io.write_csv(os.path.join(out_dir, "log.csv"), list(LOG_COLUMNS), log)
     drive = log[log[:, 0] > 0] if len(log) else log
     t_end = float(drive[-1, 0]) if len(drive) else 0.0
     dist = float(drive[-1, 13]) if len(drive) else 0.0
@@ -523,10 +503,7 @@ def run_tumble(
         "jax_backend": jax.default_backend(),
         "config": cfg,
     }
-    tmp = os.path.join(out_dir, "summary.json.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(summary, fh, indent=2)
-    os.replace(tmp, os.path.join(out_dir, "summary.json"))
+    io.write_json(os.path.join(out_dir, "summary.json"), summary)
     _plots(out_dir, log, w)
     if frame >= total and error is None and os.path.exists(ckpt_path):
         os.remove(ckpt_path)
