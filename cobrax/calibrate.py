@@ -505,7 +505,8 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     ``tol``): an accepted step whose actual and predicted relative loss reductions are both
     ≤ tol (ftol); every |cos| between the residual and a Jacobian column ≤ tol (gtol, MINPACK's
     scaled gradient); the next step ≤ tol in every raw parameter (xtol); the box radius, halved
-    on each rejection, has fallen to 1/32 of its maximum (stall: the loss is at a noise or
+    on each rejection and each poorly predicted acceptance, has fallen to 1/32 of its maximum
+    (stall: the loss is at a noise or
     non-smooth plateau the Gauss–Newton model cannot see; off with tol = 0). A converged start
     stays at its accepted point (later evaluations repeat it) and its state is frozen; the
     caller's stop rule (:func:`_run_should_stop`) reads ``conv`` and ``L``."""
@@ -528,10 +529,9 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         lam = jnp.clip(lam, 1e-12, _LAM_MAX)
         nu = jnp.where(ok, 2.0, jnp.minimum(2.0 * lm.nu, 2.0**30))
         # trust-region radius: halved on a rejection (a step pinned at the box's corner does
-        # not shrink with λ, measured: six identical rejected trials on SCM), doubled back
-        # towards _MAX_STEP on an acceptance
-        # Nocedal & Wright's rule 4.1 on acceptance: a poor model fit (ρ < 1/4) halves the
-        # box too, a good one (ρ > 3/4) doubles it; a noise plateau's tiny gains (ρ ~ 0.01) then
+        # not shrink with λ, measured: six identical rejected trials on SCM). On an acceptance
+        # Nocedal & Wright's rule 4.1: a poor model fit (ρ < 1/4) halves it too, a good one
+        # (ρ > 3/4) doubles it towards _MAX_STEP; a noise plateau's tiny gains (ρ ~ 0.01) then
         # shrink it towards the stall test instead of resetting it
         grow = jnp.where(rho > 0.75, 2.0, jnp.where(rho < 0.25, 0.5, 1.0))
         grow = jnp.where(first, 1.0, grow)

@@ -120,17 +120,6 @@ def quat_mul(a, b):
     )
 
 
-def quat_exp(rotvec):
-    """Unit quaternion (..., 4) of a rotation vector (..., 3) (exp map), smooth at 0."""
-    th2 = jnp.sum(rotvec * rotvec, axis=-1)
-    small = th2 < 1e-12
-    th = jnp.sqrt(jnp.where(small, 1.0, th2))
-    half = 0.5 * th
-    s = jnp.where(small, 0.5 - th2 / 48.0, jnp.sin(half) / th)
-    c = jnp.where(small, 1.0 - th2 / 8.0, jnp.cos(half))
-    return jnp.concatenate([c[..., None], rotvec * s[..., None]], axis=-1)
-
-
 def quat_expm1(rotvec):
     """exp(rotvec) − (1, 0, 0, 0) (..., 4), accurate for tiny rotations: the scalar part
     cos(θ/2) − 1 is −2 sin²(θ/4) (no cancellation), so ``q ⊗ quat_expm1(θ)`` is the small
