@@ -169,9 +169,11 @@ class Terrain:
 def terrain_from_run(cfg, arrays: dict) -> Terrain:
     t = cfg.terrain
     if t.model == "scm":
+        from cobrax.simulate import link_extent
         from cobrax.soil import make_scm
 
-        model, _ = make_scm(t.scm or {}, cfg.robot.n_links)
+        rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
+        model, _ = make_scm(t.scm or {}, cfg.robot.n_links, extent=link_extent(rcfg))
         x0, _, y0, _ = model.extent()
         if "snap_level" in arrays:
             snap = np.asarray(arrays["snap_level"])

@@ -36,9 +36,10 @@ def _dtype(cfg: Config):
     return jnp.float32
 
 
-def make_ground(t, n_links: int, contact_points: int, dtype):
+def make_ground(t, n_links: int, contact_points: int, dtype, extent: float | None = None):
     """(static ground model, traced ground params) for a terrain section (``cfg.terrain``) and
-    ``n_links`` capsule bodies with ``contact_points`` spheres each (point-contact laws)."""
+    ``n_links`` capsule bodies with ``contact_points`` spheres each (point-contact laws);
+    extent: a body's largest distance from its centre (m), sizing SCM's ``window: auto``."""
     s = t.surface
     hmap = None
     if s.kind == "heightmap":
@@ -83,7 +84,7 @@ def make_ground(t, n_links: int, contact_points: int, dtype):
     from cobrax.soil import SCMConfig, make_scm
 
     scm_cfg = SCMConfig.from_dict(t.scm or {}, path="terrain.scm")
-    return make_scm(scm_cfg, n_links, dtype=dtype)
+    return make_scm(scm_cfg, n_links, dtype=dtype, extent=extent)
 
 
 def make_simulation(cfg: Config) -> Simulation:
@@ -91,7 +92,9 @@ def make_simulation(cfg: Config) -> Simulation:
     rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
     mj = model_from_urdf(cfg.robot.urdf, rcfg) if cfg.robot.urdf else None
     robot = build_robot(rcfg, mj)
-    ground, gparams = make_ground(cfg.terrain, rcfg.n_links, rcfg.contact_points, dtype)
+    ground, gparams = make_ground(
+        cfg.terrain, rcfg.n_links, rcfg.contact_points, dtype, extent=link_extent(rcfg)
+    )
     g = cfg.gait
     table = gait = None
     if g.csv:
@@ -121,6 +124,11 @@ def make_simulation(cfg: Config) -> Simulation:
         z = h + rcfg.radius / max(n, 1e-6)
     qpos0 = initial_qpos(robot, (init.pos[0], init.pos[1], z), np.deg2rad(init.yaw_deg))
     return Simulation(sim, SimParams(gait=gait, table=table, ground=gparams), qpos0, cfg)
+
+
+def link_extent(rcfg) -> float:
+    """The largest distance of a link capsule's point from its centre (m)."""
+    return rcfg.half_length + rcfg.radius
 
 
 def robot_weight(simulation: Simulation) -> float:

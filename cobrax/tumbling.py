@@ -235,7 +235,7 @@ def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32):
         scm = dict(tcfg.scm or {})
         scm["surface"] = {"kind": "incline", "incline_deg": cfg.slope_deg}
         tcfg.scm = scm
-    ground, gparams = make_ground(tcfg, n, 3, dtype)
+    ground, gparams = make_ground(tcfg, n, 3, dtype, extent=side / 2)
     log_every = int(round(1 / (cfg.sim.dt * cfg.sim.log_rate)))
     n_log = max(1, int(round(cfg.sim.duration / (cfg.sim.dt * log_every))))
     tum = Tumbler(

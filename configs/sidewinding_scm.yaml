@@ -9,7 +9,7 @@ terrain:
     size: [9.0, 8.0]
     spacing: 0.02
     center: [0.0, 0.0]
-    window: 16             # nodes per side of each link's window (0.32 m)
+    window: auto           # nodes per side of each link's window: fitted to the link (9, 0.18 m)
     bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, iterations: 2, rings: 3}
 sim: {duration: 12.0, dt: 1.0e-3, log_rate: 500}
 output: {dir: runs/sidewinding_scm}

@@ -8,7 +8,7 @@ Example dict (every key optional)::
      "surface": {"kind": "flat", "z0": 0.0},          # or incline / heightmap (file: x.npy)
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
                     "iterations": 2, "rings": 3},
-     "window": 16, "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
+     "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
      "window_transfer": "auto", "node_law": "chrono",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
@@ -22,6 +22,10 @@ direction has a derivative ~ tau / |v_t| at low slip, which makes forward/revers
 of a rollout grow without bound after ~1-2 s of sidewinding; 0.01 m/s keeps them bounded over
 4 s (measured against finite differences) at the price of a weaker shear force below 1 cm/s.
 Use it for gradient work over long horizons (calibration, gait optimisation).
+``window`` is the side, in nodes, of the square window of nodes each body owns per step (all
+per-step work is in the windows, so the step costs ~ bodies x window^2). "auto" (default) fits it
+to the bodies' size when :func:`~cobrax.soil.scm.make_scm` is given their ``extent`` (the robot
+and the tumbling ring are), else takes 16; see :func:`~cobrax.soil.scm.fit_window`.
 ``window_transfer`` picks how the per-body windows move between the grid and the node law:
 "slice" (one start index per window), "index" (per-node indices) or "auto" (default: index on
 accelerators, slices on CPU, the faster of the two on each as measured; same results).
@@ -200,7 +204,7 @@ class SCMConfig:
     center: tuple[float, float] = (0.0, 0.0)
     surface: SurfaceConfig = field(default_factory=SurfaceConfig)
     bulldozing: BulldozingConfig = field(default_factory=BulldozingConfig)
-    window: int = 16
+    window: int | str = "auto"
     sharpness: float | None = None
     slip_eps: float = 0.0
     test_height: float = 0.1
@@ -229,7 +233,10 @@ class SCMConfig:
         if "bulldozing" in d:
             kw["bulldozing"] = BulldozingConfig.from_dict(d["bulldozing"], f"{path}.bulldozing")
         if "window" in d:
-            kw["window"] = _int(d["window"], f"{path}.window", 3)
+            w = d["window"]
+            if isinstance(w, str) and w != "auto":
+                raise ValueError(f"{path}.window: expected an integer >= 3 or 'auto', got {w!r}")
+            kw["window"] = w if w == "auto" else _int(w, f"{path}.window", 3)
         if "sharpness" in d and d["sharpness"] is not None:
             kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
         if "slip_eps" in d:
@@ -267,7 +274,7 @@ class SCMConfig:
             kw["fields"] = tuple(sorted(f.items()))
         cfg = cls(**kw)
         n = cfg.grid_shape
-        if min(n) < cfg.window:
+        if cfg.window != "auto" and min(n) < cfg.window:
             raise ValueError(f"{path}.window: {cfg.window} nodes exceeds the grid {n}")
         return cfg
 

@@ -72,6 +72,7 @@ K_phi, K_c, n, c, phi, k, K, R):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
@@ -488,12 +489,40 @@ def _soil_arrays(cfg: SCMConfig, xy: np.ndarray, path: str):
     return {f: (full[f] if f in spatial else base[f]) for f in FIELDS}, spatial
 
 
+WINDOW_UNSIZED = 16  # window: auto for bodies of unknown size (0.32 m at 2 cm)
+
+
+def fit_window(extent: float, spacing: float) -> int:
+    """Smallest window (odd, nodes per side) that holds every node a body can hit, in any pose,
+    if all its points lie within ``extent`` (m) of its centre.
+
+    The window is centred on the node ic nearest the centre c (|c/d - ic| <= 1/2) and reaches m
+    nodes each side; the nodes the body can hit lie inside its footprint's bounding box, from
+    ceil((c - extent)/d) to floor((c + extent)/d) (what :meth:`SCMModel.step` counts in
+    ``overflow``). That needs ceil(ic - 1/2 - extent/d) >= ic - m, i.e. m > extent/d - 1/2; a
+    hundredth of a node more keeps float32 rounding of coordinates (< 1e-5 nodes within 100 m
+    at 2 cm) from tipping it. A COBRA link (capsule, half length 0.031 + radius 0.04 m) at
+    2 cm: 9 (the fixed default had been 16: 0.32x the nodes)."""
+    if not extent > 0:
+        raise ValueError(f"window extent must be > 0, got {extent}")
+    m = math.floor(extent / spacing - 0.5 + 0.01) + 1
+    return 2 * max(m, 1) + 1
+
+
 def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
-             path: str = "terrain.scm"):  # fmt: skip
+             path: str = "terrain.scm", extent: float | None = None):  # fmt: skip
     """Build ``(SCMModel, SCMParams)`` on the host from a config (or a dict, validated by
-    :meth:`SCMConfig.from_dict`). kinds: per-body shape kinds (default all "capsule")."""
+    :meth:`SCMConfig.from_dict`). kinds: per-body shape kinds (default all "capsule");
+    extent: the largest distance (m) of any body point from its centre, which sizes
+    ``window: auto`` (:func:`fit_window`; without it, ``WINDOW_UNSIZED``)."""
     if isinstance(cfg, dict):
         cfg = SCMConfig.from_dict(cfg, path)
+    if cfg.window == "auto":
+        w = fit_window(extent, cfg.spacing) if extent is not None else WINDOW_UNSIZED
+        if min(cfg.grid_shape) < w:
+            raise ValueError(f"{path}.window: auto-sized window of {w} nodes exceeds the grid "
+                             f"{cfg.grid_shape}")  # fmt: skip
+        cfg = dataclasses.replace(cfg, window=w)
     dtype = dtype or jnp.zeros(()).dtype
     kinds = tuple(kinds) if kinds is not None else ("capsule",) * n_bodies
     if len(kinds) != n_bodies:
