@@ -71,7 +71,7 @@ SEEDS = {"gait1": (40.0, 20.0, 0.4), "gait2": (60.0, 30.0, 0.3)}  # pitch°, yaw
 SLIP_EPS = 0.01  # m/s; 0 = Chrono's exact shear direction, whose gradients explode after ~1 s
 _SCM = (
     "terrain.scm={{soil: seed_sand, size: [{sx}, {sy}], center: [0.85, {cy}], spacing: 0.02, "
-    "window: 16, bulldozing: {{enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
+    "window: auto, bulldozing: {{enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
     "iterations: 2, rings: 3}}}}"
 )
 # Training grid 3 x 3 m (CPU cost). The evaluation runs longer, and a fast gait leaves that grid,

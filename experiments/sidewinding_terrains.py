@@ -56,7 +56,7 @@ def main():
     common = [f"sim.duration={duration}", "sim.log_rate=100", f"gait.t_settle={t_settle}",
               f"gait.t_ramp={t_ramp}", "output.plot=false"]  # fmt: skip
     scm_small = ["terrain.scm={soil: seed_sand, size: [3.0, 3.0], center: [0.85, 0.9], "
-                 "spacing: 0.02, window: 16, bulldozing: {enabled: true, erosion_angle: 25.0, "
+                 "spacing: 0.02, window: auto, bulldozing: {enabled: true, erosion_angle: 25.0, "
                  "flow_factor: 1.0, iterations: 2, rings: 3}}"]  # fmt: skip
     results, logs, fields = {}, {}, {}
     for name, (config, extra) in TERRAINS.items():
