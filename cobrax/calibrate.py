@@ -84,6 +84,7 @@ import optax
 from cobrax import io
 from cobrax.align import align_jax
 from cobrax.config import to_dict
+from cobrax.mathx import tie_to
 from cobrax.recording import (
     RecordingError,
     Trajectory,
@@ -248,7 +249,7 @@ def head_positions(
     each log interval).
     """
     sim = simulation.sim
-    state = sim.init(params, simulation.qpos0)
+    state = tie_to(sim.init(params, simulation.qpos0), params.ground)
     if checkpoint is not None:
         final, log = sim.rollout(params, state, checkpoint=checkpoint)
         xs = log.xpos[:, 0]

@@ -1,13 +1,15 @@
 """Gradient-safe primitives.
 
-Each function names the hazard it removes. ``jnp.where`` alone does not stop NaN gradients from
-the untaken branch, so the "double where" pattern feeds a safe dummy value into the singular
-expression first.
+Each function names the hazard it removes (:func:`tie_to`: a tracing cost). ``jnp.where`` alone
+does not stop NaN gradients from the untaken branch, so the "double where" pattern feeds a safe
+dummy value into the singular expression first.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def safe_norm(x, axis=-1, keepdims=False, eps=0.0):
@@ -61,3 +63,39 @@ def tangent_basis(n):
     t1 = jnp.stack([1.0 + s * nx * nx * a, s * b, -s * nx], axis=-1)
     t2 = jnp.stack([b, s + ny * ny * a, -ny], axis=-1)
     return t1, t2
+
+
+def tie_to(tree, source):
+    """``tree`` with every array leaf made to depend on the floating leaves of ``source`` by
+    adding an exact zero (bools: or-ing False), so that under ``vmap``/``jvp`` every leaf is
+    batched and (floats) tangent-carrying from the start.
+
+    Why: the rollout's initial state depends on the fitted parameters only through later steps,
+    so ``lax.scan``'s batching and JVP rules would discover, one fixpoint pass at a time, which
+    carries become batched or carry tangents, re-transforming the whole step body (MJX + SCM) on
+    every pass. Measured on the calibration's Jacobian program (SCM, 0.5 s, 2-core CPU): 6 top-level
+    batching passes and 12.1 s of tracing untied, 2 passes and 5.1-6.3 s tied; the same residuals
+    and Jacobian to 3e-12 in float64. (Tracing is most of a warm-cache run's first iteration.) The
+    values are unchanged (x + 0); the carries end up batched and tangent-carrying after a step
+    anyway."""
+    leaves = [
+        x for x in jax.tree.leaves(source) if jnp.issubdtype(jnp.result_type(x), jnp.floating)
+    ]
+    if not leaves:
+        return tree
+    zero = sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves) * 0.0  # inf bounds
+    zint = jax.lax.stop_gradient(zero)
+
+    def tie(a):
+        if not isinstance(a, jax.Array | np.ndarray):
+            return a
+        a = jnp.asarray(a)
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            return a + zero.astype(a.dtype)
+        if jnp.issubdtype(a.dtype, jnp.integer):
+            return a + zint.astype(a.dtype)
+        if a.dtype == jnp.bool_:
+            return a | (zint != 0)
+        return a
+
+    return jax.tree.map(tie, tree)
