@@ -31,12 +31,12 @@ def test_forward_derivative_over_2s_matches_fd(x64):
 
     a0 = jnp.asarray(get_leaf(s.params, "gait.amp_yaw"))
     eps = 1e-7  # the loss is piecewise smooth (nodes enter/leave footprints): a small step
-    # one compiled, vmapped jvp gives the derivative at a0 and the primal values at a0 ± eps
-    val, der = jax.jit(jax.vmap(lambda a: jax.jvp(lateral, (a,), (jnp.ones_like(a),))))(
-        jnp.stack([a0, a0 + eps, a0 - eps])
-    )
-    d_ad = der[0]
-    d_fd = (val[1] - val[2]) / (2 * eps)
+    # one compiled single-point jvp, run three times: the derivative at a0 and the primal values
+    # at a0 ± eps. (A vmapped batch of the three points is one program too, but XLA:CPU compiled
+    # it in 36 s against 26 s for this one, which then runs 3 x 1.8 s.)
+    jvp = jax.jit(lambda a: jax.jvp(lateral, (a,), (jnp.ones_like(a),)))
+    _, d_ad = jvp(a0)
+    d_fd = (jvp(a0 + eps)[0] - jvp(a0 - eps)[0]) / (2 * eps)
     assert np.isfinite(float(d_ad)) and abs(float(d_ad)) < 10.0
     assert float(d_ad) == pytest.approx(float(d_fd), rel=1e-3, abs=1e-4)
 
