@@ -10,7 +10,11 @@ from cobrax.config import load_config
 from cobrax.simulate import make_simulation
 
 
-def _check(config, duration, names, rel_step, rtol):
+def _check(config, duration, names, rel_step, rtol, fd_on_grad_program=False):
+    """jax.grad of d(final head x + y) vs central differences. The 2P difference points are one
+    vmapped forward rollout (one extra compile, one batched run), or, with
+    ``fd_on_grad_program``, the values of the compiled value_and_grad program itself run at
+    each point (no second compile: cheaper when the reverse pass is short)."""
     s = make_simulation(
         load_config(
             config,
@@ -34,12 +38,16 @@ def _check(config, duration, names, rel_step, rtol):
         return log.xpos[-1, 0, 0] + log.xpos[-1, 0, 1]
 
     theta0 = jnp.stack([jnp.asarray(get_leaf(base, n), jnp.float64) for n in names])
-    g = np.asarray(jax.jit(jax.grad(loss))(theta0))
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    g = np.asarray(value_and_grad(theta0)[1])
     assert np.all(np.isfinite(g))
-    # the 2P central-difference points in one vmapped rollout (one compile, one batched run)
     h = rel_step * np.abs(np.asarray(theta0))
     E = np.diag(h)
-    vals = np.asarray(jax.jit(jax.vmap(loss))(jnp.concatenate([theta0 + E, theta0 - E])))
+    points = jnp.concatenate([theta0 + E, theta0 - E])
+    if fd_on_grad_program:
+        vals = np.array([float(value_and_grad(x)[0]) for x in points])
+    else:
+        vals = np.asarray(jax.jit(jax.vmap(loss))(points))
     fd = (vals[: len(names)] - vals[len(names) :]) / (2 * h)
     np.testing.assert_allclose(g, fd, rtol=rtol)
     assert np.all(np.abs(fd) > 0)  # every parameter matters over this horizon
@@ -67,13 +75,16 @@ def test_grad_compliant(x64):
     spring proposal to the Coulomb value), so its rollout is piecewise smooth: jax.grad is the
     derivative of the branch sequence taken. It matches central differences whose step (1e-6
     relative) is small enough not to cross a switch; at 1e-4 the difference quotient jumps
-    (measured: 0.0616 vs 0.00127 for μ), which is the discontinuity, not a gradient bug."""
+    (measured: 0.0616 vs 0.00127 for μ), which is the discontinuity, not a gradient bug.
+    The 8 difference points run on the compiled value_and_grad program (0.5 s horizon: 8 x 0.4 s
+    instead of an 11 s compile of the vmapped forward)."""
     _check(
         "configs/sidewinding_compliant.yaml",
         0.5,
         ["ground.mu", "ground.k_n", "ground.d_t", "gait.amp_yaw"],
         1e-6,
         1e-4,
+        fd_on_grad_program=True,
     )
 
 
