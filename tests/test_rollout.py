@@ -1,4 +1,5 @@
-"""Whole-robot rollouts on rigid/compliant ground: equilibrium, sidewinding (R1), vmap = loop."""
+"""Whole-robot rollouts: static equilibrium on compliant ground, vmap = loop, batch errors. (The
+rigid equilibrium and the R1 direction checks share the rigid run of test_seed_findings.py.)"""
 
 import jax
 import jax.numpy as jnp
@@ -15,56 +16,11 @@ def _sim(model="rigid", **over):
     return make_simulation(load_config("configs/sidewinding_rigid.yaml", sets))
 
 
-@pytest.fixture(scope="module")
-def sidewind():
-    """Gait 1, 0.4 Hz, 0.5 s settle + 0.5 s ramp + 3 full cycles, logged at 100 Hz; and the same
-    robot with zero amplitude (the noise floor)."""
-    s = _sim(
-        **{"sim.duration": 8.52, "sim.log_rate": 100, "gait.t_settle": 0.5, "gait.t_ramp": 0.5}
-    )
-    params, axes = make_batch(
-        s.params,
-        {"gait.amp_pitch": np.deg2rad([40.0, 0.0]), "gait.amp_yaw": np.deg2rad([20.0, 0.0])},
-    )
-    _, log = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0))(params)
-    return s, jax.tree.map(np.asarray, log)
-
-
-def test_static_equilibrium_rigid(sidewind):
-    """Lying flat and still: normal forces sum to m·g within 1 % (SPEC test)."""
-    s, log = sidewind
-    t = log.t[0]
-    sel = (t > 0.3) & (t < 0.5)
-    total = log.normal_force[0, sel].sum(axis=1)
-    np.testing.assert_allclose(total, 6.0 * 9.81, rtol=0.01)
-    # all 12 links in contact while lying flat
-    assert np.all(log.in_contact[0, sel] == 1)
-
-
 def test_static_equilibrium_compliant():
     s = _sim("compliant", **{"sim.duration": 0.6, "sim.log_rate": 100, "gait.t_settle": 5.0})
     _, log = jax.jit(s.sim.rollout)(s.params, s.sim.init(s.params, s.qpos0))
     total = np.asarray(log.normal_force)[-10:].sum(axis=1)
     np.testing.assert_allclose(total, 6.0 * 9.81, rtol=0.01)
-
-
-def test_sidewinding_rigid_consistent_direction(sidewind):
-    """Seed finding R1: a stable direction, net displacement far above the noise floor."""
-    s, log = sidewind
-    t = log.t[0]
-    com = log.com
-    f = 0.4
-    starts = [np.searchsorted(t, 1.0 + c / f) for c in range(4)]
-    steps = np.array([com[0, starts[c + 1], :2] - com[0, starts[c], :2] for c in range(3)])
-    net = com[0, starts[-1], :2] - com[0, starts[0], :2]
-    noise = np.linalg.norm(com[1, -1, :2] - com[1, starts[0], :2])
-    assert np.linalg.norm(net) > 0.3  # > 0.1 m per cycle
-    assert np.linalg.norm(net) > 100 * max(noise, 1e-6)
-    unit = net / np.linalg.norm(net)
-    cosines = steps @ unit / np.linalg.norm(steps, axis=1)
-    assert np.all(cosines > np.cos(np.deg2rad(20))), cosines
-    # sidewinding moves sideways: mostly perpendicular to the initial body axis (x)
-    assert abs(unit[1]) > 0.8
 
 
 def test_vmap_equals_loop():
