@@ -104,9 +104,10 @@ def test_fitted_window_gives_the_same_steps_as_16(x64):
         state = model.init(params)
         r2 = np.random.default_rng(3)
         wrenches = []
+        step = jax.jit(model.step)  # one wrapper: a fresh jax.jit per call compiled every step
         for _ in range(3):
             center, rot = _poses(n, r2, sink=r2.uniform(0.005, 0.02))
-            o, state = jax.jit(model.step)(params, state, _kin(center, rot, r2), _shape(n), 1e-3)
+            o, state = step(params, state, _kin(center, rot, r2), _shape(n), 1e-3)
             wrenches.append(np.asarray(o.wrench))
         assert int(state.overflow) == 0
         out[model.window] = (np.array(wrenches), state)
