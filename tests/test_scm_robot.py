@@ -10,7 +10,7 @@ from cobrax.simulate import simulate
 
 SMALL = [
     "terrain.scm={soil: seed_sand, size: [2.4, 1.2], center: [0.85, 0.0], spacing: 0.02, "
-    "window: 16, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
+    "window: auto, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
     "iterations: 2, rings: 3}}",
     "sim.log_rate=100",
 ]

@@ -23,7 +23,7 @@ FINDINGS_LOG = 700  # samples of the 7 s findings window at 100 Hz
 RIGID_DURATION = 8.52  # 0.5 s settle + 0.5 s ramp + 3 full Gait 1 cycles (0.4 Hz) + 2 samples
 SCM = [
     "terrain.scm={soil: seed_sand, size: [3.0, 2.4], center: [0.85, 0.6], spacing: 0.02, "
-    "window: 16, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
+    "window: auto, bulldozing: {enabled: true, erosion_angle: 25.0, flow_factor: 1.0, "
     "iterations: 2, rings: 3}}"
 ]
 GAITS = {
