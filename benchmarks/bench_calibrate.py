@@ -34,6 +34,28 @@ PARAMS = "kphi,n,c,phi,k"
 TRUTH = [0.065e6, 0.7, 40.0, 31.0, 0.03]  # seed sand nominal: 0.05e6, 0.6, 25, 28, 0.04
 
 
+def headline_overrides(duration: float, size=(3.0, 2.4), center=(0.85, 0.6)) -> list[str]:
+    """The config overrides of the headline problem over ``configs/sidewinding_scm.yaml``."""
+    return [
+        f"terrain.scm.size=[{size[0]}, {size[1]}]",
+        f"terrain.scm.center=[{center[0]}, {center[1]}]",
+        "terrain.scm.slip_eps=0.01",  # bounded tangents over 5 s (cobrax.soil.scm docstring)
+        "gait.t_settle=0.0",
+        "gait.t_ramp=0.5",
+        f"sim.duration={duration}",
+        "sim.log_rate=50",
+        "sim.dtype=float32",
+        "output.plot=false",
+    ]
+
+
+def headline_simulation(duration: float, size=(3.0, 2.4), center=(0.85, 0.6)):
+    """The headline problem's Simulation (Gait 1 on SCM seed sand, float32)."""
+    return make_simulation(
+        load_config("configs/sidewinding_scm.yaml", headline_overrides(duration, size, center))
+    )
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--starts", type=int, default=256)
@@ -56,18 +78,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
     cx, cy = (float(v) for v in a.center.split(","))
-    over = [
-        f"terrain.scm.size=[{sx}, {sy}]",
-        f"terrain.scm.center=[{cx}, {cy}]",
-        "terrain.scm.slip_eps=0.01",  # bounded tangents over 5 s (cobrax.soil.scm docstring)
-        "gait.t_settle=0.0",
-        "gait.t_ramp=0.5",
-        f"sim.duration={a.duration}",
-        "sim.log_rate=50",
-        "sim.dtype=float32",
-        "output.plot=false",
-    ]
-    sim = make_simulation(load_config("configs/sidewinding_scm.yaml", over))
+    sim = headline_simulation(a.duration, (sx, sy), (cx, cy))
     pset = resolve(PARAMS, sim.params.ground)
     truth = np.asarray(TRUTH, np.float64)
     t0 = time.perf_counter()

@@ -4,6 +4,7 @@ cobrax.mathx.tie_to, and the number of scan batching passes (session 8: 12.1 s /
 
 Usage: python benchmarks/trace_calibration.py [DURATION]"""
 
+import os
 import sys
 import time
 
@@ -12,24 +13,14 @@ import numpy as np
 from jax._src.interpreters import batching
 
 import cobrax.calibrate as cal
-from cobrax.config import load_config
 from cobrax.reparam import resolve
-from cobrax.simulate import make_simulation
+
+sys.path.insert(0, os.path.dirname(__file__))
+from bench_calibrate import headline_simulation  # noqa: E402
 
 PARAMS = "kphi,n,c,phi,k"
 dur = sys.argv[1] if len(sys.argv) > 1 else "0.5"
-over = [
-    "terrain.scm.size=[2.0, 1.6]",
-    "terrain.scm.center=[0.85, 0.6]",
-    "terrain.scm.slip_eps=0.01",
-    "gait.t_settle=0.0",
-    "gait.t_ramp=0.5",
-    f"sim.duration={dur}",
-    "sim.log_rate=50",
-    "sim.dtype=float32",
-    "output.plot=false",
-]
-sim = make_simulation(load_config("configs/sidewinding_scm.yaml", over))
+sim = headline_simulation(float(dur), size=(2.0, 1.6), center=(0.85, 0.6))
 pset = resolve(PARAMS, sim.params.ground)
 rec = cal.synthetic_recording(
     sim, PARAMS, np.array([65000.0, 0.7, 40.0, 31.0, 0.03]), rate_hz=30.0, noise_sigma=0.002, seed=1

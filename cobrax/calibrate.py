@@ -43,6 +43,10 @@ a combination is seen, even without noise) or when the standard deviation along 
 √(σ²/λ_k), exceeds ``max_sigma_log`` (statistically unconstrained at this noise level). Each is
 reported with its parameter combination (in log θ), and every parameter loading on one
 (|v_j| ≥ 0.2) is flagged ``identifiable: false``; with noise its σ is then large or infinite.
+The Laplace interval is local; the reported 2σ interval is its hull with every start whose loss
+is within Δχ² = N ΔL / σ² ≤ 4 of the best (:func:`multistart_interval`: each such point lies
+inside that parameter's 2σ profile-likelihood interval), and a parameter whose hull spans more
+than a 2σ half-width of 2·``max_sigma_log`` in log θ is flagged too.
 
 Caveat (measured): the compliant law's stick/slip switch is discontinuous, so its loss is
 piecewise smooth with many small jumps. J is exact on the current branch but does not describe
@@ -716,6 +720,53 @@ def identifiability(
     )
 
 
+#: Δχ² of one parameter's 2σ (95.4 %) profile-likelihood interval
+DELTA_CHI2_2SIGMA = 4.0
+
+
+def multistart_interval(
+    interval, theta_starts, final_losses, best: int, sigma2: float, n_resid: int,
+    delta_chi2: float = DELTA_CHI2_2SIGMA,
+) -> dict:  # fmt: skip
+    """Widen the local (Laplace) 2σ intervals by the other starts that fit as well as the best.
+
+    A start s whose loss L_s is within Δχ²_s = N (L_s − L_b) / σ² ≤ ``delta_chi2`` of the best's
+    L_b is a point where the likelihood is inside the 2σ region of a one-parameter profile:
+    the profile of parameter j at θ_s,j is at most L_s, so θ_s,j lies inside the profile
+    likelihood's 2σ interval of j. The Laplace interval, from the curvature at the best point,
+    misses such points where the valley of good fits is curved or has several minima (measured:
+    two H100 runs of the headline fit ended at φ 24.9 ± 1.0° and 33.4 ± 1.0° with Δχ² 0.8
+    between their losses). Returned interval per parameter: the hull of the Laplace interval and
+    every such start's value; a lower bound of the profile interval, tighter with more starts.
+
+    Args:
+        interval: (P, 2) Laplace 2σ intervals at the best.  theta_starts: (S, P) every start's
+            final estimate.  final_losses: (S,) their losses (mean squared residual; inf/NaN
+            where diverged).  best: the best start.  sigma2: residual variance σ² (per
+            residual, from :func:`identifiability`).  n_resid: N residuals in the loss.
+        delta_chi2: the threshold (4: 2σ of one parameter).
+
+    Returns:
+        dict with ``interval`` (P, 2), ``members`` (indices of the starts within the threshold,
+        the best included), ``delta_chi2`` (S,) of every start (inf where non-finite) and
+        ``widened`` (P,) bools (the hull is wider than the Laplace interval).
+    """
+    interval = np.asarray(interval, np.float64)
+    th = np.asarray(theta_starts, np.float64)
+    L = np.asarray(final_losses, np.float64)
+    L = np.where(np.isfinite(L), L, np.inf)
+    with np.errstate(invalid="ignore"):
+        d = n_resid * (L - L[best]) / max(float(sigma2), np.finfo(np.float64).tiny)
+    d = np.where(np.isfinite(d), d, np.inf)
+    members = np.flatnonzero(d <= delta_chi2)
+    vals = th[members]
+    lo = np.fmin(interval[:, 0], vals.min(0))
+    hi = np.fmax(interval[:, 1], vals.max(0))
+    out = np.stack([lo, hi], 1)
+    widened = (lo < interval[:, 0]) | (hi > interval[:, 1])
+    return dict(interval=out, members=members, delta_chi2=d, widened=widened)
+
+
 # ----------------------------------------------------------------------------- result
 
 
@@ -1098,6 +1149,17 @@ def calibrate(
     with np.errstate(invalid="ignore"):
         sigma = theta * sl
     theta_starts = np.asarray(pset.to_physical(u_fin), np.float64)
+    ms = multistart_interval(
+        interval, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1])
+    )
+    ana = dict(ana, laplace_interval=interval, multistart=ms)
+    interval = ms["interval"]
+    # a parameter whose good fits span more than the Laplace bound on an identifiable one (a 2σ
+    # half-width of 2·max_sigma_log in log θ) is not identified either
+    with np.errstate(divide="ignore", invalid="ignore"):
+        half_log = 0.5 * np.log(interval[:, 1] / interval[:, 0])
+    spread = ms["widened"] & (half_log > 2.0 * max_sigma_log)
+    ana["identifiable"] = np.asarray(ana["identifiable"]) & ~spread
     history = np.asarray(state.history, np.float64)[:n_done]
     fitted = _fitted(r_all[best], targets, components)
     wall = time.perf_counter() - t_wall
@@ -1297,6 +1359,8 @@ def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, 
         return v if math.isfinite(v) else None
 
     params = {}
+    lap = np.asarray(ana["laplace_interval"])
+    ms = ana["multistart"]
     for j, s in enumerate(pset.specs):
         params[s.name] = dict(
             value=float(theta[j]),
@@ -1304,6 +1368,8 @@ def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, 
             sigma=fin(sigma[j]),
             sigma_log=fin(sl[j]),
             interval_2sigma=[fin(interval[j, 0]), fin(interval[j, 1])],
+            interval_laplace_2sigma=[fin(lap[j, 0]), fin(lap[j, 1])],
+            widened_by_starts=bool(ms["widened"][j]),
             identifiable=bool(ana["identifiable"][j]),
             transform=s.transform,
             bounds=[s.lo, s.hi if math.isfinite(s.hi) else None],
@@ -1323,6 +1389,16 @@ def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, 
             sigma2_m2=ana["sigma2"],
             dof=ana["dof"],
             cov_log=[[fin(v) for v in row] for row in ana["cov_log"]],
+            multi_start=dict(
+                delta_chi2_max=DELTA_CHI2_2SIGMA,
+                starts=[int(i) for i in ms["members"]],
+                delta_chi2=[fin(v) for v in ms["delta_chi2"]],
+                note="interval_2sigma is the hull of the Laplace interval at the best start "
+                "(interval_laplace_2sigma) and of every start whose loss is within "
+                "delta_chi2_max (N dL / sigma2) of the best's (starts): each such point lies "
+                "inside that parameter's 2-sigma profile-likelihood interval, which a curved or "
+                "multi-minimum valley puts outside the local curvature's interval",
+            ),
         ),
         identifiability=dict(
             rel_threshold=ana["rel_threshold"],

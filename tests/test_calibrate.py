@@ -135,6 +135,15 @@ def test_noisy_truth_inside_two_sigma(problem):
         assert not np.isfinite(sl) or sl > 1.0, (k, sl)  # 2σ interval wider than e^±2
     assert res.report["best_rmse_m"] == pytest.approx(sigma, rel=0.3)
     assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(sigma**2, rel=0.4)
+    # the reported interval holds the Laplace one and every start within Δχ² 4 of the best
+    ms = res.report["uncertainty"]["multi_start"]
+    assert res.best_start in ms["starts"]
+    for j, k in enumerate(res.names):
+        p = res.report["parameters"][k]
+        (lo, hi), (llo, lhi) = res.interval[j], res.analysis["laplace_interval"][j]
+        assert lo <= llo and hi >= lhi  # (an unbounded side is inf here, null in the JSON)
+        assert all(lo <= res.theta_starts[s, j] <= hi for s in ms["starts"])
+        assert p["widened_by_starts"] == (lo < llo or hi > lhi)
 
 
 def test_convergence_check():

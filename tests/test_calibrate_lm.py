@@ -302,3 +302,25 @@ def test_best_rule_waits_for_a_moving_start_within_basin_ratio():
     _, n_all, _ = _run_rule(_two_basins, u0, 60, tol=1e-10, rule="all")
     st, n, why = _run_rule(_two_basins, u0, 60, tol=1e-10, rule="best", basin_ratio=1e3)
     assert why == "converged" and n == n_all
+
+
+def test_multistart_interval_widens_by_equally_good_starts():
+    """Starts within Δχ² ≤ 4 of the best widen the Laplace interval (they lie inside the 2σ
+    profile-likelihood interval); worse or diverged starts do not."""
+    from cobrax.calibrate import multistart_interval
+
+    lap = np.array([[0.9, 1.1], [9.0, 11.0]])
+    th = np.array([[1.0, 10.0], [1.3, 10.5], [0.5, 30.0], [2.0, 2.0]])
+    n, s2, lb = 400, 1e-6, 2.0e-6
+    # Δχ² = N ΔL / σ²: start 1 at 3.6 (inside), start 2 at 4.4 (outside), start 3 diverged
+    losses = np.array([lb, lb + 3.6 * s2 / n, lb + 4.4 * s2 / n, np.nan])
+    ms = multistart_interval(lap, th, losses, 0, s2, n)
+    assert ms["members"].tolist() == [0, 1]
+    np.testing.assert_allclose(ms["delta_chi2"][:3], [0.0, 3.6, 4.4], rtol=1e-9)
+    assert ms["delta_chi2"][3] == np.inf
+    np.testing.assert_allclose(ms["interval"], [[0.9, 1.3], [9.0, 11.0]])
+    assert ms["widened"].tolist() == [True, False]
+    # only the best: the Laplace interval unchanged
+    ms = multistart_interval(lap, th[:1], losses[:1], 0, s2, n)
+    np.testing.assert_allclose(ms["interval"], lap)
+    assert not ms["widened"].any()

@@ -1,0 +1,111 @@
+"""Time of one calibration Jacobian (the LM's per-iteration cost) against batch, scan unroll and
+XLA flags: what bounds the headline calibration's 4.5 s per iteration on the GPU.
+
+    XLA_FLAGS=... python benchmarks/bench_jacobian.py --starts 32 --unroll 1 --out FILE.json
+
+Builds the headline problem (``bench_calibrate.headline_simulation``: Gait 1 on SCM seed sand,
+float32, 5 parameters, forward-mode Jacobian = one primal and 5 tangents per start), compiles
+the Jacobian program for ``--starts`` starts (and the screening loss for ``--screen`` starts) and
+times ``--repeats`` calls after the first. ``--unroll`` sets ``lax.scan``'s unroll for the
+rollout's step loop only (a benchmark-side patch: the product has no such knob yet). Writes the
+compile and run seconds, the per-step time and the device metadata (with ``XLA_FLAGS``) to
+``--out`` atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from bench_calibrate import PARAMS, TRUTH, headline_simulation  # noqa: E402
+
+import cobrax.calibrate as cal  # noqa: E402
+from cobrax.bench import device_meta  # noqa: E402
+from cobrax.io import write_json  # noqa: E402
+from cobrax.reparam import resolve  # noqa: E402
+
+
+def _timed(fn, *args, repeats: int):
+    jax.block_until_ready(fn(*args))  # first call after compile: loads, allocates
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), ts
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--starts", default="32", help="comma list of Jacobian batch sizes")
+    ap.add_argument("--screen", type=int, default=0, help="screening-loss batch (0: skip)")
+    ap.add_argument("--unroll", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    sim = headline_simulation(a.duration)
+    n_steps = sim.sim.n_steps
+    if a.unroll != 1:
+        scan0 = jax.lax.scan
+
+        def scan(f, init, xs=None, length=None, **kw):
+            if length == n_steps:
+                kw.setdefault("unroll", a.unroll)
+            return scan0(f, init, xs, length=length, **kw)
+
+        jax.lax.scan = scan
+    pset = resolve(PARAMS, sim.params.ground)
+    rec = cal.synthetic_recording(
+        sim, PARAMS, np.asarray(TRUTH), rate_hz=30.0, noise_sigma=0.002, seed=1
+    )
+    targets = cal._as_targets([cal.prepare_target(sim, rec)])
+    data = cal._target_data(targets, jnp.float32)
+    _, jac, loss_only = cal._compiled(targets, pset, "yaw", cal._COMPS["xyz"], "forward")
+    rng = np.random.default_rng(0)
+    rows = []
+
+    def starts_u(s):
+        th = np.asarray(TRUTH) * np.exp(rng.normal(0.0, 0.2, (s, len(TRUTH))))
+        th[:, 1] = np.clip(th[:, 1], 0.2, 1.8)
+        th[:, 3] = np.clip(th[:, 3], 10.0, 45.0)
+        return jnp.asarray(pset.to_raw(th), jnp.float32)
+
+    jobs = [("jacobian", jac, int(s)) for s in a.starts.split(",") if s]
+    if a.screen:
+        jobs.append(("screen_loss", loss_only, a.screen))
+    for name, fn, s in jobs:
+        u = starts_u(s)
+        t0 = time.perf_counter()
+        compiled = fn.lower(u, data).compile()
+        t_compile = time.perf_counter() - t0
+        med, ts = _timed(compiled, u, data, repeats=a.repeats)
+        row = dict(
+            program=name, starts=s, unroll=a.unroll, compile_s=t_compile, run_s=med,
+            runs_s=ts, step_us=1e6 * med / n_steps,
+        )  # fmt: skip
+        print(row, flush=True)
+        rows.append(row)
+    write_json(
+        a.out,
+        {
+            **device_meta(),
+            "case": "headline calibration Jacobian (SCM, Gait 1, 5 params, forward mode)",
+            "duration_s": a.duration,
+            "n_steps": n_steps,
+            "xla_flags_env": os.environ.get("XLA_FLAGS", ""),
+            "rows": rows,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
