@@ -34,7 +34,9 @@ PARAMS = "kphi,n,c,phi,k"
 TRUTH = [0.065e6, 0.7, 40.0, 31.0, 0.03]  # seed sand nominal: 0.05e6, 0.6, 25, 28, 0.04
 
 
-def headline_overrides(duration: float, size=(3.0, 2.4), center=(0.85, 0.6)) -> list[str]:
+def headline_overrides(
+    duration: float, size=(3.0, 2.4), center=(0.85, 0.6), dtype: str = "float32"
+) -> list[str]:
     """The config overrides of the headline problem over ``configs/sidewinding_scm.yaml``."""
     return [
         f"terrain.scm.size=[{size[0]}, {size[1]}]",
@@ -44,16 +46,15 @@ def headline_overrides(duration: float, size=(3.0, 2.4), center=(0.85, 0.6)) -> 
         "gait.t_ramp=0.5",
         f"sim.duration={duration}",
         "sim.log_rate=50",
-        "sim.dtype=float32",
+        f"sim.dtype={dtype}",
         "output.plot=false",
     ]
 
 
-def headline_simulation(duration: float, size=(3.0, 2.4), center=(0.85, 0.6)):
-    """The headline problem's Simulation (Gait 1 on SCM seed sand, float32)."""
-    return make_simulation(
-        load_config("configs/sidewinding_scm.yaml", headline_overrides(duration, size, center))
-    )
+def headline_simulation(duration: float, size=(3.0, 2.4), center=(0.85, 0.6), dtype="float32"):
+    """The headline problem's Simulation (Gait 1 on SCM seed sand, float32 by default)."""
+    over = headline_overrides(duration, size, center, dtype)
+    return make_simulation(load_config("configs/sidewinding_scm.yaml", over))
 
 
 def main(argv=None):
@@ -74,11 +75,12 @@ def main(argv=None):
     ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
+    ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
     cx, cy = (float(v) for v in a.center.split(","))
-    sim = headline_simulation(a.duration, (sx, sy), (cx, cy))
+    sim = headline_simulation(a.duration, (sx, sy), (cx, cy), a.dtype)
     pset = resolve(PARAMS, sim.params.ground)
     truth = np.asarray(TRUTH, np.float64)
     t0 = time.perf_counter()
@@ -94,6 +96,7 @@ def main(argv=None):
     out = {
         **device_meta(),
         "case": "SCM seed sand, Gait 1 0.4 Hz, forward-mode LM",
+        "sim_dtype": a.dtype,
         "params": pset.names,
         "truth": dict(zip(pset.names, truth.tolist())),
         "fit": res.as_dict(),

@@ -50,9 +50,11 @@ def main(argv=None):
     ap.add_argument("--screen", type=int, default=0, help="screening-loss batch (0: skip)")
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    sim = headline_simulation(a.duration)
+    sim = headline_simulation(a.duration, dtype=a.dtype)
+    dt = jnp.float64 if a.dtype == "float64" else jnp.float32
     n_steps = sim.sim.n_steps
     if a.unroll != 1:
         scan0 = jax.lax.scan
@@ -68,7 +70,7 @@ def main(argv=None):
         sim, PARAMS, np.asarray(TRUTH), rate_hz=30.0, noise_sigma=0.002, seed=1
     )
     targets = cal._as_targets([cal.prepare_target(sim, rec)])
-    data = cal._target_data(targets, jnp.float32)
+    data = cal._target_data(targets, dt)
     _, jac, loss_only = cal._compiled(targets, pset, "yaw", cal._COMPS["xyz"], "forward")
     rng = np.random.default_rng(0)
     rows = []
@@ -77,7 +79,7 @@ def main(argv=None):
         th = np.asarray(TRUTH) * np.exp(rng.normal(0.0, 0.2, (s, len(TRUTH))))
         th[:, 1] = np.clip(th[:, 1], 0.2, 1.8)
         th[:, 3] = np.clip(th[:, 3], 10.0, 45.0)
-        return jnp.asarray(pset.to_raw(th), jnp.float32)
+        return jnp.asarray(pset.to_raw(th), dt)
 
     jobs = [("jacobian", jac, int(s)) for s in a.starts.split(",") if s]
     if a.screen:
@@ -89,7 +91,7 @@ def main(argv=None):
         t_compile = time.perf_counter() - t0
         med, ts = _timed(compiled, u, data, repeats=a.repeats)
         row = dict(
-            program=name, starts=s, unroll=a.unroll, compile_s=t_compile, run_s=med,
+            program=name, starts=s, unroll=a.unroll, dtype=a.dtype, compile_s=t_compile, run_s=med,
             runs_s=ts, step_us=1e6 * med / n_steps,
         )  # fmt: skip
         print(row, flush=True)

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Session 9, call A: what bounds the headline calibration's 4.5 s per LM iteration (#4)? One
 # Jacobian (32 starts x 5 tangents, 2 s = 2000 steps of SCM sidewinding) per variant, each in
-# its own process: default (and 8 starts, and the 256-start screening loss),
-# XLA while loops as CUDA graphs (command buffer +WHILE,+CONDITIONAL), and the same unrolled
-# into the graph. Then the 5 s gradient rollout (#5: forward and backward of 5 s, rigid, 256).
+# its own process: default (and 8 starts, and the 256-start screening loss), float64,
+# and XLA while loops as CUDA graphs (command buffer +WHILE,+CONDITIONAL).
+# Then the 5 s gradient rollout (#5: forward and backward of 5 s, rigid, 256).
 # Usage on the device: bash benchmarks/gpu_session9a.sh OUT
 set -u
 OUT=${1:-benchmarks/results}
@@ -18,7 +18,7 @@ jb() {  # name timeout flags args...
 }
 jb default 160 "" --starts 32,8 --screen 256
 jb cbwhile 140 "$CB" --starts 32,8
-jb cbunroll 100 "$CB --xla_gpu_command_buffer_unroll_loops=true" --starts 32
+jb f64 100 "" --starts 32 --dtype float64
 timeout 130 python3 -m cobrax bench --terrains rigid --batches 256 --steps 200 \
   --grad rigid --grad-batch 256 --grad-duration 5 --grad-checkpoints none \
   --out "$OUT/bench_grad_5s.json" 2>&1 | grep -v Warn | grep '^{'

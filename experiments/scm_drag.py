@@ -43,11 +43,11 @@ def main(argv=None):
     dtype = jnp.float64 if args.x64 else jnp.float32
     if args.x64:
         jax.config.update("jax_enable_x64", True)
-    extent = args.length + 2 * args.radius
-    cfg = config_from_args(args, extent=extent, bulldozing=args.bulldozing)
+    extent = args.length + 2 * args.radius  # the capsule's full length
+    cfg = config_from_args(args, bulldozing=args.bulldozing)
     travel = args.speed * args.duration
     cfg["size"] = [max(args.grid, 2 * travel + 4 * extent), max(args.grid, 2 * extent)]
-    model, params = make_scm(cfg, 1, dtype=dtype, kinds=("capsule",))
+    model, params = make_scm(cfg, 1, dtype=dtype, kinds=("capsule",), extent=extent / 2)
     d = model.spacing
     x0 = -travel / 2
     n_steps = int(round((args.settle + args.duration) / args.dt))

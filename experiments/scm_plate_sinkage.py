@@ -37,8 +37,9 @@ def main(argv=None):
     dtype = jnp.float64 if args.x64 else jnp.float32
     if args.x64:
         jax.config.update("jax_enable_x64", True)
-    cfg = config_from_args(args, extent=args.size * 1.5)
-    model, params = make_scm(cfg, 1, dtype=dtype, kinds=("box",))
+    cfg = config_from_args(args)
+    # the plate's corners are size/sqrt(2) from its centre; 0.75 size keeps a margin for tilt
+    model, params = make_scm(cfg, 1, dtype=dtype, kinds=("box",), extent=0.75 * args.size)
     d = model.spacing
     # Half a cell off the node lines (nodes at x0 + i d); x0 is a multiple of d from 0.
     xc = yc = 0.5 * d

@@ -96,16 +96,17 @@ def add_soil_args(parser, grid=1.0):
     parser.add_argument("--x64", action="store_true", help="run in float64")
 
 
-def config_from_args(args, extent, bulldozing=False):
-    """SCM config dict from the shared options; ``extent`` (m) the body's largest xy size,
-    used for the default window (footprint + 4 nodes of margin)."""
+def config_from_args(args, bulldozing=False):
+    """SCM config dict from the shared options. The window is ``--window`` or ``"auto"``: pass
+    the body's extent (largest distance of a body point from its centre, m) to ``make_scm``'s
+    ``extent`` to size it (:func:`cobrax.soil.scm.fit_window`)."""
     overrides = {}
     for item in args.set:
         if "=" not in item:
             raise SystemExit(f"--set expects NAME=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         overrides[k.strip()] = float(v)
-    window = args.window or int(extent / args.spacing) + 5
+    window = args.window or "auto"
     return {
         "soil": args.soil, "overrides": overrides, "size": [args.grid, args.grid],
         "spacing": args.spacing, "window": window, "bulldozing": {"enabled": bool(bulldozing)},
