@@ -29,6 +29,6 @@ jb() {  # name timeout flags args...
 }
 cal cal_cold 190
 cal cal_warm 120
-jb default 60 "" --repeats 2
-jb cbwhile 100 "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" --repeats 1
-jb f64 100 "" --repeats 1 --dtype float64
+jb default 90 "" --repeats 2
+jb cbwhile 90 "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" --repeats 1
+jb f64 90 "" --repeats 1 --dtype float64
