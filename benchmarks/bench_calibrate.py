@@ -65,7 +65,7 @@ def main(argv=None):
     ap.add_argument("--tol", type=float, default=1e-4, help="LM convergence tolerance (0: all)")
     ap.add_argument(
         "--stop",
-        choices=["all", "best"],
+        choices=["all", "best", "settled"],
         default="all",
         help="run-level stop rule: all starts converged, or the best one (worse basins left)",
     )

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Session 9, one call for what matters most if only one call runs (9a/9b were refused for lack
 # of machines): the headline calibration (#4: 256 starts screened to 32, 5 s, at most 12 LM
-# iterations, tol 1e-4, stop=best; now with tie_to's shorter tracing and the multi-start 2-sigma
+# iterations, tol 1e-4, stop=settled (new: the lowest loss fell < 1 chi2 unit in 3 iterations); with tie_to's shorter tracing and the multi-start 2-sigma
 # intervals) cold, then on the warm compile cache; then one 5 s Jacobian (32 starts, the LM's
 # per-iteration work) timed by benchmarks/bench_jacobian.py on the default flags (its program is
 # the calibration's: a cache hit), with XLA while loops as CUDA graphs (command buffer
@@ -16,7 +16,7 @@ cal() {  # name timeout extra...
   local name=$1 t=$2
   shift 2
   timeout "$t" python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 \
-    --steps 12 --tol 1e-4 --stop best --out "/tmp/$name" "$@" 2>&1 | grep -v Warn | tr '\r' '\n' \
+    --steps 12 --tol 1e-4 --stop settled --out "/tmp/$name" "$@" 2>&1 | grep -v Warn | tr '\r' '\n' \
     | grep -v 'it/s\]$' | tail -3
   mkdir -p "$OUT/$name"
   cp "/tmp/$name/bench_calibrate.json" "/tmp/$name/calibration.json" "$OUT/$name/" 2>/dev/null

@@ -324,3 +324,23 @@ def test_bad_recordings_rejected_and_nothing_written(problem, tmp_path):
         with pytest.raises(ValueError, match=msg):
             calibrate([(sim, str(tmp_path / "ok.tum"))], names, out_dir=str(out))
         assert not out.exists()
+
+
+def test_stop_settled_ends_at_the_noise_level(problem):
+    """stop='settled' with the per-start test off (tol 0): the run stops once the lowest loss
+    has fallen by < 1 unit of chi2 over 3 iterations, well before the budget, and the long run
+    it cut short gains less than 1 more unit of chi2 (the stop lost nothing the data can see)."""
+    sim, recording = problem
+    rec = recording(0.002, 8)
+    kw = dict(init=np.array([TRUTH, [0.4, 0.3, 0.02]]), steps=14, tol=0.0, plot=False)
+    st = _fit(sim, rec, stop="settled", **kw)
+    full = _fit(sim, rec, stop="all", **kw)
+    rs = st.report
+    assert rs["stop_reason"] == "settled" and rs["stop"]["stop"] == "settled", rs["stop"]
+    n = rs["iterations"]
+    assert 3 < n < 14 and full.report["iterations"] == 14
+    np.testing.assert_array_equal(st.history, full.history[:n])
+    dof = rs["uncertainty"]["dof"]
+    gain = (st.final_losses[st.best_start] - full.final_losses[full.best_start]) * dof
+    assert gain / st.final_losses[st.best_start] < 1.0
+    assert rs["convergence"]["best_converged"] is True

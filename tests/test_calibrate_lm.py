@@ -324,3 +324,27 @@ def test_multistart_interval_widens_by_equally_good_starts():
     ms = multistart_interval(lap, th[:1], losses[:1], 0, s2, n)
     np.testing.assert_allclose(ms["interval"], lap)
     assert not ms["widened"].any()
+
+
+def test_settled_rule_counts_chi2_units_of_the_best_loss():
+    """_settled: the running minimum over all starts' evaluated losses must fall by >= 1 unit of
+    chi2 (dof dL / L_b) within the last 3 iterations to go on; NaN rows (not yet evaluated) and
+    diverged starts do not count."""
+    from cobrax.calibrate import _settled
+
+    dof = 1000
+    lb = 1e-6
+    u = lb / dof  # one unit of chi2 in loss
+    h = np.full((8, 2), np.nan)
+    h[:, 1] = np.inf  # a diverged start
+    h[:5, 0] = [lb + 50 * u, lb + 10 * u, lb + 1.5 * u, lb + 0.9 * u, lb]
+    assert _settled(h, 3, dof) is None  # too few iterations
+    assert _settled(h, 4, dof) is None  # 50 -> 0.9 units within the last 3
+    assert _settled(h, 5, dof) is None  # 10 -> 0: 10 units
+    h[5, 0] = lb + 3 * u  # a rejected trial: the minimum stays
+    assert _settled(h, 6, dof) is None  # 1.5 units since iteration 2
+    h[6, 0] = lb - 0.2 * u
+    assert _settled(h, 7, dof) is None  # from row 3 (0.9) to -0.2: 1.1 units
+    h[6, 0] = lb - 0.05 * u
+    assert _settled(h, 7, dof) == "settled"  # 0.9 -> -0.05: 0.95 units
+    assert _settled(h, 7, dof, chi2=0.5) is None
