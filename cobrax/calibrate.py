@@ -20,7 +20,9 @@ stops a start once it meets ``tol`` (relative loss change, scaled gradient or st
 when every optimised start has converged (``stop="all"``), or with ``stop="best"`` as soon as the
 lowest-loss start has converged and every start still moving is either at least ``basin_ratio``
 times worse or within 10 % of its loss (:func:`_run_should_stop`), or after ``steps`` iterations
-(``stop_reason`` and ``iterations`` in the report). All starts run in one vmapped program, so an
+(``stop_reason`` and ``iterations`` in the report); ``stop="settled"`` adds a noise-level
+test: stop once the lowest loss has fallen by less than one unit of χ² (N ΔL / σ²) over the last
+3 iterations (:func:`_settled`). All starts run in one vmapped program, so an
 iteration costs the same however many are still moving: the ``"best"`` rule stops paying for starts
 in worse basins.
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
