@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Session 9, one call for what matters most if only one call runs (9a/9b were refused for lack
+# Session 9, one call for what matters most if only one call runs (9a was refused for lack
 # of machines): the headline calibration (#4: 256 starts screened to 32, 5 s, at most 12 LM
 # iterations, tol 1e-4, stop=settled (new: the lowest loss fell < 1 chi2 unit in 3 iterations); with tie_to's shorter tracing and the multi-start 2-sigma
 # intervals) cold, then on the warm compile cache; then one 5 s Jacobian (32 starts, the LM's
