@@ -5,8 +5,9 @@ frequencies fitted jointly) and parameters θ (P,) (:mod:`cobrax.reparam` names)
 
     r_i(θ) = √w_i · (A_i(θ) s_i(θ) − y_i)[:, comps]          (M_i, |comps|)
 
-with s_i(θ) (M_i, 3) the simulated head positions at the recording's sample times, y_i (M_i, 3)
-the recording resampled (once, on the host) onto those times and A_i(θ) the best rigid transform
+with y_i (M_i, 3) the recorded head positions inside the fitted window, as recorded, s_i(θ)
+(M_i, 3) the simulated ones at the same times (the simulation's log interpolated linearly, so the
+residuals' noise stays independent: :class:`Target`) and A_i(θ) the best rigid transform
 of the simulation into the recording's unknown start frame (:func:`cobrax.align.align_jax`, yaw
 by default), recomputed inside the loss so gradients see it. The loss is the pooled mean square
 L(θ) = Σ_i ‖r_i‖² / N, N = Σ_i M_i·|comps|.
@@ -96,7 +97,6 @@ from cobrax.recording import (
     Trajectory,
     check_quality,
     read_trajectory,
-    resample,
     synthesize,
 )
 from cobrax.reparam import describe, resolve
@@ -125,12 +125,21 @@ _N_ALIGN = {"yaw": 4, "se3": 6}
 class Target:
     """One recording prepared against one simulation (host data, built once).
 
+    The fit compares each recorded sample, as recorded, with the simulated head position at
+    its time: the simulation's log is interpolated linearly between log samples ``index`` and
+    ``index + 1`` with weight ``frac``. Interpolating the smooth simulation (not the noisy
+    recording) keeps the M residuals' noise independent, as the Gauss–Newton covariance
+    assumes: a 30 Hz recording resampled onto a 50 Hz log would give 1.65× as many residuals
+    as independent measurements, correlated and with their variance shrunk by the averaging
+    (σ² estimated ~0.6× too small), and intervals ~1.6× too narrow.
+
     Attributes:
         simulation: the :class:`~cobrax.simulate.Simulation` (its config carries this target's
             overrides, e.g. another gait frequency).
-        index: (M,) int indices into the simulation's log samples that are fitted.
-        t: (M,) their simulation times [s].
-        rec_xyz: (M, 3) recorded head positions resampled at ``t + time_offset`` [m].
+        index: (M,) int log-sample indices left of each fitted recorded sample.
+        t: (M,) the fitted samples' simulation times [s] (recording time − ``time_offset``).
+        rec_xyz: (M, 3) recorded head positions of those samples [m] (not resampled).
+        frac: (M,) interpolation weights in [0, 1]: t = (index + frac) · log interval.
         weight: residual weight w (the block is scaled by √w).
         source: the recording's file or label.  time_offset: recording time − sim time [s].
         quality: the quality check's metrics.
@@ -140,6 +149,7 @@ class Target:
     index: np.ndarray
     t: np.ndarray
     rec_xyz: np.ndarray
+    frac: np.ndarray
     weight: float = 1.0
     source: str = "<array>"
     time_offset: float = 0.0
@@ -164,7 +174,10 @@ def prepare_target(
     weight: float = 1.0,
     min_samples: int = 5,
 ) -> Target:
-    """Validate a recording and resample it onto the simulation's log times (host, float64).
+    """Validate a recording and place its samples on the simulation's log (host, float64).
+
+    Every recorded sample inside the fitted window is fitted as recorded, against the
+    simulated log interpolated at its time (:class:`Target`).
 
     Args:
         simulation: built with :func:`cobrax.simulate.make_simulation`.
@@ -196,26 +209,29 @@ def prepare_target(
         rep.raise_if_bad()
         qmetrics = rep.metrics
     t_sim = sample_times(simulation)
+    if t_sim.size < 2:
+        raise ValueError("the simulation logs fewer than 2 samples: nothing to fit against")
     g = simulation.cfg.gait
     lo = (g.t_settle if not g.csv else 0.0) if t_start is None else float(t_start)
     hi = t_sim[-1] if t_end is None else float(t_end)
     eps = 1e-9
-    keep = (
-        (t_sim >= lo - eps)
-        & (t_sim <= hi + eps)
-        & (t_sim + time_offset >= rec.t[0] - eps)
-        & (t_sim + time_offset <= rec.t[-1] + eps)
-    )
-    index = np.flatnonzero(keep)
-    if index.size < min_samples:
+    ts = np.asarray(rec.t, np.float64) - time_offset  # the samples' simulation times
+    keep = (ts >= max(lo, 0.0) - eps) & (ts <= min(hi, t_sim[-1]) + eps)
+    n_fit = int(np.count_nonzero(keep))
+    if n_fit < min_samples:
         raise RecordingError(
-            f"{rec.source}: only {index.size} simulated samples in [{lo:g}, {hi:g}] s fall inside "
-            f"the recording [{rec.t[0]:.6g}, {rec.t[-1]:.6g}] s (time offset {time_offset:g} s); "
-            f"at least {min_samples} are needed"
+            f"{rec.source}: only {n_fit} recorded samples fall inside the simulated window "
+            f"[{lo:g}, {hi:g}] s (recording [{rec.t[0]:.6g}, {rec.t[-1]:.6g}] s, time offset "
+            f"{time_offset:g} s, simulation [0, {t_sim[-1]:.6g}] s); at least {min_samples} are "
+            "needed"
         )
-    y = resample(rec, t_sim[index] + time_offset, tol=1e-6).pos
+    ts = np.clip(ts[keep], 0.0, t_sim[-1])
+    pos = ts / (t_sim[1] - t_sim[0])
+    index = np.clip(np.floor(pos + 1e-9).astype(np.int64), 0, t_sim.size - 2)
+    frac = np.clip(pos - index, 0.0, 1.0)
+    y = np.asarray(rec.pos, np.float64)[keep]
     return Target(
-        simulation, index, t_sim[index], y, float(weight), rec.source, float(time_offset), qmetrics
+        simulation, index, ts, y, frac, float(weight), rec.source, float(time_offset), qmetrics
     )
 
 
@@ -314,14 +330,15 @@ def _ground_flags(simulation: Simulation, final) -> jax.Array:
 
 def _residual_aux(u, data, statics):
     """((N,) stacked residual, (T,) ground flags) for raw parameters u (P,). ``data``:
-    per-target (base SimParams, index (M,), rec_xyz (M, 3), sqrt weight) pytree."""
+    per-target (base SimParams, index (M,), frac (M,), rec_xyz (M, 3), sqrt weight) pytree."""
     sims, pset, mode, comps, ck = statics
     theta = pset.to_physical(u)
     blocks, flags = [], []
-    for simulation, (base, index, y, sw) in zip(sims, data):
+    for simulation, (base, index, frac, y, sw) in zip(sims, data):
         params = base._replace(ground=pset.apply(base.ground, theta))
         s, final = head_positions(simulation, params, checkpoint=ck, return_final=True)
-        s = s[index]
+        f = frac.astype(s.dtype)[:, None]
+        s = s[index] * (1.0 - f) + s[index + 1] * f  # the log at the recorded times
         y = y.astype(s.dtype)
         _, _, aligned, _ = align_jax(s, y, None, mode)
         blocks.append(((aligned - y)[:, comps] * sw).ravel())
@@ -387,6 +404,7 @@ def _target_data(targets, dtype):
         (
             t.simulation.params,
             jnp.asarray(t.index),
+            jnp.asarray(t.frac, dtype),
             jnp.asarray(t.rec_xyz, dtype),
             jnp.asarray(math.sqrt(t.weight), dtype),
         )
@@ -843,6 +861,7 @@ class CalibrationResult:
 def _rec_digest(t: Target) -> str:
     h = hashlib.sha256(np.ascontiguousarray(t.rec_xyz).tobytes())
     h.update(np.ascontiguousarray(t.index).tobytes())
+    h.update(np.ascontiguousarray(t.frac).tobytes())
     return h.hexdigest()[:16]
 
 

@@ -280,7 +280,7 @@ def test_stop_rule_arguments_rejected_before_any_work(problem, tmp_path):
     out = tmp_path / "out"
     missing = [(sim, str(tmp_path / "missing.tum"))]
     for bad in ("first", "ALL", None, 1):
-        with pytest.raises(ValueError, match=r"stop must be one of \['all', 'best'\]"):
+        with pytest.raises(ValueError, match=r"stop must be one of \['all', 'best', 'settled'\]"):
             calibrate(missing, NAMES, stop=bad, out_dir=str(out), progress=False)
     for bad in (1.0, 0.5, -2.0, float("nan"), float("inf"), "2", True, None):
         with pytest.raises(ValueError, match="basin_ratio must be a finite number > 1"):
