@@ -21,8 +21,10 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+import cobrax.calibrate as cal  # noqa: E402
 from cobrax.bench import device_meta  # noqa: E402
 from cobrax.calibrate import calibrate, prepare_target, synthetic_recording  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
@@ -87,12 +89,21 @@ def main(argv=None):
     rec = synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=a.noise, seed=1)
     t_truth = time.perf_counter() - t0
     t0 = time.perf_counter()
+    target = prepare_target(sim, rec)
     res = calibrate(
-        [prepare_target(sim, rec)], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
+        [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
         tol=a.tol, stop=a.stop, optimizer="lm",
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
     wall = time.perf_counter() - t0
+    # the loss at the hidden truth, by the screening program (same shapes: no new compile):
+    # below the fit's, the optimiser missed it; above, the data prefer the fit
+    _, _, loss_only = cal._compiled([target], pset, "yaw", cal._COMPS["xyz"], "forward")
+    dtype = jnp.float64 if a.dtype == "float64" else jnp.float32
+    u_truth = jnp.asarray(np.tile(pset.to_raw(truth[None]), (a.starts, 1)), dtype)
+    loss_truth = float(np.asarray(loss_only(u_truth, cal._target_data([target], dtype)))[0])
+    dof = res.report["uncertainty"]["dof"]
+    best_loss = float(res.report["best_loss"])
     out = {
         **device_meta(),
         "case": "SCM seed sand, Gait 1 0.4 Hz, forward-mode LM",
@@ -117,6 +128,11 @@ def main(argv=None):
         "calibrate_wall_s": wall,
         "calibrate_reported_wall_s": res.wall_time_s,
         "best_rmse_m": res.report.get("best_rmse_m"),
+        "loss_at_truth": loss_truth,
+        "delta_chi2_truth_minus_fit": (loss_truth - best_loss) * dof / best_loss,
+        "truth_inside_2sigma": {
+            n: bool(lo <= tv <= hi) for n, tv, (lo, hi) in zip(pset.names, truth, res.interval)
+        },
         "loss_first_last": [float(np.min(res.history[0])), float(np.min(res.history[-1]))],
         "convergence": res.report.get("convergence"),
         "timing": res.report["settings"].get("timing"),
@@ -124,6 +140,7 @@ def main(argv=None):
     write_json(os.path.join(a.out, "bench_calibrate.json"), out)
     print({k: out[k] for k in ("device", "starts", "keep", "calibrate_wall_s", "fit", "rel_error")})
     print("convergence:", out["convergence"], "timing:", out["timing"])
+    print("truth:", {k: out[k] for k in ("delta_chi2_truth_minus_fit", "truth_inside_2sigma")})
 
 
 if __name__ == "__main__":
