@@ -18,6 +18,7 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -28,6 +29,7 @@ from cobrax.calibrate import (
     head_positions,
     identifiability,
     prepare_target,
+    sample_times,
 )
 from cobrax.config import load_config
 from cobrax.recording import RecordingError, Trajectory, synthesize, write_tum
@@ -344,3 +346,36 @@ def test_stop_settled_ends_at_the_noise_level(problem):
     gain = (st.final_losses[st.best_start] - full.final_losses[full.best_start]) * dof
     assert gain / st.final_losses[st.best_start] < 1.0
     assert rs["convergence"]["best_converged"] is True
+
+
+def test_target_fits_each_recorded_sample_at_its_own_time(problem):
+    """A 30 Hz recording against the 50 Hz log: every recorded sample inside the window is kept
+    as recorded (no resampling of the noisy data) and placed on the log by (index, frac) with
+    t = (index + frac)·Δ; the residual interpolates the simulated log there, so a recording of
+    the log's own linear interpolant fits the truth to rounding."""
+    import cobrax.calibrate as cal
+
+    sim, _ = problem
+    t_log = sample_times(sim)
+    pset = resolve(NAMES, sim.params.ground)
+    p = sim.params._replace(ground=pset.apply(sim.params.ground, TRUTH))
+    head = np.asarray(jax.jit(lambda q: head_positions(sim, q))(p))
+    tr = np.arange(0.013, t_log[-1], 1.0 / 30.0)
+    pos = np.stack([np.interp(tr, t_log, head[:, k]) for k in range(3)], 1)
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (tr.size, 1))
+    rec = Trajectory(tr, pos, quat)
+    tg = prepare_target(sim, rec, quality=False, time_offset=0.01)
+    keep = (tr - 0.01 >= sim.cfg.gait.t_settle - 1e-9) & (tr - 0.01 <= t_log[-1])
+    np.testing.assert_array_equal(tg.rec_xyz, pos[keep])
+    np.testing.assert_allclose(tg.t, tr[keep] - 0.01, atol=1e-12)
+    np.testing.assert_allclose((tg.index + tg.frac) * (t_log[1] - t_log[0]), tg.t, atol=1e-12)
+    assert np.all((tg.frac >= 0) & (tg.frac <= 1)) and tg.index.max() <= t_log.size - 2
+    # the residual at the truth (no offset): rounding only
+    tg = prepare_target(sim, rec, quality=False)
+    statics = ((sim,), pset, "yaw", cal._COMPS["xyz"], None)
+    data = cal._target_data([tg], jnp.float64)
+    r = np.asarray(cal._residual(jnp.asarray(pset.to_raw(TRUTH)), data, statics))
+    assert r.shape == (3 * tg.index.size,) and np.max(np.abs(r)) < 1e-9, np.max(np.abs(r))
+    # too few recorded samples inside the window: a clear error naming the count
+    with pytest.raises(RecordingError, match="only 2 recorded samples"):
+        prepare_target(sim, Trajectory(tr[-2:], pos[-2:], quat[-2:]), quality=False)
