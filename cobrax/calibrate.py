@@ -644,7 +644,8 @@ def _settled(history, n_done: int, dof: int, window: int = SETTLE_WINDOW,
     unit means the best fit moved by less than 1σ of any one parameter combination's profile
     (the data cannot tell the points apart), so more iterations spend time on changes inside
     the reported intervals. Measured on the headline fit (H100, session 8, 32 starts, 743
-    residuals, 2 mm noise): the best loss fell 2.63 → 2.48e-6 m² and then by Δχ² < 1 over
+    residuals of the 30 Hz recording then resampled onto the 50 Hz log, 2 mm noise; now 450
+    fitted as recorded): the best loss fell 2.63 → 2.48e-6 m² and then by Δχ² < 1 over
     iterations 5-8 (run A) and 2-11 (run B). Noise-free fits (L_b → rounding) keep falling by
     many units per iteration and do not stop by it. Pure, host-side (numpy)."""
     if n_done <= window:
@@ -786,8 +787,9 @@ def multistart_interval(
     likelihood's 2σ interval of j. The Laplace interval, from the curvature at the best point,
     misses such points where the valley of good fits is curved or has several minima (measured:
     two H100 runs of the headline fit ended at φ 24.9 ± 1.0° and 33.4 ± 1.0° with Δχ² 0.8
-    between their losses). Returned interval per parameter: the hull of the Laplace interval and
-    every such start's value; a lower bound of the profile interval, tighter with more starts.
+    between their losses, before :class:`Target` fitted samples as recorded). Returned
+    interval per parameter: the hull of the Laplace interval and every such start's value; a
+    lower bound of the profile interval, tighter with more starts.
 
     Args:
         interval: (P, 2) Laplace 2σ intervals at the best.  theta_starts: (S, P) every start's
