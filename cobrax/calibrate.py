@@ -23,9 +23,9 @@ lowest-loss start has converged and every start still moving is either at least 
 times worse or within 10 % of its loss (:func:`_run_should_stop`), or after ``steps`` iterations
 (``stop_reason`` and ``iterations`` in the report); ``stop="settled"`` adds a noise-level
 test: stop once the lowest loss has fallen by less than one unit of χ² (N ΔL / σ²) over the last
-3 iterations (:func:`_settled`). All starts run in one vmapped program, so an
-iteration costs the same however many are still moving: the ``"best"`` rule stops paying for starts
-in worse basins.
+3 iterations and the best start's next step predicts less than that too (:func:`_settled`).
+All starts run in one vmapped program, so an iteration costs the same however many are still
+moving: the ``"best"`` rule stops paying for starts in worse basins.
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
 and one jitted optax update per iteration. Gradients:
 
@@ -632,10 +632,15 @@ def _run_should_stop(
     return "best_converged"
 
 
-def _settled(history, n_done: int, dof: int, window: int = SETTLE_WINDOW,
-             chi2: float = SETTLE_CHI2) -> str | None:  # fmt: skip
+def _settled(history, n_done: int, dof: int, pred_best: float | None = None,
+             window: int = SETTLE_WINDOW, chi2: float = SETTLE_CHI2) -> str | None:  # fmt: skip
     """The ``stop="settled"`` test: ``"settled"`` when the lowest loss evaluated so far has
-    fallen by less than ``chi2`` units of χ² over the last ``window`` iterations, else None.
+    fallen by less than ``chi2`` units of χ² over the last ``window`` iterations and the
+    Gauss–Newton model no longer promises that much either (``pred_best``: the predicted loss
+    reduction of the best start's pending step, ``LMState.pred``; None skips that test), else
+    None. Without the second test a run of rejected trials looks settled: measured on the
+    float64 CPU analog, three rejections after iteration 1 stopped it 29 χ² units above the
+    truth's loss.
 
     ``history`` (steps, S): the loss of every start at each evaluation (NaN = not yet); with LM
     an accepted point is the lowest loss its start has seen, so the running minimum over
@@ -655,6 +660,8 @@ def _settled(history, n_done: int, dof: int, window: int = SETTLE_WINDOW,
     run = np.minimum.accumulate(h.min(1))
     lb, old = float(run[-1]), float(run[-1 - window])
     if not (math.isfinite(lb) and lb > 0 and math.isfinite(old)):
+        return None
+    if pred_best is not None and not (float(pred_best) * dof / lb < chi2):
         return None
     return "settled" if (old - lb) * dof / lb < chi2 else None
 
@@ -961,7 +968,8 @@ def calibrate(
             as with ``"all"`` unless a worse start would later have overtaken it. The optax
             optimizers have no per-start convergence: ``"best"`` is a ValueError there.
             ``"settled"``: ``"best"``'s rules, and also stop when the lowest loss has fallen by
-            less than one unit of χ² (N ΔL / σ²) over the last 3 iterations (:func:`_settled`;
+            less than one unit of χ² (N ΔL / σ²) over the last 3 iterations and the best start's
+            next step predicts less than that too (:func:`_settled`;
             ``"settled"``): the fit is converged at the noise level, its remaining moves inside
             the reported intervals. Starts then end at their accepted points.
         basin_ratio: the factor of ``stop="best"`` (a finite number > 1; on the mean-square
@@ -1132,7 +1140,9 @@ def calibrate(
         rule = "best" if stop == "settled" else stop
         why = _run_should_stop(st.opt_state.conv, st.opt_state.L, rule, basin_ratio)
         if why is None and stop == "settled":
-            why = _settled(st.history, int(st.step), dof)
+            L = np.asarray(st.opt_state.L, np.float64)
+            b = int(np.argmin(np.where(np.isfinite(L), L, np.inf)))
+            why = _settled(st.history, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
         return why
 
     it = done0

@@ -188,8 +188,9 @@ def add_parsers(subparsers) -> None:
         "basins; every start costs the same per iteration) or within 10%% of it (confirming "
         "it), so a moving start in between is waited for; a slow start that would have ended "
         "lower is missed. settled: best's rules, and also stop when the lowest loss has "
-        "fallen by less than 1 unit of chi2 (N dL / sigma2) over the last 3 iterations (a fit "
-        "converged at the noise level). Recorded for --resume",
+        "fallen by less than 1 unit of chi2 (N dL / sigma2) over the last 3 iterations and the "
+        "best start's next step predicts less (a fit converged at the noise level). Recorded "
+        "for --resume",
     )
     c.add_argument(
         "--basin-ratio",

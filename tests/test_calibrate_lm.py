@@ -348,3 +348,6 @@ def test_settled_rule_counts_chi2_units_of_the_best_loss():
     h[6, 0] = lb - 0.05 * u
     assert _settled(h, 7, dof) == "settled"  # 0.9 -> -0.05: 0.95 units
     assert _settled(h, 7, dof, chi2=0.5) is None
+    # the model still promises >= 1 unit (a run of rejected trials, not a plateau): go on
+    assert _settled(h, 7, dof, pred_best=1.5 * u) is None
+    assert _settled(h, 7, dof, pred_best=0.5 * u) == "settled"
