@@ -28,19 +28,9 @@ import numpy as np  # noqa: E402
 from bench_calibrate import PARAMS, TRUTH, headline_simulation  # noqa: E402
 
 import cobrax.calibrate as cal  # noqa: E402
-from cobrax.bench import device_meta  # noqa: E402
+from cobrax.bench import device_meta, time_call  # noqa: E402
 from cobrax.io import write_json  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
-
-
-def _timed(fn, *args, repeats: int):
-    jax.block_until_ready(fn(*args))  # first call after compile: loads, allocates
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), ts
 
 
 def main(argv=None):
@@ -89,10 +79,10 @@ def main(argv=None):
         t0 = time.perf_counter()
         compiled = fn.lower(u, data).compile()
         t_compile = time.perf_counter() - t0
-        med, ts = _timed(compiled, u, data, repeats=a.repeats)
+        first, med = time_call(compiled, (u, data), a.repeats)
         row = dict(
             program=name, starts=s, unroll=a.unroll, dtype=a.dtype, compile_s=t_compile, run_s=med,
-            runs_s=ts, step_us=1e6 * med / n_steps,
+            first_call_s=first, step_us=1e6 * med / n_steps,
         )  # fmt: skip
         print(row, flush=True)
         rows.append(row)
