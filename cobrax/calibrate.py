@@ -690,6 +690,11 @@ def _make_update(opt):
 # ----------------------------------------------------------------------------- uncertainty
 
 
+def residual_dof(n_resid: int, n_params: int, n_nuisance: int = 0) -> int:
+    """Degrees of freedom of the residual variance σ² = ‖r‖² / dof (at least 1)."""
+    return max(n_resid - n_params - n_nuisance, 1)
+
+
 def identifiability(
     J,
     r,
@@ -723,7 +728,7 @@ def identifiability(
     if not (np.isfinite(J).all() and np.isfinite(r).all()):
         raise FloatingPointError("non-finite residual or Jacobian at the optimum (diverged?)")
     n, p = J.shape
-    dof = max(n - p - n_nuisance, 1)
+    dof = residual_dof(n, p, n_nuisance)
     s2 = float(r @ r / dof)
     lam, V = np.linalg.eigh(J.T @ J)
     lam = np.maximum(lam, 0.0)
@@ -1132,7 +1137,7 @@ def calibrate(
     last = None  # (u, r, J, flags) of the last LM evaluation
 
     n_resid = sum(t.index.size for t in targets) * len(_COMPS[components])
-    dof = max(n_resid - len(pset.names) - _N_ALIGN[align_mode] * len(targets), 1)
+    dof = residual_dof(n_resid, len(pset.names), _N_ALIGN[align_mode] * len(targets))
 
     def run_stop(st):  # the stop rule's reason, or None to go on (optax: never early)
         if update is not None:
