@@ -32,11 +32,11 @@ def x64():
 # processing time first) lets the two workers finish together instead of one idling while the
 # other runs a heavy file last. Files not listed are light and go last, in name order.
 FILE_SECONDS = {
-    "test_gradients.py": 145,
-    "test_notebooks.py": 128,
-    "test_calibrate.py": 88,
+    "test_gradients.py": 110,
+    "test_notebooks.py": 121,
+    "test_calibrate.py": 130,
     "test_brax_env.py": 72,
-    "test_dem_physics.py": 70,
+    "test_dem_physics.py": 100,
     "test_seed_findings.py": 60,
     "test_rollout_modes.py": 60,
     "test_sweep.py": 46,

@@ -68,6 +68,7 @@ def problem():
         # at the log rate, on the log times, in a random start frame
         return synthesize(t, head, quat, rate_hz=50.0, noise_sigma=noise, seed=seed)
 
+    recording.head = head  # the truth's simulated head positions on the log times
     yield sim, recording
     jax.config.update("jax_enable_x64", old)
 
@@ -355,11 +356,10 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     the log's own linear interpolant fits the truth to rounding."""
     import cobrax.calibrate as cal
 
-    sim, _ = problem
+    sim, recording = problem
     t_log = sample_times(sim)
     pset = resolve(NAMES, sim.params.ground)
-    p = sim.params._replace(ground=pset.apply(sim.params.ground, TRUTH))
-    head = np.asarray(jax.jit(lambda q: head_positions(sim, q))(p))
+    head = recording.head
     tr = np.arange(0.013, t_log[-1], 1.0 / 30.0)
     pos = np.stack([np.interp(tr, t_log, head[:, k]) for k in range(3)], 1)
     quat = np.tile([1.0, 0.0, 0.0, 0.0], (tr.size, 1))
