@@ -78,6 +78,13 @@ CASES = {
     # half-size grains (wheel R / grain d = 10), h halved (h ∝ r), 4.4 grains deep
     "fine_x22": {**_FINE, "x0": 0.22},
     "fine_x28": {**_FINE, "x0": 0.28},
+    # the closed ring of 12 straight links (circumradius 0.20 m) instead of the smooth wheel
+    "ring12": {"sides": 12},
+    "ring12_x20": {"sides": 12, "x0": 0.20},
+    "ring12_x30": {"sides": 12, "x0": 0.30},
+    "ring12_pinned": {"sides": 12, "pin": "all"},
+    "ring12_deep6.5_x30_1s": {**_DEEP, "fill_height": 0.42, "x0": 0.30, "drive": 1.0, "sides": 12},
+    "ring12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12},
 }
 
 
@@ -92,6 +99,7 @@ def case_config(over: dict, cache: str) -> dict:
     s.update(dt=over.get("dt", 2.5e-4), rebuild_every=over.get("rebuild_every", 20))
     s["skin"] = over.get("skin", s["skin"])
     cfg["wheel"]["x0"] = over.get("x0", 0.25)
+    cfg["wheel"]["sides"] = over.get("sides", 0)
     cfg["grains"] = {"scale": over.get("scale", 0.02)}
     if "E" in over:
         cfg["materials"]["terrain"]["E"] = over["E"]

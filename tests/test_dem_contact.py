@@ -268,3 +268,64 @@ def test_reduce_forms_give_the_same_step():
         np.testing.assert_allclose(np.asarray(db), np.asarray(da), rtol=1e-7, atol=1e-20)
     with pytest.raises(ValueError, match="reduce 'matmul'"):
         sim._clump_sums([(jnp.ones((3, 3, 1)),) * 3], 1, 3, "matmul")  # (3, Ns, M)
+
+
+def _polygon_reference(pts, radius, width, sides, angle):
+    """Brute force: 2D distance to the nearest of the polygon's edges (vertices at circumradius
+    ``radius``, body angles (2k+1)π/N, turned by ``angle`` about +y: world angle = body − angle),
+    inside/outside by winding, combined with the side faces as the SDF's contract says."""
+    from matplotlib.path import Path
+
+    an = math.pi / sides
+    V = np.array([[radius * math.cos((2 * k + 1) * an - angle),
+                   radius * math.sin((2 * k + 1) * an - angle)] for k in range(sides)])  # fmt: skip
+    q = pts[:, [0, 2]]
+    best = np.full(len(q), np.inf)
+    for k in range(sides):
+        a, b = V[k], V[(k + 1) % sides]
+        t = np.clip(((q - a) @ (b - a)) / ((b - a) @ (b - a)), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(q - (a + t[:, None] * (b - a)), axis=1))
+    inside = Path(V).contains_points(q)
+    dr = np.where(inside, -best, best)
+    dy = np.abs(pts[:, 1]) - 0.5 * width
+    edge = (dr > 0) & (dy > 0)
+    return np.where(edge, np.hypot(dr, dy), np.maximum(dr, dy))
+
+
+@pytest.mark.parametrize("sides", [0, 5, 12])
+def test_wheel_sdf_matches_brute_force_geometry(sides):
+    """The smooth wheel (sides 0) and the ring of N straight links: signed distance equal to
+    brute-force geometry (float64), normal equal to the distance's gradient, and a ring of
+    many sides tends to the cylinder."""
+    from cobrax.dem.wheel import cylinder_sdf, polygon_ring_sdf
+
+    R, w, ang = 0.2, 0.12, 0.3
+    rng = np.random.default_rng(sides)
+    pts = rng.uniform(-0.3, 0.3, (1500, 3))
+    pts[:, 1] = rng.uniform(-0.1, 0.1, len(pts))
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        if sides:
+            f = lambda p: polygon_ring_sdf(p, jnp.zeros(3), R, w, sides, ang)  # noqa: E731
+            ref = _polygon_reference(pts, R, w, sides, ang)
+        else:
+            f = lambda p: cylinder_sdf(p, jnp.zeros(3), R, w)  # noqa: E731
+            dr = np.hypot(pts[:, 0], pts[:, 2]) - R
+            dy = np.abs(pts[:, 1]) - 0.5 * w
+            ref = np.where((dr > 0) & (dy > 0), np.hypot(dr, dy), np.maximum(dr, dy))
+        d, n = (np.asarray(a) for a in f(jnp.asarray(pts)))
+        np.testing.assert_allclose(d, ref, atol=1e-12)
+        eps = 1e-7
+        grad = np.stack(
+            [(np.asarray(f(jnp.asarray(pts + eps * np.eye(3)[k]))[0]) - d) / eps for k in range(3)],
+            1,
+        )
+        err = np.linalg.norm(grad - n, axis=1)
+        assert np.percentile(err, 99) < 1e-5, np.percentile(err, 99)
+        if sides:
+            many, _ = polygon_ring_sdf(jnp.asarray(pts), jnp.zeros(3), R, w, 2000, ang)
+            cyl, _ = cylinder_sdf(jnp.asarray(pts), jnp.zeros(3), R, w)
+            np.testing.assert_allclose(np.asarray(many), np.asarray(cyl), atol=1e-6)
+    finally:
+        jax.config.update("jax_enable_x64", old)

@@ -57,6 +57,7 @@ DEFAULTS: dict = {
         "omega": float(np.pi / 4),
         "x0": 0.6,
         "drop_height": 0.005,
+        "sides": 0,
     },
     "bed": {
         "fill_height": 0.55,
@@ -135,6 +136,9 @@ def validate_config(cfg: dict) -> dict:
                 raise ValueError(f"{sec}.{k} must be a positive number (got {v!r})")
     if out["wheel"]["omega"] < 0:
         raise ValueError("wheel.omega must be >= 0")
+    n = out["wheel"]["sides"]
+    if not (isinstance(n, int) and not isinstance(n, bool) and (n == 0 or n >= 3)):
+        raise ValueError(f"wheel.sides must be 0 (smooth cylinder) or an integer >= 3 (got {n!r})")
     for sec, key in (
         ("simulation", "skin"),
         ("bed", "settle_skin"),
@@ -248,7 +252,7 @@ def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
         skin=skin,
         rebuild_every=N,
         wheel=True,
-    )
+    ).replace(wheel_sides=int(w["sides"]))
     mat = make_materials(cfg["materials"], cfg["pairs"], dtype)
     params = sim.make_params(
         tmpl,

@@ -91,3 +91,45 @@ def cylinder_sdf(p, center, radius, width):
     dist = jnp.where(edge, e_d, jnp.where(rim, dr, dy))
     normal = jnp.where(edge[..., None], ev / e_d[..., None], jnp.where(rim[..., None], e_r, n_side))
     return dist, normal
+
+
+def polygon_ring_sdf(p, center, radius, width, sides: int, angle):
+    """Signed distance and outward normal, as :func:`cylinder_sdf`, for a regular prism of
+    ``sides`` faces (circumradius ``radius``, axle along y) turned by ``angle`` about +y: the
+    closed ring of ``sides`` straight links rather than the smooth wheel. The 2D part is the exact
+    regular-polygon distance (folded into one face's half-sector, nearest point on the face
+    segment), combined with the side faces as the cylinder's rim is."""
+    a = jnp.asarray(AXLE, p.dtype)
+    rel = p - center
+    yl = rel[..., 1]
+    x, z = rel[..., 0], rel[..., 2]
+    an = jnp.pi / sides
+    # body-frame polar angle: R_y(angle) maps body to world, a body direction at polar angle psi
+    # (psi = atan2(z, x)) appears at psi - angle in the world
+    psi = jnp.arctan2(z, x) + angle
+    rho = jnp.sqrt(x * x + z * z)
+    bn = jnp.mod(psi + an, 2.0 * an) - an  # in [-an, an): angle from the nearest face's normal
+    c = psi - bn  # that face normal's body angle
+    s = jnp.where(bn >= 0.0, 1.0, -1.0).astype(p.dtype)
+    qx = rho * jnp.cos(bn) - radius * jnp.cos(an)
+    qy = rho * jnp.abs(jnp.sin(bn)) - radius * jnp.sin(an)
+    qy = qy - jnp.clip(qy, -radius * jnp.sin(an), 0.0)
+    qn = jnp.sqrt(qx * qx + qy * qy)
+    sgn = jnp.where(qx >= 0.0, 1.0, -1.0).astype(p.dtype)
+    dr = qn * sgn
+    safe = jnp.where(qn > 0.0, qn, 1.0)
+    nfx = jnp.where(qn > 0.0, qx * sgn / safe, 1.0)
+    nfy = jnp.where(qn > 0.0, s * qy * sgn / safe, 0.0)
+    w = c - angle  # world angle of the face normal
+    cw, sw = jnp.cos(w), jnp.sin(w)
+    e_r = jnp.stack([cw * nfx - sw * nfy, jnp.zeros_like(nfx), sw * nfx + cw * nfy], -1)
+    sy = jnp.where(yl >= 0.0, 1.0, -1.0).astype(p.dtype)
+    n_side = sy[..., None] * a
+    dy = jnp.abs(yl) - 0.5 * width
+    edge = (dr > 0.0) & (dy > 0.0)
+    ev = dr[..., None] * e_r + dy[..., None] * n_side
+    e_d = jnp.sqrt(jnp.where(edge, dr * dr + dy * dy, 1.0))
+    rim = dr >= dy
+    dist = jnp.where(edge, e_d, jnp.where(rim, dr, dy))
+    normal = jnp.where(edge[..., None], ev / e_d[..., None], jnp.where(rim[..., None], e_r, n_side))
+    return dist, normal
