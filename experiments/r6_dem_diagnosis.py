@@ -49,8 +49,8 @@ from cobrax.dem.wheel import wheel_state  # noqa: E402
 FRAME = 0.05  # s
 OMEGA_R = math.pi / 4 * 0.2
 _DEEP = {"length": 1.2, "settle_time": 3.0, "drop": 0.5, "drive": 2.0}
-_FINE = {"scale": 0.01, "dt": 1.25e-4, "skin": 0.004, "settle_skin": 0.006, "length": 0.8,
-         "width": 0.22, "fill_height": 0.115, "drop": 0.5, "drive": 1.0}  # fmt: skip
+_FINE = {"scale": 0.01, "dt": 1.25e-4, "settle_dt": 1.25e-4, "skin": 0.004, "settle_skin": 0.006,
+         "length": 0.8, "width": 0.22, "fill_height": 0.115, "drop": 0.5, "drive": 1.0}  # fmt: skip
 CASES = {
     # the test bed (0.8 x 0.24 m, 2.35 grains deep, 233 clumps): x0 varied, drop 0.3 s, drive 1 s
     "small": {"x0": 0.25},
