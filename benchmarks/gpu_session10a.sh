@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Session 10, one call of ~540 s: gpu_session9c.sh's headline calibration (cold, warm) and float64
-# Jacobian, with the 5 s value-and-gradient cost (rigid, batch 256) in place of the
-# command-buffer and default Jacobian timings. What 9c said:
+# Session 10, one call of ~540 s: gpu_session9c.sh's headline calibration (cold, warm), the 5 s
+# value-and-gradient cost (rigid, batch 256), and the Jacobian with XLA while loops as CUDA graphs
+# (no default-flag Jacobian: the calibration's per-iteration times are its baseline). What 9c said:
 # of machines): the headline calibration (#4: 256 starts screened to 32, 5 s, at most 12 LM
 # iterations, tol 1e-4, stop=settled (new: the lowest loss fell < 1 chi2 unit in 3 iterations); with tie_to's shorter tracing and the multi-start 2-sigma
 # intervals) cold, then on the warm compile cache; then one 5 s Jacobian (32 starts, the LM's
@@ -34,4 +34,4 @@ cal cal_warm 120
 timeout 130 python3 -m cobrax bench --terrains rigid --batches 256 --steps 200 \
   --grad rigid --grad-batch 256 --grad-duration 5 --grad-checkpoints none \
   --out "$OUT/bench_grad_5s.json" 2>&1 | grep -v Warn | grep '^{'
-jb f64 90 "" --repeats 1 --dtype float64
+jb cbwhile 90 "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" --repeats 2
