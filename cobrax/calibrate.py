@@ -879,6 +879,14 @@ def _rec_digest(t: Target) -> str:
     return h.hexdigest()[:16]
 
 
+def _take_rows(rows, new, old):
+    """Per start (leading axis): ``new``'s entries where ``rows``, ``old``'s elsewhere."""
+    rows = jnp.asarray(rows)
+    return jax.tree.map(
+        lambda a, b: jnp.where(rows.reshape(rows.shape + (1,) * (a.ndim - 1)), a, b), new, old
+    )
+
+
 def _run_config(targets, pset, settings) -> dict:
     return dict(
         params=describe(pset),
@@ -1135,6 +1143,9 @@ def calibrate(
         bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
     t_iter = []
     last = None  # (u, r, J, flags) of the last LM evaluation
+    # (r, J, flags) at each start's accepted point and whether this process evaluated it there:
+    # the final report then needs no second evaluation of points it has already seen
+    acc, known = None, np.zeros(keep, bool)
 
     n_resid = sum(t.index.size for t in targets) * len(_COMPS[components])
     dof = residual_dof(n_resid, len(pset.names), _N_ALIGN[align_mode] * len(targets))
@@ -1160,6 +1171,9 @@ def calibrate(
             r, J, fl = jac(u_eval, data)
             state = _lm_update(state, r, J, tol)
             last = (u_eval, r, J, fl)
+            took = np.all(np.asarray(state.opt_state.u) == np.asarray(u_eval), axis=1)
+            acc = last[1:] if acc is None else _take_rows(took, last[1:], acc)
+            known |= took
         else:
             loss, g = loss_grad(state.u, data)
             state = update(state, loss, g)
@@ -1182,8 +1196,9 @@ def calibrate(
         return None
     n_done = int(state.step)
 
-    # final evaluation of every start (one call of the compiled Jacobian function, none where
-    # the last iteration already evaluated these points: every start converged on acceptance)
+    # final evaluation of every start: one call of the compiled Jacobian function, none where
+    # every final point was evaluated already (by the last iteration, or where each start
+    # accepted it: ``acc``), which saves one Jacobian's time (4.5 s of the GPU headline)
     u_fin = state.u
     if stop_reason in ("best_converged", "settled"):
         # the still-moving starts end at their accepted points, on which the rule judged them:
@@ -1191,6 +1206,8 @@ def calibrate(
         u_fin = state.opt_state.u
     if last is not None and np.array_equal(np.asarray(last[0]), np.asarray(u_fin)):
         r_all, Ju_all, flags_all = last[1:]
+    elif known.all() and np.array_equal(np.asarray(state.opt_state.u), np.asarray(u_fin)):
+        r_all, Ju_all, flags_all = acc
     else:
         r_all, Ju_all, flags_all = jac(u_fin, data)
     if update is None and stop_reason not in ("best_converged", "settled"):
@@ -1201,7 +1218,10 @@ def calibrate(
         back = ~(Lf < np.asarray(lm.L, np.float64)) & (np.asarray(lm.conv) == 0)
         if back.any():
             u_fin = jnp.where(jnp.asarray(back)[:, None], lm.u, u_fin)
-            r_all, Ju_all, flags_all = jac(u_fin, data)
+            if known[back].all():  # evaluated there already: take those rows
+                r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
+            else:
+                r_all, Ju_all, flags_all = jac(u_fin, data)
     r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)

@@ -379,3 +379,37 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     # too few recorded samples inside the window: a clear error naming the count
     with pytest.raises(RecordingError, match="only 2 recorded samples"):
         prepare_target(sim, Trajectory(tr[-2:], pos[-2:], quat[-2:]), quality=False)
+
+
+def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeypatch):
+    """The report's final residuals come from the Jacobian evaluations the LM already made at
+    each start's accepted point: with stop='all' the pending proposals are evaluated once, and a
+    start whose proposal did not improve takes its accepted point's rows without a second
+    evaluation (this problem at 7 iterations has one: the earlier code made n + 2 calls). The
+    final losses equal a fresh evaluation at the reported estimates."""
+    import cobrax.calibrate as cal
+
+    sim, recording = problem
+    calls = []
+    orig = cal._compiled
+
+    def counted(*a):
+        lg, jac, lo = orig(*a)
+
+        def jac_counted(u, data):
+            calls.append(1)
+            return jac(u, data)
+
+        return lg, jac_counted, lo
+
+    monkeypatch.setattr(cal, "_compiled", counted)
+    rec = recording(0.002, 5)
+    res = _fit(sim, rec, steps=7, stop="all", tol=0.0, plot=False)
+    n = res.report["iterations"]
+    assert n == 7 and len(calls) == n + 1, (len(calls), n)
+    target = prepare_target(sim, rec)
+    pset = resolve(NAMES, sim.params.ground)
+    _, _, loss_only = orig((target,), pset, "yaw", cal._COMPS["xyz"], "forward")
+    u = jnp.asarray(pset.to_raw(res.theta_starts))
+    fresh = np.asarray(loss_only(u, cal._target_data([target], jnp.float64)))
+    np.testing.assert_allclose(res.final_losses, fresh, rtol=1e-9)
