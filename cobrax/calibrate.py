@@ -72,6 +72,7 @@ q) are not implemented: :func:`calibrate` takes only head-trajectory targets. Th
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import math
@@ -397,6 +398,22 @@ def _compiled(targets, pset, mode, comps, grad):
     # the Simulator objects are kept alive with the entry so their ids are not reused
     _CACHE[key] = (fns, sims)
     return fns
+
+
+#: one background thread that compiles the Jacobian program while the screening runs
+_AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cobrax-compile")
+_AOT: dict = {}
+
+
+def _compiled_for(fn, u_shape, dtype, data):
+    """``fn`` (jitted) compiled ahead of time for u of ``u_shape`` and ``data``'s shapes, cached
+    (the jit's own cache does not see ahead-of-time compilations, so repeated calibrations in one
+    process would otherwise compile again)."""
+    leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
+    key = (id(fn), tuple(u_shape), str(jnp.dtype(dtype)), leaves)
+    if key not in _AOT:
+        _AOT[key] = (fn.lower(jax.ShapeDtypeStruct(u_shape, dtype), data).compile(), fn)
+    return _AOT[key][0]
 
 
 def _target_data(targets, dtype):
@@ -1112,8 +1129,18 @@ def calibrate(
     loss_grad, jac, loss_only = _compiled(targets, pset, align_mode, _COMPS[components], grad)
     update = _make_update(opt) if opt is not None else None
     screening = None
+    jac_run = jac
+    t_screen = t_wait = None
     if keep < starts:
+        ahead = None
+        if update is None:  # compile the LM's Jacobian for the kept starts while screening runs
+            ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+        t0 = time.perf_counter()
         screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
+        t_screen = time.perf_counter() - t0
+        if ahead is not None:
+            jac_run = ahead.result()
+        t_wait = time.perf_counter() - t0 - t_screen
         kept = np.asarray(screening["kept"])
         theta0, u0 = theta0[kept], u0[kept]
     u = jnp.asarray(u0, dtype)
@@ -1168,7 +1195,7 @@ def calibrate(
         t_it = time.perf_counter()
         if update is None:
             u_eval = state.u
-            r, J, fl = jac(u_eval, data)
+            r, J, fl = jac_run(u_eval, data)
             state = _lm_update(state, r, J, tol)
             last = (u_eval, r, J, fl)
             took = np.all(np.asarray(state.opt_state.u) == np.asarray(u_eval), axis=1)
@@ -1209,7 +1236,7 @@ def calibrate(
     elif known.all() and np.array_equal(np.asarray(state.opt_state.u), np.asarray(u_fin)):
         r_all, Ju_all, flags_all = acc
     else:
-        r_all, Ju_all, flags_all = jac(u_fin, data)
+        r_all, Ju_all, flags_all = jac_run(u_fin, data)
     if update is None and stop_reason not in ("best_converged", "settled"):
         # LM: a start still moving ends at its last proposal only if that improved on its last
         # accepted point; otherwise it reports (and is evaluated at) the accepted point
@@ -1221,7 +1248,7 @@ def calibrate(
             if known[back].all():  # evaluated there already: take those rows
                 r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
             else:
-                r_all, Ju_all, flags_all = jac(u_fin, data)
+                r_all, Ju_all, flags_all = jac_run(u_fin, data)
     r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)
@@ -1265,9 +1292,12 @@ def calibrate(
     settings = dict(
         settings,
         timing=dict(
+            screening_s=t_screen,
+            jacobian_compile_wait_s=t_wait,
             first_iteration_s=t_iter[0] if t_iter else None,
             per_iteration_s=float(np.median(t_iter[1:])) if len(t_iter) > 1 else None,
-            note="first iteration includes compiling (unless cached in this process)",
+            note="with screening, the Jacobian compiles during it (screening_s, then the wait"
+            " after it); without, the first iteration includes compiling (unless cached)",
         ),
     )
     report = _report(
