@@ -79,14 +79,20 @@ def cylinder_sdf(p, center, radius, width):
     rho = rel - yl[..., None] * a
     rr = jnp.sqrt(rho[..., 0] ** 2 + rho[..., 2] ** 2)
     e_r = safe_normalize(rho, fallback=jnp.asarray([1.0, 0.0, 0.0], p.dtype))
-    sy = jnp.where(yl >= 0.0, 1.0, -1.0).astype(p.dtype)
+    return _with_side_faces(rr - radius, e_r, yl, width)
+
+
+def _with_side_faces(dr, e_r, yl, width):
+    """Combine the rim's signed distance ``dr`` (outward normal ``e_r``, (..., 3)) with the two
+    side faces |y'| = w/2: the edge distance √(dr² + dy²) where both are positive, else the
+    shallower of the two."""
+    a = jnp.asarray(AXLE, e_r.dtype)
+    sy = jnp.where(yl >= 0.0, 1.0, -1.0).astype(e_r.dtype)
     n_side = sy[..., None] * a
-    dr = rr - radius
     dy = jnp.abs(yl) - 0.5 * width
     edge = (dr > 0.0) & (dy > 0.0)
     ev = dr[..., None] * e_r + dy[..., None] * n_side
-    e_sq = jnp.where(edge, dr * dr + dy * dy, 1.0)
-    e_d = jnp.sqrt(e_sq)
+    e_d = jnp.sqrt(jnp.where(edge, dr * dr + dy * dy, 1.0))
     rim = dr >= dy
     dist = jnp.where(edge, e_d, jnp.where(rim, dr, dy))
     normal = jnp.where(edge[..., None], ev / e_d[..., None], jnp.where(rim[..., None], e_r, n_side))
@@ -99,7 +105,6 @@ def polygon_ring_sdf(p, center, radius, width, sides: int, angle):
     closed ring of ``sides`` straight links rather than the smooth wheel. The 2D part is the exact
     regular-polygon distance (folded into one face's half-sector, nearest point on the face
     segment), combined with the side faces as the cylinder's rim is."""
-    a = jnp.asarray(AXLE, p.dtype)
     rel = p - center
     yl = rel[..., 1]
     x, z = rel[..., 0], rel[..., 2]
@@ -123,13 +128,4 @@ def polygon_ring_sdf(p, center, radius, width, sides: int, angle):
     w = c - angle  # world angle of the face normal
     cw, sw = jnp.cos(w), jnp.sin(w)
     e_r = jnp.stack([cw * nfx - sw * nfy, jnp.zeros_like(nfx), sw * nfx + cw * nfy], -1)
-    sy = jnp.where(yl >= 0.0, 1.0, -1.0).astype(p.dtype)
-    n_side = sy[..., None] * a
-    dy = jnp.abs(yl) - 0.5 * width
-    edge = (dr > 0.0) & (dy > 0.0)
-    ev = dr[..., None] * e_r + dy[..., None] * n_side
-    e_d = jnp.sqrt(jnp.where(edge, dr * dr + dy * dy, 1.0))
-    rim = dr >= dy
-    dist = jnp.where(edge, e_d, jnp.where(rim, dr, dy))
-    normal = jnp.where(edge[..., None], ev / e_d[..., None], jnp.where(rim[..., None], e_r, n_side))
-    return dist, normal
+    return _with_side_faces(dr, e_r, yl, width)
