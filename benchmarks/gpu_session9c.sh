@@ -9,24 +9,7 @@
 # Usage on the device: bash benchmarks/gpu_session9c.sh OUT
 set -u
 OUT=${1:-benchmarks/results}
-export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
-export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-cal() {  # name timeout extra...
-  local name=$1 t=$2
-  shift 2
-  timeout "$t" python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 \
-    --steps 12 --tol 1e-4 --stop settled --out "/tmp/$name" "$@" 2>&1 | grep -v Warn | tr '\r' '\n' \
-    | grep -v 'it/s\]$' | tail -3
-  mkdir -p "$OUT/$name"
-  cp "/tmp/$name/bench_calibrate.json" "/tmp/$name/calibration.json" "$OUT/$name/" 2>/dev/null
-}
-jb() {  # name timeout flags args...
-  local name=$1 t=$2 flags=$3
-  shift 3
-  XLA_FLAGS="$flags" timeout "$t" python3 benchmarks/bench_jacobian.py --duration 5 \
-    --starts 32 --out "$OUT/jac_$name.json" "$@" 2>&1 | grep -v Warn | grep "^{\|Error" | tail -3
-}
+. "$(dirname "$0")/gpu_headline_lib.sh"
 cal cal_cold 190
 cal cal_warm 120
 jb default 90 "" --repeats 2
