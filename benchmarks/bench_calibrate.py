@@ -78,6 +78,8 @@ def main(argv=None):
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    ap.add_argument("--jacobian", choices=["tangent", "secant"], default="tangent")
+    ap.add_argument("--secant-step", type=float, default=0.05)
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
@@ -92,7 +94,7 @@ def main(argv=None):
     target = prepare_target(sim, rec)
     res = calibrate(
         [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
-        tol=a.tol, stop=a.stop, optimizer="lm",
+        tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
     wall = time.perf_counter() - t0
@@ -118,6 +120,8 @@ def main(argv=None):
         "lm_steps_max": a.steps,
         "lm_tol": a.tol,
         "stop_rule": a.stop,
+        "jacobian": a.jacobian,
+        "secant_step": a.secant_step if a.jacobian == "secant" else None,
         "lm_iterations": res.report["iterations"],
         "stop_reason": res.report["stop_reason"],
         "duration_s": a.duration,

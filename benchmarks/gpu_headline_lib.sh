@@ -10,10 +10,15 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 cal() {  # name timeout extra...
   local name=$1 t=$2
   shift 2
-  timeout "$t" python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 \
-    --steps 12 --tol 1e-4 --stop settled --out "/tmp/$name" "$@" 2>&1 | grep -v Warn | tr '\r' '\n' \
-    | grep -v 'it/s\]$' | tail -3
   mkdir -p "$OUT/$name"
+  # jax's debug log of each program's trace, lowering and (cached) compile times -> phases.txt
+  JAX_DEBUG_LOG_MODULES=jax._src.dispatch,jax._src.compiler timeout "$t" python3 \
+    benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 --steps 12 --tol 1e-4 \
+    --stop settled --out "/tmp/$name" "$@" 2>&1 | grep -v Warn | tr '\r' '\n' \
+    | grep -v 'it/s\]$' > "/tmp/$name.log"
+  grep -v '^DEBUG' "/tmp/$name.log" | tail -3
+  grep '^DEBUG' "/tmp/$name.log" | grep -v ' in 0\.[0-9]* sec\|< 1.00 seconds' \
+    | sed 's/^DEBUG:jax._src.//' | cut -c1-160 > "$OUT/$name/phases.txt"
   cp "/tmp/$name/bench_calibrate.json" "/tmp/$name/calibration.json" "$OUT/$name/" 2>/dev/null
 }
 jb() {  # name timeout flags args...

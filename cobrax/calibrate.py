@@ -354,10 +354,30 @@ def _residual(u, data, statics):
 _CACHE: dict = {}
 
 
-def _compiled(targets, pset, mode, comps, grad):
+#: ``jacobian=`` choices of :func:`calibrate`
+JACOBIANS = ("tangent", "secant")
+#: default central-difference step of ``jacobian="secant"``, in raw (log / logit) units
+SECANT_STEP = 0.05
+
+
+def _secant_jacobian(U, data, fwd, h):
+    """(r (S, N), J (S, N, P), flags (S, T)) with J by central differences at step ``h`` in each
+    raw coordinate: the residual at the 2P + 1 points u, u ± h·e_p of every start, evaluated as
+    one flat batch of S(2P + 1) forward rollouts (no tangents)."""
+    S, P = U.shape
+    E = h * jnp.eye(P, dtype=U.dtype)
+    pts = jnp.concatenate([U[:, None], U[:, None] + E, U[:, None] - E], 1)
+    r_all, fl = jax.vmap(lambda v: _residual_aux(v, data, fwd))(pts.reshape(S * (2 * P + 1), P))
+    r_all = r_all.reshape(S, 2 * P + 1, -1)
+    J = jnp.swapaxes(r_all[:, 1 : P + 1] - r_all[:, P + 1 :], 1, 2) / (2.0 * h)
+    return r_all[:, 0], J, fl.reshape(S, 2 * P + 1, -1)[:, 0]
+
+
+def _compiled(targets, pset, mode, comps, grad, jacobian="tangent", secant_step=SECANT_STEP):
     """Jitted functions for this problem's structure, cached so that repeated calls (a resumed
     run, tests, several recordings of the same shape) compile once."""
-    key = (tuple(id(t.simulation.sim) for t in targets), pset, mode, comps, grad)
+    key = (tuple(id(t.simulation.sim) for t in targets), pset, mode, comps, grad, jacobian)
+    key = key + ((float(secant_step),) if jacobian == "secant" else ())
     hit = _CACHE.get(key)
     if hit is not None:
         return hit[0]
@@ -372,7 +392,10 @@ def _compiled(targets, pset, mode, comps, grad):
         r, J, flags = jax.vmap(push, out_axes=(None, 1, None))(jnp.eye(u.shape[0], dtype=u.dtype))
         return r, J, flags
 
-    jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
+    if jacobian == "secant":
+        jac = jax.jit(lambda U, data: _secant_jacobian(U, data, fwd, float(secant_step)))
+    else:
+        jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
 
     def loss_fwd(u, data):
         r = _residual(u, data, fwd)
@@ -612,8 +635,11 @@ STOP_RULES = ("all", "best", "settled")
 #: SETTLE_CHI2 units of χ² over the last SETTLE_WINDOW iterations
 SETTLE_WINDOW = 3
 SETTLE_CHI2 = 1.0
-#: settings a run config written before ``stop``/``basin_ratio`` existed implied (resume)
-_SETTINGS_BEFORE_STOP_RULE = dict(stop="all", basin_ratio=2.0)
+#: settings a run config written before ``stop``/``basin_ratio``/``jacobian`` existed implied
+#: (resume)
+_SETTINGS_BEFORE_STOP_RULE = dict(
+    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP
+)
 
 
 def _run_should_stop(
@@ -954,6 +980,8 @@ def calibrate(
     align_mode: str = "yaw",
     components: str = "xyz",
     grad: str = "forward",
+    jacobian: str = "tangent",
+    secant_step: float = SECANT_STEP,
     init: np.ndarray | None = None,
     init_ranges: dict[str, tuple[float, float]] | None = None,
     init_spread: float = 3.0,
@@ -1012,6 +1040,12 @@ def calibrate(
             iterations for small P).  align_mode: ``yaw`` | ``se3``.
         components: ``xyz`` or ``xy`` (head coordinates in the residual).
         grad: ``forward`` | ``reverse`` (module docstring).
+        jacobian: how the LM (and ``grad="forward"``) gets ∂r/∂u: ``tangent`` (forward-mode
+            AD, exact on the current contact branch) or ``secant`` (central differences at
+            ``secant_step`` raw units, 2P + 1 forward rollouts per start: the slope over that
+            scale, for long horizons where the tangent describes small-scale roughness, not
+            the loss; module docstring).  secant_step: that step (> 0; 0.05 is 5 % in a log
+            parameter).
         rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
         out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
         resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
@@ -1052,6 +1086,11 @@ def calibrate(
         raise ValueError(f"components must be one of {sorted(_COMPS)}, got {components!r}")
     if grad not in ("forward", "reverse"):
         raise ValueError(f"grad must be 'forward' or 'reverse', got {grad!r}")
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {list(JACOBIANS)}, got {jacobian!r}")
+    ok_step = isinstance(secant_step, numbers.Real) and not isinstance(secant_step, bool)
+    if not (ok_step and math.isfinite(secant_step) and secant_step > 0):
+        raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
     if max_steps_this_run is not None and max_steps_this_run < 1:
         raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
     opt = _optimizer(optimizer, lr)
@@ -1094,7 +1133,8 @@ def calibrate(
         starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), stop=stop,
         basin_ratio=float(basin_ratio), lr=float(lr), seed=int(seed),
         optimizer=optimizer,
-        align_mode=align_mode, components=components, grad=grad, init_spread=float(init_spread),
+        align_mode=align_mode, components=components, grad=grad, jacobian=jacobian,
+        secant_step=float(secant_step), init_spread=float(init_spread),
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
         theta0=theta0.tolist(),
     )  # fmt: skip
@@ -1126,7 +1166,9 @@ def calibrate(
     dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
     dtype = jax.tree.leaves(dtype)[0].dtype
     data = _target_data(targets, dtype)
-    loss_grad, jac, loss_only = _compiled(targets, pset, align_mode, _COMPS[components], grad)
+    loss_grad, jac, loss_only = _compiled(
+        targets, pset, align_mode, _COMPS[components], grad, jacobian, secant_step
+    )
     update = _make_update(opt) if opt is not None else None
     screening = None
     jac_run = jac
@@ -1339,7 +1381,9 @@ def calibrate(
     best_conv = bool(np.asarray(state.opt_state.conv)[best] != 0) if update is None else None
     if stop_reason == "settled":
         best_conv = True  # no longer falling by the run's own (χ²) test
-    report["convergence"] = conv = convergence(history, final, best, best_converged=best_conv)
+    report["convergence"] = conv = convergence(
+        history, final, best, best_converged=best_conv, dof=int(ana["dof"])
+    )
     report["iterations"] = n_done
     report["stop_reason"] = stop_reason or "max_steps"
     stop_rep = dict(
@@ -1415,19 +1459,29 @@ def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:
 
 
 def convergence(
-    history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01, best_converged=None
-):
-    """Is the best start's end point the minimum the intervals assume? Two checks: the number of
-    starts whose final loss is within ``near`` (relative) of the best, and the best start's
-    loss decrease over its last ``window`` iterations as a fraction of its whole decrease (so a
-    noise-free fit that reaches rounding level counts as converged). ``confirmed`` when at least
-    two starts agree and that fraction is at most ``stall``. The Laplace intervals are local: an
-    unconverged or single-basin fit can put the truth outside them (measured on SCM over 5 s with
-    2 starts and 6 LM steps: the loss at the truth, 2.20e-6 m², was below the estimate's 2.85e-6,
-    and the truth lay outside the 2σ interval of φ and k). ``history`` (steps, S) are the losses
-    before each step, ``final`` (S,) after the last. ``best_converged``: whether the LM's own
-    per-start test (``tol``) stopped the best start; if so, the loss counts as no longer falling
-    whatever its last decrease (a noise-free fit can still gain 10 % per step near 1e-9 m²)."""
+    history, final, best: int, near: float = 0.1, window: int = 2, stall=0.01, best_converged=None,
+    dof: int | None = None, delta_chi2: float = DELTA_CHI2_2SIGMA,
+):  # fmt: skip
+    """Is the best start's end point the minimum the intervals assume? Two checks:
+
+    * agreement: the number of starts whose final loss is within ``near`` (relative) of the
+      best and, given the residual ``dof``, also within ``delta_chi2`` units of χ²
+      (dof·ΔL/L_b, the multi-start interval's threshold). With 441 dof, 10 % is 44 units: a
+      start that far is a statistically different point and confirms nothing (measured on the
+      H200 headline, session 11: the nearest other start ended 15.8 units above the best, and
+      the truth's loss was 21 units below it);
+    * settling: the best start's loss decrease over its last ``window`` iterations as a
+      fraction of its whole decrease (so a noise-free fit that reaches rounding level counts as
+      converged).
+
+    ``confirmed`` when at least two starts agree and that fraction is at most ``stall``. The
+    Laplace intervals are local: an unconverged or single-basin fit can put the truth outside
+    them (measured on SCM over 5 s with 2 starts and 6 LM steps: the loss at the truth,
+    2.20e-6 m², was below the estimate's 2.85e-6, and the truth lay outside the 2σ interval of
+    φ and k). ``history`` (steps, S) are the losses before each step, ``final`` (S,) after the
+    last. ``best_converged``: whether the LM's own per-start test (``tol``) stopped the best
+    start; if so, the loss counts as no longer falling whatever its last decrease (a noise-free
+    fit can still gain 10 % per step near 1e-9 m²)."""
     final = np.asarray(final, np.float64)
     seq = np.append(np.asarray(history, np.float64).reshape(-1, final.size)[:, best], final[best])
     seq = seq[np.isfinite(seq)]
@@ -1437,12 +1491,14 @@ def convergence(
     change = float((seq[-1 - k] - lb) / total) if k > 0 and total > 0 else (0.0 if k else None)
     # losses under 1e-9 of the starting loss are rounding level: equal for this purpose
     floor = 1e-9 * float(seq[0]) if seq.size else 0.0
-    n_near = int(np.sum(final <= max((1.0 + near) * lb, floor)))
+    rel = near if dof is None else min(near, delta_chi2 / max(dof, 1))
+    n_near = int(np.sum(final <= max((1.0 + rel) * lb, floor)))
     settled = bool(best_converged) or (change is not None and change <= stall)
     ok = n_near >= 2 and settled
     why = []
     if n_near < 2:
-        why.append(f"only {n_near} of {final.size} starts ended within {near:.0%} of the best loss")
+        within = f"{near:.0%}" if dof is None else f"{rel:.2%} (Δχ² ≤ {delta_chi2:g})"
+        why.append(f"only {n_near} of {final.size} starts ended within {within} of the best loss")
     if not settled:
         why.append(
             "the loss was still falling"
@@ -1460,7 +1516,7 @@ def convergence(
         + "): its 2σ intervals assume it is; run more --starts or --steps"
     )
     return dict(
-        confirmed=bool(ok), starts_near_best=n_near, near=near, last_rel_decrease=change,
+        confirmed=bool(ok), starts_near_best=n_near, near=rel, last_rel_decrease=change,
         window=k, stall=stall, best_converged=best_converged, note=note,
     )  # fmt: skip
 

@@ -117,6 +117,8 @@ def _calibrate(args):
         align_mode=args.align,
         components=args.components,
         grad=args.grad,
+        jacobian=args.jacobian,
+        secant_step=args.secant_step,
         init_ranges=init_ranges or None,
         out_dir=args.out,
         resume=args.resume,
@@ -208,6 +210,14 @@ def add_parsers(subparsers) -> None:
     c.add_argument("--align", choices=["yaw", "se3"], default="yaw")
     c.add_argument("--components", choices=["xyz", "xy"], default="xyz")
     c.add_argument("--grad", choices=["forward", "reverse"], default="forward")
+    c.add_argument(
+        "--jacobian",
+        choices=["tangent", "secant"],
+        default="tangent",
+        help="LM Jacobian: forward-mode tangents, or central differences at --secant-step "
+        "(2P+1 rollouts per start; for long horizons, see cobrax.calibrate)",
+    )
+    c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
     c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")
     c.add_argument("--init-range", action="append", metavar="NAME=LO:HI")
     c.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (all)")

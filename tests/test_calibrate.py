@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
+import cobrax.calibrate as cal
 from cobrax.calibrate import (
     calibrate,
     convergence,
@@ -169,6 +170,14 @@ def test_convergence_check():
     # a noise-free fit: both starts at rounding level, the last steps tiny against the total
     c = convergence([[1e-3, 2e-3], [1e-6, 1e-5], [1e-12, 1e-11]], np.array([1e-20, 1e-19]), 0)
     assert c["confirmed"], c
+    # with the residual dof, "within 10 %" is also at most 4 units of χ² (dof·ΔL/L): at 441
+    # dof the second start 5 % above (22 units) confirms nothing, 0.5 % above (2.2 units) does
+    c = convergence(h, np.array([1.0, 1.05]), 0, dof=441)
+    assert not c["confirmed"] and "Δχ² ≤ 4" in c["note"] and c["near"] == pytest.approx(4 / 441)
+    assert convergence(h, np.array([1.0, 1.005]), 0, dof=441)["confirmed"]
+    # rounding-level losses still count as equal
+    noise_free = [[1e-3, 2e-3], [1e-6, 1e-5], [1e-12, 1e-11]]
+    assert convergence(noise_free, np.array([1e-20, 1e-19]), 0, dof=441)["confirmed"]
 
 
 def test_identifiability_on_a_known_jacobian():
@@ -327,6 +336,35 @@ def test_bad_recordings_rejected_and_nothing_written(problem, tmp_path):
         with pytest.raises(ValueError, match=msg):
             calibrate([(sim, str(tmp_path / "ok.tum"))], names, out_dir=str(out))
         assert not out.exists()
+
+
+def test_secant_jacobian_matches_the_tangent_on_a_smooth_problem_and_fits(problem):
+    """jacobian='secant': central differences at step h in raw units. On the rigid law (C1
+    along trajectories, short horizon) they agree with the forward-mode tangent to O(h²); a
+    noisy fit through it runs end to end, holds the truth of the identifiable parameter inside
+    its 2σ interval and records the choice in the report."""
+    sim, recording = problem
+    target = prepare_target(sim, recording(0.002, 8))
+    pset = resolve(NAMES, sim.params.ground)
+    U = jnp.asarray(pset.to_raw(np.array([TRUTH, [0.5, 0.35, 3e-3]])))
+    data = cal._target_data([target], jnp.float64)
+    args = ([target], pset, "yaw", cal._COMPS["xyz"], "forward")
+    r_t, J_t, f_t = cal._compiled(*args)[1](U, data)
+    r_s, J_s, f_s = cal._compiled(*args, "secant", 1e-3)[1](U, data)
+    np.testing.assert_allclose(np.asarray(r_s), np.asarray(r_t), rtol=0, atol=1e-12)  # 2 programs
+    np.testing.assert_array_equal(np.asarray(f_s), np.asarray(f_t))
+    scale = np.linalg.norm(np.asarray(J_t), axis=1, keepdims=True)  # per start and column
+    assert np.max(np.abs(np.asarray(J_s) - np.asarray(J_t)) / scale) < 1e-4
+    res = _fit(sim, recording(0.002, 8), jacobian="secant", secant_step=1e-3, plot=False)
+    assert res.report["settings"]["jacobian"] == "secant"
+    assert res.report["settings"]["secant_step"] == 1e-3
+    j = res.names.index("mu_d")
+    assert res.interval[j][0] < TRUTH[j] < res.interval[j][1] and res.identifiable[j]
+    for bad in (0.0, -0.1, float("nan"), "0.05", True):
+        with pytest.raises(ValueError, match="secant_step must be a finite number > 0"):
+            calibrate([target], NAMES, jacobian="secant", secant_step=bad, progress=False)
+    with pytest.raises(ValueError, match=r"jacobian must be one of \['tangent', 'secant'\]"):
+        calibrate([target], NAMES, jacobian="fd", progress=False)
 
 
 def test_stop_settled_ends_at_the_noise_level(problem):
