@@ -1,4 +1,4 @@
-# Shared by the headline device scripts (gpu_session9c.sh, gpu_session10a.sh): environment,
+# Shared by the headline device scripts (gpu_session9c.sh, 10a.sh, 11a.sh): environment,
 # card line, and the two timed runs. Source it with OUT set: . benchmarks/gpu_headline_lib.sh
 # cal NAME TIMEOUT [bench_calibrate args...]: the headline calibration (256 starts screened to
 #   32, 5 s, at most 12 LM iterations, tol 1e-4, stop=settled) into $OUT/NAME/
@@ -17,8 +17,8 @@ cal() {  # name timeout extra...
     --stop settled --out "/tmp/$name" "$@" 2>&1 | grep -v Warn | tr '\r' '\n' \
     | grep -v 'it/s\]$' > "/tmp/$name.log"
   grep -v '^DEBUG' "/tmp/$name.log" | tail -3
-  grep '^DEBUG' "/tmp/$name.log" | grep -v ' in 0\.[0-9]* sec\|< 1.00 seconds' \
-    | sed 's/^DEBUG:jax._src.//' | cut -c1-160 > "$OUT/$name/phases.txt"
+  grep '^DEBUG' "/tmp/$name.log" | grep 'Finished\|cache hit\|Writing' \
+    | grep -v ' in 0\.[0-9]* sec' | sed 's/^DEBUG:jax._src.//' | cut -c1-160 > "$OUT/$name/phases.txt"
   cp "/tmp/$name/bench_calibrate.json" "/tmp/$name/calibration.json" "$OUT/$name/" 2>/dev/null
 }
 jb() {  # name timeout flags args...

@@ -36,6 +36,8 @@ and one jitted optax update per iteration. Gradients:
   rematerialises each log interval (``jax.checkpoint``), so memory grows with the number of log
   samples, not steps: the choice for many parameters or long horizons. The final Jacobian is
   then one forward-mode evaluation.
+* ``jacobian="secant"``: the LM's J (and ``grad="forward"``'s gradient) by central differences
+  instead of tangents; see the caveat below for when.
 
 Uncertainty (Laplace / Gauss–Newton). At the best start, J = ∂r/∂log θ (N, P) and
 σ² = ‖r‖² / (N − P − T·n_align) (n_align = 4 for yaw, 6 for se3: the alignment is profiled out,
@@ -51,12 +53,19 @@ is within Δχ² = N ΔL / σ² ≤ 4 of the best (:func:`multistart_interval`: 
 inside that parameter's 2σ profile-likelihood interval), and a parameter whose hull spans more
 than a 2σ half-width of 2·``max_sigma_log`` in log θ is flagged too.
 
-Caveat (measured): the compliant law's stick/slip switch is discontinuous, so its loss is
-piecewise smooth with many small jumps. J is exact on the current branch but does not describe
-the loss across branches (a central FD of ∂r/∂log k_t with step 1e-4 is 60× the AD value at
-k_t = 4000), so Gauss–Newton steps and σ's are unreliable for parameters that act mainly
-through stick (k_t, d_t, alpha). The rigid law is C1 along trajectories and SCM is
-differentiable: prefer them, or a compliant fit of μ alone, for calibration.
+Caveat (measured): the tangent is exact on the current branch of every discrete event, and a
+long contact-rich rollout has many. The compliant law's stick/slip switch makes its loss
+piecewise smooth with many small jumps (a central FD of ∂r/∂log k_t with step 1e-4 is 60× the
+AD value at k_t = 4000). SCM over seconds does the same: on the headline problem (Gait 1 on
+seed sand, float64, along the line from a fit to the truth) the tangent matches a central FD at
+step 1e-6 to 2e-7, but steps of 1e-4 already jump (47× the tangent at 2 s), and at the scale
+of the fit (0.1 raw units) the slope is 2.8× the tangent at 2 s and 1/13 of it, with the
+opposite sign of dL/dt, at 5 s. Gauss–Newton on tangents then stalls far from the minimum and
+its σ's come out too small (the H200 headline, session 11: 21 χ² units above the truth's loss,
+the truth outside the 2σ intervals of φ and k). ``jacobian="secant"`` takes the Jacobian by
+central differences at ``secant_step`` (0.05 raw units: 5 % in a log parameter) from 2P + 1
+forward rollouts per start instead: the slope at the scale the fit moves on. On the rigid law
+(C1 along trajectories) and short horizons the two agree to O(h²) (tested).
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
