@@ -5,7 +5,9 @@
 
 A synthetic 30 Hz VIO-like recording (2 mm noise, random start frame) of Gait 1 on SCM seed
 sand with hidden soil parameters, then ``cobrax.calibrate.calibrate`` of (K_φ, n, c, φ, k) with
-``--starts`` multi-starts (vmapped), Levenberg–Marquardt on the forward-mode Jacobian, float32.
+``--starts`` multi-starts (vmapped), Levenberg–Marquardt, float32; ``--jacobian`` as
+``calibrate``'s (default auto: central differences on this SCM problem, ``tangent`` for the
+forward-mode Jacobian of sessions 3–10).
 The grid covers the trajectory (``--size``, 2 cm nodes, bulldozing on); the shear direction is
 regularised (``slip_eps`` 0.01 m/s) so the 5 s Jacobian stays bounded. Reports the compile
 time (first iteration) and the wall time of the whole fit, and the estimate vs the truth, in
@@ -78,7 +80,7 @@ def main(argv=None):
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    ap.add_argument("--jacobian", choices=["tangent", "secant"], default="tangent")
+    ap.add_argument("--jacobian", choices=["auto", "tangent", "secant"], default="auto")
     ap.add_argument("--secant-step", type=float, default=0.05)
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
@@ -100,7 +102,10 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     # the loss at the hidden truth, by the screening program (same shapes: no new compile):
     # below the fit's, the optimiser missed it; above, the data prefer the fit
-    _, _, loss_only = cal._compiled([target], pset, "yaw", cal._COMPS["xyz"], "forward")
+    jac_mode = res.report["settings"]["jacobian"]
+    _, _, loss_only = cal._compiled(
+        [target], pset, "yaw", cal._COMPS["xyz"], "forward", jac_mode, a.secant_step
+    )
     dtype = jnp.float64 if a.dtype == "float64" else jnp.float32
     u_truth = jnp.asarray(np.tile(pset.to_raw(truth[None]), (a.starts, 1)), dtype)
     loss_truth = float(np.asarray(loss_only(u_truth, cal._target_data([target], dtype)))[0])
@@ -120,8 +125,8 @@ def main(argv=None):
         "lm_steps_max": a.steps,
         "lm_tol": a.tol,
         "stop_rule": a.stop,
-        "jacobian": a.jacobian,
-        "secant_step": a.secant_step if a.jacobian == "secant" else None,
+        "jacobian": jac_mode,
+        "secant_step": a.secant_step,
         "lm_iterations": res.report["iterations"],
         "stop_reason": res.report["stop_reason"],
         "duration_s": a.duration,

@@ -9,8 +9,8 @@
 set -u
 OUT=${1:-benchmarks/results}
 . "$(dirname "$0")/gpu_headline_lib.sh"
-cal cal_cold 190
-cal cal_warm 120
+cal cal_cold 190 --jacobian tangent
+cal cal_warm 120 --jacobian tangent
 timeout 130 python3 -m cobrax bench --terrains rigid --batches 256 --steps 200 \
   --grad rigid --grad-batch 256 --grad-duration 5 --grad-checkpoints none \
   --out "$OUT/bench_grad_5s.json" 2>&1 | grep -v Warn | grep '^{'

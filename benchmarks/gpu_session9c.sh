@@ -10,8 +10,8 @@
 set -u
 OUT=${1:-benchmarks/results}
 . "$(dirname "$0")/gpu_headline_lib.sh"
-cal cal_cold 190
-cal cal_warm 120
+cal cal_cold 190 --jacobian tangent
+cal cal_warm 120 --jacobian tangent
 jb default 90 "" --repeats 2
 jb cbwhile 90 "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" --repeats 1
 jb f64 90 "" --repeats 1 --dtype float64

@@ -12,7 +12,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 for run in cal_cold:200 cal_warm:130; do
   name=${run%%:*}
   timeout "${run##*:}" python3 benchmarks/bench_calibrate.py --starts 256 --keep 32 --duration 5 \
-    --steps 12 --tol 1e-4 --stop settled --out "/tmp/$name" 2>&1 | grep -v Warn | tr '\r' '\n' \
+    --steps 12 --tol 1e-4 --stop settled --jacobian tangent --out "/tmp/$name" 2>&1 | grep -v Warn | tr '\r' '\n' \
     | grep -v 'it/s\]$' | tail -3
   mkdir -p "$OUT/$name"
   cp "/tmp/$name/bench_calibrate.json" "/tmp/$name/calibration.json" "$OUT/$name/" 2>/dev/null

@@ -363,8 +363,9 @@ def _residual(u, data, statics):
 _CACHE: dict = {}
 
 
-#: ``jacobian=`` choices of :func:`calibrate`
-JACOBIANS = ("tangent", "secant")
+#: ``jacobian=`` choices of :func:`calibrate` (``auto``: ``secant`` on SCM ground, whose
+#: multi-second loss the tangent misdescribes (measured, module docstring), else ``tangent``)
+JACOBIANS = ("auto", "tangent", "secant")
 #: default central-difference step of ``jacobian="secant"``, in raw (log / logit) units
 SECANT_STEP = 0.05
 
@@ -989,7 +990,7 @@ def calibrate(
     align_mode: str = "yaw",
     components: str = "xyz",
     grad: str = "forward",
-    jacobian: str = "tangent",
+    jacobian: str = "auto",
     secant_step: float = SECANT_STEP,
     init: np.ndarray | None = None,
     init_ranges: dict[str, tuple[float, float]] | None = None,
@@ -1053,8 +1054,9 @@ def calibrate(
             AD, exact on the current contact branch) or ``secant`` (central differences at
             ``secant_step`` raw units, 2P + 1 forward rollouts per start: the slope over that
             scale, for long horizons where the tangent describes small-scale roughness, not
-            the loss; module docstring).  secant_step: that step (> 0; 0.05 is 5 % in a log
-            parameter).
+            the loss; module docstring). ``auto`` (default): ``secant`` on SCM ground,
+            ``tangent`` on rigid and compliant ground (the report's ``settings.jacobian``
+            says which ran).  secant_step: that step (> 0; 0.05 is 5 % in a log parameter).
         rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
         out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
         resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
@@ -1114,6 +1116,8 @@ def calibrate(
     if len(models) != 1:
         raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
     model = models.pop()
+    if jacobian == "auto":
+        jacobian = "secant" if model == "scm" else "tangent"
     where = f"terrain model {model!r}"
     psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
     pset = psets[0]

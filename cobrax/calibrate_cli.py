@@ -212,10 +212,11 @@ def add_parsers(subparsers) -> None:
     c.add_argument("--grad", choices=["forward", "reverse"], default="forward")
     c.add_argument(
         "--jacobian",
-        choices=["tangent", "secant"],
-        default="tangent",
+        choices=["auto", "tangent", "secant"],
+        default="auto",
         help="LM Jacobian: forward-mode tangents, or central differences at --secant-step "
-        "(2P+1 rollouts per start; for long horizons, see cobrax.calibrate)",
+        "(2P+1 rollouts per start; for long horizons, see cobrax.calibrate); auto: secant on "
+        "SCM, tangent otherwise",
     )
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
     c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")

@@ -363,7 +363,7 @@ def test_secant_jacobian_matches_the_tangent_on_a_smooth_problem_and_fits(proble
     for bad in (0.0, -0.1, float("nan"), "0.05", True):
         with pytest.raises(ValueError, match="secant_step must be a finite number > 0"):
             calibrate([target], NAMES, jacobian="secant", secant_step=bad, progress=False)
-    with pytest.raises(ValueError, match=r"jacobian must be one of \['tangent', 'secant'\]"):
+    with pytest.raises(ValueError, match=r"jacobian must be one of \['auto', 'tangent', 's"):
         calibrate([target], NAMES, jacobian="fd", progress=False)
 
 
