@@ -12,7 +12,7 @@ Uses only the public API (cobrax.calibrate, cobrax.recording). Cases:
   bulldozing); fit the friction angle phi (truth 33°, nominal 28°) from a 1 s recording.
 
 ``--quick`` shortens horizons and iterations so each case takes a minute or two on CPU (most of
-it is compiling the forward-mode Jacobian program).
+it is compiling the Jacobian program).
 """
 
 from __future__ import annotations
