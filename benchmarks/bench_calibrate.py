@@ -17,6 +17,7 @@ time (first iteration) and the wall time of the whole fit, and the estimate vs t
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -82,6 +83,10 @@ def main(argv=None):
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--jacobian", choices=["auto", "tangent", "secant"], default="auto")
     ap.add_argument("--secant-step", type=float, default=0.05)
+    ap.add_argument(
+        "--init-from",
+        help="a bench_calibrate.json: start one LM run at its fit (--starts 1) instead of drawing",
+    )
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
@@ -94,8 +99,13 @@ def main(argv=None):
     t_truth = time.perf_counter() - t0
     t0 = time.perf_counter()
     target = prepare_target(sim, rec)
+    init = None
+    if a.init_from:
+        with open(a.init_from) as f:
+            fit0 = json.load(f)["fit"]
+        init = np.array([[fit0[n] for n in pset.names]] * a.starts)
     res = calibrate(
-        [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps,
+        [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps, init=init,
         tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
@@ -125,6 +135,7 @@ def main(argv=None):
         "lm_steps_max": a.steps,
         "lm_tol": a.tol,
         "stop_rule": a.stop,
+        "init_from": a.init_from,
         "jacobian": jac_mode,
         "secant_step": a.secant_step,
         "lm_iterations": res.report["iterations"],

@@ -1,16 +1,9 @@
 import os
 
-# One persistent XLA compilation cache for the whole run: the two xdist workers and the notebook
-# kernels (which inherit this environment) compile many of the same programs (the same configs
-# at the same shapes); a program compiled once is then loaded, not recompiled. Keyed by the
-# program, the flags and the versions, so a stale entry is never used; set before JAX starts.
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, ".pytest_cache", "jax"))
+import jax
+import pytest
 
-import jax  # noqa: E402
-import pytest  # noqa: E402
-
-import cobrax  # noqa: E402,F401  (sets XLA CPU flags and matmul precision before JAX starts)
+import cobrax  # noqa: F401  (sets XLA CPU flags and matmul precision before JAX starts)
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 

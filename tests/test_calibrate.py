@@ -139,6 +139,7 @@ def test_noisy_truth_inside_two_sigma(problem):
         assert not np.isfinite(sl) or sl > 1.0, (k, sl)  # 2σ interval wider than e^±2
     assert res.report["best_rmse_m"] == pytest.approx(sigma, rel=0.3)
     assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(sigma**2, rel=0.4)
+    assert res.report["settings"]["jacobian"] == "tangent"  # jacobian='auto' on rigid ground
     # the reported interval holds the Laplace one and every start within Δχ² 4 of the best
     ms = res.report["uncertainty"]["multi_start"]
     assert res.best_start in ms["starts"]
@@ -338,11 +339,11 @@ def test_bad_recordings_rejected_and_nothing_written(problem, tmp_path):
         assert not out.exists()
 
 
-def test_secant_jacobian_matches_the_tangent_on_a_smooth_problem_and_fits(problem):
+def test_secant_jacobian_matches_the_tangent_on_a_smooth_problem(problem):
     """jacobian='secant': central differences at step h in raw units. On the rigid law (C1
-    along trajectories, short horizon) they agree with the forward-mode tangent to O(h²); a
-    noisy fit through it runs end to end, holds the truth of the identifiable parameter inside
-    its 2σ interval and records the choice in the report."""
+    along trajectories, short horizon) they agree with the forward-mode tangent to O(h²). (A
+    fit through it runs end to end in notebooks/03_calibration.ipynb, where jacobian='auto'
+    picks it on SCM.) Bad choices and steps are ValueErrors before any work."""
     sim, recording = problem
     target = prepare_target(sim, recording(0.002, 8))
     pset = resolve(NAMES, sim.params.ground)
@@ -355,11 +356,6 @@ def test_secant_jacobian_matches_the_tangent_on_a_smooth_problem_and_fits(proble
     np.testing.assert_array_equal(np.asarray(f_s), np.asarray(f_t))
     scale = np.linalg.norm(np.asarray(J_t), axis=1, keepdims=True)  # per start and column
     assert np.max(np.abs(np.asarray(J_s) - np.asarray(J_t)) / scale) < 1e-4
-    res = _fit(sim, recording(0.002, 8), jacobian="secant", secant_step=1e-3, plot=False)
-    assert res.report["settings"]["jacobian"] == "secant"
-    assert res.report["settings"]["secant_step"] == 1e-3
-    j = res.names.index("mu_d")
-    assert res.interval[j][0] < TRUTH[j] < res.interval[j][1] and res.identifiable[j]
     for bad in (0.0, -0.1, float("nan"), "0.05", True):
         with pytest.raises(ValueError, match="secant_step must be a finite number > 0"):
             calibrate([target], NAMES, jacobian="secant", secant_step=bad, progress=False)
