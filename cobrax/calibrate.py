@@ -65,7 +65,9 @@ its σ's come out too small (the H200 headline, session 11: 21 χ² units above 
 the truth outside the 2σ intervals of φ and k). ``jacobian="secant"`` takes the Jacobian by
 central differences at ``secant_step`` (0.05 raw units: 5 % in a log parameter) from 2P + 1
 forward rollouts per start instead: the slope at the scale the fit moves on. On the rigid law
-(C1 along trajectories) and short horizons the two agree to O(h²) (tested).
+(C1 along trajectories) and short horizons the two agree (measured on the 1.2 s test problem
+at h = 1e-3: within 1e-4 of each column's norm); the difference formula is tested on analytic
+residuals.
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
@@ -122,6 +124,7 @@ __all__ = [
     "head_positions",
     "sample_times",
     "identifiability",
+    "secant_jacobian",
 ]
 
 _COMPS = {"xyz": (0, 1, 2), "xy": (0, 1)}
@@ -370,14 +373,15 @@ JACOBIANS = ("auto", "tangent", "secant")
 SECANT_STEP = 0.05
 
 
-def _secant_jacobian(U, data, fwd, h):
+def secant_jacobian(residual_aux, U, h):
     """(r (S, N), J (S, N, P), flags (S, T)) with J by central differences at step ``h`` in each
-    raw coordinate: the residual at the 2P + 1 points u, u ± h·e_p of every start, evaluated as
-    one flat batch of S(2P + 1) forward rollouts (no tangents)."""
+    raw coordinate: ``residual_aux(u (P,)) -> (r (N,), flags (T,))`` at the 2P + 1 points
+    u, u ± h·e_p of every start U (S, P), evaluated as one flat batch of S(2P + 1) forward
+    rollouts (no tangents); r and flags are those at u."""
     S, P = U.shape
     E = h * jnp.eye(P, dtype=U.dtype)
     pts = jnp.concatenate([U[:, None], U[:, None] + E, U[:, None] - E], 1)
-    r_all, fl = jax.vmap(lambda v: _residual_aux(v, data, fwd))(pts.reshape(S * (2 * P + 1), P))
+    r_all, fl = jax.vmap(residual_aux)(pts.reshape(S * (2 * P + 1), P))
     r_all = r_all.reshape(S, 2 * P + 1, -1)
     J = jnp.swapaxes(r_all[:, 1 : P + 1] - r_all[:, P + 1 :], 1, 2) / (2.0 * h)
     return r_all[:, 0], J, fl.reshape(S, 2 * P + 1, -1)[:, 0]
@@ -403,7 +407,11 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent", secant_step=
         return r, J, flags
 
     if jacobian == "secant":
-        jac = jax.jit(lambda U, data: _secant_jacobian(U, data, fwd, float(secant_step)))
+
+        def jac_secant(U, data):
+            return secant_jacobian(lambda v: _residual_aux(v, data, fwd), U, float(secant_step))
+
+        jac = jax.jit(jac_secant)
     else:
         jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
 

@@ -339,23 +339,34 @@ def test_bad_recordings_rejected_and_nothing_written(problem, tmp_path):
         assert not out.exists()
 
 
-def test_secant_jacobian_matches_the_tangent_on_a_smooth_problem(problem):
-    """jacobian='secant': central differences at step h in raw units. On the rigid law (C1
-    along trajectories, short horizon) they agree with the forward-mode tangent to O(h²). (A
-    fit through it runs end to end in notebooks/03_calibration.ipynb, where jacobian='auto'
-    picks it on SCM.) Bad choices and steps are ValueErrors before any work."""
+def test_secant_jacobian_is_central_differences_exact_to_second_order(problem):
+    """jacobian='secant': J by central differences at step h in raw units, r and flags at u,
+    for every start of a batch; on an analytic residual, exact for a quadratic and within h²/6
+    times the third derivative for a cubic. (A fit through it runs end to end in
+    notebooks/03_calibration.ipynb, where jacobian='auto' picks it on SCM.) Bad choices and
+    steps are ValueErrors before any work."""
+    A = jnp.asarray([[1.0, 2.0, 0.0], [0.0, -1.0, 3.0], [0.5, 0.0, 1.0], [2.0, 1.0, -1.0]])
+
+    def quadratic(u):
+        return A @ u + u[0] * u[1], (u[2] > 0).astype(jnp.int32)[None]
+
+    def cubic(u):  # + 0.1 Σ u³: central-difference error h² · 0.6 / 6 per column
+        return A @ u + u[0] * u[1] + 0.1 * jnp.sum(u**3), jnp.zeros(1, jnp.int32)
+
+    U = jnp.asarray([[0.3, -1.2, 0.7], [2.0, 0.5, -0.4]])
+    h = 0.1
+    for f, tol in ((quadratic, 1e-5), (cubic, 0.1 * h**2 * 1.01)):  # float32 rounding ~1e-6
+        r, J, fl = cal.secant_jacobian(f, U, h)
+        for s in range(U.shape[0]):
+            r_ref, fl_ref = f(U[s])
+            J_ref = jax.jacfwd(lambda v, f=f: f(v)[0])(U[s])
+            np.testing.assert_allclose(np.asarray(r[s]), np.asarray(r_ref), rtol=1e-6)
+            np.testing.assert_array_equal(np.asarray(fl[s]), np.asarray(fl_ref))
+            np.testing.assert_allclose(np.asarray(J[s]), np.asarray(J_ref), rtol=0, atol=tol)
+            if f is cubic:  # the O(h²) error is there (0.1·h² per column), not just rounding
+                assert np.max(np.abs(np.asarray(J[s]) - np.asarray(J_ref))) > 0.5 * 0.1 * h**2
     sim, recording = problem
-    target = prepare_target(sim, recording(0.002, 8))
-    pset = resolve(NAMES, sim.params.ground)
-    U = jnp.asarray(pset.to_raw(np.array([TRUTH, [0.5, 0.35, 3e-3]])))
-    data = cal._target_data([target], jnp.float64)
-    args = ([target], pset, "yaw", cal._COMPS["xyz"], "forward")
-    r_t, J_t, f_t = cal._compiled(*args)[1](U, data)
-    r_s, J_s, f_s = cal._compiled(*args, "secant", 1e-3)[1](U, data)
-    np.testing.assert_allclose(np.asarray(r_s), np.asarray(r_t), rtol=0, atol=1e-12)  # 2 programs
-    np.testing.assert_array_equal(np.asarray(f_s), np.asarray(f_t))
-    scale = np.linalg.norm(np.asarray(J_t), axis=1, keepdims=True)  # per start and column
-    assert np.max(np.abs(np.asarray(J_s) - np.asarray(J_t)) / scale) < 1e-4
+    target = prepare_target(sim, recording(0.0, 1))
     for bad in (0.0, -0.1, float("nan"), "0.05", True):
         with pytest.raises(ValueError, match="secant_step must be a finite number > 0"):
             calibrate([target], NAMES, jacobian="secant", secant_step=bad, progress=False)
