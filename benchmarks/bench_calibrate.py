@@ -81,8 +81,8 @@ def main(argv=None):
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    ap.add_argument("--jacobian", choices=["auto", "tangent", "secant"], default="auto")
-    ap.add_argument("--secant-step", type=float, default=0.05)
+    ap.add_argument("--jacobian", choices=list(cal.JACOBIANS), default="auto")
+    ap.add_argument("--secant-step", type=float, default=cal.SECANT_STEP)
     ap.add_argument(
         "--init-from",
         help="a bench_calibrate.json: start one LM run at its fit (--starts 1) instead of drawing",

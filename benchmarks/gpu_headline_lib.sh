@@ -1,4 +1,4 @@
-# Shared by the headline device scripts (gpu_session9c.sh, 10a.sh, 11a.sh): environment,
+# Shared by the headline device scripts (gpu_session9c.sh, 9d.sh, 10a.sh, 11a.sh): environment,
 # card line, and the two timed runs. Source it with OUT set: . benchmarks/gpu_headline_lib.sh
 # cal NAME TIMEOUT [bench_calibrate args...]: the headline calibration (256 starts screened to
 #   32, 5 s, at most 12 LM iterations, tol 1e-4, stop=settled) into $OUT/NAME/

@@ -432,8 +432,6 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     start whose proposal did not improve takes its accepted point's rows without a second
     evaluation (this problem at 7 iterations has one: the earlier code made n + 2 calls). The
     final losses equal a fresh evaluation at the reported estimates."""
-    import cobrax.calibrate as cal
-
     sim, recording = problem
     calls = []
     orig = cal._compiled
