@@ -20,10 +20,11 @@ each step by a box trust region (|Δu_j| ≤ 0.5, active-set solution, :func:`_l
 stops a start once it meets ``tol`` (relative loss change, scaled gradient or step); the run ends
 when every optimised start has converged (``stop="all"``), or with ``stop="best"`` as soon as the
 lowest-loss start has converged and every start still moving is either at least ``basin_ratio``
-times worse or within 10 % of its loss (:func:`_run_should_stop`), or after ``steps`` iterations
-(``stop_reason`` and ``iterations`` in the report); ``stop="settled"`` adds a noise-level
-test: stop once the lowest loss has fallen by less than one unit of χ² (N ΔL / σ²) over the last
-3 iterations and the best start's next step predicts less than that too (:func:`_settled`).
+times worse or within 10 % and Δχ² ≤ 4 of its loss (:func:`_run_should_stop`), or after
+``steps`` iterations (``stop_reason`` and ``iterations`` in the report); ``stop="settled"`` adds
+a noise-level test: stop once the lowest loss has fallen by less than one unit of χ²
+(N ΔL / σ²) over the last 3 iterations and the best start's next step predicts less than that
+too (:func:`_settled`).
 All starts run in one vmapped program, so an iteration costs the same however many are still
 moving: the ``"best"`` rule stops paying for starts in worse basins.
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
@@ -661,8 +662,9 @@ _SETTINGS_BEFORE_STOP_RULE = dict(
 
 
 def _run_should_stop(
-    conv, L, rule: str = "all", basin_ratio: float = 2.0, confirm: float = 0.1
-) -> str | None:
+    conv, L, rule: str = "all", basin_ratio: float = 2.0, confirm: float = 0.1,
+    dof: int | None = None,
+) -> str | None:  # fmt: skip
     """The run-level stop decision of the LM loop from the per-start convergence flags ``conv``
     (S,) (``LMState.conv``, non-zero = converged and frozen) and accepted-point losses ``L`` (S,)
     (``LMState.L``; NaN/±inf count as the worst loss, +inf).
@@ -673,10 +675,11 @@ def _run_should_stop(
     A moving start in that band could still overtake the best, so the run waits for it (or for
     its convergence). One at or beyond ``basin_ratio``·L_b is in a worse basin and not worth
     more iterations. One within ``confirm`` of L_b has reached the best's loss, within the
-    tolerance that :func:`convergence` counts as confirming it. Measured on the CPU analog of the
-    headline fit with 2 mm noise: the best start stalled at iteration 12, and the second crept
-    on at +2 % of its loss until the budget ran out. Otherwise None (go on). Pure, host-side
-    (numpy)."""
+    tolerance that :func:`convergence` counts as confirming it: given the residual ``dof``, also
+    within Δχ² = dof·ΔL/L_b ≤ 4 (``DELTA_CHI2_2SIGMA``; 10 % alone is 44 units at the headline's
+    441 dof, a statistically different point). Measured on the CPU analog of the headline fit
+    with 2 mm noise: the best start stalled at iteration 12, and the second crept on at +2 % of
+    its loss until the budget ran out. Otherwise None (go on). Pure, host-side (numpy)."""
     conv = np.asarray(conv) != 0
     if conv.size and bool(np.all(conv)):
         return "converged"
@@ -688,6 +691,8 @@ def _run_should_stop(
     if not math.isfinite(lb) or not bool(np.any(conv & (L == lb))):
         return None
     Lm = L[~conv]
+    if dof is not None:
+        confirm = min(confirm, DELTA_CHI2_2SIGMA / max(dof, 1))
     if bool(np.any((Lm >= (1.0 + confirm) * lb) & (Lm < basin_ratio * lb))):
         return None
     return "best_converged"
@@ -1035,7 +1040,7 @@ def calibrate(
             every optimised start has converged (``stop_reason == "converged"``). ``"best"``:
             also stop as soon as the start with the lowest accepted loss (NaN/inf worst) has
             converged and every start still moving has a loss ≥ ``basin_ratio`` × the best's
-            or within 10 % of it (it then confirms the best) (``"best_converged"``;
+            or within 10 % and Δχ² ≤ 4 of it (it then confirms the best) (``"best_converged"``;
             ``"converged"`` when all have): a moving start between the two could still overtake
             the best, so the run waits for it. The still-moving
             starts are then reported at their last accepted points (their pending proposals
@@ -1244,7 +1249,7 @@ def calibrate(
         if update is not None:
             return None
         rule = "best" if stop == "settled" else stop
-        why = _run_should_stop(st.opt_state.conv, st.opt_state.L, rule, basin_ratio)
+        why = _run_should_stop(st.opt_state.conv, st.opt_state.L, rule, basin_ratio, dof=dof)
         if why is None and stop == "settled":
             L = np.asarray(st.opt_state.L, np.float64)
             b = int(np.argmin(np.where(np.isfinite(L), L, np.inf)))

@@ -187,11 +187,12 @@ def add_parsers(subparsers) -> None:
         help="run-level stop rule (LM only). all: stop when every kept start has converged. "
         "best: also stop as soon as the start with the lowest loss has converged and every "
         "start still moving has a loss >= --basin-ratio times the best's (taken to be in worse "
-        "basins; every start costs the same per iteration) or within 10%% of it (confirming "
-        "it), so a moving start in between is waited for; a slow start that would have ended "
-        "lower is missed. settled: best's rules, and also stop when the lowest loss has "
-        "fallen by less than 1 unit of chi2 (N dL / sigma2) over the last 3 iterations and the "
-        "best start's next step predicts less (a fit converged at the noise level). Recorded "
+        "basins; every start costs the same per iteration) or within 10%% and 4 chi2 units of "
+        "it (confirming it), so a moving start in between is waited for; a slow start that "
+        "would have ended lower is missed. settled: best's rules, and also stop when the "
+        "lowest loss has fallen by less than 1 unit of chi2 (N dL / sigma2) over the last 3 "
+        "iterations and the best start's next step predicts less (a fit converged at the noise "
+        "level). Recorded "
         "for --resume",
     )
     c.add_argument(

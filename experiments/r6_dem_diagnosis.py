@@ -7,8 +7,9 @@ granular slope, dropped with its spin locked (ω = 0), then driven at ω = π/4.
 
 Each case starts from the small bed of tests/test_dem_physics.py (seed grains, terrain E softened
 to 1e7, h = 2.5e-4 s, ``DEM_QUICK`` of tumbling_terrains.py) with overrides: domain, fill height
-(bed depth), grain scale (with h ∝ r), E, wheel x0 (the runs are chaotic: a rounding-level
-change gives a different trajectory, so x0 is varied to sample the spread), a pre-tilt (the bed
+(bed depth), grain scale (with h ∝ r), E, the slope (gravity tilt), wheel x0 (the runs are
+chaotic: a rounding-level change gives a different trajectory, so x0 is varied to sample the
+spread), a pre-tilt (the bed
 alone under tilted gravity before the wheel is placed), and three ways of holding grains, applied
 after every step of the ordinary :func:`cobrax.dem.simulate.step`:
 
@@ -85,6 +86,17 @@ CASES = {
     "ring12_pinned": {"sides": 12, "pin": "all"},
     "ring12_deep6.5_x30_1s": {**_DEEP, "fill_height": 0.42, "x0": 0.30, "drive": 1.0, "sides": 12},
     "ring12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12},
+    # slip against slope (DEM.md §3.7 step 9): the same bed and wheel under gravity tilted by
+    # 0-20° instead of 24° (the bed is settled flat either way); where does slip change sign?
+    "slope0": {"slope": 0.0},
+    "slope8": {"slope": 8.0},
+    "slope12": {"slope": 12.0},
+    "slope16": {"slope": 16.0},
+    "slope20": {"slope": 20.0},
+    "slope16_x20": {"slope": 16.0, "x0": 0.20},
+    "slope16_x30": {"slope": 16.0, "x0": 0.30},
+    "fine_slope12_x22": {**_FINE, "x0": 0.22, "slope": 12.0},
+    "fine_slope18_x22": {**_FINE, "x0": 0.22, "slope": 18.0},
 }
 
 
@@ -100,6 +112,7 @@ def case_config(over: dict, cache: str) -> dict:
     s["skin"] = over.get("skin", s["skin"])
     cfg["wheel"]["x0"] = over.get("x0", 0.25)
     cfg["wheel"]["sides"] = over.get("sides", 0)
+    s["slope_deg"] = over.get("slope", s["slope_deg"])
     cfg["grains"] = {"scale": over.get("scale", 0.02)}
     if "E" in over:
         cfg["materials"]["terrain"]["E"] = over["E"]
@@ -261,6 +274,9 @@ def run_case(name: str, over: dict, out: str, log=print) -> dict:
         "wheel_clear_of_end_wall": bool(dv[-1, 1] < cfg["domain"]["length"] - 0.15),
     }
     res["slip"] = 1.0 - res["drive_distance_m"] / res["omega_r_t_m"]
+    res["slope_deg"] = cfg["simulation"]["slope_deg"]
+    # grain force on the wheel along the slope over its normal load (-tan(slope) when steady)
+    res["drive_force_ratio"] = res["drive_mean_Fx"] / res["drive_mean_Fz"]
     os.makedirs(out, exist_ok=True)
     cols = "phase x z vx vz f_grain_x f_grain_z contacts sinkage bed_mean_speed near_grain_vx"
     np.savez(os.path.join(out, f"{name}.npz"), log=R, columns=np.asarray(cols.split()))
@@ -287,7 +303,7 @@ def main():
             f"{r['drop_slide_m']:.3f} m, {r['drop_mean_vx_second_half']:.3f} m/s; drive "
             f"{r['drive_distance_m']:.3f} m vs ωRt {r['omega_r_t_m']:.3f} m "
             f"(slip {r['slip']:+.2f}), {r['drive_speed_second_half']:.3f} m/s, "
-            f"sinkage {r['drive_mean_sinkage_m']:+.4f} m; "
+            f"sinkage {r['drive_mean_sinkage_m']:+.4f} m, F_x/F_z {r['drive_force_ratio']:+.3f}; "
             f"wall {r['bed_prep_wall_s']:.0f} + {r['run_wall_s']:.0f} s",
             flush=True,
         )

@@ -236,6 +236,11 @@ def test_run_should_stop_rules():
     assert f([1, 0], [1.0, 1.099], "best") == "best_converged"
     assert f([1, 0], [1.0, 1.1], "best") is None  # the band [1.1, 2) holds the run
     assert f([1, 0], [1.0, 1.05], "best", confirm=0.01) is None
+    # given the residual dof, "within" is also Δχ² = dof·ΔL/L_b ≤ 4: at 441 dof a start 5 %
+    # above the best (22 units) is a different point that could still overtake it
+    assert f([1, 0], [1.0, 1.05], "best", dof=441) is None
+    assert f([1, 0], [1.0, 1.009], "best", dof=441) == "best_converged"  # 4.0 units
+    assert f([1, 0], [1.0, 1.05], "best", dof=20) == "best_converged"  # 10 % still caps it
     # NaN / inf are the worst loss: they never hold the run (nor can they be the best)
     for bad in (np.nan, np.inf, -np.inf):
         assert f(c, [1.0, bad, 3.0], "best") == "best_converged"
