@@ -52,6 +52,8 @@ OMEGA_R = math.pi / 4 * 0.2
 _DEEP = {"length": 1.2, "settle_time": 3.0, "drop": 0.5, "drive": 2.0}
 _FINE = {"scale": 0.01, "dt": 1.25e-4, "settle_dt": 1.25e-4, "skin": 0.004, "settle_skin": 0.006,
          "length": 0.8, "width": 0.22, "fill_height": 0.115, "drop": 0.5, "drive": 1.0}  # fmt: skip
+_FINER = {"scale": 0.005, "dt": 6.25e-5, "settle_dt": 6.25e-5, "skin": 0.002, "settle_skin": 0.003,
+          "length": 0.7, "width": 0.2, "fill_height": 0.07, "drop": 0.3, "drive": 0.5}  # fmt: skip
 CASES = {
     # the test bed (0.8 x 0.24 m, 2.35 grains deep, 233 clumps): x0 varied, drop 0.3 s, drive 1 s
     "small": {"x0": 0.25},
@@ -97,6 +99,9 @@ CASES = {
     "slope16_x30": {"slope": 16.0, "x0": 0.30},
     "fine_slope12_x22": {**_FINE, "x0": 0.22, "slope": 12.0},
     "fine_slope18_x22": {**_FINE, "x0": 0.22, "slope": 18.0},
+    # quarter-size grains (R / d = 20, 1 cm clumps, h ∝ r), a shorter, narrower bed
+    # (0.7 x 0.2 m, ~5 grains deep) and a 0.5 s drive: ~40 min on 2 cores
+    "finer_x22": {**_FINER, "x0": 0.22},
 }
 
 
@@ -112,7 +117,7 @@ def case_config(over: dict, cache: str) -> dict:
     s["skin"] = over.get("skin", s["skin"])
     cfg["wheel"]["x0"] = over.get("x0", 0.25)
     cfg["wheel"]["sides"] = over.get("sides", 0)
-    s["slope_deg"] = over.get("slope", s["slope_deg"])
+    s["slope_deg"] = over.get("slope", s.get("slope_deg", 24.0))
     cfg["grains"] = {"scale": over.get("scale", 0.02)}
     if "E" in over:
         cfg["materials"]["terrain"]["E"] = over["E"]
