@@ -9,9 +9,9 @@ Each case starts from the small bed of tests/test_dem_physics.py (seed grains, t
 to 1e7, h = 2.5e-4 s, ``DEM_QUICK`` of tumbling_terrains.py) with overrides: domain, fill height
 (bed depth), grain scale (with h ∝ r), E, the slope (gravity tilt), wheel x0 (the runs are
 chaotic: a rounding-level change gives a different trajectory, so x0 is varied to sample the
-spread), a pre-tilt (the bed
-alone under tilted gravity before the wheel is placed), and three ways of holding grains, applied
-after every step of the ordinary :func:`cobrax.dem.simulate.step`:
+spread), a pre-tilt (the bed alone under tilted gravity before the wheel is placed), and three
+ways of holding grains, applied after every step of the ordinary
+:func:`cobrax.dem.simulate.step`:
 
 * ``pin``: "all" or a height (clump centres below it): the clumps are put back to their settled
   poses at rest (a rigid bumpy floor of grains; with a height: a rough base under free grains);
@@ -117,7 +117,8 @@ def case_config(over: dict, cache: str) -> dict:
     s["skin"] = over.get("skin", s["skin"])
     cfg["wheel"]["x0"] = over.get("x0", 0.25)
     cfg["wheel"]["sides"] = over.get("sides", 0)
-    s["slope_deg"] = over.get("slope", s.get("slope_deg", 24.0))
+    if "slope" in over:
+        s["slope_deg"] = over["slope"]
     cfg["grains"] = {"scale": over.get("scale", 0.02)}
     if "E" in over:
         cfg["materials"]["terrain"]["E"] = over["E"]
