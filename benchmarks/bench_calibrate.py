@@ -113,9 +113,7 @@ def main(argv=None):
     # the loss at the hidden truth, by the screening program (same shapes: no new compile):
     # below the fit's, the optimiser missed it; above, the data prefer the fit
     jac_mode = res.report["settings"]["jacobian"]
-    _, _, loss_only = cal._compiled(
-        [target], pset, "yaw", cal._COMPS["xyz"], "forward", jac_mode, a.secant_step
-    )
+    _, _, loss_only = cal._compiled([target], pset, "yaw", cal._COMPS["xyz"], "forward", jac_mode)
     dtype = jnp.float64 if a.dtype == "float64" else jnp.float32
     u_truth = jnp.asarray(np.tile(pset.to_raw(truth[None]), (a.starts, 1)), dtype)
     loss_truth = float(np.asarray(loss_only(u_truth, cal._target_data([target], dtype)))[0])

@@ -4,7 +4,8 @@ XLA flags: what bounds the headline calibration's 4.5 s per iteration on the GPU
     XLA_FLAGS=... python benchmarks/bench_jacobian.py --starts 32 --unroll 1 --out FILE.json
 
 Builds the headline problem (``bench_calibrate.headline_simulation``: Gait 1 on SCM seed sand,
-float32, 5 parameters, forward-mode Jacobian = one primal and 5 tangents per start), compiles
+float32, 5 parameters; ``--jacobian tangent``: one primal and 5 tangents per start, ``secant``:
+11 forward rollouts, ``onesided``: 6), compiles
 the Jacobian program for ``--starts`` starts (and the screening loss for ``--screen`` starts) and
 times ``--repeats`` calls after the first. ``--unroll`` sets ``lax.scan``'s unroll for the
 rollout's step loop only (a benchmark-side patch: the product has no such knob yet). Writes the
@@ -38,6 +39,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--starts", default="32", help="comma list of Jacobian batch sizes")
     ap.add_argument("--screen", type=int, default=0, help="screening-loss batch (0: skip)")
+    ap.add_argument("--jacobian", choices=["tangent", "secant", "onesided"], default="tangent")
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
@@ -61,7 +63,10 @@ def main(argv=None):
     )
     targets = cal._as_targets([cal.prepare_target(sim, rec)])
     data = cal._target_data(targets, dt)
-    _, jac, loss_only = cal._compiled(targets, pset, "yaw", cal._COMPS["xyz"], "forward")
+    _, jac, loss_only = cal._compiled(
+        targets, pset, "yaw", cal._COMPS["xyz"], "forward", a.jacobian
+    )
+    h = jnp.asarray(cal.SECANT_STEP, dt)
     rng = np.random.default_rng(0)
     rows = []
 
@@ -71,18 +76,18 @@ def main(argv=None):
         th[:, 3] = np.clip(th[:, 3], 10.0, 45.0)
         return jnp.asarray(pset.to_raw(th), dt)
 
-    jobs = [("jacobian", jac, int(s)) for s in a.starts.split(",") if s]
+    jobs = [("jacobian", jac, int(s), (h,)) for s in a.starts.split(",") if s]
     if a.screen:
-        jobs.append(("screen_loss", loss_only, a.screen))
-    for name, fn, s in jobs:
+        jobs.append(("screen_loss", loss_only, a.screen, ()))
+    for name, fn, s, extra in jobs:
         u = starts_u(s)
         t0 = time.perf_counter()
-        compiled = fn.lower(u, data).compile()
+        compiled = fn.lower(u, data, *extra).compile()
         t_compile = time.perf_counter() - t0
-        first, med = time_call(compiled, (u, data), a.repeats)
+        first, med = time_call(compiled, (u, data, *extra), a.repeats)
         row = dict(
-            program=name, starts=s, unroll=a.unroll, dtype=a.dtype, compile_s=t_compile, run_s=med,
-            first_call_s=first, step_us=1e6 * med / n_steps,
+            program=name, jacobian=a.jacobian, starts=s, unroll=a.unroll, dtype=a.dtype,
+            compile_s=t_compile, run_s=med, first_call_s=first, step_us=1e6 * med / n_steps,
         )  # fmt: skip
         print(row, flush=True)
         rows.append(row)
@@ -90,7 +95,7 @@ def main(argv=None):
         a.out,
         {
             **device_meta(),
-            "case": "headline calibration Jacobian (SCM, Gait 1, 5 params, forward mode)",
+            "case": f"headline calibration Jacobian (SCM, Gait 1, 5 params, {a.jacobian})",
             "duration_s": a.duration,
             "n_steps": n_steps,
             "xla_flags_env": os.environ.get("XLA_FLAGS", ""),

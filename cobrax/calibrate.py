@@ -69,6 +69,10 @@ forward rollouts per start instead: the slope at the scale the fit moves on. On 
 (C1 along trajectories) and short horizons the two agree (measured on the 1.2 s test problem
 at h = 1e-3: within 1e-4 of each column's norm); the difference formula is tested on analytic
 residuals.
+``jacobian="onesided"`` takes the LM's slope from one-sided differences (P + 1 rollouts per
+start, 6 against 11 for the five soil parameters: O(h) bias in each column) and the reported
+covariance from central differences at the best start (the backward difference at the end, one
+more evaluation of the kept starts, averaged with the forward one).
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
@@ -368,31 +372,40 @@ _CACHE: dict = {}
 
 
 #: ``jacobian=`` choices of :func:`calibrate` (``auto``: ``secant`` on SCM ground, whose
-#: multi-second loss the tangent misdescribes (measured, module docstring), else ``tangent``)
-JACOBIANS = ("auto", "tangent", "secant")
-#: default central-difference step of ``jacobian="secant"``, in raw (log / logit) units
+#: multi-second loss the tangent misdescribes (measured, module docstring), else ``tangent``;
+#: ``onesided``: ``secant``'s slope from one-sided differences, P + 1 rollouts per start)
+JACOBIANS = ("auto", "tangent", "secant", "onesided")
+#: default difference step of ``jacobian="secant"`` / ``"onesided"``, in raw (log / logit) units
 SECANT_STEP = 0.05
 
 
-def secant_jacobian(residual_aux, U, h):
-    """(r (S, N), J (S, N, P), flags (S, T)) with J by central differences at step ``h`` in each
-    raw coordinate: ``residual_aux(u (P,)) -> (r (N,), flags (T,))`` at the 2P + 1 points
-    u, u ± h·e_p of every start U (S, P), evaluated as one flat batch of S(2P + 1) forward
-    rollouts (no tangents); r and flags are those at u."""
+def secant_jacobian(residual_aux, U, h, central=True):
+    """(r (S, N), J (S, N, P), flags (S, T)) with J by differences at step ``h`` in each raw
+    coordinate: ``residual_aux(u (P,)) -> (r (N,), flags (T,))`` at the points u, u ± h·e_p
+    (central: 2P + 1 per start) or u, u + h·e_p (one-sided: P + 1; h < 0 gives the backward
+    difference, and the mean of the two is the central one) of every start U (S, P),
+    evaluated as one flat batch of forward rollouts (no tangents); r and flags are those at
+    u. ``h`` may be traced (one compiled program serves both signs)."""
     S, P = U.shape
     E = h * jnp.eye(P, dtype=U.dtype)
-    pts = jnp.concatenate([U[:, None], U[:, None] + E, U[:, None] - E], 1)
-    r_all, fl = jax.vmap(residual_aux)(pts.reshape(S * (2 * P + 1), P))
-    r_all = r_all.reshape(S, 2 * P + 1, -1)
-    J = jnp.swapaxes(r_all[:, 1 : P + 1] - r_all[:, P + 1 :], 1, 2) / (2.0 * h)
-    return r_all[:, 0], J, fl.reshape(S, 2 * P + 1, -1)[:, 0]
+    sides = [U[:, None], U[:, None] + E] + ([U[:, None] - E] if central else [])
+    pts = jnp.concatenate(sides, 1)
+    K = pts.shape[1]
+    r_all, fl = jax.vmap(residual_aux)(pts.reshape(S * K, P))
+    r_all = r_all.reshape(S, K, -1)
+    if central:
+        J = jnp.swapaxes(r_all[:, 1 : P + 1] - r_all[:, P + 1 :], 1, 2) / (2.0 * h)
+    else:
+        J = jnp.swapaxes(r_all[:, 1:] - r_all[:, :1], 1, 2) / h
+    return r_all[:, 0], J, fl.reshape(S, K, -1)[:, 0]
 
 
-def _compiled(targets, pset, mode, comps, grad, jacobian="tangent", secant_step=SECANT_STEP):
+def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
     """Jitted functions for this problem's structure, cached so that repeated calls (a resumed
-    run, tests, several recordings of the same shape) compile once."""
+    run, tests, several recordings of the same shape) compile once. ``jac(U, data, h)`` gives
+    (r, J, flags) of every start; ``h`` (a scalar array) is the difference step of the secant
+    modes, unused by the tangent."""
     key = (tuple(id(t.simulation.sim) for t in targets), pset, mode, comps, grad, jacobian)
-    key = key + ((float(secant_step),) if jacobian == "secant" else ())
     hit = _CACHE.get(key)
     if hit is not None:
         return hit[0]
@@ -407,14 +420,17 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent", secant_step=
         r, J, flags = jax.vmap(push, out_axes=(None, 1, None))(jnp.eye(u.shape[0], dtype=u.dtype))
         return r, J, flags
 
-    if jacobian == "secant":
+    if jacobian in ("secant", "onesided"):
+        central = jacobian == "secant"
 
-        def jac_secant(U, data):
-            return secant_jacobian(lambda v: _residual_aux(v, data, fwd), U, float(secant_step))
+        def jac_secant(U, data, h):
+            res = lambda v: _residual_aux(v, data, fwd)  # noqa: E731
+            return secant_jacobian(res, U, h.astype(U.dtype), central)
 
         jac = jax.jit(jac_secant)
     else:
-        jac = jax.jit(jax.vmap(res_jac, in_axes=(0, None)))
+        tangents = jax.vmap(res_jac, in_axes=(0, None))
+        jac = jax.jit(lambda U, data, h: tangents(U, data))
 
     def loss_fwd(u, data):
         r = _residual(u, data, fwd)
@@ -423,8 +439,8 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent", secant_step=
     loss_only = jax.jit(jax.vmap(loss_fwd, in_axes=(0, None)))  # screening: no tangents
     if grad == "forward":
 
-        def loss_grad(u, data):
-            r, J, _ = jac(u, data)
+        def loss_grad(u, data, h):
+            r, J, _ = jac(u, data, h)
             n = r.shape[-1]
             return jnp.sum(r * r, -1) / n, 2.0 * jnp.einsum("sn,snp->sp", r, J) / n
 
@@ -435,7 +451,11 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent", secant_step=
             r = _residual(u, data, rev)
             return jnp.sum(r * r) / r.shape[0]
 
-        loss_grad = jax.jit(jax.vmap(jax.value_and_grad(loss1), in_axes=(0, None)))
+        vg = jax.jit(jax.vmap(jax.value_and_grad(loss1), in_axes=(0, None)))
+
+        def loss_grad(u, data, h):
+            return vg(u, data)
+
     fns = (loss_grad, jac, loss_only)
     # the Simulator objects are kept alive with the entry so their ids are not reused
     _CACHE[key] = (fns, sims)
@@ -448,13 +468,15 @@ _AOT: dict = {}
 
 
 def _compiled_for(fn, u_shape, dtype, data):
-    """``fn`` (jitted) compiled ahead of time for u of ``u_shape`` and ``data``'s shapes, cached
+    """``fn`` (jitted, ``fn(u, data, h)``) compiled ahead of time for u of ``u_shape``,
+    ``data``'s shapes and a scalar h of ``dtype``, cached
     (the jit's own cache does not see ahead-of-time compilations, so repeated calibrations in one
     process would otherwise compile again)."""
     leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
     key = (id(fn), tuple(u_shape), str(jnp.dtype(dtype)), leaves)
     if key not in _AOT:
-        _AOT[key] = (fn.lower(jax.ShapeDtypeStruct(u_shape, dtype), data).compile(), fn)
+        u, h = jax.ShapeDtypeStruct(u_shape, dtype), jax.ShapeDtypeStruct((), dtype)
+        _AOT[key] = (fn.lower(u, data, h).compile(), fn)
     return _AOT[key][0]
 
 
@@ -1073,7 +1095,9 @@ def calibrate(
             AD, exact on the current contact branch) or ``secant`` (central differences at
             ``secant_step`` raw units, 2P + 1 forward rollouts per start: the slope over that
             scale, for long horizons where the tangent describes small-scale roughness, not
-            the loss; module docstring). ``auto`` (default): ``secant`` on SCM ground,
+            the loss; module docstring) or ``onesided`` (the LM on one-sided differences,
+            P + 1 rollouts per start; the reported covariance still from central differences,
+            at the cost of one more evaluation). ``auto`` (default): ``secant`` on SCM ground,
             ``tangent`` on rigid and compliant ground (the report's ``settings.jacobian``
             says which ran).  secant_step: that step (> 0; 0.05 is 5 % in a log parameter).
         rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
@@ -1199,8 +1223,9 @@ def calibrate(
     dtype = jax.tree.leaves(dtype)[0].dtype
     data = _target_data(targets, dtype)
     loss_grad, jac, loss_only = _compiled(
-        targets, pset, align_mode, _COMPS[components], grad, jacobian, secant_step
+        targets, pset, align_mode, _COMPS[components], grad, jacobian
     )
+    h = jnp.asarray(secant_step, dtype)
     update = _make_update(opt) if opt is not None else None
     screening = None
     jac_run = jac
@@ -1269,14 +1294,14 @@ def calibrate(
         t_it = time.perf_counter()
         if update is None:
             u_eval = state.u
-            r, J, fl = jac_run(u_eval, data)
+            r, J, fl = jac_run(u_eval, data, h)
             state = _lm_update(state, r, J, tol)
             last = (u_eval, r, J, fl)
             took = np.all(np.asarray(state.opt_state.u) == np.asarray(u_eval), axis=1)
             acc = last[1:] if acc is None else _take_rows(took, last[1:], acc)
             known |= took
         else:
-            loss, g = loss_grad(state.u, data)
+            loss, g = loss_grad(state.u, data, h)
             state = update(state, loss, g)
         jax.block_until_ready(state.u)
         t_iter.append(time.perf_counter() - t_it)
@@ -1310,7 +1335,7 @@ def calibrate(
     elif known.all() and np.array_equal(np.asarray(state.opt_state.u), np.asarray(u_fin)):
         r_all, Ju_all, flags_all = acc
     else:
-        r_all, Ju_all, flags_all = jac_run(u_fin, data)
+        r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
     if update is None and stop_reason not in ("best_converged", "settled"):
         # LM: a start still moving ends at its last proposal only if that improved on its last
         # accepted point; otherwise it reports (and is evaluated at) the accepted point
@@ -1322,8 +1347,16 @@ def calibrate(
             if known[back].all():  # evaluated there already: take those rows
                 r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
             else:
-                r_all, Ju_all, flags_all = jac_run(u_fin, data)
+                r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
     r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
+    t_central = None
+    if jacobian == "onesided":
+        # the reported covariance from central differences, as with "secant": the backward
+        # difference at the same points (the same program at -h: one more evaluation of the
+        # kept starts) averaged with the forward one the LM used
+        t0 = time.perf_counter()
+        Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
+        t_central = time.perf_counter() - t0
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
@@ -1370,8 +1403,10 @@ def calibrate(
             jacobian_compile_wait_s=t_wait,
             first_iteration_s=t_iter[0] if t_iter else None,
             per_iteration_s=float(np.median(t_iter[1:])) if len(t_iter) > 1 else None,
+            central_jacobian_s=t_central,
             note="with screening, the Jacobian compiles during it (screening_s, then the wait"
-            " after it); without, the first iteration includes compiling (unless cached)",
+            " after it); without, the first iteration includes compiling (unless cached);"
+            " central_jacobian_s: jacobian='onesided's backward differences at the end",
         ),
     )
     report = _report(

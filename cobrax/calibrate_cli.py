@@ -213,11 +213,11 @@ def add_parsers(subparsers) -> None:
     c.add_argument("--grad", choices=["forward", "reverse"], default="forward")
     c.add_argument(
         "--jacobian",
-        choices=["auto", "tangent", "secant"],
+        choices=["auto", "tangent", "secant", "onesided"],
         default="auto",
         help="LM Jacobian: forward-mode tangents, or central differences at --secant-step "
-        "(2P+1 rollouts per start; for long horizons, see cobrax.calibrate); auto: secant on "
-        "SCM, tangent otherwise",
+        "(2P+1 rollouts per start; for long horizons, see cobrax.calibrate), or one-sided ones "
+        "(P+1; the covariance still central); auto: secant on SCM, tangent otherwise",
     )
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
     c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")

@@ -365,6 +365,22 @@ def test_secant_jacobian_is_central_differences_exact_to_second_order(problem):
             np.testing.assert_allclose(np.asarray(J[s]), np.asarray(J_ref), rtol=0, atol=tol)
             if f is cubic:  # the O(h²) error is there (0.1·h² per column), not just rounding
                 assert np.max(np.abs(np.asarray(J[s]) - np.asarray(J_ref))) > 0.5 * 0.1 * h**2
+    # one-sided (P + 1 points): off by h/2 · ∂²r/∂u_p², zero for the quadratic (u0·u1 has no
+    # diagonal second derivative), 0.3·h·u_p for the cubic; the mean of the forward and
+    # backward differences (h, -h) is the central one
+    for f in (quadratic, cubic):
+        rc, Jc, flc = cal.secant_jacobian(f, U, h)
+        rf, Jf, flf = cal.secant_jacobian(f, U, h, central=False)
+        _, Jb, _ = cal.secant_jacobian(f, U, -h, central=False)
+        np.testing.assert_allclose(np.asarray(rf), np.asarray(rc), rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(flf), np.asarray(flc))
+        np.testing.assert_allclose(np.asarray(0.5 * (Jf + Jb)), np.asarray(Jc), atol=1e-5)
+        if f is quadratic:
+            np.testing.assert_allclose(np.asarray(Jf), np.asarray(Jc), atol=1e-5)
+        else:
+            bias = np.asarray(Jf - Jc)  # (S, N, P), the same in every row
+            want = 0.1 * 3.0 * h * np.asarray(U)  # 0.1 ((u+h)³ - u³)/h - 0.1 (3u² + h²)
+            np.testing.assert_allclose(bias, np.broadcast_to(want[:, None], bias.shape), atol=2e-5)
     sim, recording = problem
     target = prepare_target(sim, recording(0.0, 1))
     for bad in (0.0, -0.1, float("nan"), "0.05", True):
@@ -372,6 +388,40 @@ def test_secant_jacobian_is_central_differences_exact_to_second_order(problem):
             calibrate([target], NAMES, jacobian="secant", secant_step=bad, progress=False)
     with pytest.raises(ValueError, match=r"jacobian must be one of \['auto', 'tangent', 's"):
         calibrate([target], NAMES, jacobian="fd", progress=False)
+
+
+@pytest.mark.filterwarnings("ignore:calibration: the best estimate is not confirmed")
+def test_onesided_fit_reports_the_central_covariance(problem):
+    """jacobian='onesided': the LM runs on one-sided differences, and the reported Gauss–Newton
+    analysis at the best estimate is the one from central differences there (the backward
+    difference evaluated at the end and averaged in), not the one-sided one. Compared on JᵀJ's
+    eigenvalues relative to the largest (the σ of the weak parameters come from eigenvalues
+    ~1e-13 of it, at J's rounding)."""
+    sim, recording = problem
+    target = prepare_target(sim, recording(0.002, 3))
+    init = np.array([[0.55, 0.45, 2e-3], [0.7, 0.3, 5e-4]])
+    h = 1e-2
+    res = _fit(sim, recording(0.002, 3), init=init, steps=2, tol=0.0, plot=False,
+               jacobian="onesided", secant_step=h)  # fmt: skip
+    assert res.report["settings"]["jacobian"] == "onesided"
+    assert res.report["settings"]["timing"]["central_jacobian_s"] > 0
+    pset = resolve(NAMES, sim.params.ground)
+    u = jnp.asarray(pset.to_raw(res.theta_starts))
+    data = cal._target_data([target], jnp.float64)
+    args = ((target,), pset, "yaw", cal._COMPS["xyz"], "forward")
+    b = res.best_start
+    dl = np.asarray(pset.dlogtheta_du(u[b]))
+    lam = {}
+    for mode in ("secant", "onesided"):
+        r, J, _ = cal._compiled(*args, mode)[1](u, data, jnp.asarray(h, jnp.float64))
+        np.testing.assert_allclose(np.asarray(r[b]), res.residual, rtol=0, atol=1e-12)
+        Jl = np.asarray(J[b]) / dl
+        lam[mode] = np.linalg.eigvalsh(Jl.T @ Jl)
+    top = lam["secant"][-1]
+    got = np.asarray(res.analysis["eigenvalues"])
+    np.testing.assert_allclose(got / top, lam["secant"] / top, rtol=0, atol=1e-9)
+    # and the one-sided eigenvalues differ by far more, so the check above can fail
+    assert np.max(np.abs(lam["onesided"] - lam["secant"])) / top > 1e-5, lam
 
 
 def test_stop_settled_ends_at_the_noise_level(problem):
@@ -439,9 +489,9 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     def counted(*a):
         lg, jac, lo = orig(*a)
 
-        def jac_counted(u, data):
+        def jac_counted(u, data, h):
             calls.append(1)
-            return jac(u, data)
+            return jac(u, data, h)
 
         return lg, jac_counted, lo
 
