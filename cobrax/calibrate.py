@@ -72,7 +72,10 @@ residuals.
 ``jacobian="onesided"`` takes the LM's slope from one-sided differences (P + 1 rollouts per
 start, 6 against 11 for the five soil parameters: O(h) bias in each column) and the reported
 covariance from central differences at the best start (the backward difference at the end, one
-more evaluation of the kept starts, averaged with the forward one).
+more evaluation of the kept starts, averaged with the forward one). Measured on the 2 s CPU
+analog of the headline: half the iteration (21 s against 38 s), but two of four starts
+stalled and the fit settled 1.1 χ² units above the truth's loss, where ``secant`` reached the
+minimum; so ``auto`` keeps ``secant``.
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
