@@ -411,11 +411,14 @@ def test_onesided_fit_reports_the_central_covariance(problem):
     args = ((target,), pset, "yaw", cal._COMPS["xyz"], "forward")
     b = res.best_start
     dl = np.asarray(pset.dlogtheta_du(u[b]))
-    lam = {}
-    for mode in ("secant", "onesided"):
-        r, J, _ = cal._compiled(*args, mode)[1](u, data, jnp.asarray(h, jnp.float64))
+    jac = cal._compiled(*args, "onesided")[1]  # the fit's own program: no new compile
+    Js = {}
+    for sign in (1.0, -1.0):
+        r, J, _ = jac(u, data, jnp.asarray(sign * h, jnp.float64))
         np.testing.assert_allclose(np.asarray(r[b]), res.residual, rtol=0, atol=1e-12)
-        Jl = np.asarray(J[b]) / dl
+        Js[sign] = np.asarray(J[b]) / dl
+    lam = {}  # central = the mean of forward and backward (exact: the analytic test above)
+    for mode, Jl in (("secant", 0.5 * (Js[1.0] + Js[-1.0])), ("onesided", Js[1.0])):
         lam[mode] = np.linalg.eigvalsh(Jl.T @ Jl)
     top = lam["secant"][-1]
     got = np.asarray(res.analysis["eigenvalues"])
