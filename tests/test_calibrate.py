@@ -509,3 +509,16 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     u = jnp.asarray(pset.to_raw(res.theta_starts))
     fresh = np.asarray(loss_only(u, cal._target_data([target], jnp.float64)))
     np.testing.assert_allclose(res.final_losses, fresh, rtol=1e-9)
+
+
+def test_cli_choices_match_the_library():
+    """The CLI imports cobrax.calibrate lazily, so it spells its choices and defaults out: they
+    must stay those of the library."""
+    from cobrax.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.choices and "calibrate" in a.choices)
+    acts = {a.dest: a for a in sub.choices["calibrate"]._actions}
+    assert list(acts["jacobian"].choices) == list(cal.JACOBIANS)
+    assert acts["jacobian"].default == "auto"
+    assert list(acts["stop"].choices) == list(cal.STOP_RULES)
+    assert acts["secant_step"].default == cal.SECANT_STEP
