@@ -390,7 +390,7 @@ def test_secant_jacobian_is_central_differences_exact_to_second_order(problem):
         calibrate([target], NAMES, jacobian="fd", progress=False)
 
 
-@pytest.mark.filterwarnings("ignore:calibration: the best estimate is not confirmed")
+@pytest.mark.filterwarnings("ignore:calibration. the best estimate is not confirmed")
 def test_onesided_fit_reports_the_central_covariance(problem):
     """jacobian='onesided': the LM runs on one-sided differences, and the reported Gauss–Newton
     analysis at the best estimate is the one from central differences there (the backward
