@@ -75,8 +75,7 @@ covariance from central differences at the best start (the backward difference a
 more evaluation of the kept starts, averaged with the forward one). Measured on the 2 s CPU
 analog of the headline: half the iteration (21 s against 38 s), but two of four starts
 stalled and the fit settled 1.1 χ² units above the truth's loss, where ``secant`` reached the
-minimum; so ``auto`` keeps ``secant``. ``jacobian="secant", onesided_iters=k`` runs the first
-k iterations one-sided (the far-off descent, where the bias matters least) and the rest central.
+minimum; so ``auto`` keeps ``secant``.
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
