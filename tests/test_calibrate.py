@@ -391,60 +391,40 @@ def test_secant_jacobian_is_central_differences_exact_to_second_order(problem):
 
 
 @pytest.mark.filterwarnings("ignore:calibration. the best estimate is not confirmed")
-def test_onesided_fits_report_the_central_covariance(problem):
+def test_onesided_fit_reports_the_central_covariance(problem):
     """jacobian='onesided': the LM runs on one-sided differences, and the reported Gauss–Newton
     analysis at the best estimate is the one from central differences there (the backward
     difference evaluated at the end and averaged in), not the one-sided one. Compared on JᵀJ's
     eigenvalues relative to the largest (the σ of the weak parameters come from eigenvalues
-    ~1e-13 of it, at J's rounding). jacobian='secant' with onesided_iters=k: the first k
-    iterations are those of the one-sided run, and the report is central too, also when the
-    run stops within the one-sided phase."""
+    ~1e-13 of it, at J's rounding)."""
     sim, recording = problem
-    rec = recording(0.002, 3)
-    target = prepare_target(sim, rec)
+    target = prepare_target(sim, recording(0.002, 3))
     init = np.array([[0.55, 0.45, 2e-3], [0.7, 0.3, 5e-4]])
     h = 1e-2
-    kw = dict(init=init, tol=0.0, plot=False, secant_step=h)
-    res = _fit(sim, rec, steps=2, jacobian="onesided", **kw)
-    hyb = _fit(sim, rec, steps=3, jacobian="secant", onesided_iters=2, **kw)
-    # tol 1 (gtol: |cos| <= 1 always): every start converges at once, at a point whose J is
-    # one-sided, so the report must evaluate the central J there
-    inside = _fit(sim, rec, steps=4, jacobian="secant", onesided_iters=3, **dict(kw, tol=1.0))
+    res = _fit(sim, recording(0.002, 3), init=init, steps=2, tol=0.0, plot=False,
+               jacobian="onesided", secant_step=h)  # fmt: skip
     assert res.report["settings"]["jacobian"] == "onesided"
     assert res.report["settings"]["timing"]["central_jacobian_s"] > 0
-    assert hyb.report["settings"]["onesided_iters"] == 2
-    np.testing.assert_array_equal(hyb.history[:2], res.history)  # the same program and batch
-    assert inside.report["iterations"] == 1 and inside.report["stop_reason"] == "converged"
-    assert not np.array_equal(hyb.theta_starts, res.theta_starts)
     pset = resolve(NAMES, sim.params.ground)
+    u = jnp.asarray(pset.to_raw(res.theta_starts))
     data = cal._target_data([target], jnp.float64)
     args = ((target,), pset, "yaw", cal._COMPS["xyz"], "forward")
-    jac = cal._compiled(*args, "onesided")[1]  # the fits' own program: no new compile
-    for fit in (res, hyb, inside):
-        u = jnp.asarray(pset.to_raw(fit.theta_starts))
-        b = fit.best_start
-        dl = np.asarray(pset.dlogtheta_du(u[b]))
-        Js = {}
-        for sign in (1.0, -1.0):
-            r, J, _ = jac(u, data, jnp.asarray(sign * h, jnp.float64))
-            np.testing.assert_allclose(np.asarray(r[b]), fit.residual, rtol=0, atol=1e-12)
-            Js[sign] = np.asarray(J[b]) / dl
-        lam = {}  # central = the mean of forward and backward (exact: the analytic test above)
-        for mode, Jl in (("secant", 0.5 * (Js[1.0] + Js[-1.0])), ("onesided", Js[1.0])):
-            lam[mode] = np.linalg.eigvalsh(Jl.T @ Jl)
-        top = lam["secant"][-1]
-        got = np.asarray(fit.analysis["eigenvalues"])
-        np.testing.assert_allclose(got / top, lam["secant"] / top, rtol=0, atol=1e-9)
-        # and the one-sided eigenvalues differ by far more, so the check above can fail
-        assert np.max(np.abs(lam["onesided"] - lam["secant"])) / top > 1e-5, lam
-    for bad, match in (
-        (dict(onesided_iters=-1), "onesided_iters must be an integer >= 0"),
-        (dict(onesided_iters=1.5), "onesided_iters must be an integer >= 0"),
-        (dict(onesided_iters=2), "onesided_iters needs optimizer 'lm' with jacobian 'secant'"),
-        (dict(onesided_iters=2, jacobian="secant", optimizer="adam"), "needs optimizer 'lm'"),
-    ):
-        with pytest.raises(ValueError, match=match):
-            calibrate([target], NAMES, progress=False, **bad)
+    b = res.best_start
+    dl = np.asarray(pset.dlogtheta_du(u[b]))
+    jac = cal._compiled(*args, "onesided")[1]  # the fit's own program: no new compile
+    Js = {}
+    for sign in (1.0, -1.0):
+        r, J, _ = jac(u, data, jnp.asarray(sign * h, jnp.float64))
+        np.testing.assert_allclose(np.asarray(r[b]), res.residual, rtol=0, atol=1e-12)
+        Js[sign] = np.asarray(J[b]) / dl
+    lam = {}  # central = the mean of forward and backward (exact: the analytic test above)
+    for mode, Jl in (("secant", 0.5 * (Js[1.0] + Js[-1.0])), ("onesided", Js[1.0])):
+        lam[mode] = np.linalg.eigvalsh(Jl.T @ Jl)
+    top = lam["secant"][-1]
+    got = np.asarray(res.analysis["eigenvalues"])
+    np.testing.assert_allclose(got / top, lam["secant"] / top, rtol=0, atol=1e-9)
+    # and the one-sided eigenvalues differ by far more, so the check above can fail
+    assert np.max(np.abs(lam["onesided"] - lam["secant"])) / top > 1e-5, lam
 
 
 def test_stop_settled_ends_at_the_noise_level(problem):
