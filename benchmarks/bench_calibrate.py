@@ -83,7 +83,6 @@ def main(argv=None):
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--jacobian", choices=list(cal.JACOBIANS), default="auto")
     ap.add_argument("--secant-step", type=float, default=cal.SECANT_STEP)
-    ap.add_argument("--onesided-iters", type=int, default=0)
     ap.add_argument(
         "--init-from",
         help="a bench_calibrate.json: start one LM run at its fit (--starts 1) instead of drawing",
@@ -108,7 +107,6 @@ def main(argv=None):
     res = calibrate(
         [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps, init=init,
         tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
-        onesided_iters=a.onesided_iters,
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
     wall = time.perf_counter() - t0
@@ -138,7 +136,6 @@ def main(argv=None):
         "init_from": a.init_from,
         "jacobian": jac_mode,
         "secant_step": a.secant_step,
-        "onesided_iters": a.onesided_iters,
         "lm_iterations": res.report["iterations"],
         "stop_reason": res.report["stop_reason"],
         "duration_s": a.duration,

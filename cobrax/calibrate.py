@@ -75,8 +75,7 @@ covariance from central differences at the best start (the backward difference a
 more evaluation of the kept starts, averaged with the forward one). Measured on the 2 s CPU
 analog of the headline: half the iteration (21 s against 38 s), but two of four starts
 stalled and the fit settled 1.1 χ² units above the truth's loss, where ``secant`` reached the
-minimum; so ``auto`` keeps ``secant``. ``jacobian="secant", onesided_iters=k`` runs the first
-k iterations one-sided (the far-off descent, where the bias matters least) and the rest central.
+minimum; so ``auto`` keeps ``secant``.
 
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
@@ -683,7 +682,7 @@ SETTLE_CHI2 = 1.0
 #: settings a run config written before ``stop``/``basin_ratio``/``jacobian`` existed implied
 #: (resume)
 _SETTINGS_BEFORE_STOP_RULE = dict(
-    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP, onesided_iters=0
+    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP
 )
 
 
@@ -1037,7 +1036,6 @@ def calibrate(
     grad: str = "forward",
     jacobian: str = "auto",
     secant_step: float = SECANT_STEP,
-    onesided_iters: int = 0,
     init: np.ndarray | None = None,
     init_ranges: dict[str, tuple[float, float]] | None = None,
     init_spread: float = 3.0,
@@ -1105,10 +1103,6 @@ def calibrate(
             at the cost of one more evaluation). ``auto`` (default): ``secant`` on SCM ground,
             ``tangent`` on rigid and compliant ground (the report's ``settings.jacobian``
             says which ran).  secant_step: that step (> 0; 0.05 is 5 % in a log parameter).
-        onesided_iters: with ``secant`` (LM only), run the first this many iterations on
-            one-sided differences (P + 1 rollouts per start) and the rest on central ones; the
-            report's covariance is central (re-evaluated at the end if the run stopped within
-            the one-sided phase). 0 (default): central throughout.
         rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
         out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
         resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
@@ -1154,9 +1148,6 @@ def calibrate(
     ok_step = isinstance(secant_step, numbers.Real) and not isinstance(secant_step, bool)
     if not (ok_step and math.isfinite(secant_step) and secant_step > 0):
         raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
-    ok_n = isinstance(onesided_iters, (int, np.integer)) and not isinstance(onesided_iters, bool)
-    if not (ok_n and onesided_iters >= 0):
-        raise ValueError(f"onesided_iters must be an integer >= 0, got {onesided_iters!r}")
     if max_steps_this_run is not None and max_steps_this_run < 1:
         raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
     opt = _optimizer(optimizer, lr)
@@ -1173,11 +1164,6 @@ def calibrate(
     model = models.pop()
     if jacobian == "auto":
         jacobian = "secant" if model == "scm" else "tangent"
-    if onesided_iters and (jacobian != "secant" or opt is not None):
-        raise ValueError(
-            f"onesided_iters needs optimizer 'lm' with jacobian 'secant' (on SCM also 'auto'), "
-            f"got optimizer {optimizer!r}, jacobian {jacobian!r}"
-        )
     where = f"terrain model {model!r}"
     psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
     pset = psets[0]
@@ -1207,8 +1193,7 @@ def calibrate(
         basin_ratio=float(basin_ratio), lr=float(lr), seed=int(seed),
         optimizer=optimizer,
         align_mode=align_mode, components=components, grad=grad, jacobian=jacobian,
-        secant_step=float(secant_step), onesided_iters=int(onesided_iters),
-        init_spread=float(init_spread),
+        secant_step=float(secant_step), init_spread=float(init_spread),
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
         theta0=theta0.tolist(),
     )  # fmt: skip
@@ -1244,30 +1229,19 @@ def calibrate(
         targets, pset, align_mode, _COMPS[components], grad, jacobian
     )
     h = jnp.asarray(secant_step, dtype)
-    # onesided_iters: the first iterations' program (one-sided differences)
-    jac1 = jac1_run = None
-    if onesided_iters:
-        jac1 = _compiled(targets, pset, align_mode, _COMPS[components], grad, "onesided")[1]
-        jac1_run = jac1
     update = _make_update(opt) if opt is not None else None
     screening = None
     jac_run = jac
-    ahead = None  # the LM's Jacobian program compiling in the background, until it is needed
     t_screen = t_wait = None
     if keep < starts:
-        ahead1 = None
+        ahead = None
         if update is None:  # compile the LM's Jacobian for the kept starts while screening runs
-            shape = (keep, u0.shape[1])
-            if jac1 is not None:  # the one-sided program first: the first iterations need it
-                ahead1 = _AHEAD.submit(_compiled_for, jac1, shape, dtype, data)
-            ahead = _AHEAD.submit(_compiled_for, jac, shape, dtype, data)
+            ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
         t0 = time.perf_counter()
         screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
         t_screen = time.perf_counter() - t0
-        if ahead1 is not None:
-            jac1_run = ahead1.result()
-        elif ahead is not None:
-            jac_run, ahead = ahead.result(), None
+        if ahead is not None:
+            jac_run = ahead.result()
         t_wait = time.perf_counter() - t0 - t_screen
         kept = np.asarray(screening["kept"])
         theta0, u0 = theta0[kept], u0[kept]
@@ -1301,14 +1275,6 @@ def calibrate(
     # (r, J, flags) at each start's accepted point and whether this process evaluated it there:
     # the final report then needs no second evaluation of points it has already seen
     acc, known = None, np.zeros(keep, bool)
-    # whether those rows' J are central (onesided_iters: the first iterations' are one-sided)
-    cen_last, cen_acc = True, np.ones(keep, bool)
-
-    def central():  # the central (or only) Jacobian program, waiting for its compile if needed
-        nonlocal jac_run, ahead
-        if ahead is not None:
-            jac_run, ahead = ahead.result(), None
-        return jac_run
 
     n_resid = sum(t.index.size for t in targets) * len(_COMPS[components])
     dof = residual_dof(n_resid, len(pset.names), _N_ALIGN[align_mode] * len(targets))
@@ -1331,14 +1297,12 @@ def calibrate(
         t_it = time.perf_counter()
         if update is None:
             u_eval = state.u
-            cen_last = it >= onesided_iters
-            r, J, fl = (central() if cen_last else jac1_run)(u_eval, data, h)
+            r, J, fl = jac_run(u_eval, data, h)
             state = _lm_update(state, r, J, tol)
             last = (u_eval, r, J, fl)
             took = np.all(np.asarray(state.opt_state.u) == np.asarray(u_eval), axis=1)
             acc = last[1:] if acc is None else _take_rows(took, last[1:], acc)
             known |= took
-            cen_acc = np.where(took, cen_last, cen_acc)
         else:
             loss, g = loss_grad(state.u, data, h)
             state = update(state, loss, g)
@@ -1371,13 +1335,10 @@ def calibrate(
         u_fin = state.opt_state.u
     if last is not None and np.array_equal(np.asarray(last[0]), np.asarray(u_fin)):
         r_all, Ju_all, flags_all = last[1:]
-        rows_central = cen_last
     elif known.all() and np.array_equal(np.asarray(state.opt_state.u), np.asarray(u_fin)):
         r_all, Ju_all, flags_all = acc
-        rows_central = bool(cen_acc.all())
     else:
-        r_all, Ju_all, flags_all = central()(u_fin, data, h)
-        rows_central = True
+        r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
     if update is None and stop_reason not in ("best_converged", "settled"):
         # LM: a start still moving ends at its last proposal only if that improved on its last
         # accepted point; otherwise it reports (and is evaluated at) the accepted point
@@ -1388,12 +1349,8 @@ def calibrate(
             u_fin = jnp.where(jnp.asarray(back)[:, None], lm.u, u_fin)
             if known[back].all():  # evaluated there already: take those rows
                 r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
-                rows_central = rows_central and bool(cen_acc[back].all())
             else:
-                r_all, Ju_all, flags_all = central()(u_fin, data, h)
-                rows_central = True
-    if not rows_central:  # stopped within the one-sided phase: the covariance is central
-        r_all, Ju_all, flags_all = central()(u_fin, data, h)
+                r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
     r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
     t_central = None
     if jacobian == "onesided":
@@ -1401,7 +1358,7 @@ def calibrate(
         # difference at the same points (the same program at -h: one more evaluation of the
         # kept starts) averaged with the forward one the LM used
         t0 = time.perf_counter()
-        Ju_all = 0.5 * (Ju_all + np.asarray(central()(u_fin, data, -h)[1], np.float64))
+        Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
         t_central = time.perf_counter() - t0
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)

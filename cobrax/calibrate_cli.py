@@ -119,7 +119,6 @@ def _calibrate(args):
         grad=args.grad,
         jacobian=args.jacobian,
         secant_step=args.secant_step,
-        onesided_iters=args.onesided_iters,
         init_ranges=init_ranges or None,
         out_dir=args.out,
         resume=args.resume,
@@ -221,14 +220,6 @@ def add_parsers(subparsers) -> None:
         "(P+1; the covariance still central); auto: secant on SCM, tangent otherwise",
     )
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
-    c.add_argument(
-        "--onesided-iters",
-        type=int,
-        default=0,
-        metavar="N",
-        help="with the secant Jacobian: the first N LM iterations on one-sided differences "
-        "(P+1 rollouts per start), the rest central (default 0)",
-    )
     c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")
     c.add_argument("--init-range", action="append", metavar="NAME=LO:HI")
     c.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (all)")
