@@ -39,7 +39,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--starts", default="32", help="comma list of Jacobian batch sizes")
     ap.add_argument("--screen", type=int, default=0, help="screening-loss batch (0: skip)")
-    ap.add_argument("--jacobian", choices=["tangent", "secant", "onesided"], default="tangent")
+    modes = [m for m in cal.JACOBIANS if m != "auto"]  # auto needs the terrain: SCM -> secant
+    ap.add_argument("--jacobian", choices=modes, default="tangent")
     ap.add_argument("--unroll", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")

@@ -46,7 +46,7 @@ for _rep in range(2):
         cal.tie_to = orig if name == "tie" else (lambda t, s: t)
         _, jac, loss_only = cal._compiled(targets, pset, "yaw", cal._COMPS["xyz"], "forward")
         t0 = time.perf_counter()
-        jac.trace(u, data, jnp.asarray(0.05, jnp.float32))
+        jac.trace(u, data, jnp.asarray(cal.SECANT_STEP, jnp.float32))
         tj = time.perf_counter() - t0
         nj = n["c"]
         n["c"] = 0

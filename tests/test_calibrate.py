@@ -398,10 +398,11 @@ def test_onesided_fit_reports_the_central_covariance(problem):
     eigenvalues relative to the largest (the σ of the weak parameters come from eigenvalues
     ~1e-13 of it, at J's rounding)."""
     sim, recording = problem
-    target = prepare_target(sim, recording(0.002, 3))
+    rec = recording(0.002, 3)
+    target = prepare_target(sim, rec)
     init = np.array([[0.55, 0.45, 2e-3], [0.7, 0.3, 5e-4]])
     h = 1e-2
-    res = _fit(sim, recording(0.002, 3), init=init, steps=2, tol=0.0, plot=False,
+    res = _fit(sim, rec, init=init, steps=2, tol=0.0, plot=False,
                jacobian="onesided", secant_step=h)  # fmt: skip
     assert res.report["settings"]["jacobian"] == "onesided"
     assert res.report["settings"]["timing"]["central_jacobian_s"] > 0
