@@ -77,6 +77,8 @@ def main(argv=None):
     ap.add_argument(
         "--keep", type=int, default=None, help="screen the starts by loss, optimise the KEEP best"
     )
+    ap.add_argument("--prune-to", type=int, help="LM: go on with the N lowest starts after")
+    ap.add_argument("--prune-after", type=int, default=3, help="this many iterations")
     ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
@@ -106,6 +108,7 @@ def main(argv=None):
         init = np.array([[fit0[n] for n in pset.names]] * a.starts)
     res = calibrate(
         [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps, init=init,
+        prune_to=a.prune_to, prune_after=a.prune_after,
         tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
     )  # fmt: skip
@@ -130,6 +133,9 @@ def main(argv=None):
         "identifiable": dict(zip(pset.names, np.asarray(res.identifiable).tolist())),
         "starts": a.starts,
         "keep": a.keep,
+        "prune_to": a.prune_to,
+        "prune_after": a.prune_after if a.prune_to else None,
+        "pruning": res.report.get("pruning", {}).get("kept"),
         "lm_steps_max": a.steps,
         "lm_tol": a.tol,
         "stop_rule": a.stop,

@@ -682,8 +682,9 @@ SETTLE_CHI2 = 1.0
 #: settings a run config written before ``stop``/``basin_ratio``/``jacobian`` existed implied
 #: (resume)
 _SETTINGS_BEFORE_STOP_RULE = dict(
-    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP
-)
+    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP,
+    prune_to=None, prune_after=None,
+)  # fmt: skip
 
 
 def _run_should_stop(
@@ -1024,6 +1025,8 @@ def calibrate(
     *,
     starts: int = 4,
     keep: int | None = None,
+    prune_to: int | None = None,
+    prune_after: int = 3,
     steps: int = 100,
     tol: float = 1e-4,
     stop: str = "all",
@@ -1061,6 +1064,13 @@ def calibrate(
             rollouts only, no tangents: ~1/(P+1) of an LM iteration) and optimise only the
             ``keep`` lowest (None: all ``starts``). The screening is saved beside the
             checkpoints, so a resumed run keeps the same starts.
+        prune_to, prune_after: LM only: after ``prune_after`` iterations go on with only the
+            ``prune_to`` optimised starts of lowest accepted loss (None: no pruning; must be
+            fewer than the optimised starts). Their Jacobian program is compiled in the
+            background during the first iterations; the choice is saved beside the checkpoints
+            (``pruning.json``), so a resumed run keeps the same starts. The report's
+            per-start arrays then refer to the pruned starts, and ``report["pruning"]`` lists
+            every optimised start's losses up to the pruning.
         steps: most optimiser iterations.  lr: step (optax optimizers).
         tol: Levenberg–Marquardt convergence tolerance (:func:`_lm_update`: relative loss
             change of an accepted step, |cos| of the residual with each Jacobian column, largest
@@ -1125,7 +1135,6 @@ def calibrate(
     ok_ratio = isinstance(basin_ratio, numbers.Real) and not isinstance(basin_ratio, bool)
     if not (ok_ratio and math.isfinite(basin_ratio) and basin_ratio > 1):
         raise ValueError(f"basin_ratio must be a finite number > 1, got {basin_ratio!r}")
-    targets = _as_targets(targets)
     keep = starts if keep is None else keep
     counts = dict(starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every)
     for nm, v in counts.items():
@@ -1133,6 +1142,17 @@ def calibrate(
             raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
     if keep > starts:
         raise ValueError(f"keep must be <= starts ({starts}), got {keep}")
+    if prune_to is not None:
+        for nm, v in dict(prune_to=prune_to, prune_after=prune_after).items():
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+        if prune_to >= keep:
+            raise ValueError(f"prune_to must be < the optimised starts ({keep}), got {prune_to}")
+        if prune_after >= steps:
+            raise ValueError(f"prune_after must be < steps ({steps}), got {prune_after}")
+        if optimizer not in ("lm", "gauss-newton"):
+            raise ValueError(f"prune_to needs optimizer 'lm' (accepted losses), got {optimizer!r}")
+    targets = _as_targets(targets)
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be > 0, got {lr}")
     if not (tol >= 0 and math.isfinite(tol)):
@@ -1190,6 +1210,8 @@ def calibrate(
     u0 = pset.to_raw(theta0)
     settings = dict(
         starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), stop=stop,
+        prune_to=None if prune_to is None else int(prune_to),
+        prune_after=None if prune_to is None else int(prune_after),
         basin_ratio=float(basin_ratio), lr=float(lr), seed=int(seed),
         optimizer=optimizer,
         align_mode=align_mode, components=components, grad=grad, jacobian=jacobian,
@@ -1252,6 +1274,7 @@ def calibrate(
         jnp.asarray(0, jnp.int32),
         jnp.full((steps, keep), jnp.nan, dtype),
     )
+    pruning = None  # the saved choice of the pruned starts, once made (or restored)
     if out_dir is not None:
         import orbax.checkpoint as ocp
 
@@ -1259,6 +1282,11 @@ def calibrate(
         io.write_json(cfg_path, run_cfg)
         if restored:
             last = mngr.latest_step()
+            pruning = _restored_pruning(out_dir, prune_to, last)
+            if pruning is not None:  # checkpointed after the pruning: the pruned shapes
+                state = _take_starts(state, pruning["kept"])
+                theta0 = theta0[np.asarray(pruning["kept"])]
+                jac_run = jac
             abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_host(state))
             state = mngr.restore(last, args=ocp.args.StandardRestore(abstract))
             state = TrainState(*jax.tree.map(jnp.asarray, tuple(state)))
@@ -1274,7 +1302,7 @@ def calibrate(
     last = None  # (u, r, J, flags) of the last LM evaluation
     # (r, J, flags) at each start's accepted point and whether this process evaluated it there:
     # the final report then needs no second evaluation of points it has already seen
-    acc, known = None, np.zeros(keep, bool)
+    acc, known = None, np.zeros(state.u.shape[0], bool)
 
     n_resid = sum(t.index.size for t in targets) * len(_COMPS[components])
     dof = residual_dof(n_resid, len(pset.names), _N_ALIGN[align_mode] * len(targets))
@@ -1287,8 +1315,15 @@ def calibrate(
         if why is None and stop == "settled":
             L = np.asarray(st.opt_state.L, np.float64)
             b = int(np.argmin(np.where(np.isfinite(L), L, np.inf)))
-            why = _settled(st.history, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
+            hist = np.asarray(st.history, np.float64)
+            if pruning is not None:  # the pruned starts' losses count for the running best
+                hist = np.concatenate([hist, _dropped_history(pruning, hist.shape[0])], 1)
+            why = _settled(hist, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
         return why
+
+    ahead_prune, t_prune_wait, n_full = None, None, None
+    if prune_to is not None and pruning is None:  # compile the pruned starts' Jacobian now
+        ahead_prune = _AHEAD.submit(_compiled_for, jac, (prune_to, u0.shape[1]), dtype, data)
 
     it = done0
     stop_reason = run_stop(state)
@@ -1314,6 +1349,15 @@ def calibrate(
             bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it - 1])):.4e}")
         stop_reason = run_stop(state)
         stop_now = stop_reason is not None
+        if ahead_prune is not None and it == prune_after and not stop_now:
+            t0 = time.perf_counter()
+            jac_run = ahead_prune.result()
+            t_prune_wait, n_full = time.perf_counter() - t0, len(t_iter)
+            pruning = _choose_pruning(state, prune_to, out_dir)
+            sel = np.asarray(pruning["kept"])
+            state, theta0, known = _take_starts(state, sel), theta0[sel], known[sel]
+            acc = tuple(a[sel] for a in acc)
+            last = tuple(a[sel] for a in last)
         if mngr is not None and (it % checkpoint_every == 0 or it == end or stop_now):
             mngr.save(it, args=ocp.args.StandardSave(_to_host(state)))
     if bar is not None:
@@ -1405,11 +1449,17 @@ def calibrate(
             screening_s=t_screen,
             jacobian_compile_wait_s=t_wait,
             first_iteration_s=t_iter[0] if t_iter else None,
-            per_iteration_s=float(np.median(t_iter[1:])) if len(t_iter) > 1 else None,
+            per_iteration_s=(
+                float(np.median(t_iter[1:n_full])) if len(t_iter[:n_full]) > 1 else None
+            ),
+            pruned_per_iteration_s=float(np.median(t_iter[n_full:])) if n_full else None,
+            prune_compile_wait_s=t_prune_wait,
             central_jacobian_s=t_central,
             note="with screening, the Jacobian compiles during it (screening_s, then the wait"
             " after it); without, the first iteration includes compiling (unless cached);"
-            " central_jacobian_s: jacobian='onesided's backward differences at the end",
+            " central_jacobian_s: jacobian='onesided's backward differences at the end;"
+            " with prune_to, per_iteration_s is before the pruning and pruned_per_iteration_s"
+            " after it (prune_compile_wait_s: the wait for its program, compiled meanwhile)",
         ),
     )
     report = _report(
@@ -1447,6 +1497,15 @@ def calibrate(
             note="the loss at every initial guess (theta0 of all starts, settings.theta0); the "
             "kept starts (indices into them) were optimised; theta0/final_losses/best_start "
             "refer to the kept starts",
+        )
+    if pruning is not None:
+        report["pruning"] = dict(
+            pruning,
+            note="after `after` LM iterations only the `kept` optimised starts (indices into "
+            "them, screening's order) went on, the prune_to of lowest accepted loss "
+            "(`accepted_losses`, every optimised start's then; `history`: every optimised "
+            "start's loss at each iteration up to then); theta0/final_losses/best_start/"
+            "loss_history refer to the kept starts",
         )
     best_conv = bool(np.asarray(state.opt_state.conv)[best] != 0) if update is None else None
     if stop_reason == "settled":
@@ -1505,6 +1564,59 @@ def _nonpassive_at(targets, pset, theta) -> str | None:
         return nonpassive_message(np.asarray(soil.K_phi), np.asarray(soil.K), np.asarray(soil.n),
                                   "terrain.scm")  # fmt: skip
     return None
+
+
+def _take_starts(state: TrainState, sel) -> TrainState:
+    """``state`` restricted to the starts ``sel`` (the per-start rows; history's columns)."""
+    sel = np.asarray(sel)
+    return TrainState(
+        state.u[sel], jax.tree.map(lambda a: a[sel], state.opt_state), state.step,
+        state.history[:, sel],
+    )  # fmt: skip
+
+
+def _pruning_path(out_dir) -> str:
+    return os.path.join(_ckpt_dir(out_dir), "pruning.json")
+
+
+def _choose_pruning(state: TrainState, n: int, out_dir) -> dict:
+    """The ``n`` starts of lowest accepted loss (``LMState.L``; NaN/inf worst; stable; kept in
+    their order, so start 0 stays first when kept), with every start's accepted loss and loss
+    history so far. Saved to ``DIR/checkpoints/pruning.json`` before the checkpoint of that
+    iteration, so a resumed run restores the pruned shapes."""
+    L = np.asarray(state.opt_state.L, np.float64)
+    order = np.argsort(np.where(np.isfinite(L), L, np.inf), kind="stable")
+    k = int(state.step)
+    hist = np.asarray(state.history, np.float64)[:k]
+    out = dict(
+        after=k,
+        kept=sorted(int(i) for i in order[:n]),
+        accepted_losses=[float(v) if np.isfinite(v) else None for v in L],
+        history=[[float(v) if np.isfinite(v) else None for v in row] for row in hist],
+    )
+    if out_dir is not None:
+        io.write_json(_pruning_path(out_dir), out)
+    return out
+
+
+def _restored_pruning(out_dir, prune_to, step) -> dict | None:
+    """The saved pruning if the checkpoint at ``step`` was written after it, else None."""
+    path = _pruning_path(out_dir)
+    if prune_to is None or step is None or not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        pruning = json.load(f)
+    return pruning if step >= pruning["after"] else None
+
+
+def _dropped_history(pruning: dict, steps: int) -> np.ndarray:
+    """(steps, dropped) losses of the starts the pruning dropped: theirs up to it, NaN after."""
+    rows = [[np.nan if v is None else v for v in row] for row in pruning["history"]]
+    h = np.asarray(rows, np.float64).reshape(pruning["after"], -1)
+    drop = np.setdiff1d(np.arange(h.shape[1]), pruning["kept"])
+    out = np.full((steps, drop.size), np.nan)
+    out[: h.shape[0]] = h[:, drop]
+    return out
 
 
 def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:

@@ -107,6 +107,8 @@ def _calibrate(args):
         args.params,
         starts=args.starts,
         keep=args.keep,
+        prune_to=args.prune_to,
+        prune_after=args.prune_after,
         steps=args.steps,
         tol=args.tol,
         stop=args.stop,
@@ -170,6 +172,14 @@ def add_parsers(subparsers) -> None:
         help="evaluate the loss at all --starts initial guesses (forward only) and optimise "
         "the KEEP best (default: all)",
     )
+    c.add_argument(
+        "--prune-to",
+        type=int,
+        metavar="N",
+        help="LM: after --prune-after iterations go on with only the N starts of lowest loss "
+        "(fewer than the kept starts; their program compiles meanwhile). Recorded for --resume",
+    )
+    c.add_argument("--prune-after", type=int, default=3, metavar="K", help="see --prune-to")
     c.add_argument("--steps", type=int, default=100, help="most LM/optimizer iterations")
     c.add_argument(
         "--tol",
