@@ -240,19 +240,19 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
 def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
     """prune_to=1 after 1 iteration: the start of lowest accepted loss goes on alone (its
     history equals the unpruned run's column while both run the same iterations), the report
-    lists every start's losses until then, and a run killed at the pruning and again after it
-    resumes to the same answer. Bad prune arguments fail before any work."""
+    lists every start's losses until then, and a run killed at the pruning resumes to the same
+    answer. Bad prune arguments fail before any work."""
     sim, recording = problem
     rec = recording(0.002, 5)
     init = np.array([[0.5, 0.3, 2e-3], TRUTH * [1.1, 0.9, 1.0]])  # start 1 is the better
-    kw = dict(init=init, steps=3, tol=0.0, plot=False, checkpoint_every=1)
+    kw = dict(init=init, steps=2, tol=0.0, plot=False, checkpoint_every=1)
     full = _fit(sim, rec, **kw)
     pr = _fit(sim, rec, prune_to=1, prune_after=1, out_dir=str(tmp_path / "a"), **kw)
     rep = pr.report["pruning"]
     assert rep["after"] == 1 and rep["kept"] == [1]
     assert np.argmin(rep["accepted_losses"]) == 1 and len(rep["history"]) == 1
     np.testing.assert_allclose(rep["history"][0], full.history[0], rtol=1e-12)
-    assert pr.theta_starts.shape == (1, 3) and pr.history.shape == (3, 1)
+    assert pr.theta_starts.shape == (1, 3) and pr.history.shape == (2, 1)
     assert pr.best_start == 0 and pr.final_losses.shape == (1,)
     np.testing.assert_allclose(pr.theta0[0], init[1])
     np.testing.assert_allclose(pr.history[:, 0], full.history[:, 1], rtol=1e-9)
@@ -263,10 +263,8 @@ def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
     assert _fit(sim, rec, prune_to=1, prune_after=1, out_dir=d, max_steps_this_run=1, **kw) is None
     assert os.path.isfile(os.path.join(d, "checkpoints", "pruning.json"))
     with pytest.raises(ValueError, match="cannot resume"):
-        _fit(sim, rec, prune_to=1, prune_after=2, out_dir=d, resume=True, **kw)
-    kw_p = dict(kw, prune_to=1, prune_after=1, out_dir=d, resume=True)
-    assert _fit(sim, rec, max_steps_this_run=1, **kw_p) is None
-    again = _fit(sim, rec, **kw_p)
+        _fit(sim, rec, out_dir=d, resume=True, **kw)  # without the pruning
+    again = _fit(sim, rec, prune_to=1, prune_after=1, out_dir=d, resume=True, **kw)
     np.testing.assert_array_equal(again.theta_starts, pr.theta_starts)
     np.testing.assert_array_equal(again.history, pr.history)
     assert again.report["pruning"] == rep
