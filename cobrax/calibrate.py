@@ -1243,6 +1243,10 @@ def calibrate(
                     f"targets) differs from the checkpointed one in {cfg_path}"
                 )
             restored = True
+    # a run resumed after its pruning needs no program for the unpruned starts
+    pruned_before = (
+        bool(restored) and _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) is not None
+    )
 
     dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
     dtype = jax.tree.leaves(dtype)[0].dtype
@@ -1257,7 +1261,7 @@ def calibrate(
     t_screen = t_wait = None
     if keep < starts:
         ahead = None
-        if update is None:  # compile the LM's Jacobian for the kept starts while screening runs
+        if update is None and not pruned_before:  # the LM's program compiles while screening
             ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
         t0 = time.perf_counter()
         screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
@@ -1573,6 +1577,12 @@ def _take_starts(state: TrainState, sel) -> TrainState:
         state.u[sel], jax.tree.map(lambda a: a[sel], state.opt_state), state.step,
         state.history[:, sel],
     )  # fmt: skip
+
+
+def _latest_step(out_dir) -> int | None:
+    """The last finished checkpoint's step in ``out_dir`` (orbax names them by step)."""
+    steps = [int(e) for e in os.listdir(_ckpt_dir(out_dir)) if e.isdigit()]
+    return max(steps, default=None)
 
 
 def _pruning_path(out_dir) -> str:

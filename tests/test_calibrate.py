@@ -238,25 +238,27 @@ def test_resume_equals_uninterrupted(problem, tmp_path):
 
 @pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
 def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
-    """prune_to=1 after 1 iteration: the start of lowest accepted loss goes on alone (its
-    history equals the unpruned run's column while both run the same iterations), the report
-    lists every start's losses until then, and a run killed at the pruning resumes to the same
-    answer. Bad prune arguments fail before any work."""
+    """3 starts screened to 2, pruned to 1 after 1 iteration: the start of lowest accepted loss
+    goes on alone (its history equals the unpruned run's column while both run the same
+    iterations), the report lists every start's losses until then, and a run killed at the
+    pruning resumes to the same answer. Bad prune arguments fail before any work."""
     sim, recording = problem
     rec = recording(0.002, 5)
-    init = np.array([[0.5, 0.3, 2e-3], TRUTH * [1.1, 0.9, 1.0]])  # start 1 is the better
-    kw = dict(init=init, steps=2, tol=0.0, plot=False, checkpoint_every=1)
+    # start 1 is the best, start 2 is screened out
+    init = np.array([[0.5, 0.3, 2e-3], TRUTH * [1.1, 0.9, 1.0], [0.3, 0.05, 5e-3]])
+    kw = dict(init=init, starts=3, keep=2, steps=2, tol=0.0, plot=False, checkpoint_every=1)
     full = _fit(sim, rec, **kw)
+    assert full.report["screening"]["kept"] == [1, 0]  # by loss
     pr = _fit(sim, rec, prune_to=1, prune_after=1, out_dir=str(tmp_path / "a"), **kw)
     rep = pr.report["pruning"]
-    assert rep["after"] == 1 and rep["kept"] == [1]
-    assert np.argmin(rep["accepted_losses"]) == 1 and len(rep["history"]) == 1
+    j = int(np.argmin(rep["accepted_losses"]))
+    assert rep["after"] == 1 and rep["kept"] == [j] and len(rep["history"]) == 1
     np.testing.assert_allclose(rep["history"][0], full.history[0], rtol=1e-12)
     assert pr.theta_starts.shape == (1, 3) and pr.history.shape == (2, 1)
     assert pr.best_start == 0 and pr.final_losses.shape == (1,)
-    np.testing.assert_allclose(pr.theta0[0], init[1])
-    np.testing.assert_allclose(pr.history[:, 0], full.history[:, 1], rtol=1e-9)
-    np.testing.assert_allclose(pr.theta, full.theta_starts[1], rtol=1e-9)
+    np.testing.assert_allclose(pr.theta0[0], full.theta0[j])
+    np.testing.assert_allclose(pr.history[:, 0], full.history[:, j], rtol=1e-9)
+    np.testing.assert_allclose(pr.theta, full.theta_starts[j], rtol=1e-9)
     assert pr.report["settings"]["prune_to"] == 1
     assert pr.report["settings"]["timing"]["prune_compile_wait_s"] is not None
     d = str(tmp_path / "b")
