@@ -439,7 +439,11 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
         r = _residual(u, data, fwd)
         return jnp.sum(r * r) / r.shape[0]
 
-    loss_only = jax.jit(jax.vmap(loss_fwd, in_axes=(0, None)))  # screening: no tangents
+    # screening: no tangents; one program for every Jacobian and gradient mode
+    lkey = key[:4] + ("loss_only",)
+    if lkey not in _CACHE:
+        _CACHE[lkey] = (jax.jit(jax.vmap(loss_fwd, in_axes=(0, None))), sims)
+    loss_only = _CACHE[lkey][0]
     if grad == "forward":
 
         def loss_grad(u, data, h):

@@ -246,7 +246,9 @@ def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
     rec = recording(0.002, 5)
     # start 1 is the best, start 2 is screened out
     init = np.array([[0.5, 0.3, 2e-3], TRUTH * [1.1, 0.9, 1.0], [0.3, 0.05, 5e-3]])
-    kw = dict(init=init, starts=3, keep=2, steps=2, tol=0.0, plot=False, checkpoint_every=1)
+    # onesided: the forward-only programs compile in a fraction of the tangent's time
+    kw = dict(init=init, starts=3, keep=2, steps=2, tol=0.0, plot=False, checkpoint_every=1,
+              jacobian="onesided", secant_step=1e-2)  # fmt: skip
     full = _fit(sim, rec, **kw)
     assert full.report["screening"]["kept"] == [1, 0]  # by loss
     pr = _fit(sim, rec, prune_to=1, prune_after=1, out_dir=str(tmp_path / "a"), **kw)
