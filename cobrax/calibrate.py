@@ -1247,10 +1247,9 @@ def calibrate(
                     f"targets) differs from the checkpointed one in {cfg_path}"
                 )
             restored = True
-    # a run resumed after its pruning needs no program for the unpruned starts
-    pruned_before = (
-        bool(restored) and _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) is not None
-    )
+    # the saved choice of the pruned starts: restored here if the last checkpoint came after it
+    # (the run then needs no program for the unpruned starts), else made at the pruning
+    pruning = _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) if restored else None
 
     dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
     dtype = jax.tree.leaves(dtype)[0].dtype
@@ -1265,7 +1264,7 @@ def calibrate(
     t_screen = t_wait = None
     if keep < starts:
         ahead = None
-        if update is None and not pruned_before:  # the LM's program compiles while screening
+        if update is None and pruning is None:  # the LM's program compiles while screening
             ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
         t0 = time.perf_counter()
         screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
@@ -1282,7 +1281,6 @@ def calibrate(
         jnp.asarray(0, jnp.int32),
         jnp.full((steps, keep), jnp.nan, dtype),
     )
-    pruning = None  # the saved choice of the pruned starts, once made (or restored)
     if out_dir is not None:
         import orbax.checkpoint as ocp
 
@@ -1290,7 +1288,6 @@ def calibrate(
         io.write_json(cfg_path, run_cfg)
         if restored:
             last = mngr.latest_step()
-            pruning = _restored_pruning(out_dir, prune_to, last)
             if pruning is not None:  # checkpointed after the pruning: the pruned shapes
                 state = _take_starts(state, pruning["kept"])
                 theta0 = theta0[np.asarray(pruning["kept"])]
@@ -1329,7 +1326,8 @@ def calibrate(
             why = _settled(hist, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
         return why
 
-    ahead_prune, t_prune_wait, n_full = None, None, None
+    # n_full: the iterations run at the unpruned size (0: resumed after the pruning)
+    ahead_prune, t_prune_wait, n_full = None, None, (None if pruning is None else 0)
     if prune_to is not None and pruning is None:  # compile the pruned starts' Jacobian now
         ahead_prune = _AHEAD.submit(_compiled_for, jac, (prune_to, u0.shape[1]), dtype, data)
 
@@ -1460,7 +1458,11 @@ def calibrate(
             per_iteration_s=(
                 float(np.median(t_iter[1:n_full])) if len(t_iter[:n_full]) > 1 else None
             ),
-            pruned_per_iteration_s=float(np.median(t_iter[n_full:])) if n_full else None,
+            pruned_per_iteration_s=(
+                float(np.median(t_iter[n_full:]))
+                if n_full is not None and t_iter[n_full:]
+                else None
+            ),
             prune_compile_wait_s=t_prune_wait,
             central_jacobian_s=t_central,
             note="with screening, the Jacobian compiles during it (screening_s, then the wait"
