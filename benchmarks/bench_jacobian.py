@@ -29,6 +29,8 @@ import numpy as np  # noqa: E402
 from bench_calibrate import PARAMS, TRUTH, headline_simulation  # noqa: E402
 
 import cobrax.calibrate as cal  # noqa: E402
+import cobrax.calibrate.programs as cprog  # noqa: E402
+import cobrax.calibrate.targets as ctarg  # noqa: E402
 from cobrax.bench import device_meta, time_call  # noqa: E402
 from cobrax.io import write_json  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
@@ -62,10 +64,10 @@ def main(argv=None):
     rec = cal.synthetic_recording(
         sim, PARAMS, np.asarray(TRUTH), rate_hz=30.0, noise_sigma=0.002, seed=1
     )
-    targets = cal._as_targets([cal.prepare_target(sim, rec)])
-    data = cal._target_data(targets, dt)
-    _, jac, loss_only = cal._compiled(
-        targets, pset, "yaw", cal._COMPS["xyz"], "forward", a.jacobian
+    targets = ctarg._as_targets([cal.prepare_target(sim, rec)])
+    data = cprog._target_data(targets, dt)
+    _, jac, loss_only = cprog._compiled(
+        targets, pset, "yaw", ctarg._COMPS["xyz"], "forward", a.jacobian
     )
     h = jnp.asarray(cal.SECANT_STEP, dt)
     rng = np.random.default_rng(0)

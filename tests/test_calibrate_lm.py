@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cobrax.calibrate import (
+from cobrax.calibrate.lm import (
     LM_REASONS,
     TrainState,
     _lm_init,
@@ -335,7 +335,7 @@ def test_settled_rule_counts_chi2_units_of_the_best_loss():
     """_settled: the running minimum over all starts' evaluated losses must fall by >= 1 unit of
     chi2 (dof dL / L_b) within the last 3 iterations to go on; NaN rows (not yet evaluated) and
     diverged starts do not count."""
-    from cobrax.calibrate import _settled
+    from cobrax.calibrate.lm import _settled
 
     dof = 1000
     lb = 1e-6

@@ -102,7 +102,7 @@ def test_nonpassive_soil_warns_at_build_and_in_sweeps():
     # The calibration report's soil_check at an estimate (cobrax.calibrate._nonpassive_at).
     from types import SimpleNamespace
 
-    from cobrax.calibrate import _nonpassive_at
+    from cobrax.calibrate.report import _nonpassive_at
     from cobrax.reparam import resolve
 
     pset = resolve("kphi,n", sim.params.ground)

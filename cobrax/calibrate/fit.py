@@ -1,0 +1,598 @@
+"""``calibrate``: the whole fit, from targets to a :class:`CalibrationResult`."""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import os
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax import io
+from cobrax.calibrate.lm import (
+    _SETTINGS_BEFORE_STOP_RULE,
+    LM_REASONS,
+    STOP_RULES,
+    TrainState,
+    _lm_init,
+    _lm_update,
+    _make_update,
+    _optimizer,
+    _run_should_stop,
+    _settled,
+)
+from cobrax.calibrate.programs import (
+    _AHEAD,
+    JACOBIANS,
+    SECANT_STEP,
+    _compiled,
+    _compiled_for,
+    _target_data,
+)
+from cobrax.calibrate.report import CalibrationResult, _fitted, _nonpassive_at, _plot, _report
+from cobrax.calibrate.state import (
+    _choose_pruning,
+    _ckpt_dir,
+    _dropped_history,
+    _latest_step,
+    _manager,
+    _restored_pruning,
+    _run_config,
+    _screen,
+    _take_rows,
+    _take_starts,
+    _to_host,
+)
+from cobrax.calibrate.targets import _COMPS, _N_ALIGN, _as_targets
+from cobrax.calibrate.uncertainty import (
+    convergence,
+    identifiability,
+    multistart_interval,
+    residual_dof,
+)
+from cobrax.reparam import resolve
+
+
+def calibrate(
+    targets,
+    param_names,
+    *,
+    starts: int = 4,
+    keep: int | None = None,
+    prune_to: int | None = None,
+    prune_after: int = 3,
+    steps: int = 100,
+    tol: float = 1e-4,
+    stop: str = "all",
+    basin_ratio: float = 2.0,
+    lr: float = 0.05,
+    seed: int = 0,
+    optimizer: str = "lm",
+    align_mode: str = "yaw",
+    components: str = "xyz",
+    grad: str = "forward",
+    jacobian: str = "auto",
+    secant_step: float = SECANT_STEP,
+    init: np.ndarray | None = None,
+    init_ranges: dict[str, tuple[float, float]] | None = None,
+    init_spread: float = 3.0,
+    include_nominal: bool = True,
+    rel_threshold: float = 1e-4,
+    max_sigma_log: float = 1.0,
+    out_dir: str | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 10,
+    max_steps_this_run: int | None = None,
+    progress: bool = True,
+    plot: bool = True,
+) -> CalibrationResult | None:
+    """Fit ``param_names`` to the targets; see the module docstring for the maths.
+
+    Args:
+        targets: list of :class:`Target`, or of ``(Simulation, recording[, prepare_kwargs])``
+            (prepared with :func:`prepare_target`). All must use the same terrain model; each
+            target's base parameters (gait, other ground params) come from its own config.
+        param_names: list or comma-separated string of :mod:`cobrax.reparam` names.
+        starts: multi-start size: initial guesses drawn (vmapped).
+        keep: screen the starts first: evaluate the loss at every initial guess (forward
+            rollouts only, no tangents: ~1/(P+1) of an LM iteration) and optimise only the
+            ``keep`` lowest (None: all ``starts``). The screening is saved beside the
+            checkpoints, so a resumed run keeps the same starts.
+        prune_to, prune_after: LM only: after ``prune_after`` iterations go on with only the
+            ``prune_to`` optimised starts of lowest accepted loss (None: no pruning; must be
+            fewer than the optimised starts). Their Jacobian program is compiled in the
+            background during the first iterations; the choice is saved beside the checkpoints
+            (``pruning.json``), so a resumed run keeps the same starts. The report's
+            per-start arrays then refer to the pruned starts, and ``report["pruning"]`` lists
+            every optimised start's losses up to the pruning.
+        steps: most optimiser iterations.  lr: step (optax optimizers).
+        tol: Levenberg–Marquardt convergence tolerance (:func:`_lm_update`: relative loss
+            change of an accepted step, |cos| of the residual with each Jacobian column, largest
+            raw step). A start that meets it stops moving; the run stops early by ``stop``,
+            else after ``steps`` (``report["stop_reason"] == "max_steps"``). 0 disables the
+            test. The optax optimizers ignore it.
+        stop: the run-level stop rule (LM only; :func:`_run_should_stop`). ``"all"``: stop when
+            every optimised start has converged (``stop_reason == "converged"``). ``"best"``:
+            also stop as soon as the start with the lowest accepted loss (NaN/inf worst) has
+            converged and every start still moving has a loss ≥ ``basin_ratio`` × the best's
+            or within 10 % and Δχ² ≤ 4 of it (it then confirms the best) (``"best_converged"``;
+            ``"converged"`` when all have): a moving start between the two could still overtake
+            the best, so the run waits for it. The still-moving
+            starts are then reported at their last accepted points (their pending proposals
+            are not evaluated). Every start costs the same per iteration (one vmapped program),
+            so ``"best"`` stops paying for starts in worse basins; the best estimate is the same
+            as with ``"all"`` unless a worse start would later have overtaken it. The optax
+            optimizers have no per-start convergence: ``"best"`` is a ValueError there.
+            ``"settled"``: ``"best"``'s rules, and also stop when the lowest loss has fallen by
+            less than one unit of χ² (N ΔL / σ²) over the last 3 iterations and the best start's
+            next step predicts less than that too (:func:`_settled`;
+            ``"settled"``): the fit is converged at the noise level, its remaining moves inside
+            the reported intervals. Starts then end at their accepted points.
+        basin_ratio: the factor of ``stop="best"`` (a finite number > 1; on the mean-square
+            loss, so 2 is √2 in RMSE).
+        seed: draws the initial guesses (start 0 is the configs' nominal values when
+            ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
+        init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
+        optimizer: optax ``adam`` | ``adamw`` | ``sgd`` | ``lion``, or ``lm`` (Levenberg–Marquardt
+            on the residual Jacobian, :func:`_lm_update`; ``lr`` unused; converges in far fewer
+            iterations for small P).  align_mode: ``yaw`` | ``se3``.
+        components: ``xyz`` or ``xy`` (head coordinates in the residual).
+        grad: ``forward`` | ``reverse`` (module docstring).
+        jacobian: how the LM (and ``grad="forward"``) gets ∂r/∂u: ``tangent`` (forward-mode
+            AD, exact on the current contact branch) or ``secant`` (central differences at
+            ``secant_step`` raw units, 2P + 1 forward rollouts per start: the slope over that
+            scale, for long horizons where the tangent describes small-scale roughness, not
+            the loss; module docstring) or ``onesided`` (the LM on one-sided differences,
+            P + 1 rollouts per start; the reported covariance still from central differences,
+            at the cost of one more evaluation). ``auto`` (default): ``secant`` on SCM ground,
+            ``tangent`` on rigid and compliant ground (the report's ``settings.jacobian``
+            says which ran).  secant_step: that step (> 0; 0.05 is 5 % in a log parameter).
+        rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
+        out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
+        resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
+        checkpoint_every: iterations between checkpoints.
+        max_steps_this_run: stop after this many iterations in this call (a checkpoint is saved;
+            returns None unless all ``steps`` are done or the ``stop`` rule is met) — for
+            time-limited jobs and tests.
+        progress: tqdm bar with the best loss.  plot: write ``fit.png``.
+
+    Returns:
+        :class:`CalibrationResult`, or None when stopped by ``max_steps_this_run`` before the
+        run finished (all ``steps`` done or the ``stop`` rule met).
+
+    Everything is validated before any work and before anything is written: ValueError for
+    bad names/arguments, RecordingError for bad recordings or quality rejections.
+    """
+    t_wall = time.perf_counter()
+    if not isinstance(stop, str) or stop not in STOP_RULES:
+        raise ValueError(f"stop must be one of {list(STOP_RULES)}, got {stop!r}")
+    ok_ratio = isinstance(basin_ratio, numbers.Real) and not isinstance(basin_ratio, bool)
+    if not (ok_ratio and math.isfinite(basin_ratio) and basin_ratio > 1):
+        raise ValueError(f"basin_ratio must be a finite number > 1, got {basin_ratio!r}")
+    keep = starts if keep is None else keep
+    counts = dict(starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every)
+    for nm, v in counts.items():
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+    if keep > starts:
+        raise ValueError(f"keep must be <= starts ({starts}), got {keep}")
+    if prune_to is not None:
+        for nm, v in dict(prune_to=prune_to, prune_after=prune_after).items():
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+        if prune_to >= keep:
+            raise ValueError(f"prune_to must be < the optimised starts ({keep}), got {prune_to}")
+        if prune_after >= steps:
+            raise ValueError(f"prune_after must be < steps ({steps}), got {prune_after}")
+        if optimizer not in ("lm", "gauss-newton"):
+            raise ValueError(f"prune_to needs optimizer 'lm' (accepted losses), got {optimizer!r}")
+    targets = _as_targets(targets)
+    if not (lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"lr must be > 0, got {lr}")
+    if not (tol >= 0 and math.isfinite(tol)):
+        raise ValueError(f"tol must be a number >= 0, got {tol}")
+    if align_mode not in _N_ALIGN:
+        raise ValueError(f"align_mode must be one of {sorted(_N_ALIGN)}, got {align_mode!r}")
+    if components not in _COMPS:
+        raise ValueError(f"components must be one of {sorted(_COMPS)}, got {components!r}")
+    if grad not in ("forward", "reverse"):
+        raise ValueError(f"grad must be 'forward' or 'reverse', got {grad!r}")
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {list(JACOBIANS)}, got {jacobian!r}")
+    ok_step = isinstance(secant_step, numbers.Real) and not isinstance(secant_step, bool)
+    if not (ok_step and math.isfinite(secant_step) and secant_step > 0):
+        raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
+    if max_steps_this_run is not None and max_steps_this_run < 1:
+        raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
+    opt = _optimizer(optimizer, lr)
+    if opt is None and grad != "forward":
+        raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
+    if opt is not None and stop != "all":
+        raise ValueError(
+            f"stop={stop!r} needs optimizer 'lm' (per-start convergence); optimizer {optimizer!r} "
+            f"has none: use stop='all'"
+        )
+    models = {t.simulation.cfg.terrain.model for t in targets}
+    if len(models) != 1:
+        raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
+    model = models.pop()
+    if jacobian == "auto":
+        jacobian = "secant" if model == "scm" else "tangent"
+    where = f"terrain model {model!r}"
+    psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
+    pset = psets[0]
+    if any(p.paths != pset.paths for p in psets):
+        raise ValueError("the targets' ground params differ in structure")
+    P = len(pset)
+    nominal = pset.get(targets[0].simulation.params.ground)
+    if init is not None:
+        theta0 = np.asarray(init, np.float64)
+        if theta0.shape != (starts, P):
+            raise ValueError(f"init must be (starts, P) = ({starts}, {P}), got {theta0.shape}")
+    else:
+        rng = np.random.default_rng(seed)
+        theta0 = pset.sample(rng, starts, nominal, ranges=init_ranges, spread=init_spread)
+        if include_nominal:
+            eps = 1e-6
+            theta0[0] = [
+                min(max(v, s.lo + eps * (s.hi - s.lo)), s.hi - eps * (s.hi - s.lo))
+                if s.transform == "logit"
+                else v
+                for v, s in zip(nominal, pset.specs)
+            ]
+    pset.check_inside(theta0)
+    u0 = pset.to_raw(theta0)
+    settings = dict(
+        starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), stop=stop,
+        prune_to=None if prune_to is None else int(prune_to),
+        prune_after=None if prune_to is None else int(prune_after),
+        basin_ratio=float(basin_ratio), lr=float(lr), seed=int(seed),
+        optimizer=optimizer,
+        align_mode=align_mode, components=components, grad=grad, jacobian=jacobian,
+        secant_step=float(secant_step), init_spread=float(init_spread),
+        include_nominal=bool(include_nominal), init_ranges=init_ranges,
+        theta0=theta0.tolist(),
+    )  # fmt: skip
+    run_cfg = _run_config(targets, pset, settings)
+    mngr = None
+    restored = None
+    if out_dir is not None:
+        cdir = _ckpt_dir(out_dir)
+        cfg_path = os.path.join(cdir, "run_config.json")
+        have = os.path.isdir(cdir) and any(e.isdigit() for e in os.listdir(cdir))
+        if have and not resume:
+            raise ValueError(
+                f"{out_dir}: holds checkpoints of an earlier run; pass resume=True (--resume) to "
+                f"continue it or choose another directory"
+            )
+        if have:
+            with open(cfg_path) as f:
+                old = json.load(f)
+            # a run checkpointed before the stop rule existed ran under today's defaults
+            for k, v in _SETTINGS_BEFORE_STOP_RULE.items():
+                old.get("settings", {}).setdefault(k, v)
+            if old != json.loads(json.dumps(run_cfg, default=io._json_default)):
+                raise ValueError(
+                    f"{out_dir}: cannot resume: the run configuration (parameters, settings, "
+                    f"targets) differs from the checkpointed one in {cfg_path}"
+                )
+            restored = True
+    # the saved choice of the pruned starts: restored here if the last checkpoint came after it
+    # (the run then needs no program for the unpruned starts), else made at the pruning
+    pruning = _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) if restored else None
+
+    dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
+    dtype = jax.tree.leaves(dtype)[0].dtype
+    data = _target_data(targets, dtype)
+    loss_grad, jac, loss_only = _compiled(
+        targets, pset, align_mode, _COMPS[components], grad, jacobian
+    )
+    h = jnp.asarray(secant_step, dtype)
+    update = _make_update(opt) if opt is not None else None
+    screening = None
+    jac_run = jac
+    t_screen = t_wait = None
+    if keep < starts:
+        ahead = None
+        if update is None and pruning is None:  # the LM's program compiles while screening
+            ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+        t0 = time.perf_counter()
+        screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
+        t_screen = time.perf_counter() - t0
+        if ahead is not None:
+            jac_run = ahead.result()
+        t_wait = time.perf_counter() - t0 - t_screen
+        kept = np.asarray(screening["kept"])
+        theta0, u0 = theta0[kept], u0[kept]
+    u = jnp.asarray(u0, dtype)
+    state = TrainState(
+        u,
+        jax.vmap(opt.init)(u) if opt is not None else _lm_init(u),
+        jnp.asarray(0, jnp.int32),
+        jnp.full((steps, keep), jnp.nan, dtype),
+    )
+    if out_dir is not None:
+        import orbax.checkpoint as ocp
+
+        mngr = _manager(out_dir)
+        io.write_json(cfg_path, run_cfg)
+        if restored:
+            last = mngr.latest_step()
+            if pruning is not None:  # checkpointed after the pruning: the pruned shapes
+                state = _take_starts(state, pruning["kept"])
+                theta0 = theta0[np.asarray(pruning["kept"])]
+                jac_run = jac
+            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_host(state))
+            state = mngr.restore(last, args=ocp.args.StandardRestore(abstract))
+            state = TrainState(*jax.tree.map(jnp.asarray, tuple(state)))
+
+    done0 = int(state.step)
+    end = steps if max_steps_this_run is None else min(steps, done0 + max_steps_this_run)
+    bar = None
+    if progress and end > done0:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
+    t_iter = []
+    last = None  # (u, r, J, flags) of the last LM evaluation
+    # (r, J, flags) at each start's accepted point and whether this process evaluated it there:
+    # the final report then needs no second evaluation of points it has already seen
+    acc, known = None, np.zeros(state.u.shape[0], bool)
+
+    n_resid = sum(t.index.size for t in targets) * len(_COMPS[components])
+    dof = residual_dof(n_resid, len(pset.names), _N_ALIGN[align_mode] * len(targets))
+
+    def run_stop(st):  # the stop rule's reason, or None to go on (optax: never early)
+        if update is not None:
+            return None
+        rule = "best" if stop == "settled" else stop
+        why = _run_should_stop(st.opt_state.conv, st.opt_state.L, rule, basin_ratio, dof=dof)
+        if why is None and stop == "settled":
+            L = np.asarray(st.opt_state.L, np.float64)
+            b = int(np.argmin(np.where(np.isfinite(L), L, np.inf)))
+            hist = np.asarray(st.history, np.float64)
+            if pruning is not None:  # the pruned starts' losses count for the running best
+                hist = np.concatenate([hist, _dropped_history(pruning, hist.shape[0])], 1)
+            why = _settled(hist, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
+        return why
+
+    # n_full: the iterations run at the unpruned size (0: resumed after the pruning)
+    ahead_prune, t_prune_wait, n_full = None, None, (None if pruning is None else 0)
+    if prune_to is not None and pruning is None:  # compile the pruned starts' Jacobian now
+        ahead_prune = _AHEAD.submit(_compiled_for, jac, (prune_to, u0.shape[1]), dtype, data)
+
+    it = done0
+    stop_reason = run_stop(state)
+    stop_now = stop_reason is not None
+    while it < end and not stop_now:
+        t_it = time.perf_counter()
+        if update is None:
+            u_eval = state.u
+            r, J, fl = jac_run(u_eval, data, h)
+            state = _lm_update(state, r, J, tol)
+            last = (u_eval, r, J, fl)
+            took = np.all(np.asarray(state.opt_state.u) == np.asarray(u_eval), axis=1)
+            acc = last[1:] if acc is None else _take_rows(took, last[1:], acc)
+            known |= took
+        else:
+            loss, g = loss_grad(state.u, data, h)
+            state = update(state, loss, g)
+        jax.block_until_ready(state.u)
+        t_iter.append(time.perf_counter() - t_it)
+        it += 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(jnp.nanmin(state.history[it - 1])):.4e}")
+        stop_reason = run_stop(state)
+        stop_now = stop_reason is not None
+        if ahead_prune is not None and it == prune_after and not stop_now:
+            t0 = time.perf_counter()
+            jac_run = ahead_prune.result()
+            t_prune_wait, n_full = time.perf_counter() - t0, len(t_iter)
+            pruning = _choose_pruning(state, prune_to, out_dir)
+            sel = np.asarray(pruning["kept"])
+            state, theta0, known = _take_starts(state, sel), theta0[sel], known[sel]
+            acc = tuple(a[sel] for a in acc)
+            last = tuple(a[sel] for a in last)
+        if mngr is not None and (it % checkpoint_every == 0 or it == end or stop_now):
+            mngr.save(it, args=ocp.args.StandardSave(_to_host(state)))
+    if bar is not None:
+        bar.close()
+    if mngr is not None:
+        mngr.wait_until_finished()
+        mngr.close()
+    if int(state.step) < steps and not stop_now:
+        return None
+    n_done = int(state.step)
+
+    # final evaluation of every start: one call of the compiled Jacobian function, none where
+    # every final point was evaluated already (by the last iteration, or where each start
+    # accepted it: ``acc``), which saves one Jacobian's time (4.5 s of the GPU headline)
+    u_fin = state.u
+    if stop_reason in ("best_converged", "settled"):
+        # the still-moving starts end at their accepted points, on which the rule judged them:
+        # their pending proposals are not evaluated (none at all where each accepted its last)
+        u_fin = state.opt_state.u
+    if last is not None and np.array_equal(np.asarray(last[0]), np.asarray(u_fin)):
+        r_all, Ju_all, flags_all = last[1:]
+    elif known.all() and np.array_equal(np.asarray(state.opt_state.u), np.asarray(u_fin)):
+        r_all, Ju_all, flags_all = acc
+    else:
+        r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
+    if update is None and stop_reason not in ("best_converged", "settled"):
+        # LM: a start still moving ends at its last proposal only if that improved on its last
+        # accepted point; otherwise it reports (and is evaluated at) the accepted point
+        lm = state.opt_state
+        Lf = np.sum(np.asarray(r_all, np.float64) ** 2, 1) / r_all.shape[1]
+        back = ~(Lf < np.asarray(lm.L, np.float64)) & (np.asarray(lm.conv) == 0)
+        if back.any():
+            u_fin = jnp.where(jnp.asarray(back)[:, None], lm.u, u_fin)
+            if known[back].all():  # evaluated there already: take those rows
+                r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
+            else:
+                r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
+    r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
+    t_central = None
+    if jacobian == "onesided":
+        # the reported covariance from central differences, as with "secant": the backward
+        # difference at the same points (the same program at -h: one more evaluation of the
+        # kept starts) averaged with the forward one the LM used
+        t0 = time.perf_counter()
+        Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
+        t_central = time.perf_counter() - t0
+    final = np.sum(r_all**2, 1) / r_all.shape[1]
+    final = np.where(np.isfinite(final), final, np.inf)
+    best = int(np.argmin(final))
+    u_best = np.asarray(u_fin[best], np.float64)
+    theta = np.asarray(pset.to_physical(jnp.asarray(u_best)))
+    dl = np.asarray(pset.dlogtheta_du(jnp.asarray(u_best)))
+    J_log = Ju_all[best] / dl[None, :]
+    ana = identifiability(
+        J_log,
+        r_all[best],
+        pset.names,
+        n_nuisance=_N_ALIGN[align_mode] * len(targets),
+        rel_threshold=rel_threshold,
+        max_sigma_log=max_sigma_log,
+    )
+    sl = ana["sigma_log"]
+    with np.errstate(over="ignore", invalid="ignore"):
+        interval = np.stack([theta * np.exp(-2 * sl), theta * np.exp(2 * sl)], 1)
+    # a bounded (logit) parameter's interval cannot leave its bounds
+    lo_b = np.asarray([s.lo for s in pset.specs])
+    hi_b = np.asarray([s.hi for s in pset.specs])
+    interval = np.clip(interval, lo_b[:, None], hi_b[:, None])
+    with np.errstate(invalid="ignore"):
+        sigma = theta * sl
+    theta_starts = np.asarray(pset.to_physical(u_fin), np.float64)
+    ms = multistart_interval(
+        interval, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1])
+    )
+    ana = dict(ana, laplace_interval=interval, multistart=ms)
+    interval = ms["interval"]
+    # a parameter whose good fits span more than the Laplace bound on an identifiable one (a 2σ
+    # half-width of 2·max_sigma_log in log θ) is not identified either
+    with np.errstate(divide="ignore", invalid="ignore"):
+        half_log = 0.5 * np.log(interval[:, 1] / interval[:, 0])
+    spread = ms["widened"] & (half_log > 2.0 * max_sigma_log)
+    ana["identifiable"] = np.asarray(ana["identifiable"]) & ~spread
+    history = np.asarray(state.history, np.float64)[:n_done]
+    fitted = _fitted(r_all[best], targets, components)
+    wall = time.perf_counter() - t_wall
+    settings = dict(
+        settings,
+        timing=dict(
+            screening_s=t_screen,
+            jacobian_compile_wait_s=t_wait,
+            first_iteration_s=t_iter[0] if t_iter else None,
+            per_iteration_s=(
+                float(np.median(t_iter[1:n_full])) if len(t_iter[:n_full]) > 1 else None
+            ),
+            pruned_per_iteration_s=(
+                float(np.median(t_iter[n_full:]))
+                if n_full is not None and t_iter[n_full:]
+                else None
+            ),
+            prune_compile_wait_s=t_prune_wait,
+            central_jacobian_s=t_central,
+            note="with screening, the Jacobian compiles during it (screening_s, then the wait"
+            " after it); without, the first iteration includes compiling (unless cached);"
+            " central_jacobian_s: jacobian='onesided's backward differences at the end;"
+            " with prune_to, per_iteration_s is before the pruning and pruned_per_iteration_s"
+            " after it (prune_compile_wait_s: the wait for its program, compiled meanwhile)",
+        ),
+    )
+    report = _report(
+        pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history,
+        targets, settings, wall, float(final[best]),
+    )  # fmt: skip
+    flags = np.asarray(flags_all)[best]
+    report["ground_check"] = dict(
+        valid=bool(np.all(flags == 0)),
+        flags_per_target=[int(v) for v in flags],
+        note="ground-model counters that must stay 0 at the best estimate (SCM: body-steps whose "
+        "footprint left its window or the grid); non-zero means the fit used invalid terrain",
+    )
+    if not report["ground_check"]["valid"]:
+        bad = [t.source for t, v in zip(targets, flags) if v]
+        warnings.warn(
+            f"calibration: the best estimate's rollout left the SCM grid or a window for "
+            f"{bad} (counters {flags.tolist()}): enlarge terrain.scm.size/window; the fit is "
+            "flagged invalid in calibration.json (ground_check)",
+            stacklevel=2,
+        )
+    msg = _nonpassive_at(targets, pset, theta)
+    report["soil_check"] = dict(
+        passive=msg is None,
+        note="SCM with node_law chrono: whether the best estimate keeps Chrono's node law passive "
+        "beyond 1 mm of sinkage (cobrax.soil.params.nonpassive_sinkage); false means the fitted "
+        "soil is an energy source and the fit may be exploiting it",
+        message=msg,
+    )
+    if msg is not None:
+        warnings.warn(f"calibration: at the best estimate {msg}", stacklevel=2)
+    if screening is not None:
+        report["screening"] = dict(
+            screening,
+            note="the loss at every initial guess (theta0 of all starts, settings.theta0); the "
+            "kept starts (indices into them) were optimised; theta0/final_losses/best_start "
+            "refer to the kept starts",
+        )
+    if pruning is not None:
+        report["pruning"] = dict(
+            pruning,
+            note="after `after` LM iterations only the `kept` optimised starts (indices into "
+            "them, screening's order) went on, the prune_to of lowest accepted loss "
+            "(`accepted_losses`, every optimised start's then; `history`: every optimised "
+            "start's loss at each iteration up to then); theta0/final_losses/best_start/"
+            "loss_history refer to the kept starts",
+        )
+    best_conv = bool(np.asarray(state.opt_state.conv)[best] != 0) if update is None else None
+    if stop_reason == "settled":
+        best_conv = True  # no longer falling by the run's own (χ²) test
+    report["convergence"] = conv = convergence(
+        history, final, best, best_converged=best_conv, dof=int(ana["dof"])
+    )
+    report["iterations"] = n_done
+    report["stop_reason"] = stop_reason or "max_steps"
+    stop_rep = dict(
+        reason=report["stop_reason"],
+        iterations=n_done,
+        steps=int(steps),
+        tol=float(tol),
+        stop=stop,
+        basin_ratio=float(basin_ratio),
+        note="converged: every optimised start met the tolerance and the run stopped early; "
+        "best_converged (stop='best' or 'settled'): the start with the lowest accepted loss "
+        "met the tolerance and every start still moving had a loss >= basin_ratio times the "
+        "best's (a worse basin) or within 10% of it (confirming it), so the run stopped early "
+        "without them (they are reported at their last accepted points); settled (stop='settled' "
+        "only): the lowest loss fell by less than 1 unit of chi2 (N dL / sigma2) over the last "
+        "3 iterations, so the starts are reported at their accepted points; max_steps: the "
+        "iteration "
+        "budget ran out first (per_start says which starts had converged, after how many "
+        "iterations and why)",
+    )
+    if update is None:
+        lm = state.opt_state
+        stop_rep["per_start"] = [
+            dict(converged=bool(c), iterations=int(k), reason=LM_REASONS[int(w)])
+            for c, k, w in zip(np.asarray(lm.conv), np.asarray(lm.iters), np.asarray(lm.reason))
+        ]
+    report["stop"] = stop_rep
+    if not conv["confirmed"]:
+        warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
+    res = CalibrationResult(
+        pset.names, theta, sigma, sl, interval, ana["identifiable"], theta_starts, final, best,
+        history, theta0, ana, r_all[best], fitted, wall, report,
+    )  # fmt: skip
+    if out_dir is not None:
+        if plot:
+            _plot(os.path.join(out_dir, "fit.png"), res, targets)
+        io.write_json(os.path.join(out_dir, "calibration.json"), report)
+    return res

@@ -1,0 +1,243 @@
+"""The traced maths of the fit and its compiled programs: the head positions of a rollout, the
+residual of every start, its Jacobian (tangent or secant) and the cache of compiled programs."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax.align import align_jax
+from cobrax.mathx import tie_to
+from cobrax.recording import (
+    Trajectory,
+    synthesize,
+)
+from cobrax.reparam import resolve
+from cobrax.simulate import Simulation
+
+
+def head_positions(
+    simulation: Simulation, params, *, checkpoint: bool | None = None, return_final=False
+):
+    """(n_log, 3) simulated head positions at the log samples, traceable (with
+    ``return_final``: and the final SimState).
+
+    ``checkpoint=None``: a single ``lax.scan`` over integrator steps emitting only the head
+    position of the state at each step's start and keeping every ``log_every``-th (the same
+    numbers as ``Simulator.rollout``'s ``Log.xpos[:, 0]``). The flat ``Simulator.rollout`` has the
+    same single step body but writes the whole log each step; emitting 3 numbers instead keeps
+    forward-mode tangents small, so this is the choice for ``jacfwd``. ``True``/``False``:
+    ``Simulator.rollout`` with that ``checkpoint`` flag (reverse mode: ``True`` rematerialises
+    each log interval).
+    """
+    sim = simulation.sim
+    state = tie_to(sim.init(params, simulation.qpos0), params.ground)
+    if checkpoint is not None:
+        final, log = sim.rollout(params, state, checkpoint=checkpoint)
+        xs = log.xpos[:, 0]
+    else:
+        head = sim.robot.link_body[0]
+
+        def body(st, _):
+            new, _, d_now = sim._step(params, st)
+            return new, d_now.xpos[head]
+
+        final, xs = jax.lax.scan(body, state, None, length=sim.n_steps)
+        xs = xs[:: sim.log_every]
+    return (xs, final) if return_final else xs
+
+
+def synthetic_recording(
+    simulation: Simulation,
+    param_names,
+    truth,
+    *,
+    rate_hz: float,
+    noise_sigma: float = 0.0,
+    drift_rate: float = 0.0,
+    seed: int = 0,
+    source: str = "synthetic",
+) -> Trajectory:
+    """A recording of ``simulation`` run with hidden values ``truth`` (P,) of ``param_names``
+    (:mod:`cobrax.reparam` names), sampled at ``rate_hz`` in a random start frame with noise and
+    drift (:func:`cobrax.recording.synthesize`): the test bench for :func:`calibrate`."""
+    pset = resolve(param_names, simulation.params.ground)
+    params = simulation.params._replace(
+        ground=pset.apply(simulation.params.ground, np.asarray(truth, np.float64))
+    )
+    sim = simulation.sim
+    _, log = jax.jit(sim.rollout)(params, sim.init(params, simulation.qpos0))
+    return synthesize(
+        np.asarray(log.t, np.float64),
+        np.asarray(log.xpos[:, 0], np.float64),
+        np.asarray(log.xquat[:, 0], np.float64),
+        rate_hz=rate_hz,
+        noise_sigma=noise_sigma,
+        drift_rate=drift_rate,
+        seed=seed,
+        source=source,
+    )
+
+
+def _ground_flags(simulation: Simulation, final) -> jax.Array:
+    """() int32: the ground model's must-be-zero counters summed (SCM: body-steps whose
+    footprint left its window or the grid); 0 for ground models without counters."""
+    counters = getattr(simulation.sim.ground, "counters", None)
+    if counters is None:
+        return jnp.zeros((), jnp.int32)
+    return sum(jnp.asarray(v, jnp.int32) for v in counters(final.ground).values())
+
+
+def _residual_aux(u, data, statics):
+    """((N,) stacked residual, (T,) ground flags) for raw parameters u (P,). ``data``:
+    per-target (base SimParams, index (M,), frac (M,), rec_xyz (M, 3), sqrt weight) pytree."""
+    sims, pset, mode, comps, ck = statics
+    theta = pset.to_physical(u)
+    blocks, flags = [], []
+    for simulation, (base, index, frac, y, sw) in zip(sims, data):
+        params = base._replace(ground=pset.apply(base.ground, theta))
+        s, final = head_positions(simulation, params, checkpoint=ck, return_final=True)
+        f = frac.astype(s.dtype)[:, None]
+        s = s[index] * (1.0 - f) + s[index + 1] * f  # the log at the recorded times
+        y = y.astype(s.dtype)
+        _, _, aligned, _ = align_jax(s, y, None, mode)
+        blocks.append(((aligned - y)[:, comps] * sw).ravel())
+        flags.append(_ground_flags(simulation, final))
+    return jnp.concatenate(blocks), jnp.stack(flags)
+
+
+def _residual(u, data, statics):
+    return _residual_aux(u, data, statics)[0]
+
+
+_CACHE: dict = {}
+
+
+#: ``jacobian=`` choices of :func:`calibrate` (``auto``: ``secant`` on SCM ground, whose
+#: multi-second loss the tangent misdescribes (measured, module docstring), else ``tangent``;
+#: ``onesided``: ``secant``'s slope from one-sided differences, P + 1 rollouts per start)
+JACOBIANS = ("auto", "tangent", "secant", "onesided")
+#: default difference step of ``jacobian="secant"`` / ``"onesided"``, in raw (log / logit) units
+SECANT_STEP = 0.05
+
+
+def secant_jacobian(residual_aux, U, h, central=True):
+    """(r (S, N), J (S, N, P), flags (S, T)) with J by differences at step ``h`` in each raw
+    coordinate: ``residual_aux(u (P,)) -> (r (N,), flags (T,))`` at the points u, u ± h·e_p
+    (central: 2P + 1 per start) or u, u + h·e_p (one-sided: P + 1; h < 0 gives the backward
+    difference, and the mean of the two is the central one) of every start U (S, P),
+    evaluated as one flat batch of forward rollouts (no tangents); r and flags are those at
+    u. ``h`` may be traced (one compiled program serves both signs)."""
+    S, P = U.shape
+    E = h * jnp.eye(P, dtype=U.dtype)
+    sides = [U[:, None], U[:, None] + E] + ([U[:, None] - E] if central else [])
+    pts = jnp.concatenate(sides, 1)
+    K = pts.shape[1]
+    r_all, fl = jax.vmap(residual_aux)(pts.reshape(S * K, P))
+    r_all = r_all.reshape(S, K, -1)
+    if central:
+        J = jnp.swapaxes(r_all[:, 1 : P + 1] - r_all[:, P + 1 :], 1, 2) / (2.0 * h)
+    else:
+        J = jnp.swapaxes(r_all[:, 1:] - r_all[:, :1], 1, 2) / h
+    return r_all[:, 0], J, fl.reshape(S, K, -1)[:, 0]
+
+
+def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
+    """Jitted functions for this problem's structure, cached so that repeated calls (a resumed
+    run, tests, several recordings of the same shape) compile once. ``jac(U, data, h)`` gives
+    (r, J, flags) of every start; ``h`` (a scalar array) is the difference step of the secant
+    modes, unused by the tangent."""
+    key = (tuple(id(t.simulation.sim) for t in targets), pset, mode, comps, grad, jacobian)
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit[0]
+    sims = tuple(t.simulation for t in targets)
+    fwd = (sims, pset, mode, comps, None)
+
+    def res_jac(u, data):
+        # one primal pass, P tangents (jvp vmapped over the basis): (r, J (N, P), flags (T,))
+        def push(t):
+            return jax.jvp(lambda v: _residual_aux(v, data, fwd), (u,), (t,), has_aux=True)
+
+        r, J, flags = jax.vmap(push, out_axes=(None, 1, None))(jnp.eye(u.shape[0], dtype=u.dtype))
+        return r, J, flags
+
+    if jacobian in ("secant", "onesided"):
+        central = jacobian == "secant"
+
+        def jac_secant(U, data, h):
+            res = lambda v: _residual_aux(v, data, fwd)  # noqa: E731
+            return secant_jacobian(res, U, h.astype(U.dtype), central)
+
+        jac = jax.jit(jac_secant)
+    else:
+        tangents = jax.vmap(res_jac, in_axes=(0, None))
+        jac = jax.jit(lambda U, data, h: tangents(U, data))
+
+    def loss_fwd(u, data):
+        r = _residual(u, data, fwd)
+        return jnp.sum(r * r) / r.shape[0]
+
+    # screening: no tangents; one program for every Jacobian and gradient mode
+    lkey = key[:4] + ("loss_only",)
+    if lkey not in _CACHE:
+        _CACHE[lkey] = (jax.jit(jax.vmap(loss_fwd, in_axes=(0, None))), sims)
+    loss_only = _CACHE[lkey][0]
+    if grad == "forward":
+
+        def loss_grad(u, data, h):
+            r, J, _ = jac(u, data, h)
+            n = r.shape[-1]
+            return jnp.sum(r * r, -1) / n, 2.0 * jnp.einsum("sn,snp->sp", r, J) / n
+
+    else:
+        rev = (sims, pset, mode, comps, True)
+
+        def loss1(u, data):
+            r = _residual(u, data, rev)
+            return jnp.sum(r * r) / r.shape[0]
+
+        vg = jax.jit(jax.vmap(jax.value_and_grad(loss1), in_axes=(0, None)))
+
+        def loss_grad(u, data, h):
+            return vg(u, data)
+
+    fns = (loss_grad, jac, loss_only)
+    # the Simulator objects are kept alive with the entry so their ids are not reused
+    _CACHE[key] = (fns, sims)
+    return fns
+
+
+#: one background thread that compiles the Jacobian program while the screening runs
+_AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cobrax-compile")
+_AOT: dict = {}
+
+
+def _compiled_for(fn, u_shape, dtype, data):
+    """``fn`` (jitted, ``fn(u, data, h)``) compiled ahead of time for u of ``u_shape``,
+    ``data``'s shapes and a scalar h of ``dtype``, cached
+    (the jit's own cache does not see ahead-of-time compilations, so repeated calibrations in one
+    process would otherwise compile again)."""
+    leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
+    key = (id(fn), tuple(u_shape), str(jnp.dtype(dtype)), leaves)
+    if key not in _AOT:
+        u, h = jax.ShapeDtypeStruct(u_shape, dtype), jax.ShapeDtypeStruct((), dtype)
+        _AOT[key] = (fn.lower(u, data, h).compile(), fn)
+    return _AOT[key][0]
+
+
+def _target_data(targets, dtype):
+    return [
+        (
+            t.simulation.params,
+            jnp.asarray(t.index),
+            jnp.asarray(t.frac, dtype),
+            jnp.asarray(t.rec_xyz, dtype),
+            jnp.asarray(math.sqrt(t.weight), dtype),
+        )
+        for t in targets
+    ]

@@ -1,0 +1,186 @@
+"""The result object, ``calibration.json`` and ``fit.png``."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax import io
+from cobrax.calibrate.targets import _COMPS
+from cobrax.calibrate.uncertainty import DELTA_CHI2_2SIGMA
+from cobrax.soil.params import nonpassive_message
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """Outcome of :func:`calibrate` (host NumPy).
+
+    Attributes:
+        names: (P,) parameter names.  theta: (P,) best estimate, physical units.
+        sigma: (P,) 1σ in physical units (delta method, θ·σ_log).  sigma_log: (P,) 1σ of log θ.
+        interval: (P, 2) 2σ interval θ·exp(∓2σ_log).  identifiable: (P,) bools.
+        theta_starts: (S, P) final estimate of every start.  final_losses: (S,).
+        best_start: index of the best start.  history: (iterations, S) loss per iteration
+            run (fewer rows than ``steps`` when LM stopped early).
+        theta0: (S, P) initial guesses.  analysis: :func:`identifiability`'s dict.
+        residual: (N,) at the optimum.  fitted: list over targets of (M, 3) aligned simulated
+            head positions at the optimum.  wall_time_s: time of this call.  report: the dict
+            written to ``calibration.json`` (or that would be).
+    """
+
+    names: list[str]
+    theta: np.ndarray
+    sigma: np.ndarray
+    sigma_log: np.ndarray
+    interval: np.ndarray
+    identifiable: np.ndarray
+    theta_starts: np.ndarray
+    final_losses: np.ndarray
+    best_start: int
+    history: np.ndarray
+    theta0: np.ndarray
+    analysis: dict
+    residual: np.ndarray
+    fitted: list
+    wall_time_s: float
+    report: dict
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(zip(self.names, self.theta.tolist()))
+
+
+def _nonpassive_at(targets, pset, theta) -> str | None:
+    """:func:`cobrax.soil.params.nonpassive_message` for the first SCM target with Chrono's node
+    law, its soil set to the estimate θ; None if passive or not SCM."""
+    for t in targets:
+        tc = t.simulation.cfg.terrain
+        if tc.model != "scm" or (tc.scm or {}).get("node_law", "chrono") != "chrono":
+            continue
+        soil = pset.apply(t.simulation.params.ground, jnp.asarray(theta)).soil
+        return nonpassive_message(np.asarray(soil.K_phi), np.asarray(soil.K), np.asarray(soil.n),
+                                  "terrain.scm")  # fmt: skip
+    return None
+
+
+def _fitted(r, targets, components):
+    """Aligned simulated head positions (M, 3) per target, rebuilt from the residual: the
+    fitted coordinates are y + r/√w; an unfitted z is shown as recorded."""
+    comps = _COMPS[components]
+    out, k = [], 0
+    for t in targets:
+        m = t.index.size * len(comps)
+        block = r[k : k + m].reshape(t.index.size, len(comps)) / math.sqrt(t.weight)
+        k += m
+        s = t.rec_xyz.copy()
+        s[:, comps] += block
+        out.append(s)
+    return out
+
+
+def _jsonable(x):
+    x = np.asarray(x, np.float64)
+    return np.where(np.isfinite(x), x, np.nan).tolist() if x.ndim else (
+        float(x) if np.isfinite(x) else None
+    )  # fmt: skip
+
+
+def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history, targets, settings, wall, loss):  # noqa: E501  # fmt: skip
+    def fin(v):
+        v = float(v)
+        return v if math.isfinite(v) else None
+
+    params = {}
+    lap = np.asarray(ana["laplace_interval"])
+    ms = ana["multistart"]
+    for j, s in enumerate(pset.specs):
+        params[s.name] = dict(
+            value=float(theta[j]),
+            unit=s.unit,
+            sigma=fin(sigma[j]),
+            sigma_log=fin(sl[j]),
+            interval_2sigma=[fin(interval[j, 0]), fin(interval[j, 1])],
+            interval_laplace_2sigma=[fin(lap[j, 0]), fin(lap[j, 1])],
+            widened_by_starts=bool(ms["widened"][j]),
+            identifiable=bool(ana["identifiable"][j]),
+            transform=s.transform,
+            bounds=[s.lo, s.hi if math.isfinite(s.hi) else None],
+        )
+    hist = np.where(np.isfinite(history), history, np.nan)
+    return dict(
+        parameters=params,
+        best_loss=loss,
+        best_rmse_m=math.sqrt(loss),
+        best_start=best,
+        final_losses=[fin(v) for v in final],
+        theta0=theta0.tolist(),
+        theta_starts=theta_starts.tolist(),
+        loss_history=[[fin(v) for v in row] for row in hist],
+        uncertainty=dict(
+            method="Gauss-Newton/Laplace in log(theta): cov = sigma2 (J^T J)^-1",
+            sigma2_m2=ana["sigma2"],
+            dof=ana["dof"],
+            cov_log=[[fin(v) for v in row] for row in ana["cov_log"]],
+            multi_start=dict(
+                delta_chi2_max=DELTA_CHI2_2SIGMA,
+                starts=[int(i) for i in ms["members"]],
+                delta_chi2=[fin(v) for v in ms["delta_chi2"]],
+                note="interval_2sigma is the hull of the Laplace interval at the best start "
+                "(interval_laplace_2sigma) and of every start whose loss is within "
+                "delta_chi2_max (N dL / sigma2) of the best's (starts): each such point lies "
+                "inside that parameter's 2-sigma profile-likelihood interval, which a curved or "
+                "multi-minimum valley puts outside the local curvature's interval",
+            ),
+        ),
+        identifiability=dict(
+            rel_threshold=ana["rel_threshold"],
+            max_sigma_log=ana["max_sigma_log"],
+            eigenvalues=[float(v) for v in ana["eigenvalues"]],
+            relative_eigenvalues=[float(v) for v in ana["relative_eigenvalues"]],
+            eigenvectors=ana["eigenvectors"].tolist(),
+            unidentifiable_directions=ana["unidentifiable"],
+            unidentifiable_parameters=[
+                n for n, ok in zip(pset.names, ana["identifiable"]) if not ok
+            ],
+        ),
+        targets=[
+            dict(source=t.source, samples=int(t.index.size), weight=t.weight, quality=t.quality)
+            for t in targets
+        ],
+        settings=settings,
+        wall_time_s=wall,
+    )
+
+
+def _plot(path, res: CalibrationResult, targets):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(targets)
+    fig, axes = plt.subplots(1, n + 1, figsize=(4.5 * (n + 1), 4.2))
+    for ax, t, s in zip(axes[:n], targets, res.fitted):
+        ax.plot(t.rec_xyz[:, 0], t.rec_xyz[:, 1], "k.", ms=3, label="recorded")
+        ax.plot(s[:, 0], s[:, 1], "r-", lw=1.5, label="fitted (aligned)")
+        ax.set_aspect("equal", "datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(os.path.basename(t.source), fontsize=9)
+        ax.legend(fontsize=8)
+    ax = axes[n]
+    h = res.history
+    for k in range(h.shape[1]):
+        ax.semilogy(h[:, k], lw=2 if k == res.best_start else 0.8, label=f"start {k}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss [m²]")
+    ax.set_title("loss")
+    ax.legend(fontsize=7)
+    txt = ", ".join(f"{nm}={v:.4g}" for nm, v in zip(res.names, res.theta))
+    fig.suptitle(txt, fontsize=9)
+    fig.tight_layout()
+    io.save_figure(fig, path)
+    plt.close(fig)
