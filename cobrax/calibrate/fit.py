@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import numbers
 import os
@@ -12,11 +11,10 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from cobrax import io
 from cobrax.calibrate.lm import (
-    _SETTINGS_BEFORE_STOP_RULE,
-    LM_REASONS,
     STOP_RULES,
     TrainState,
     _lm_init,
@@ -34,27 +32,33 @@ from cobrax.calibrate.programs import (
     _compiled_for,
     _target_data,
 )
-from cobrax.calibrate.report import CalibrationResult, _fitted, _nonpassive_at, _plot, _report
+from cobrax.calibrate.report import (
+    PRUNING_NOTE,
+    SCREENING_NOTE,
+    CalibrationResult,
+    _check_estimate,
+    _fitted,
+    _plot,
+    _report,
+    _stop_report,
+    _timing,
+)
 from cobrax.calibrate.state import (
+    _check_resume,
     _choose_pruning,
-    _ckpt_dir,
     _dropped_history,
     _latest_step,
     _manager,
     _restored_pruning,
     _run_config,
+    _run_config_path,
     _screen,
     _take_rows,
     _take_starts,
     _to_host,
 )
 from cobrax.calibrate.targets import _COMPS, _N_ALIGN, _as_targets
-from cobrax.calibrate.uncertainty import (
-    convergence,
-    identifiability,
-    multistart_interval,
-    residual_dof,
-)
+from cobrax.calibrate.uncertainty import convergence, estimate, residual_dof
 from cobrax.reparam import resolve
 
 
@@ -169,83 +173,22 @@ def calibrate(
     bad names/arguments, RecordingError for bad recordings or quality rejections.
     """
     t_wall = time.perf_counter()
-    if not isinstance(stop, str) or stop not in STOP_RULES:
-        raise ValueError(f"stop must be one of {list(STOP_RULES)}, got {stop!r}")
-    ok_ratio = isinstance(basin_ratio, numbers.Real) and not isinstance(basin_ratio, bool)
-    if not (ok_ratio and math.isfinite(basin_ratio) and basin_ratio > 1):
-        raise ValueError(f"basin_ratio must be a finite number > 1, got {basin_ratio!r}")
     keep = starts if keep is None else keep
-    counts = dict(starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every)
-    for nm, v in counts.items():
-        if not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
-    if keep > starts:
-        raise ValueError(f"keep must be <= starts ({starts}), got {keep}")
-    if prune_to is not None:
-        for nm, v in dict(prune_to=prune_to, prune_after=prune_after).items():
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
-        if prune_to >= keep:
-            raise ValueError(f"prune_to must be < the optimised starts ({keep}), got {prune_to}")
-        if prune_after >= steps:
-            raise ValueError(f"prune_after must be < steps ({steps}), got {prune_after}")
-        if optimizer not in ("lm", "gauss-newton"):
-            raise ValueError(f"prune_to needs optimizer 'lm' (accepted losses), got {optimizer!r}")
+    opt = _check_arguments(
+        starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every,
+        prune_to=prune_to, prune_after=prune_after, stop=stop, basin_ratio=basin_ratio,
+        optimizer=optimizer, lr=lr, tol=tol, align_mode=align_mode, components=components,
+        grad=grad, jacobian=jacobian, secant_step=secant_step,
+        max_steps_this_run=max_steps_this_run,
+    )  # fmt: skip
     targets = _as_targets(targets)
-    if not (lr > 0 and math.isfinite(lr)):
-        raise ValueError(f"lr must be > 0, got {lr}")
-    if not (tol >= 0 and math.isfinite(tol)):
-        raise ValueError(f"tol must be a number >= 0, got {tol}")
-    if align_mode not in _N_ALIGN:
-        raise ValueError(f"align_mode must be one of {sorted(_N_ALIGN)}, got {align_mode!r}")
-    if components not in _COMPS:
-        raise ValueError(f"components must be one of {sorted(_COMPS)}, got {components!r}")
-    if grad not in ("forward", "reverse"):
-        raise ValueError(f"grad must be 'forward' or 'reverse', got {grad!r}")
-    if jacobian not in JACOBIANS:
-        raise ValueError(f"jacobian must be one of {list(JACOBIANS)}, got {jacobian!r}")
-    ok_step = isinstance(secant_step, numbers.Real) and not isinstance(secant_step, bool)
-    if not (ok_step and math.isfinite(secant_step) and secant_step > 0):
-        raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
-    if max_steps_this_run is not None and max_steps_this_run < 1:
-        raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
-    opt = _optimizer(optimizer, lr)
-    if opt is None and grad != "forward":
-        raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
-    if opt is not None and stop != "all":
-        raise ValueError(
-            f"stop={stop!r} needs optimizer 'lm' (per-start convergence); optimizer {optimizer!r} "
-            f"has none: use stop='all'"
-        )
-    models = {t.simulation.cfg.terrain.model for t in targets}
-    if len(models) != 1:
-        raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
-    model = models.pop()
+    model, pset = _parameters(targets, param_names)
     if jacobian == "auto":
         jacobian = "secant" if model == "scm" else "tangent"
-    where = f"terrain model {model!r}"
-    psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
-    pset = psets[0]
-    if any(p.paths != pset.paths for p in psets):
-        raise ValueError("the targets' ground params differ in structure")
-    P = len(pset)
-    nominal = pset.get(targets[0].simulation.params.ground)
-    if init is not None:
-        theta0 = np.asarray(init, np.float64)
-        if theta0.shape != (starts, P):
-            raise ValueError(f"init must be (starts, P) = ({starts}, {P}), got {theta0.shape}")
-    else:
-        rng = np.random.default_rng(seed)
-        theta0 = pset.sample(rng, starts, nominal, ranges=init_ranges, spread=init_spread)
-        if include_nominal:
-            eps = 1e-6
-            theta0[0] = [
-                min(max(v, s.lo + eps * (s.hi - s.lo)), s.hi - eps * (s.hi - s.lo))
-                if s.transform == "logit"
-                else v
-                for v, s in zip(nominal, pset.specs)
-            ]
-    pset.check_inside(theta0)
+    theta0 = _initial_guesses(
+        pset, pset.get(targets[0].simulation.params.ground), starts, init, seed, init_ranges,
+        init_spread, include_nominal,
+    )  # fmt: skip
     u0 = pset.to_raw(theta0)
     settings = dict(
         starts=int(starts), keep=int(keep), steps=int(steps), tol=float(tol), stop=stop,
@@ -259,33 +202,12 @@ def calibrate(
         theta0=theta0.tolist(),
     )  # fmt: skip
     run_cfg = _run_config(targets, pset, settings)
-    mngr = None
-    restored = None
-    if out_dir is not None:
-        cdir = _ckpt_dir(out_dir)
-        cfg_path = os.path.join(cdir, "run_config.json")
-        have = os.path.isdir(cdir) and any(e.isdigit() for e in os.listdir(cdir))
-        if have and not resume:
-            raise ValueError(
-                f"{out_dir}: holds checkpoints of an earlier run; pass resume=True (--resume) to "
-                f"continue it or choose another directory"
-            )
-        if have:
-            with open(cfg_path) as f:
-                old = json.load(f)
-            # a run checkpointed before the stop rule existed ran under today's defaults
-            for k, v in _SETTINGS_BEFORE_STOP_RULE.items():
-                old.get("settings", {}).setdefault(k, v)
-            if old != json.loads(json.dumps(run_cfg, default=io._json_default)):
-                raise ValueError(
-                    f"{out_dir}: cannot resume: the run configuration (parameters, settings, "
-                    f"targets) differs from the checkpointed one in {cfg_path}"
-                )
-            restored = True
+    restored = out_dir is not None and _check_resume(out_dir, resume, run_cfg)
     # the saved choice of the pruned starts: restored here if the last checkpoint came after it
     # (the run then needs no program for the unpruned starts), else made at the pruning
     pruning = _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) if restored else None
 
+    # ---- programs, screening, the initial (or restored) state
     dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
     dtype = jax.tree.leaves(dtype)[0].dtype
     data = _target_data(targets, dtype)
@@ -316,21 +238,22 @@ def calibrate(
         jnp.asarray(0, jnp.int32),
         jnp.full((steps, keep), jnp.nan, dtype),
     )
+    mngr = None
     if out_dir is not None:
         import orbax.checkpoint as ocp
 
         mngr = _manager(out_dir)
-        io.write_json(cfg_path, run_cfg)
+        io.write_json(_run_config_path(out_dir), run_cfg)
         if restored:
-            last = mngr.latest_step()
             if pruning is not None:  # checkpointed after the pruning: the pruned shapes
                 state = _take_starts(state, pruning["kept"])
                 theta0 = theta0[np.asarray(pruning["kept"])]
                 jac_run = jac
             abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_host(state))
-            state = mngr.restore(last, args=ocp.args.StandardRestore(abstract))
+            state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(abstract))
             state = TrainState(*jax.tree.map(jnp.asarray, tuple(state)))
 
+    # ---- the iterations
     done0 = int(state.step)
     end = steps if max_steps_this_run is None else min(steps, done0 + max_steps_this_run)
     bar = None
@@ -410,9 +333,163 @@ def calibrate(
         return None
     n_done = int(state.step)
 
-    # final evaluation of every start: one call of the compiled Jacobian function, none where
-    # every final point was evaluated already (by the last iteration, or where each start
-    # accepted it: ``acc``), which saves one Jacobian's time (4.5 s of the GPU headline)
+    # ---- the estimate, its uncertainty and the report
+    u_fin, r_all, Ju_all, flags_all = _final_evaluation(
+        state, last, acc, known, stop_reason, update is None, jac_run, data, h
+    )
+    t_central = None
+    if jacobian == "onesided":
+        # the reported covariance from central differences, as with "secant": the backward
+        # difference at the same points (the same program at -h: one more evaluation of the
+        # kept starts) averaged with the forward one the LM used
+        t0 = time.perf_counter()
+        Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
+        t_central = time.perf_counter() - t0
+    est = estimate(
+        pset, u_fin, r_all, Ju_all, _N_ALIGN[align_mode] * len(targets), rel_threshold,
+        max_sigma_log,
+    )  # fmt: skip
+    history = np.asarray(state.history, np.float64)[:n_done]
+    wall = time.perf_counter() - t_wall
+    settings = dict(
+        settings, timing=_timing(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central)
+    )
+    report = _report(
+        pset, est.theta, est.sigma, est.sigma_log, est.interval, est.analysis, theta0,
+        est.theta_starts, est.final, est.best, history, targets, settings,
+        wall, float(est.final[est.best]),
+    )  # fmt: skip
+    _check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
+    if screening is not None:
+        report["screening"] = dict(screening, note=SCREENING_NOTE)
+    if pruning is not None:
+        report["pruning"] = dict(pruning, note=PRUNING_NOTE)
+    lm = state.opt_state if update is None else None
+    best_conv = bool(np.asarray(lm.conv)[est.best] != 0) if lm is not None else None
+    if stop_reason == "settled":
+        best_conv = True  # no longer falling by the run's own (χ²) test
+    report["convergence"] = conv = convergence(
+        history, est.final, est.best, best_converged=best_conv, dof=int(est.analysis["dof"])
+    )
+    report["iterations"] = n_done
+    report["stop_reason"] = stop_reason or "max_steps"
+    report["stop"] = _stop_report(report["stop_reason"], n_done, steps, tol, stop, basin_ratio, lm)
+    if not conv["confirmed"]:
+        warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
+    res = CalibrationResult(
+        pset.names, est.theta, est.sigma, est.sigma_log, est.interval,
+        est.analysis["identifiable"], est.theta_starts, est.final, est.best, history, theta0,
+        est.analysis, r_all[est.best], _fitted(r_all[est.best], targets, components),
+        wall, report,
+    )  # fmt: skip
+    if out_dir is not None:
+        if plot:
+            _plot(os.path.join(out_dir, "fit.png"), res, targets)
+        io.write_json(os.path.join(out_dir, "calibration.json"), report)
+    return res
+
+
+def _check_arguments(
+    *, starts, keep, steps, checkpoint_every, prune_to, prune_after, stop, basin_ratio, optimizer,
+    lr, tol, align_mode, components, grad, jacobian, secant_step, max_steps_this_run,
+) -> optax.GradientTransformation | None:  # fmt: skip
+    """Every check of :func:`calibrate`'s arguments that needs no target (ValueError naming the
+    argument); returns the optax optimiser (None: Levenberg–Marquardt)."""
+    if not isinstance(stop, str) or stop not in STOP_RULES:
+        raise ValueError(f"stop must be one of {list(STOP_RULES)}, got {stop!r}")
+    ok_ratio = isinstance(basin_ratio, numbers.Real) and not isinstance(basin_ratio, bool)
+    if not (ok_ratio and math.isfinite(basin_ratio) and basin_ratio > 1):
+        raise ValueError(f"basin_ratio must be a finite number > 1, got {basin_ratio!r}")
+    counts = dict(starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every)
+    for nm, v in counts.items():
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+    if keep > starts:
+        raise ValueError(f"keep must be <= starts ({starts}), got {keep}")
+    if prune_to is not None:
+        for nm, v in dict(prune_to=prune_to, prune_after=prune_after).items():
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+        if prune_to >= keep:
+            raise ValueError(f"prune_to must be < the optimised starts ({keep}), got {prune_to}")
+        if prune_after >= steps:
+            raise ValueError(f"prune_after must be < steps ({steps}), got {prune_after}")
+        if optimizer not in ("lm", "gauss-newton"):
+            raise ValueError(f"prune_to needs optimizer 'lm' (accepted losses), got {optimizer!r}")
+    if not (lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"lr must be > 0, got {lr}")
+    if not (tol >= 0 and math.isfinite(tol)):
+        raise ValueError(f"tol must be a number >= 0, got {tol}")
+    if align_mode not in _N_ALIGN:
+        raise ValueError(f"align_mode must be one of {sorted(_N_ALIGN)}, got {align_mode!r}")
+    if components not in _COMPS:
+        raise ValueError(f"components must be one of {sorted(_COMPS)}, got {components!r}")
+    if grad not in ("forward", "reverse"):
+        raise ValueError(f"grad must be 'forward' or 'reverse', got {grad!r}")
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {list(JACOBIANS)}, got {jacobian!r}")
+    ok_step = isinstance(secant_step, numbers.Real) and not isinstance(secant_step, bool)
+    if not (ok_step and math.isfinite(secant_step) and secant_step > 0):
+        raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
+    if max_steps_this_run is not None and max_steps_this_run < 1:
+        raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
+    opt = _optimizer(optimizer, lr)
+    if opt is None and grad != "forward":
+        raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
+    if opt is not None and stop != "all":
+        raise ValueError(
+            f"stop={stop!r} needs optimizer 'lm' (per-start convergence); optimizer {optimizer!r} "
+            f"has none: use stop='all'"
+        )
+    return opt
+
+
+def _parameters(targets, param_names):
+    """(terrain model, :class:`cobrax.reparam.ParamSet`): one model and one parameter structure
+    for every target."""
+    models = {t.simulation.cfg.terrain.model for t in targets}
+    if len(models) != 1:
+        raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
+    model = models.pop()
+    where = f"terrain model {model!r}"
+    psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
+    pset = psets[0]
+    if any(p.paths != pset.paths for p in psets):
+        raise ValueError("the targets' ground params differ in structure")
+    return model, pset
+
+
+def _initial_guesses(
+    pset, nominal, starts, init, seed, init_ranges, init_spread, include_nominal
+) -> np.ndarray:
+    """(starts, P) physical initial guesses: ``init``, or drawn around the nominal values (start
+    0 the nominal itself, nudged inside a logit parameter's bounds, when ``include_nominal``)."""
+    P = len(pset)
+    if init is not None:
+        theta0 = np.asarray(init, np.float64)
+        if theta0.shape != (starts, P):
+            raise ValueError(f"init must be (starts, P) = ({starts}, {P}), got {theta0.shape}")
+    else:
+        rng = np.random.default_rng(seed)
+        theta0 = pset.sample(rng, starts, nominal, ranges=init_ranges, spread=init_spread)
+        if include_nominal:
+            eps = 1e-6
+            theta0[0] = [
+                min(max(v, s.lo + eps * (s.hi - s.lo)), s.hi - eps * (s.hi - s.lo))
+                if s.transform == "logit"
+                else v
+                for v, s in zip(nominal, pset.specs)
+            ]
+    pset.check_inside(theta0)
+    return theta0
+
+
+def _final_evaluation(state, last, acc, known, stop_reason, is_lm, jac_run, data, h):
+    """(u, r, ∂r/∂u, flags) of every start where it ends, float64 for r and ∂r/∂u.
+
+    One call of the compiled Jacobian function, none where every final point was evaluated
+    already (by the last iteration ``last``, or where each start accepted it: ``acc``, rows
+    ``known``), which saves one Jacobian's time (4.5 s of the GPU headline)."""
     u_fin = state.u
     if stop_reason in ("best_converged", "settled"):
         # the still-moving starts end at their accepted points, on which the rule judged them:
@@ -424,7 +501,7 @@ def calibrate(
         r_all, Ju_all, flags_all = acc
     else:
         r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
-    if update is None and stop_reason not in ("best_converged", "settled"):
+    if is_lm and stop_reason not in ("best_converged", "settled"):
         # LM: a start still moving ends at its last proposal only if that improved on its last
         # accepted point; otherwise it reports (and is evaluated at) the accepted point
         lm = state.opt_state
@@ -436,163 +513,4 @@ def calibrate(
                 r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
             else:
                 r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
-    r_all, Ju_all = np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64)
-    t_central = None
-    if jacobian == "onesided":
-        # the reported covariance from central differences, as with "secant": the backward
-        # difference at the same points (the same program at -h: one more evaluation of the
-        # kept starts) averaged with the forward one the LM used
-        t0 = time.perf_counter()
-        Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
-        t_central = time.perf_counter() - t0
-    final = np.sum(r_all**2, 1) / r_all.shape[1]
-    final = np.where(np.isfinite(final), final, np.inf)
-    best = int(np.argmin(final))
-    u_best = np.asarray(u_fin[best], np.float64)
-    theta = np.asarray(pset.to_physical(jnp.asarray(u_best)))
-    dl = np.asarray(pset.dlogtheta_du(jnp.asarray(u_best)))
-    J_log = Ju_all[best] / dl[None, :]
-    ana = identifiability(
-        J_log,
-        r_all[best],
-        pset.names,
-        n_nuisance=_N_ALIGN[align_mode] * len(targets),
-        rel_threshold=rel_threshold,
-        max_sigma_log=max_sigma_log,
-    )
-    sl = ana["sigma_log"]
-    with np.errstate(over="ignore", invalid="ignore"):
-        interval = np.stack([theta * np.exp(-2 * sl), theta * np.exp(2 * sl)], 1)
-    # a bounded (logit) parameter's interval cannot leave its bounds
-    lo_b = np.asarray([s.lo for s in pset.specs])
-    hi_b = np.asarray([s.hi for s in pset.specs])
-    interval = np.clip(interval, lo_b[:, None], hi_b[:, None])
-    with np.errstate(invalid="ignore"):
-        sigma = theta * sl
-    theta_starts = np.asarray(pset.to_physical(u_fin), np.float64)
-    ms = multistart_interval(
-        interval, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1])
-    )
-    ana = dict(ana, laplace_interval=interval, multistart=ms)
-    interval = ms["interval"]
-    # a parameter whose good fits span more than the Laplace bound on an identifiable one (a 2σ
-    # half-width of 2·max_sigma_log in log θ) is not identified either
-    with np.errstate(divide="ignore", invalid="ignore"):
-        half_log = 0.5 * np.log(interval[:, 1] / interval[:, 0])
-    spread = ms["widened"] & (half_log > 2.0 * max_sigma_log)
-    ana["identifiable"] = np.asarray(ana["identifiable"]) & ~spread
-    history = np.asarray(state.history, np.float64)[:n_done]
-    fitted = _fitted(r_all[best], targets, components)
-    wall = time.perf_counter() - t_wall
-    settings = dict(
-        settings,
-        timing=dict(
-            screening_s=t_screen,
-            jacobian_compile_wait_s=t_wait,
-            first_iteration_s=t_iter[0] if t_iter else None,
-            per_iteration_s=(
-                float(np.median(t_iter[1:n_full])) if len(t_iter[:n_full]) > 1 else None
-            ),
-            pruned_per_iteration_s=(
-                float(np.median(t_iter[n_full:]))
-                if n_full is not None and t_iter[n_full:]
-                else None
-            ),
-            prune_compile_wait_s=t_prune_wait,
-            central_jacobian_s=t_central,
-            note="with screening, the Jacobian compiles during it (screening_s, then the wait"
-            " after it); without, the first iteration includes compiling (unless cached);"
-            " central_jacobian_s: jacobian='onesided's backward differences at the end;"
-            " with prune_to, per_iteration_s is before the pruning and pruned_per_iteration_s"
-            " after it (prune_compile_wait_s: the wait for its program, compiled meanwhile)",
-        ),
-    )
-    report = _report(
-        pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history,
-        targets, settings, wall, float(final[best]),
-    )  # fmt: skip
-    flags = np.asarray(flags_all)[best]
-    report["ground_check"] = dict(
-        valid=bool(np.all(flags == 0)),
-        flags_per_target=[int(v) for v in flags],
-        note="ground-model counters that must stay 0 at the best estimate (SCM: body-steps whose "
-        "footprint left its window or the grid); non-zero means the fit used invalid terrain",
-    )
-    if not report["ground_check"]["valid"]:
-        bad = [t.source for t, v in zip(targets, flags) if v]
-        warnings.warn(
-            f"calibration: the best estimate's rollout left the SCM grid or a window for "
-            f"{bad} (counters {flags.tolist()}): enlarge terrain.scm.size/window; the fit is "
-            "flagged invalid in calibration.json (ground_check)",
-            stacklevel=2,
-        )
-    msg = _nonpassive_at(targets, pset, theta)
-    report["soil_check"] = dict(
-        passive=msg is None,
-        note="SCM with node_law chrono: whether the best estimate keeps Chrono's node law passive "
-        "beyond 1 mm of sinkage (cobrax.soil.params.nonpassive_sinkage); false means the fitted "
-        "soil is an energy source and the fit may be exploiting it",
-        message=msg,
-    )
-    if msg is not None:
-        warnings.warn(f"calibration: at the best estimate {msg}", stacklevel=2)
-    if screening is not None:
-        report["screening"] = dict(
-            screening,
-            note="the loss at every initial guess (theta0 of all starts, settings.theta0); the "
-            "kept starts (indices into them) were optimised; theta0/final_losses/best_start "
-            "refer to the kept starts",
-        )
-    if pruning is not None:
-        report["pruning"] = dict(
-            pruning,
-            note="after `after` LM iterations only the `kept` optimised starts (indices into "
-            "them, screening's order) went on, the prune_to of lowest accepted loss "
-            "(`accepted_losses`, every optimised start's then; `history`: every optimised "
-            "start's loss at each iteration up to then); theta0/final_losses/best_start/"
-            "loss_history refer to the kept starts",
-        )
-    best_conv = bool(np.asarray(state.opt_state.conv)[best] != 0) if update is None else None
-    if stop_reason == "settled":
-        best_conv = True  # no longer falling by the run's own (χ²) test
-    report["convergence"] = conv = convergence(
-        history, final, best, best_converged=best_conv, dof=int(ana["dof"])
-    )
-    report["iterations"] = n_done
-    report["stop_reason"] = stop_reason or "max_steps"
-    stop_rep = dict(
-        reason=report["stop_reason"],
-        iterations=n_done,
-        steps=int(steps),
-        tol=float(tol),
-        stop=stop,
-        basin_ratio=float(basin_ratio),
-        note="converged: every optimised start met the tolerance and the run stopped early; "
-        "best_converged (stop='best' or 'settled'): the start with the lowest accepted loss "
-        "met the tolerance and every start still moving had a loss >= basin_ratio times the "
-        "best's (a worse basin) or within 10% of it (confirming it), so the run stopped early "
-        "without them (they are reported at their last accepted points); settled (stop='settled' "
-        "only): the lowest loss fell by less than 1 unit of chi2 (N dL / sigma2) over the last "
-        "3 iterations, so the starts are reported at their accepted points; max_steps: the "
-        "iteration "
-        "budget ran out first (per_start says which starts had converged, after how many "
-        "iterations and why)",
-    )
-    if update is None:
-        lm = state.opt_state
-        stop_rep["per_start"] = [
-            dict(converged=bool(c), iterations=int(k), reason=LM_REASONS[int(w)])
-            for c, k, w in zip(np.asarray(lm.conv), np.asarray(lm.iters), np.asarray(lm.reason))
-        ]
-    report["stop"] = stop_rep
-    if not conv["confirmed"]:
-        warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
-    res = CalibrationResult(
-        pset.names, theta, sigma, sl, interval, ana["identifiable"], theta_starts, final, best,
-        history, theta0, ana, r_all[best], fitted, wall, report,
-    )  # fmt: skip
-    if out_dir is not None:
-        if plot:
-            _plot(os.path.join(out_dir, "fit.png"), res, targets)
-        io.write_json(os.path.join(out_dir, "calibration.json"), report)
-    return res
+    return u_fin, np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64), flags_all

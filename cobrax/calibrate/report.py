@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass
 
 import jax.numpy as jnp
 import numpy as np
 
 from cobrax import io
+from cobrax.calibrate.lm import LM_REASONS
 from cobrax.calibrate.targets import _COMPS
 from cobrax.calibrate.uncertainty import DELTA_CHI2_2SIGMA
 from cobrax.soil.params import nonpassive_message
@@ -184,3 +186,94 @@ def _plot(path, res: CalibrationResult, targets):
     fig.tight_layout()
     io.save_figure(fig, path)
     plt.close(fig)
+
+
+SCREENING_NOTE = (
+    "the loss at every initial guess (theta0 of all starts, settings.theta0); the kept starts "
+    "(indices into them) were optimised; theta0/final_losses/best_start refer to the kept starts"
+)
+PRUNING_NOTE = (
+    "after `after` LM iterations only the `kept` optimised starts (indices into them, "
+    "screening's order) went on, the prune_to of lowest accepted loss (`accepted_losses`, every "
+    "optimised start's then; `history`: every optimised start's loss at each iteration up to "
+    "then); theta0/final_losses/best_start/loss_history refer to the kept starts"
+)
+
+
+def _timing(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central) -> dict:
+    """The report's ``settings.timing``: ``t_iter`` the iterations' wall times, the first
+    ``n_full`` of them before the pruning (None: no pruning; 0: resumed after it)."""
+    return dict(
+        screening_s=t_screen,
+        jacobian_compile_wait_s=t_wait,
+        first_iteration_s=t_iter[0] if t_iter else None,
+        per_iteration_s=(float(np.median(t_iter[1:n_full])) if len(t_iter[:n_full]) > 1 else None),
+        pruned_per_iteration_s=(
+            float(np.median(t_iter[n_full:])) if n_full is not None and t_iter[n_full:] else None
+        ),
+        prune_compile_wait_s=t_prune_wait,
+        central_jacobian_s=t_central,
+        note="with screening, the Jacobian compiles during it (screening_s, then the wait"
+        " after it); without, the first iteration includes compiling (unless cached);"
+        " central_jacobian_s: jacobian='onesided's backward differences at the end;"
+        " with prune_to, per_iteration_s is before the pruning and pruned_per_iteration_s"
+        " after it (prune_compile_wait_s: the wait for its program, compiled meanwhile)",
+    )
+
+
+def _check_estimate(report: dict, targets, pset, theta, flags) -> None:
+    """The report's ``ground_check`` (the best rollout's ground-model counters ``flags``, one per
+    target) and ``soil_check`` (Chrono's node law passive at θ), each with a warning when it
+    fails."""
+    report["ground_check"] = dict(
+        valid=bool(np.all(flags == 0)),
+        flags_per_target=[int(v) for v in flags],
+        note="ground-model counters that must stay 0 at the best estimate (SCM: body-steps whose "
+        "footprint left its window or the grid); non-zero means the fit used invalid terrain",
+    )
+    if not report["ground_check"]["valid"]:
+        bad = [t.source for t, v in zip(targets, flags) if v]
+        warnings.warn(
+            f"calibration: the best estimate's rollout left the SCM grid or a window for "
+            f"{bad} (counters {flags.tolist()}): enlarge terrain.scm.size/window; the fit is "
+            "flagged invalid in calibration.json (ground_check)",
+            stacklevel=3,
+        )
+    msg = _nonpassive_at(targets, pset, theta)
+    report["soil_check"] = dict(
+        passive=msg is None,
+        note="SCM with node_law chrono: whether the best estimate keeps Chrono's node law passive "
+        "beyond 1 mm of sinkage (cobrax.soil.params.nonpassive_sinkage); false means the fitted "
+        "soil is an energy source and the fit may be exploiting it",
+        message=msg,
+    )
+    if msg is not None:
+        warnings.warn(f"calibration: at the best estimate {msg}", stacklevel=3)
+
+
+def _stop_report(reason, n_done, steps, tol, stop, basin_ratio, lm) -> dict:
+    """The report's ``stop`` entry; ``lm``: the LM state (None for optax) for ``per_start``."""
+    out = dict(
+        reason=reason,
+        iterations=n_done,
+        steps=int(steps),
+        tol=float(tol),
+        stop=stop,
+        basin_ratio=float(basin_ratio),
+        note="converged: every optimised start met the tolerance and the run stopped early; "
+        "best_converged (stop='best' or 'settled'): the start with the lowest accepted loss "
+        "met the tolerance and every start still moving had a loss >= basin_ratio times the "
+        "best's (a worse basin) or within 10% of it (confirming it), so the run stopped early "
+        "without them (they are reported at their last accepted points); settled (stop='settled' "
+        "only): the lowest loss fell by less than 1 unit of chi2 (N dL / sigma2) over the last "
+        "3 iterations, so the starts are reported at their accepted points; max_steps: the "
+        "iteration "
+        "budget ran out first (per_start says which starts had converged, after how many "
+        "iterations and why)",
+    )
+    if lm is not None:
+        out["per_start"] = [
+            dict(converged=bool(c), iterations=int(k), reason=LM_REASONS[int(w)])
+            for c, k, w in zip(np.asarray(lm.conv), np.asarray(lm.iters), np.asarray(lm.reason))
+        ]
+    return out

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax import io
-from cobrax.calibrate.lm import TrainState
+from cobrax.calibrate.lm import _SETTINGS_BEFORE_STOP_RULE, TrainState
 from cobrax.calibrate.targets import Target
 from cobrax.config import to_dict
 from cobrax.reparam import describe
@@ -54,6 +54,36 @@ def _run_config(targets, pset, settings) -> dict:
 
 def _ckpt_dir(out_dir):
     return os.path.join(os.path.abspath(out_dir), "checkpoints")
+
+
+def _run_config_path(out_dir):
+    return os.path.join(_ckpt_dir(out_dir), "run_config.json")
+
+
+def _check_resume(out_dir, resume: bool, run_cfg: dict) -> bool:
+    """Whether ``out_dir`` holds checkpoints to resume from (True) or none (False); a ValueError
+    when it holds some and ``resume`` is off, or their run configuration is not ``run_cfg``."""
+    cdir = _ckpt_dir(out_dir)
+    have = os.path.isdir(cdir) and any(e.isdigit() for e in os.listdir(cdir))
+    if have and not resume:
+        raise ValueError(
+            f"{out_dir}: holds checkpoints of an earlier run; pass resume=True (--resume) to "
+            f"continue it or choose another directory"
+        )
+    if not have:
+        return False
+    cfg_path = _run_config_path(out_dir)
+    with open(cfg_path) as f:
+        old = json.load(f)
+    # a run checkpointed before the stop rule existed ran under today's defaults
+    for k, v in _SETTINGS_BEFORE_STOP_RULE.items():
+        old.get("settings", {}).setdefault(k, v)
+    if old != json.loads(json.dumps(run_cfg, default=io._json_default)):
+        raise ValueError(
+            f"{out_dir}: cannot resume: the run configuration (parameters, settings, "
+            f"targets) differs from the checkpointed one in {cfg_path}"
+        )
+    return True
 
 
 def _manager(out_dir):

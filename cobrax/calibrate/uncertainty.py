@@ -4,7 +4,9 @@ eigen-analysis, the multi-start interval and the convergence check."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -217,3 +219,61 @@ def convergence(
         confirmed=bool(ok), starts_near_best=n_near, near=rel, last_rel_decrease=change,
         window=k, stall=stall, best_converged=best_converged, note=note,
     )  # fmt: skip
+
+
+class Estimate(NamedTuple):
+    """The best start's estimate and its uncertainty (host NumPy; see :func:`estimate`)."""
+
+    theta: np.ndarray  # (P,) physical
+    sigma: np.ndarray  # (P,) 1σ, physical (θ·σ_log)
+    sigma_log: np.ndarray  # (P,) 1σ of log θ
+    interval: np.ndarray  # (P, 2) reported 2σ interval (Laplace ∪ multi-start)
+    analysis: dict  # identifiability()'s dict + laplace_interval, multistart
+    theta_starts: np.ndarray  # (S, P) every start's end point
+    final: np.ndarray  # (S,) final loss (inf where not finite)
+    best: int
+
+
+def estimate(pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_log) -> Estimate:
+    """The best start of ``u_fin`` (S, P raw) by final loss, and its uncertainty from the
+    residuals ``r_all`` (S, N) and their Jacobian ``Ju_all`` (S, N, P) with respect to u: the
+    Laplace interval from J = ∂r/∂log θ (:func:`identifiability`), widened to every start within
+    Δχ² ≤ 4 (:func:`multistart_interval`), clipped to a bounded parameter's bounds; a parameter
+    whose good fits span more than a 2σ half-width of 2·``max_sigma_log`` is not identified."""
+    final = np.sum(r_all**2, 1) / r_all.shape[1]
+    final = np.where(np.isfinite(final), final, np.inf)
+    best = int(np.argmin(final))
+    u_best = np.asarray(u_fin[best], np.float64)
+    theta = np.asarray(pset.to_physical(jnp.asarray(u_best)))
+    dl = np.asarray(pset.dlogtheta_du(jnp.asarray(u_best)))
+    J_log = Ju_all[best] / dl[None, :]
+    ana = identifiability(
+        J_log,
+        r_all[best],
+        pset.names,
+        n_nuisance=n_nuisance,
+        rel_threshold=rel_threshold,
+        max_sigma_log=max_sigma_log,
+    )
+    sl = ana["sigma_log"]
+    with np.errstate(over="ignore", invalid="ignore"):
+        interval = np.stack([theta * np.exp(-2 * sl), theta * np.exp(2 * sl)], 1)
+    # a bounded (logit) parameter's interval cannot leave its bounds
+    lo_b = np.asarray([s.lo for s in pset.specs])
+    hi_b = np.asarray([s.hi for s in pset.specs])
+    interval = np.clip(interval, lo_b[:, None], hi_b[:, None])
+    with np.errstate(invalid="ignore"):
+        sigma = theta * sl
+    theta_starts = np.asarray(pset.to_physical(u_fin), np.float64)
+    ms = multistart_interval(
+        interval, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1])
+    )
+    ana = dict(ana, laplace_interval=interval, multistart=ms)
+    interval = ms["interval"]
+    # a parameter whose good fits span more than the Laplace bound on an identifiable one (a 2σ
+    # half-width of 2·max_sigma_log in log θ) is not identified either
+    with np.errstate(divide="ignore", invalid="ignore"):
+        half_log = 0.5 * np.log(interval[:, 1] / interval[:, 0])
+    spread = ms["widened"] & (half_log > 2.0 * max_sigma_log)
+    ana["identifiable"] = np.asarray(ana["identifiable"]) & ~spread
+    return Estimate(theta, sigma, sl, interval, ana, theta_starts, final, best)
