@@ -84,6 +84,7 @@ def main(argv=None):
     ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
     ap.add_argument("--center", default="0.85,0.6")
     ap.add_argument("--noise", type=float, default=0.002)
+    ap.add_argument("--noise-seed", type=int, default=1, help="seed of the recording's noise")
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--jacobian", choices=list(cal.JACOBIANS), default="auto")
     ap.add_argument("--secant-step", type=float, default=cal.SECANT_STEP)
@@ -99,7 +100,9 @@ def main(argv=None):
     pset = resolve(PARAMS, sim.params.ground)
     truth = np.asarray(TRUTH, np.float64)
     t0 = time.perf_counter()
-    rec = synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=a.noise, seed=1)
+    rec = synthetic_recording(
+        sim, PARAMS, truth, rate_hz=30.0, noise_sigma=a.noise, seed=a.noise_seed
+    )
     t_truth = time.perf_counter() - t0
     t0 = time.perf_counter()
     target = prepare_target(sim, rec)
@@ -152,6 +155,7 @@ def main(argv=None):
         "grid_size_m": [sx, sy],
         "recording_rate_hz": 30.0,
         "noise_m": a.noise,
+        "noise_seed": a.noise_seed,
         "truth_rollout_s": t_truth,
         "calibrate_wall_s": wall,
         "calibrate_reported_wall_s": res.wall_time_s,
