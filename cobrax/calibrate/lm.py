@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cobrax.calibrate.programs import SECANT_STEP
 from cobrax.calibrate.uncertainty import _confirm_band
 
 
@@ -195,12 +194,6 @@ STOP_RULES = ("all", "best", "settled")
 #: SETTLE_CHI2 units of χ² over the last SETTLE_WINDOW iterations
 SETTLE_WINDOW = 3
 SETTLE_CHI2 = 1.0
-#: settings a run config written before ``stop``/``basin_ratio``/``jacobian`` existed implied
-#: (resume)
-_SETTINGS_BEFORE_STOP_RULE = dict(
-    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP,
-    prune_to=None, prune_after=None,
-)  # fmt: skip
 
 
 def _run_should_stop(

@@ -12,10 +12,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax import io
-from cobrax.calibrate.lm import _SETTINGS_BEFORE_STOP_RULE, TrainState
+from cobrax.calibrate.lm import TrainState
+from cobrax.calibrate.programs import SECANT_STEP
 from cobrax.calibrate.targets import Target
 from cobrax.config import to_dict
 from cobrax.reparam import describe
+
+#: settings a run config written before ``stop``/``basin_ratio``/``jacobian`` existed implied
+#: (resume)
+_SETTINGS_BEFORE_STOP_RULE = dict(
+    stop="all", basin_ratio=2.0, jacobian="tangent", secant_step=SECANT_STEP,
+    prune_to=None, prune_after=None,
+)  # fmt: skip
 
 
 def _rec_digest(t: Target) -> str:
@@ -63,8 +71,7 @@ def _run_config_path(out_dir):
 def _check_resume(out_dir, resume: bool, run_cfg: dict) -> bool:
     """Whether ``out_dir`` holds checkpoints to resume from (True) or none (False); a ValueError
     when it holds some and ``resume`` is off, or their run configuration is not ``run_cfg``."""
-    cdir = _ckpt_dir(out_dir)
-    have = os.path.isdir(cdir) and any(e.isdigit() for e in os.listdir(cdir))
+    have = os.path.isdir(_ckpt_dir(out_dir)) and _latest_step(out_dir) is not None
     if have and not resume:
         raise ValueError(
             f"{out_dir}: holds checkpoints of an earlier run; pass resume=True (--resume) to "
@@ -112,6 +119,16 @@ def _latest_step(out_dir) -> int | None:
     return max(steps, default=None)
 
 
+def _ranked(losses) -> np.ndarray:
+    """Indices of ``losses`` from lowest to highest (stable; NaN and inf last)."""
+    return np.argsort(np.where(np.isfinite(losses), losses, np.inf), kind="stable")
+
+
+def _or_none(values) -> list:
+    """``values`` as JSON floats, None where not finite."""
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
 def _pruning_path(out_dir) -> str:
     return os.path.join(_ckpt_dir(out_dir), "pruning.json")
 
@@ -122,14 +139,13 @@ def _choose_pruning(state: TrainState, n: int, out_dir) -> dict:
     history so far. Saved to ``DIR/checkpoints/pruning.json`` before the checkpoint of that
     iteration, so a resumed run restores the pruned shapes."""
     L = np.asarray(state.opt_state.L, np.float64)
-    order = np.argsort(np.where(np.isfinite(L), L, np.inf), kind="stable")
     k = int(state.step)
     hist = np.asarray(state.history, np.float64)[:k]
     out = dict(
         after=k,
-        kept=sorted(int(i) for i in order[:n]),
-        accepted_losses=[float(v) if np.isfinite(v) else None for v in L],
-        history=[[float(v) if np.isfinite(v) else None for v in row] for row in hist],
+        kept=sorted(int(i) for i in _ranked(L)[:n]),
+        accepted_losses=_or_none(L),
+        history=[_or_none(row) for row in hist],
     )
     if out_dir is not None:
         io.write_json(_pruning_path(out_dir), out)
@@ -165,11 +181,10 @@ def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:
         with open(path) as f:
             return json.load(f)
     losses = np.asarray(loss_only(jnp.asarray(u0, dtype), data), np.float64)
-    order = np.argsort(np.where(np.isfinite(losses), losses, np.inf), kind="stable")
     out = dict(
         candidates=int(len(losses)),
-        kept=[int(i) for i in order[:keep]],
-        candidate_losses=[float(v) if np.isfinite(v) else None for v in losses],
+        kept=[int(i) for i in _ranked(losses)[:keep]],
+        candidate_losses=_or_none(losses),
     )
     if path is not None:
         os.makedirs(os.path.dirname(path), exist_ok=True)
