@@ -48,6 +48,9 @@ simulation:
                                # sphere in the bed + 2 (grown automatically on overflow)
   W: 12                        # cell window (grown automatically on overflow)
   skin: null                   # m; null = max(0.1 r_sphere, 2 * 3 m/s * rebuild_every * dt)
+  stop_before_end: 0.3         # m: end the run once the axle is this close to the down-slope end
+                               # wall (the wheel does not touch walls; grains pile there). null:
+                               # run the whole duration
 output:
   fps: 10.0
   snapshot_every: 1.0          # s

@@ -4,6 +4,7 @@
 
     python experiments/tumbling_terrains.py --quick   # CPU, ~1 min: 4 s rigid/compliant, tiny bed
     python experiments/tumbling_terrains.py           # full (GPU for the DEM): 14 s, seed bed
+    python experiments/tumbling_terrains.py --terrains dem --max-wall 500   # resumable pieces
 
 Writes ``OUT/tumbling.json`` (per terrain: distance descended, mean down-slope speed, mean and
 peak normal force, mean friction force, CoM-height oscillation amplitude, fraction of time with
@@ -100,6 +101,9 @@ def dem_cfg(quick: bool, duration: float, out: str) -> dict:
     else:
         cfg = _load("configs/tumble_dem.yaml")
         cfg["output"] = dict(cfg.get("output") or {}, fps=200.0)
+        # the settled bed lives beside the run, so the run directory alone resumes elsewhere
+        cfg["bed"] = dict(cfg.get("bed") or {}, cache=os.path.join(out, "tumbling_runs",
+                                                                    "dem_bed.npz"))  # fmt: skip
     cfg["simulation"] = dict(cfg.get("simulation") or {}, duration=duration)
     return cfg
 
@@ -196,10 +200,20 @@ def run_ground(raw: dict, out_dir: str, t_skip: float) -> dict:
     return m, series
 
 
-def run_dem(cfg: dict, out_dir: str, t_skip: float) -> dict:
+class Unfinished(Exception):
+    """The DEM run stopped at its wall-clock budget; rerunning the same command resumes it."""
+
+
+def run_dem(cfg: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
     from cobrax.dem.tumble import LOG_COLUMNS, run_tumble
 
-    summary = run_tumble(cfg, out_dir, progress=False)
+    summary = run_tumble(cfg, out_dir, progress=False, max_wall_s=max_wall_s)
+    if not summary["complete"] and summary["error"] is None:
+        raise Unfinished(
+            f"DEM run stopped at t = {summary['duration']:.3f} s of drive ({summary['frames']} "
+            f"frames, {summary['wall_time_total_s']:.0f} s of wall so far) by --max-wall; its "
+            f"checkpoint is in {out_dir}: rerun the same command to resume"
+        )
     log = io.load_npz(os.path.join(out_dir, "log.npz"))["log"]
     c = {k: i for i, k in enumerate(LOG_COLUMNS)}
     drive = log[log[:, c["t"]] > 0]
@@ -214,12 +228,15 @@ def run_dem(cfg: dict, out_dir: str, t_skip: float) -> dict:
     m["n_clumps"] = summary["n_clumps"]
     m["error"] = summary["error"]
     m["max_sinkage"] = summary["max_sinkage"]
+    m["ended"] = summary["ended"]
+    m["run"] = {k: summary[k] for k in ("frames", "wall_time_total_s", "dt", "K", "jax_backend",
+                                        "bed_settle_time")}  # fmt: skip
     series = {"t": t, "distance": drive[:, c["distance"]], "height": height, "tb": t,
               "fn": drive[:, c["fz"]], "ft": drive[:, c["fx"]]}  # fmt: skip
     return m, series
 
 
-def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem")):
+def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem"), max_wall_s=None):
     s = settings(quick)
     runs = os.path.join(out, "tumbling_runs")
     results, series = {"settings": s}, {}
@@ -242,7 +259,7 @@ def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem")):
         results["compliant"] = m
     if "dem" in terrains:
         cfg = dem_cfg(quick, s["dem_duration"], out)
-        m, series["dem"] = run_dem(cfg, os.path.join(runs, "dem"), s["t_skip"])
+        m, series["dem"] = run_dem(cfg, os.path.join(runs, "dem"), s["t_skip"], max_wall_s)
         m["parameters"] = {"bed": "small CPU bed (tests/test_dem_physics.py)" if quick
                            else "configs/tumble_dem.yaml", "config": cfg}  # fmt: skip
         results["dem"] = m
@@ -323,9 +340,22 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="results")
     ap.add_argument("--terrains", default="rigid,compliant,dem")
+    ap.add_argument("--max-wall", type=float, default=None, metavar="S",
+                    help="stop the DEM run after S s of wall time with a checkpoint (exit code "
+                         "3); rerun the same command to resume it")  # fmt: skip
     a = ap.parse_args()
+    terrains = tuple(a.terrains.split(","))
+    unknown = set(terrains) - {"rigid", "compliant", "dem"}
+    if unknown:
+        ap.error(f"--terrains: unknown {sorted(unknown)} (allowed: rigid, compliant, dem)")
+    if a.max_wall is not None and not a.max_wall > 0:
+        ap.error(f"--max-wall must be > 0 (got {a.max_wall})")
     os.makedirs(a.out, exist_ok=True)
-    results, series = run_all(a.quick, a.out, tuple(a.terrains.split(",")))
+    try:
+        results, series = run_all(a.quick, a.out, terrains, a.max_wall)
+    except Unfinished as e:
+        print(e)
+        sys.exit(3)
     io.write_json(os.path.join(a.out, "tumbling.json"), results)
     plot(a.out, series, results)
     for name in ("rigid", "compliant", "dem"):

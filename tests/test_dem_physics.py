@@ -415,8 +415,11 @@ def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path)
     part = tumble.run_tumble(cfg, tmp_path / "b", progress=False, stop_after=2)
     assert not part["complete"] and (tmp_path / "b" / "checkpoint.npz").exists()
     rest = tumble.run_tumble(cfg, tmp_path / "b", progress=False)
-    assert rest["complete"] and rest["resumed_from_frame"] == 2
-    assert not (tmp_path / "b" / "checkpoint.npz").exists()
+    assert rest["complete"] and rest["resumed_from_frame"] == 2 and rest["ended"] == "duration"
+    # the last checkpoint is kept: rerunning a finished run simulates nothing and gives its log
+    again = tumble.run_tumble(cfg, tmp_path / "b", progress=False)
+    assert again["complete"] and again["frames_this_call"] == 0 and again["frames"] == 3
+    assert again["distance"] == rest["distance"]
     la = np.load(tmp_path / "a" / "log.npz")["log"]
     lb = np.load(tmp_path / "b" / "log.npz")["log"]
     assert la.shape == lb.shape == (3, len(tumble.LOG_COLUMNS))
@@ -432,6 +435,17 @@ def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path)
     np.testing.assert_allclose(np.load(tmp_path / "c" / "log.npz")["log"], la, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="max_wall_s"):
         tumble.run_tumble(cfg, tmp_path / "d", progress=False, max_wall_s=0)
+    # the finite bed: the run ends once the axle is within stop_before_end of the end wall (here
+    # on the first driven frame that moves it down-slope at all), complete, and stays ended
+    x0, length = cfg["wheel"]["x0"], cfg["domain"]["length"]
+    near = {**cfg, "simulation": {**cfg["simulation"], "stop_before_end": length - x0 - 1e-4}}
+    end = tumble.run_tumble(near, tmp_path / "e", progress=False)
+    assert end["complete"] and end["ended"] == "end_of_bed" and end["frames"] == 2
+    assert end["distance"] > 0
+    assert tumble.run_tumble(near, tmp_path / "e", progress=False)["frames_this_call"] == 0
+    with pytest.raises(ValueError, match="simulation.stop_before_end"):
+        tumble.validate_config({**cfg, "simulation": {**cfg["simulation"],
+                                                      "stop_before_end": length - x0}})
 
 
 def test_config_validation_names_the_field():

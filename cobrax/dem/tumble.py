@@ -11,7 +11,12 @@ compiled ``advance`` of nested ``lax.scan``s per frame), so memory stays flat; a
 written atomically every ``output.checkpoint_every`` s and a rerun with the same config and
 out_dir resumes from it; ``stop_after=k`` stops after k frames and leaves a checkpoint (for
 wall-clock-limited jobs). Checkpoints store the model grid and capacities, so a resumed run is the
-same compiled program as an uninterrupted one.
+same compiled program as an uninterrupted one. The last checkpoint is kept when the run ends, so
+rerunning a finished run returns its summary without simulating again.
+
+The bed is finite: ``simulation.stop_before_end`` (m, null = never) ends the run once the axle is
+that close to the down-slope end wall, where the grains the wheel pushed pile up (the wheel has no
+contact with the walls); the summary's ``ended`` says ``"end_of_bed"`` (else ``"duration"``).
 
 The drop phase (default 0.5 s, spin 0) also lets the flat bed re-consolidate under the tilted
 gravity: a loose pour shifts ~1 cm down-slope during the first ~0.45 s after the tilt and is then
@@ -83,6 +88,7 @@ DEFAULTS: dict = {
         "K": "auto",
         "W": 12,
         "skin": None,
+        "stop_before_end": None,
     },
     "output": {"fps": 10.0, "snapshot_every": 1.0, "checkpoint_every": 1.0},
 }
@@ -143,6 +149,7 @@ def validate_config(cfg: dict) -> dict:
         ("simulation", "skin"),
         ("bed", "settle_skin"),
         ("bed", "settle_v_tol"),
+        ("simulation", "stop_before_end"),
     ):
         sk = out[sec][key]
         if sk is not None and not (
@@ -165,6 +172,12 @@ def validate_config(cfg: dict) -> dict:
         raise ValueError("bed.fill_height must be <= domain.height")
     if not 0 < out["wheel"]["x0"] < d["length"]:
         raise ValueError("wheel.x0 must lie inside the domain length")
+    end = out["simulation"]["stop_before_end"]
+    if end is not None and not out["wheel"]["x0"] < d["length"] - end:
+        raise ValueError(
+            f"simulation.stop_before_end: the wheel starts at x0 = {out['wheel']['x0']} m, "
+            f"already within {end} m of the end wall at domain.length = {d['length']} m"
+        )
     make_materials(out["materials"], out["pairs"])  # value checks with field names
     get_template(out["grains"]["template"], out["grains"]["scale"])
     return out
@@ -357,6 +370,7 @@ def run_tumble(
     treedef = jax.tree_util.tree_structure(state)
     rows: list = []
     start_frame = 0
+    ended = None  # "duration" | "end_of_bed" once the run has ended (kept in the checkpoint)
     wall_before = 0.0  # wall time of the earlier calls of a resumed run
     if resume and os.path.exists(ckpt_path):
         with np.load(ckpt_path, allow_pickle=False) as z:
@@ -378,7 +392,10 @@ def run_tumble(
                 rows = [list(r) for r in np.asarray(z["log"])]
                 start_frame = int(z["frame"])
                 wall_before = float(z["wall_s"]) if "wall_s" in z.files else 0.0
+                ended = (str(z["ended"]) or None) if "ended" in z.files else None
     total = n_drop + n_drive
+    end = sc["stop_before_end"]
+    x_end = None if end is None else cfg["domain"]["length"] - end  # axle x that ends the run
     x0d = None
     bar = None
     if progress:
@@ -394,6 +411,8 @@ def run_tumble(
     if len(rows) > n_drop:
         x0d = rows[n_drop][1] - rows[n_drop][13]
     frame = start_frame
+    if ended is not None:
+        total = frame
     stop_at = total if stop_after is None else min(total, start_frame + int(stop_after))
     while frame < stop_at and error is None:
         driving = frame >= n_drop
@@ -437,8 +456,13 @@ def run_tumble(
             ]
         )
         frame += 1
+        if x_end is not None and driving and float(wh.pos[0]) > x_end:
+            ended, total = "end_of_bed", frame  # the rest of the bed is the end-wall pile
+        elif frame == total:
+            ended = "duration"
         if max_wall_s is not None and time.time() - t_wall > max_wall_s:
             stop_at = frame  # out of wall time: checkpoint below, the next call resumes
+        stop_at = min(stop_at, total)
         if frame % snap_every == 0 or frame == total:
             io.write_npz(
                 os.path.join(snap_dir, f"snap_{frame:05d}.npz"),
@@ -448,7 +472,7 @@ def run_tumble(
                 vel=np.asarray(st.vel),
                 wheel_pos=np.asarray(wh.pos),
             )
-        if frame % ckpt_every == 0 or (frame == stop_at and frame < total):
+        if frame % ckpt_every == 0 or frame == stop_at:
             leaves = jax.tree_util.tree_leaves(state)
             io.write_npz(
                 ckpt_path,
@@ -462,6 +486,7 @@ def run_tumble(
                 grid_dims=np.asarray(model.grid.dims),
                 frame=np.asarray(frame),
                 wall_s=np.asarray(wall_before + time.time() - t_wall),
+                ended=np.asarray(ended or ""),
                 log=np.asarray(rows, np.float64),
                 **{f"s{i}": np.asarray(a) for i, a in enumerate(leaves)},
             )
@@ -500,7 +525,9 @@ def run_tumble(
         "rebuild_every": model.rebuild_every,
         "error": error,
         "complete": frame >= total and error is None,
+        "ended": ended if error is None else None,
         "frames": frame,
+        "frames_this_call": frame - start_frame,
         "wall_time_s": time.time() - t_wall,
         "wall_time_total_s": wall_before + time.time() - t_wall,
         "resumed_from_frame": start_frame,
@@ -509,8 +536,6 @@ def run_tumble(
     }
     io.write_json(os.path.join(out_dir, "summary.json"), summary)
     _plots(out_dir, log, w)
-    if frame >= total and error is None and os.path.exists(ckpt_path):
-        os.remove(ckpt_path)
     return summary
 
 
