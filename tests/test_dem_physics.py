@@ -444,8 +444,9 @@ def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path)
     assert end["distance"] > 0
     assert tumble.run_tumble(near, tmp_path / "e", progress=False)["frames_this_call"] == 0
     with pytest.raises(ValueError, match="simulation.stop_before_end"):
-        tumble.validate_config({**cfg, "simulation": {**cfg["simulation"],
-                                                      "stop_before_end": length - x0}})
+        tumble.validate_config(
+            {**cfg, "simulation": {**cfg["simulation"], "stop_before_end": length - x0}}
+        )
 
 
 def test_config_validation_names_the_field():
