@@ -71,6 +71,11 @@ def _tumble(args):
         )
         if not summary.get("complete", True):
             print("stopped early with a checkpoint; rerun the same command to resume")
+        elif summary.get("ended") == "end_of_bed":
+            print(
+                f"the wheel reached the end of the bed after {summary['duration']:.2f} s of "
+                f"drive (simulation.stop_before_end); the run ends there"
+            )
     else:
         if args.max_wall is not None:
             raise ConfigError("--max-wall: only for the DEM case (model: dem)")

@@ -23,6 +23,8 @@ wheel:
   x0: 0.6                      # m, initial down-slope position of the axle
   drop_height: 0.005           # m, gap between rim and bed surface at release
   sides: 0                     # 0: smooth cylinder (SPEC §6); 12: the ring of 12 straight links
+  link_radius: null            # m; with sides: a hollow hoop of capsule links of this radius
+                               # (COBRA's links: 0.04) instead of a solid prism
 bed:
   fill_height: 0.55            # m, top of the HCP lattice before settling
   spacing_factor: 2.7          # HCP pitch = 2.7 * scale (DEME WheelDPSimplified)

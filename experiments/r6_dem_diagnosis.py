@@ -9,7 +9,9 @@ Each case starts from the small bed of tests/test_dem_physics.py (seed grains, t
 to 1e7, h = 2.5e-4 s, ``DEM_QUICK`` of tumbling_terrains.py) with overrides: domain, fill height
 (bed depth), grain scale (with h ∝ r), E, the slope (gravity tilt), wheel x0 (the runs are
 chaotic: a rounding-level change gives a different trajectory, so x0 is varied to sample the
-spread), a pre-tilt (the bed alone under tilted gravity before the wheel is placed), and three
+spread), a pre-tilt (the bed alone under tilted gravity before the wheel is placed), the shape of
+the rolling body (``sides``: a solid prism of N straight faces; with ``link_radius``: the hollow
+hoop of N capsule links, COBRA's links closed into a loop), and three
 ways of holding grains, applied after every step of the ordinary
 :func:`cobrax.dem.simulate.step`:
 
@@ -88,6 +90,14 @@ CASES = {
     "ring12_pinned": {"sides": 12, "pin": "all"},
     "ring12_deep6.5_x30_1s": {**_DEEP, "fill_height": 0.42, "x0": 0.30, "drive": 1.0, "sides": 12},
     "ring12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12},
+    # the hollow hoop of 12 capsule links (COBRA's 4 cm links closed into a loop, outer radius
+    # 0.20 m at the joints): grains can pass under and into the ring (session 16)
+    "hoop12": {"sides": 12, "link_radius": 0.04},
+    "hoop12_x20": {"sides": 12, "link_radius": 0.04, "x0": 0.20},
+    "hoop12_x30": {"sides": 12, "link_radius": 0.04, "x0": 0.30},
+    "hoop12_pinned": {"sides": 12, "link_radius": 0.04, "pin": "all"},
+    "hoop12_spin_locked": {"sides": 12, "link_radius": 0.04, "lock_spin": True},
+    "hoop12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04},
     # slip against slope (DEM.md §3.7 step 9): the same bed and wheel under gravity tilted by
     # 0-20° instead of 24° (the bed is settled flat either way); where does slip change sign?
     "slope0": {"slope": 0.0},
@@ -117,6 +127,7 @@ def case_config(over: dict, cache: str) -> dict:
     s["skin"] = over.get("skin", s["skin"])
     cfg["wheel"]["x0"] = over.get("x0", 0.25)
     cfg["wheel"]["sides"] = over.get("sides", 0)
+    cfg["wheel"]["link_radius"] = over.get("link_radius")
     if "slope" in over:
         s["slope_deg"] = over["slope"]
     cfg["grains"] = {"scale": over.get("scale", 0.02)}

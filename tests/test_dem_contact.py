@@ -292,6 +292,46 @@ def _polygon_reference(pts, radius, width, sides, angle):
     return np.where(edge, np.hypot(dr, dy), np.maximum(dr, dy))
 
 
+def test_hoop_sdf_matches_brute_force_geometry():
+    """The hollow hoop of 12 capsule links (COBRA's links closed into a loop): signed distance
+    equal to the distance to densely sampled points of the links' axes minus the link radius
+    (float64), normal equal to the distance's gradient, the outer envelope at a joint at the
+    wheel radius, and the centre of the ring a link-free hole."""
+    from cobrax.dem.wheel import hoop_sdf
+
+    R, rl, n, ang = 0.2, 0.04, 12, 0.3
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-0.3, 0.3, (400, 3))
+    pts[:, 1] = rng.uniform(-0.1, 0.1, len(pts))
+    th = (2 * np.arange(n + 1) + 1) * np.pi / n - ang
+    verts = (R - rl) * np.stack([np.cos(th), np.zeros_like(th), np.sin(th)], 1)
+    s = np.linspace(0.0, 1.0, 1501)
+    ref = np.full(len(pts), np.inf)
+    for k in range(n):
+        axis = verts[k] + s[:, None] * (verts[k + 1] - verts[k])
+        ref = np.minimum(ref, np.min(np.linalg.norm(pts[:, None] - axis[None], axis=2), 1))
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        f = lambda p: hoop_sdf(p, jnp.zeros(3), R, rl, n, ang)  # noqa: E731
+        d, nrm = (np.asarray(a) for a in f(jnp.asarray(pts)))
+        # sampled axes overestimate the distance by at most h²/(8 d_axis) (h = 7e-5 m here)
+        assert np.all(d <= ref - rl + 1e-12)
+        np.testing.assert_allclose(d, ref - rl, atol=1e-6)
+        eps = 1e-7
+        grad = np.stack(
+            [(np.asarray(f(jnp.asarray(pts + eps * np.eye(3)[k]))[0]) - d) / eps for k in range(3)],
+            1,
+        )
+        assert np.percentile(np.linalg.norm(grad - nrm, axis=1), 99) < 1e-5
+        joint = R * np.array([np.cos(th[0]), 0.0, np.sin(th[0])])
+        assert float(f(jnp.asarray(joint[None]))[0][0]) == pytest.approx(0.0, abs=1e-12)
+        hole = float(f(jnp.zeros((1, 3)))[0][0])  # the centre: R cos(π/n) − rl from a link
+        assert hole == pytest.approx((R - rl) * np.cos(np.pi / n) - rl, abs=1e-12)
+    finally:
+        jax.config.update("jax_enable_x64", old)
+
+
 @pytest.mark.parametrize("sides", [0, 5, 12])
 def test_wheel_sdf_matches_brute_force_geometry(sides):
     """The smooth wheel (sides 0) and the ring of N straight links: signed distance equal to

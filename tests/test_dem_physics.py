@@ -460,3 +460,8 @@ def test_config_validation_names_the_field():
         with pytest.raises(ValueError, match="simulation.K"):
             tumble.validate_config({"simulation": {"K": bad}})
     assert tumble.validate_config({})["simulation"]["K"] == "auto"
+    for bad, why in ((0.04, "sides >= 3"), (-1.0, "null or > 0"), (0.1, "below half")):
+        wheel = {"link_radius": bad, "sides": 12 if why != "sides >= 3" else 0}
+        with pytest.raises(ValueError, match=f"wheel.link_radius.*{why}"):
+            tumble.validate_config({"wheel": wheel})
+    assert tumble.validate_config({"wheel": {"sides": 12, "link_radius": 0.04}})

@@ -37,8 +37,14 @@ def ground(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def dem(tmp_path_factory, ground):
+    """The quick DEM run, in two pieces as a wall-clock-limited job runs it (``--max-wall``): the
+    first stops after one frame with a checkpoint, the second resumes (the same compiled program,
+    so the same run as an uninterrupted one: tests/test_dem_physics.py)."""
     out = tmp_path_factory.mktemp("tumble_dem")
+    with pytest.raises(tt.Unfinished, match="rerun the same command to resume"):
+        tt.run_all(True, str(out), terrains=("dem",), max_wall_s=1e-6)
     results, series = tt.run_all(True, str(out), terrains=("dem",))
+    assert results["dem"]["ended"] == "duration"
     return ground[0], results["dem"], series["dem"]
 
 

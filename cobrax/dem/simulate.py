@@ -30,7 +30,7 @@ from cobrax.dem.clumps import ClumpTemplate, quat_expm1, quat_mul, quat_to_mat
 from cobrax.dem.contact import hertz_mindlin, hertz_mindlin_soa
 from cobrax.dem.materials import BOUNDARY, TERRAIN, WHEEL, MaterialParams, pair_coeffs
 from cobrax.dem.neighbors import Grid, build_neighbors, remap_history
-from cobrax.dem.wheel import WheelParams, WheelState, cylinder_sdf, polygon_ring_sdf
+from cobrax.dem.wheel import WheelParams, WheelState, cylinder_sdf, hoop_sdf, polygon_ring_sdf
 from cobrax.mathx import safe_norm
 
 
@@ -42,8 +42,9 @@ class DEMModel:
     sphere), W (cell window), skin (neighbour-list margin, m), rebuild_every (steps between
     rebuilds), n_planes, wheel (whether the analytic wheel exists), wheel_sides (0: the smooth
     cylinder of SPEC §6; N ≥ 3: a regular prism of N faces, the closed ring of N straight links,
-    :func:`cobrax.dem.wheel.polygon_ring_sdf`), gyroscopic (add −ω×Iω to
-    the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
+    :func:`cobrax.dem.wheel.polygon_ring_sdf`), wheel_link_radius (> 0 with wheel_sides: a hollow
+    hoop of capsule links of this radius instead, :func:`cobrax.dem.wheel.hoop_sdf`), gyroscopic
+    (add −ω×Iω to the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
     build_chunk (spheres per batch in the neighbour build), reduce (how contact forces and
     torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows", "flat"
     or "auto", which is "fused" on the CPU and "flat" elsewhere — the fastest of each, measured
@@ -60,6 +61,7 @@ class DEMModel:
     n_planes: int = 5
     wheel: bool = False
     wheel_sides: int = 0
+    wheel_link_radius: float = 0.0
     gyroscopic: bool = False
     build_chunk: int = 32768
     reduce: str = "auto"
@@ -412,7 +414,11 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     wh, wpar = s.wheel, p.wheel
     w_wheel = jnp.stack([jnp.zeros((), dtype), wpar.omega.astype(dtype), jnp.zeros((), dtype)])
     if model.wheel and ns > 0:
-        if model.wheel_sides:
+        if model.wheel_sides and model.wheel_link_radius > 0:
+            dist_w, n_w = hoop_sdf(
+                xs, wh.pos, wpar.radius, model.wheel_link_radius, model.wheel_sides, wh.angle
+            )
+        elif model.wheel_sides:
             dist_w, n_w = polygon_ring_sdf(
                 xs, wh.pos, wpar.radius, wpar.width, model.wheel_sides, wh.angle
             )

@@ -63,6 +63,7 @@ DEFAULTS: dict = {
         "x0": 0.6,
         "drop_height": 0.005,
         "sides": 0,
+        "link_radius": None,
     },
     "bed": {
         "fill_height": 0.55,
@@ -145,6 +146,17 @@ def validate_config(cfg: dict) -> dict:
     n = out["wheel"]["sides"]
     if not (isinstance(n, int) and not isinstance(n, bool) and (n == 0 or n >= 3)):
         raise ValueError(f"wheel.sides must be 0 (smooth cylinder) or an integer >= 3 (got {n!r})")
+    lr = out["wheel"]["link_radius"]
+    if lr is not None:
+        if not (isinstance(lr, (int, float)) and not isinstance(lr, bool) and lr > 0):
+            raise ValueError(f"wheel.link_radius must be null or > 0 (got {lr!r})")
+        if n < 3:
+            raise ValueError("wheel.link_radius: a hoop of links needs wheel.sides >= 3")
+        if not lr < 0.5 * out["wheel"]["radius"]:
+            raise ValueError(
+                f"wheel.link_radius must be below half of wheel.radius (got {lr} against "
+                f"{out['wheel']['radius']}): the links would fill the ring"
+            )
     for sec, key in (
         ("simulation", "skin"),
         ("bed", "settle_skin"),
@@ -265,7 +277,7 @@ def setup(cfg: dict, bed: bedmod.Bed, dtype=jnp.float32):
         skin=skin,
         rebuild_every=N,
         wheel=True,
-    ).replace(wheel_sides=int(w["sides"]))
+    ).replace(wheel_sides=int(w["sides"]), wheel_link_radius=float(w["link_radius"] or 0.0))
     mat = make_materials(cfg["materials"], cfg["pairs"], dtype)
     params = sim.make_params(
         tmpl,

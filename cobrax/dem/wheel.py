@@ -1,4 +1,6 @@
-"""The analytic cylinder wheel (DEM.md §3.1, SPEC §6).
+"""The analytic cylinder wheel (DEM.md §3.1, SPEC §6), and two other shapes of the rolling body:
+the solid prism of N straight faces (:func:`polygon_ring_sdf`) and the hollow hoop of N capsule
+links (:func:`hoop_sdf`), the COBRA rolling configuration with open space inside the ring.
 
 Geometry: a solid cylinder of radius R and width w, axle along world y (lateral translation and
 all rotations but the prescribed spin are locked, so the axle never tilts). Motion: the spin
@@ -16,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cobrax.mathx import safe_normalize
+from cobrax.mathx import safe_norm, safe_normalize
 
 AXLE = (0.0, 1.0, 0.0)
 
@@ -129,3 +131,31 @@ def polygon_ring_sdf(p, center, radius, width, sides: int, angle):
     cw, sw = jnp.cos(w), jnp.sin(w)
     e_r = jnp.stack([cw * nfx - sw * nfy, jnp.zeros_like(nfx), sw * nfx + cw * nfy], -1)
     return _with_side_faces(dr, e_r, yl, width)
+
+
+def hoop_sdf(p, center, radius, link_radius, sides: int, angle):
+    """Signed distance and outward normal for a hollow ring of ``sides`` capsule links of radius
+    ``link_radius`` in the x–z plane (axle along y), turned by ``angle`` about +y: the snake's
+    links closed into a loop, with nothing inside it. The capsules' axes join at the vertices of a
+    regular polygon of circumradius ``radius − link_radius`` (so the ring's outer envelope at the
+    joints is ``radius``), placed as :func:`polygon_ring_sdf`'s corners. The distance is the
+    nearest axis segment's distance minus ``link_radius``; the normal points from that segment's
+    nearest point to p."""
+    rel = p - center
+    rho = radius - link_radius
+    k = jnp.arange(sides + 1, dtype=p.dtype)
+    # world polar angle of body corner k (body angle (2k + 1)π/n; see polygon_ring_sdf)
+    th = (2.0 * k + 1.0) * jnp.pi / sides - angle
+    verts = jnp.stack([rho * jnp.cos(th), jnp.zeros_like(th), rho * jnp.sin(th)], -1)
+    a, b = verts[:-1], verts[1:]  # (n, 3) segment ends
+    ab = b - a
+    ap = rel[..., None, :] - a  # (..., n, 3)
+    t = jnp.clip(jnp.sum(ap * ab, -1) / jnp.sum(ab * ab, -1), 0.0, 1.0)
+    d_vec = ap - t[..., None] * ab  # from the nearest axis point to p
+    d2 = jnp.sum(d_vec * d_vec, -1)
+    i = jnp.argmin(d2, axis=-1)
+    dv = jnp.take_along_axis(d_vec, i[..., None, None], axis=-2)[..., 0, :]
+    dn = safe_norm(dv, axis=-1)
+    fallback = jnp.asarray([1.0, 0.0, 0.0], p.dtype)
+    normal = safe_normalize(dv, fallback=fallback)
+    return dn - link_radius, normal
