@@ -44,6 +44,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 SLOPE_DEG = 24.0
 MASS = 6.0
 WINDOW = 0.005  # s, common averaging window (the DEM frame)
+TERRAINS = ("rigid", "compliant", "dem")
 LOST_FRACTION = 0.01  # lost support: window-mean normal force < 1 % of m g cos(slope)
 
 COMPLIANT_OVERDAMPED = {"k_n": 300.0, "d_n": 150.0, "k_t": 3.0e3, "d_t": 300.0, "mu": 0.6,
@@ -236,7 +237,7 @@ def run_dem(cfg: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
     return m, series
 
 
-def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem"), max_wall_s=None):
+def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None):
     s = settings(quick)
     runs = os.path.join(out, "tumbling_runs")
     results, series = {"settings": s}, {}
@@ -263,7 +264,7 @@ def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem"), max_w
         m["parameters"] = {"bed": "small CPU bed (tests/test_dem_physics.py)" if quick
                            else "configs/tumble_dem.yaml", "config": cfg}  # fmt: skip
         results["dem"] = m
-    for name in ("rigid", "compliant", "dem"):
+    for name in TERRAINS:
         if name in results:
             results[name]["slip_vs_omega_r"] = 1 - results[name]["mean_downslope_speed"] / omega_r
     results["orderings"] = orderings(results)
@@ -273,7 +274,7 @@ def run_all(quick: bool, out: str, terrains=("rigid", "compliant", "dem"), max_w
 def orderings(r: dict) -> dict:
     """The seed's R6/R7 orderings, evaluated (not asserted) on these runs."""
     o = {}
-    sp = {k: r[k]["mean_downslope_speed"] for k in ("rigid", "compliant", "dem") if k in r}
+    sp = {k: r[k]["mean_downslope_speed"] for k in TERRAINS if k in r}
     if "rigid" in sp:
         o["rigid_speed_over_omega_r"] = sp["rigid"] / (np.pi / 4 * 0.2)
     if {"rigid", "compliant"} <= set(sp):
@@ -339,15 +340,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="results")
-    ap.add_argument("--terrains", default="rigid,compliant,dem")
+    ap.add_argument("--terrains", default=",".join(TERRAINS))
     ap.add_argument("--max-wall", type=float, default=None, metavar="S",
                     help="stop the DEM run after S s of wall time with a checkpoint (exit code "
                          "3); rerun the same command to resume it")  # fmt: skip
     a = ap.parse_args()
     terrains = tuple(a.terrains.split(","))
-    unknown = set(terrains) - {"rigid", "compliant", "dem"}
+    unknown = set(terrains) - set(TERRAINS)
     if unknown:
-        ap.error(f"--terrains: unknown {sorted(unknown)} (allowed: rigid, compliant, dem)")
+        ap.error(f"--terrains: unknown {sorted(unknown)} (allowed: {', '.join(TERRAINS)})")
     if a.max_wall is not None and not a.max_wall > 0:
         ap.error(f"--max-wall must be > 0 (got {a.max_wall})")
     os.makedirs(a.out, exist_ok=True)
@@ -358,7 +359,7 @@ def main():
         sys.exit(3)
     io.write_json(os.path.join(a.out, "tumbling.json"), results)
     plot(a.out, series, results)
-    for name in ("rigid", "compliant", "dem"):
+    for name in TERRAINS:
         if name in results:
             r = results[name]
             osc = 1e3 * r["com_height_oscillation"]
