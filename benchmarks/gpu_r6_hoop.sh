@@ -6,7 +6,7 @@
 #      hoop, 2 s drive (~160 s on an H100 with bed preparation);
 #   b) the seed bed at full scale (configs/tumble_dem.yaml, 23k clumps), hoop, 2 s drive (~330 s
 #      with the bed's ~100 s of settling).
-# Usage on the device: bash benchmarks/gpu_r6_hoop.sh OUT  (first run: session 17)
+# Usage on the device: [SEED_WALL=S] bash benchmarks/gpu_r6_hoop.sh OUT  (S: the seed run's --max-wall)
 set -u
 OUT=${1:-/tmp/r6_hoop_out}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
@@ -29,4 +29,4 @@ run fine_deep_hoop 2.0 200 --set domain.length=1.2 --set domain.width=0.4 \
   --set wheel.x0=0.35 --set simulation.stop_before_end=0.25 --set output.snapshot_every=0.5
 # the seed bed settled in session 16 (runs/beds/tumble_dem_seed.npz, 0.7 MB: carry runs/beds to
 # skip its ~100 s of settling; without it the bed is prepared again)
-run seed_hoop 2.0 330 --set output.snapshot_every=1.0 --set bed.cache=runs/beds/tumble_dem_seed.npz
+run seed_hoop 2.0 "${SEED_WALL:-330}" --set output.snapshot_every=1.0 --set bed.cache=runs/beds/tumble_dem_seed.npz
