@@ -29,4 +29,5 @@ run fine_deep_hoop 2.0 200 --set domain.length=1.2 --set domain.width=0.4 \
   --set wheel.x0=0.35 --set simulation.stop_before_end=0.25 --set output.snapshot_every=0.5
 # the seed bed settled in session 16 (runs/beds/tumble_dem_seed.npz, 0.7 MB: carry runs/beds to
 # skip its ~100 s of settling; without it the bed is prepared again)
+[ "${SEED_WALL:-330}" = 0 ] && exit 0  # SEED_WALL=0: the fine-bed run only
 run seed_hoop 2.0 "${SEED_WALL:-330}" --set output.snapshot_every=1.0 --set bed.cache=runs/beds/tumble_dem_seed.npz
