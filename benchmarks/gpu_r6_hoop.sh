@@ -6,7 +6,7 @@
 #      hoop, 2 s drive (~160 s on an H100 with bed preparation);
 #   b) the seed bed at full scale (configs/tumble_dem.yaml, 23k clumps), hoop, 2 s drive (~330 s
 #      with the bed's ~100 s of settling).
-# Usage on the device: [SEED_WALL=S] bash benchmarks/gpu_r6_hoop.sh OUT  (S: the seed run's --max-wall)
+# Usage on the device: [FINE_WALL=S] [SEED_WALL=S] bash benchmarks/gpu_r6_hoop.sh OUT  (each run's --max-wall)
 set -u
 OUT=${1:-/tmp/r6_hoop_out}
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
@@ -24,7 +24,7 @@ run() {  # name duration max_wall extra --set args...
   python3 -c "import json; s=json.load(open('$dir/summary.json')); s.pop('config'); print('$name', json.dumps(s))"
   cp "$dir/summary.json" "$dir/log.csv" "$OUT/$name/"
 }
-run fine_deep_hoop 2.0 200 --set domain.length=1.2 --set domain.width=0.4 \
+run fine_deep_hoop 2.0 "${FINE_WALL:-200}" --set domain.length=1.2 --set domain.width=0.4 \
   --set grains.scale=0.01 --set bed.fill_height=0.3 --set bed.settle_time=1.2 \
   --set wheel.x0=0.35 --set simulation.stop_before_end=0.25 --set output.snapshot_every=0.5
 # the seed bed settled in session 16 (runs/beds/tumble_dem_seed.npz, 0.7 MB: carry runs/beds to
