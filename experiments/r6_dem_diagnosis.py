@@ -56,6 +56,7 @@ _FINE = {"scale": 0.01, "dt": 1.25e-4, "settle_dt": 1.25e-4, "skin": 0.004, "set
          "length": 0.8, "width": 0.22, "fill_height": 0.115, "drop": 0.5, "drive": 1.0}  # fmt: skip
 _FINER = {"scale": 0.005, "dt": 6.25e-5, "settle_dt": 6.25e-5, "skin": 0.002, "settle_skin": 0.003,
           "length": 0.7, "width": 0.2, "fill_height": 0.07, "drop": 0.3, "drive": 0.5}  # fmt: skip
+_LONG = {"length": 1.2, "drive": 2.0}
 CASES = {
     # the test bed (0.8 x 0.24 m, 2.35 grains deep, 233 clumps): x0 varied, drop 0.3 s, drive 1 s
     "small": {"x0": 0.25},
@@ -98,6 +99,8 @@ CASES = {
     "hoop12_pinned": {"sides": 12, "link_radius": 0.04, "pin": "all"},
     "hoop12_spin_locked": {"sides": 12, "link_radius": 0.04, "lock_spin": True},
     "hoop12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04},
+    # the same on a 1.2 m bed for a 2 s drive: does the hoop settle at or below ωR? (session 17)
+    "hoop12_fine_long_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04, **_LONG},
     # slip against slope (DEM.md §3.7 step 9): the same bed and wheel under gravity tilted by
     # 0-20° instead of 24° (the bed is settled flat either way); where does slip change sign?
     "slope0": {"slope": 0.0},
