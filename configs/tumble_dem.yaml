@@ -34,6 +34,8 @@ bed:
   settle_min_time: 0.3         # s, settle at least this long
   settle_rebuild_every: 40     # steps between neighbour rebuilds while settling
   settle_skin: null            # m; null = 0.1 r_sphere (grown automatically on skin violation)
+  settle_mu: null              # grain friction while settling (null: the terrain's mu); a
+                               # low value (0-0.1) pours a denser bed, the run uses the real mu
   seed: 0                      # orientation RNG seed
   cache: beds/tumble_dem_bed.npz   # settled bed is saved here and reused if its metadata match
 simulation:

@@ -101,6 +101,10 @@ CASES = {
     "hoop12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04},
     # the same on a 1.2 m bed for a 2 s drive: does the hoop settle at or below ωR? (session 17)
     "hoop12_fine_long_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04, **_LONG},
+    # a denser bed: poured with grain friction 0 (or 0.1) while settling, run at the real 0.67
+    "dense": {"settle_mu": 0.0},
+    "dense_x20": {"settle_mu": 0.0, "x0": 0.20},
+    "dense_mu0.1": {"settle_mu": 0.1},
     # slip against slope (DEM.md §3.7 step 9): the same bed and wheel under gravity tilted by
     # 0-20° instead of 24° (the bed is settled flat either way); where does slip change sign?
     "slope0": {"slope": 0.0},
@@ -126,6 +130,7 @@ def case_config(over: dict, cache: str) -> dict:
     b["settle_dt"] = over.get("settle_dt", b["settle_dt"])
     b["settle_skin"] = over.get("settle_skin", b["settle_skin"])
     b["cache"] = cache
+    b["settle_mu"] = over.get("settle_mu")
     s.update(dt=over.get("dt", 2.5e-4), rebuild_every=over.get("rebuild_every", 20))
     s["skin"] = over.get("skin", s["skin"])
     cfg["wheel"]["x0"] = over.get("x0", 0.25)
@@ -206,7 +211,8 @@ def run_frames(model, p, s, n_frames, held, on_frame, log=print):
 
 
 def run_case(name: str, over: dict, out: str, log=print) -> dict:
-    bed_name = {k: over[k] for k in ("length", "width", "fill_height", "scale", "E") if k in over}
+    keys = ("length", "width", "fill_height", "scale", "E", "settle_mu")
+    bed_name = {k: over[k] for k in keys if k in over}
     tag = "_".join(f"{k}{v}" for k, v in bed_name.items()) or "small"
     cache = os.path.join(out, "beds", f"bed_{tag}.npz")
     cfg = case_config(over, cache)

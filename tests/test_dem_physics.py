@@ -191,6 +191,37 @@ def test_bed_preparation_and_reload(small_bed):
     assert bedmod.load_bed(d / "bed.npz").meta["n_clumps"] == bed.n_clumps
 
 
+def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(small_bed, tmp_path):
+    """bed.settle_mu = 0: the same lattice settled with frictionless grains and walls packs
+    denser than the loose pour at the terrain's mu (measured solid fraction 0.51 vs 0.44); only
+    the settling uses it. A cached bed answers only a request with the same settle_mu."""
+    cfg, loose, _ = small_bed
+    path = str(tmp_path / "dense.npz")
+    dense_cfg = tumble.validate_config(
+        {**cfg, "bed": {**cfg["bed"], "cache": path, "settle_mu": 0.0}}
+    )
+    dense, cached = tumble.load_or_prepare_bed(dense_cfg, progress=False)
+    assert not cached and dense.meta["settled"] is True and dense.meta["settle_mu"] == 0.0
+    assert dense.meta["solid_fraction"] > loose.meta["solid_fraction"] + 0.03
+    assert loose.meta["settle_mu"] is None
+    again, cached = tumble.load_or_prepare_bed(dense_cfg, progress=False)
+    assert cached and np.array_equal(again.pos, dense.pos)
+    plain = tumble.validate_config({**cfg, "bed": {**cfg["bed"], "cache": path}})
+    made = []
+    fresh, cached = bedmod.get_bed(
+        path,
+        tumble._bed_request(plain),
+        lambda: made.append(1) or bedmod.Bed(loose.pos, loose.quat),
+    )
+    assert not cached and made == [1]  # the dense bed is not handed to a default request
+    mat = materials.make_materials(cfg["materials"], cfg["pairs"])
+    assert tumble.settling_materials(mat, None) is mat
+    mu = np.asarray(tumble.settling_materials(mat, 0.0).mu)
+    t, w, b = (materials.MATERIAL_NAMES.index(n) for n in ("terrain", "wheel", "boundary"))
+    assert mu[t, t] == mu[t, b] == mu[b, t] == 0.0
+    assert mu[t, w] == np.asarray(mat.mu)[t, w] > 0  # the wheel's pair is not a settling pair
+
+
 def test_unsettled_bed_is_flagged(small_bed, tmp_path):
     """A bed whose settling stops at its time bound before every clump is slower than
     settle_v_tol warns, naming the field, and says so in its metadata (fresh or cached)."""
@@ -465,3 +496,7 @@ def test_config_validation_names_the_field():
         with pytest.raises(ValueError, match=f"wheel.link_radius.*{why}"):
             tumble.validate_config({"wheel": wheel})
     assert tumble.validate_config({"wheel": {"sides": 12, "link_radius": 0.04}})
+    for bad in (-0.1, "low", True):
+        with pytest.raises(ValueError, match="bed.settle_mu must be null or >= 0"):
+            tumble.validate_config({"bed": {"settle_mu": bad}})
+    assert tumble.validate_config({"bed": {"settle_mu": 0}})["bed"]["settle_mu"] == 0

@@ -74,6 +74,7 @@ DEFAULTS: dict = {
         "settle_min_time": 0.3,
         "settle_rebuild_every": 40,
         "settle_skin": None,
+        "settle_mu": None,
         "seed": 0,
         "cache": "beds/tumble_dem_bed.npz",
     },
@@ -168,6 +169,11 @@ def validate_config(cfg: dict) -> dict:
             isinstance(sk, (int, float)) and not isinstance(sk, bool) and sk > 0
         ):
             raise ValueError(f"{sec}.{key} must be null or > 0 (got {sk!r})")
+    smu = out["bed"]["settle_mu"]
+    if smu is not None and not (
+        isinstance(smu, (int, float)) and not isinstance(smu, bool) and smu >= 0
+    ):
+        raise ValueError(f"bed.settle_mu must be null or >= 0 (got {smu!r})")
     k = out["simulation"]["K"]
     if k != "auto" and not (isinstance(k, int) and not isinstance(k, bool) and k > 0):
         raise ValueError(f"simulation.K must be 'auto' or a positive integer (got {k!r})")
@@ -215,7 +221,19 @@ def _bed_request(cfg) -> dict:
         "seed": b["seed"],
         "terrain": t,
         "boundary": cfg["materials"]["boundary"],
+        "settle_mu": b["settle_mu"],  # a bed saved before the option existed reads as None
     }
+
+
+def settling_materials(mat, settle_mu):
+    """``mat`` with the grains' friction (grain–grain and grain–wall) replaced by ``settle_mu``
+    for bed preparation: a pour with little friction packs denser (0: close to random close
+    packing), and the run then uses the configured friction on that denser bed."""
+    if settle_mu is None:
+        return mat
+    t, w = MATERIAL_NAMES.index("terrain"), MATERIAL_NAMES.index("boundary")
+    mu = mat.mu.at[t, t].set(settle_mu).at[t, w].set(settle_mu).at[w, t].set(settle_mu)
+    return mat._replace(mu=mu)
 
 
 def load_or_prepare_bed(cfg: dict, progress: bool = True) -> tuple[bedmod.Bed, bool]:
@@ -227,7 +245,7 @@ def load_or_prepare_bed(cfg: dict, progress: bool = True) -> tuple[bedmod.Bed, b
     def make():
         return bedmod.prepare_bed(
             tmpl,
-            mat,
+            settling_materials(mat, b["settle_mu"]),
             (d["length"], d["width"], d["height"]),
             b["fill_height"],
             cfg["grains"]["density"],
