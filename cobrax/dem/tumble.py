@@ -395,6 +395,8 @@ def run_tumble(
     snap_every = max(1, int(round(out["snapshot_every"] / frame_dt)))
     ckpt_every = max(1, int(round(out["checkpoint_every"] / frame_dt)))
     key = dict(cfg, _state_layout=sim.STATE_LAYOUT)  # a checkpoint of another layout is not resumed
+    if cfg["bed"]["settle_mu"] is None:  # unset, it leaves the hash of older checkpoints as it was
+        key["bed"] = {k: v for k, v in cfg["bed"].items() if k != "settle_mu"}
     cfg_hash = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     ckpt_path = os.path.join(out_dir, "checkpoint.npz")
     treedef = jax.tree_util.tree_structure(state)
