@@ -208,7 +208,7 @@ def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(small_bed, tmp_path):
     assert cached and np.array_equal(again.pos, dense.pos)
     plain = tumble.validate_config({**cfg, "bed": {**cfg["bed"], "cache": path}})
     made = []
-    fresh, cached = bedmod.get_bed(
+    _, cached = bedmod.get_bed(
         path,
         tumble._bed_request(plain),
         lambda: made.append(1) or bedmod.Bed(loose.pos, loose.quat),

@@ -158,22 +158,22 @@ def validate_config(cfg: dict) -> dict:
                 f"wheel.link_radius must be below half of wheel.radius (got {lr} against "
                 f"{out['wheel']['radius']}): the links would fill the ring"
             )
-    for sec, key in (
-        ("simulation", "skin"),
-        ("bed", "settle_skin"),
-        ("bed", "settle_v_tol"),
-        ("simulation", "stop_before_end"),
+    for sec, key, zero_ok in (  # optional numbers: null, or > 0 (>= 0 where zero_ok)
+        ("simulation", "skin", False),
+        ("bed", "settle_skin", False),
+        ("bed", "settle_v_tol", False),
+        ("simulation", "stop_before_end", False),
+        ("bed", "settle_mu", True),
     ):
         sk = out[sec][key]
         if sk is not None and not (
-            isinstance(sk, (int, float)) and not isinstance(sk, bool) and sk > 0
+            isinstance(sk, (int, float))
+            and not isinstance(sk, bool)
+            and (sk > 0 or zero_ok and sk == 0)
         ):
-            raise ValueError(f"{sec}.{key} must be null or > 0 (got {sk!r})")
-    smu = out["bed"]["settle_mu"]
-    if smu is not None and not (
-        isinstance(smu, (int, float)) and not isinstance(smu, bool) and smu >= 0
-    ):
-        raise ValueError(f"bed.settle_mu must be null or >= 0 (got {smu!r})")
+            raise ValueError(
+                f"{sec}.{key} must be null or {'>=' if zero_ok else '>'} 0 (got {sk!r})"
+            )
     k = out["simulation"]["K"]
     if k != "auto" and not (isinstance(k, int) and not isinstance(k, bool) and k > 0):
         raise ValueError(f"simulation.K must be 'auto' or a positive integer (got {k!r})")
