@@ -50,7 +50,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     sim = headline_simulation(a.duration, dtype=a.dtype)
     dt = jnp.float64 if a.dtype == "float64" else jnp.float32
-    n_steps = sim.sim.n_steps
+    n_steps = sim.model.n_steps
     if a.unroll != 1:
         scan0 = jax.lax.scan
 

@@ -106,7 +106,7 @@ def scm_case(batch: int, steps: int):
 
     s = bench.simulation_for("scm", steps * 1e-3)
     params, axes = bench._variants(s, "scm", batch)
-    fn = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0)[1].xpos)
+    fn = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
     return fn, (params,)
 
 

@@ -46,9 +46,9 @@ def main(argv=None):
         sets = [f"terrain.scm.size=[{sx}, {sy}]", "terrain.scm.center=[0.85, 0.6]"]
         s = bench.simulation_for("scm", a.steps * 1e-3, sets=sets)
         params, axes = bench._variants(s, "scm", a.batch)
-        fn = jax.jit(lambda p, s=s, axes=axes: batched_rollout(s.sim, p, axes, s.qpos0)[1].xpos)
+        fn = jax.jit(lambda p, s=s, axes=axes: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
         compiled = fn.lower(params).compile()
-        m = s.sim.ground
+        m = s.model.ground
         shape = f"f32[{a.batch},{m.ny},{m.nx}]"
         hlo = compiled.as_text()
         os.makedirs(a.out, exist_ok=True)
@@ -58,9 +58,9 @@ def main(argv=None):
         r = {
             "grid": [m.ny, m.nx],
             "batch": a.batch,
-            "steps": s.sim.n_steps,
-            "ms_per_step": 1e3 * dt / s.sim.n_steps,
-            "steps_per_s": a.batch * s.sim.n_steps / dt,
+            "steps": s.model.n_steps,
+            "ms_per_step": 1e3 * dt / s.model.n_steps,
+            "steps_per_s": a.batch * s.model.n_steps / dt,
             "grid_bytes_per_world": m.state_bytes(),
             "whole_grid_ops": census(hlo, shape),
         }

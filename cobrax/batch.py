@@ -1,7 +1,8 @@
 """Batches of worlds: vary any parameter leaf, vmap one-world rollouts at the edge.
 
 Parameters are addressed by dotted paths into :class:`cobrax.rollout.SimParams`, e.g.
-``gait.amp_yaw``, ``gait.freq``, ``ground.mu_s``, ``ground.k`` or (SCM) ``ground.K_phi``.
+``gait.amp_yaw``, ``gait.freq``, ``ground.mu_s``, ``ground.k``, (SCM) ``ground.soil.K_phi`` or
+``robot.mass``, ``robot.kp``, ``robot.joint_damping``.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cobrax.rollout import init, rollout
 
 
 def get_leaf(tree: Any, path: str):
@@ -55,11 +58,12 @@ def make_batch(params, variations: dict[str, Any]):
     return params, axes
 
 
-def batched_rollout(sim, params, in_axes, qpos0, checkpoint: bool = False):
-    """vmap of ``sim.rollout`` over the batched leaves; returns (final states, Log) with a
-    leading batch axis. Not jitted here: wrap in ``jax.jit`` (the CLI and sweeps do)."""
+def batched_rollout(model, params, in_axes, qpos0, checkpoint: bool = False):
+    """vmap of :func:`cobrax.rollout.rollout` over the batched leaves; returns (final states,
+    Log) with a leading batch axis. Not jitted here: wrap in ``jax.jit`` (the CLI and sweeps
+    do)."""
 
     def one(p):
-        return sim.rollout(p, sim.init(p, qpos0), checkpoint)
+        return rollout(model, p, init(model, p, qpos0), checkpoint)
 
     return jax.vmap(one, in_axes=(in_axes,))(params)

@@ -11,7 +11,7 @@
   compiled, run once to warm up, then timed ``repeats`` times (median).
 * **gradient** — forward vs forward+backward cost of a ``grad_duration`` rollout: loss = −(head
   displacement along x), gradient with respect to every ground parameter, for each checkpoint
-  schedule of :meth:`cobrax.rollout.Simulator.rollout` (``GRAD_PARAMS``: the law's or soil's
+  schedule of :func:`cobrax.rollout.rollout` (``GRAD_PARAMS``: the law's or soil's
   parameters, as a calibration would fit); reports the time ratio and XLA's compiled
   memory (arguments + outputs + temporaries) per variant.
 * **memory vs horizon** — compiled memory per variant of the gradient program for several
@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cobrax import rollout as ro
 from cobrax.batch import batched_rollout, get_leaf, make_batch, set_leaf
 from cobrax.config import load_config
 from cobrax.contact.base import TerrainOutput
@@ -54,6 +55,7 @@ VARIED = {
 SCM_TERRAIN = "terrain.scm={soil: seed_sand, bulldozing: {enabled: true}}"
 
 
+@dataclasses.dataclass(frozen=True)
 class NoGround:
     """Ground that applies nothing: isolates the cost of the robot step."""
 
@@ -99,7 +101,7 @@ def simulation_for(
         base = [f"terrain.model={terrain}"] + base
     s = make_simulation(load_config(config, base + list(sets)))
     if terrain == "none":
-        s = s._replace(sim=dataclasses.replace(s.sim, ground=NoGround()))
+        s = s._replace(model=s.model.replace(ground=NoGround()))
     return s
 
 
@@ -114,9 +116,9 @@ def throughput(terrain, batch, steps, repeats=3, config=DEFAULT_CONFIG, sets=())
         return native_throughput(batch, steps, repeats, config)
     s = simulation_for(terrain, steps * 1e-3, config, sets=sets)
     params, axes = _variants(s, terrain, batch)
-    fn = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0)[1].xpos)
+    fn = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
     first, dt = time_call(fn, (params,), repeats)
-    n = batch * s.sim.n_steps
+    n = batch * s.model.n_steps
     return {"steps_per_s": n / dt, "wall_s": dt, "compile_s": first - dt}
 
 
@@ -155,7 +157,7 @@ def native_throughput(batch: int, steps: int, repeats: int = 3, config=DEFAULT_C
     from cobrax.gait import joint_targets
 
     s = simulation_for("rigid", steps * 1e-3, config)
-    mx = mjx.put_model(native_model(s.sim.robot.cfg))
+    mx = mjx.put_model(native_model(s.robot.cfg))
     g = s.params.gait
     qpos0 = jnp.asarray(s.qpos0, jnp.float32)
 
@@ -192,7 +194,7 @@ def _loss_fn(s, checkpoint):
     def loss(theta, p):
         for path, v in theta.items():
             p = set_leaf(p, path, v)
-        _, log = s.sim.rollout(p, s.sim.init(p, s.qpos0), checkpoint)
+        _, log = ro.rollout(s.model, p, ro.init(s.model, p, s.qpos0), checkpoint)
         return -(log.xpos[-1, 0, 0] - log.xpos[0, 0, 0])
 
     return loss
@@ -242,7 +244,7 @@ def gradient_cost(terrain, batch, duration=5.0, checkpoint=False, repeats=2, con
         "forward_s": f_dt,
         "backward_s": g_dt,
         "backward_over_forward": g_dt / f_dt,
-        "forward_steps_per_s": batch * s.sim.n_steps / f_dt,
+        "forward_steps_per_s": batch * s.model.n_steps / f_dt,
         "gradient_finite": finite,
         "compile_s": compile_s,
     }
@@ -263,7 +265,7 @@ def memory_vs_horizon(terrain, horizons, checkpoints, batch=1, config=None, sets
                 {
                     "terrain": terrain,
                     "duration_s": h,
-                    "steps": s.sim.n_steps,
+                    "steps": s.model.n_steps,
                     "checkpoint": ck,
                     "batch": batch,
                     "compile_s": time.perf_counter() - t0,

@@ -30,7 +30,7 @@ Observation: joint q (n_j), q̇ (n_j), head orientation quaternion (4, w x y z),
 COM velocity in the heading frame (forward, lateral, up; 3), previous action.
 
 The second half of the module is the differentiable alternative to RL: :func:`make_gait_optimizer`
-runs optax on bounded gait parameters with gradients through ``Simulator.rollout`` (exact
+runs optax on bounded gait parameters with gradients through :func:`cobrax.rollout.rollout` (exact
 reverse mode) or of the Gaussian-smoothed loss (antithetic perturbations, forward rollouts only),
 for losses that are jagged on small scales, as on SCM ground.
 """
@@ -49,9 +49,10 @@ import optax
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from cobrax import rollout as ro
 from cobrax.config import load_config
 from cobrax.gait import GaitParams
-from cobrax.rollout import SimParams, SimState, Simulator
+from cobrax.rollout import Model, SimParams, SimState
 from cobrax.simulate import Simulation, make_simulation
 
 DEFAULT_CONFIG = os.path.join(
@@ -137,10 +138,11 @@ def _heading(deg: float, dtype):
     return jnp.asarray([np.cos(h), np.sin(h)], dtype)
 
 
-def robot_com(sim: Simulator, d: mjx.Data) -> jax.Array:
-    """(3,) whole-robot COM of the state ``d`` (runs MJX forward kinematics)."""
-    m = sim.robot.mjx_model
-    b = sim.robot.link_body
+def robot_com(model: Model, d: mjx.Data, m: mjx.Model | None = None) -> jax.Array:
+    """(3,) whole-robot COM of the state ``d`` (runs MJX forward kinematics) with the MJX model
+    ``m`` (default: the model's reference one)."""
+    m = model.mjx if m is None else m
+    b = np.asarray(model.link_body)
     d = mjx.kinematics(m, d)
     mass = m.body_mass[b]
     return jnp.sum(d.xipos[b] * mass[:, None], 0) / jnp.sum(mass)
@@ -173,7 +175,7 @@ class CobraEnv(Env):
         if simulation is None:
             simulation = make_simulation(load_config(config or DEFAULT_CONFIG, list(overrides)))
         self.simulation = simulation
-        self.sim = simulation.sim
+        self.model = simulation.model
         self.action_mode = action_mode
         self.n_substeps = int(n_substeps)
         self.heading_deg = float(heading_deg)
@@ -197,7 +199,7 @@ class CobraEnv(Env):
         self._base_gait = base
         self._params = simulation.params._replace(gait=base, table=None)
         self._h = _heading(self.heading_deg, dtype)
-        self._nj = self.sim.robot.cfg.n_joints
+        self._nj = self.model.n_joints
 
     # -- Env API
     @property
@@ -215,7 +217,7 @@ class CobraEnv(Env):
     @property
     def dt(self) -> float:
         """Control period (s)."""
-        return self.n_substeps * self.sim.dt
+        return self.n_substeps * self.model.dt
 
     def sim_params(self, action) -> SimParams:
         """SimParams that command ``action`` ((action_size,) in [-1, 1])."""
@@ -227,12 +229,12 @@ class CobraEnv(Env):
         return self._params._replace(gait=g)
 
     def reset(self, rng: jax.Array) -> State:
-        st = self.sim.init(self._params, self.simulation.qpos0)
+        st = ro.init(self.model, self._params, self.simulation.qpos0)
         if self.init_noise > 0:
             dq = self.init_noise * jax.random.uniform(rng, (self._nj,), self._dtype, -1.0, 1.0)
             d = st.data
             st = st._replace(data=d.replace(qpos=d.qpos.at[7:].add(dq)), target=dq)
-        com = robot_com(self.sim, st.data)
+        com = robot_com(self.model, st.data, ro.robot_model(self.model, self._params.robot))
         prev = jnp.zeros((self.action_size,), self._dtype)
         ps = CobraPipelineState(sim=st, com=com, prev_action=prev)
         zero = jnp.zeros((), self._dtype)
@@ -251,12 +253,14 @@ class CobraEnv(Env):
         ps: CobraPipelineState = state.pipeline_state
         a = jnp.clip(jnp.asarray(action, self._dtype), -1.0, 1.0)
         params = self.sim_params(a)
-        dt = self.sim.dt
+        dt = self.model.dt
+        m = ro.robot_model(self.model, params.robot)
 
         def body(carry, _):
             st, energy, tau_sq, pen = carry
-            new, out, d_now = self.sim._step(params, st)
-            tau, qd = d_now.actuator_force, d_now.qvel[6:]
+            new, o = ro.advance(m, self.model, params, st)
+            out = o.ground
+            tau, qd = o.data.actuator_force, o.data.qvel[6:]
             energy = energy + jnp.sum(jnp.abs(tau * qd)) * dt
             tau_sq = tau_sq + jnp.sum(tau**2) * dt
             pen = jnp.maximum(pen, jnp.max(out.penetration).astype(pen.dtype))
@@ -266,7 +270,7 @@ class CobraEnv(Env):
         (st, energy, tau_sq, pen), _ = jax.lax.scan(
             body, (ps.sim, z, z, z), None, length=self.n_substeps
         )
-        com = robot_com(self.sim, st.data)
+        com = robot_com(self.model, st.data, m)
         dcom = com - ps.com
         fwd = jnp.dot(dcom[:2], self._h)
         vel = self._heading_frame(dcom) / self.dt
@@ -326,7 +330,7 @@ class GaitOptState(NamedTuple):
 
 
 def displacement_per_cycle(
-    sim: Simulator,
+    model: Model,
     params: SimParams,
     qpos0,
     heading_deg: float,
@@ -341,14 +345,14 @@ def displacement_per_cycle(
     Dividing by the cycles actually spanned keeps gaits of different frequency comparable over
     whole cycles. Returns (value, Log)."""
     params = params._replace(table=None)
-    _, log = sim.rollout(params, sim.init(params, qpos0), checkpoint)
-    dt_log = sim.dt * sim.log_every
-    i0 = min(int(round(t_start / dt_log)), sim.n_log - 2)
+    _, log = ro.rollout(model, params, ro.init(model, params, qpos0), checkpoint)
+    dt_log = model.dt * model.log_every
+    i0 = min(int(round(t_start / dt_log)), model.n_log - 2)
     if n_cycles is None:
-        i1 = sim.n_log - 1
+        i1 = model.n_log - 1
     else:
         i1 = i0 + jnp.round(n_cycles / (params.gait.freq * dt_log)).astype(jnp.int32)
-        i1 = jnp.clip(i1, i0 + 1, sim.n_log - 1)
+        i1 = jnp.clip(i1, i0 + 1, model.n_log - 1)
     h = _heading(heading_deg, log.com.dtype)
     d = jnp.dot(log.com[i1, :2] - log.com[i0, :2], h)
     cycles = params.gait.freq * (log.t[i1] - log.t[i0])
@@ -394,7 +398,7 @@ def make_gait_optimizer(
         raise ValueError(f"gradient must be 'analytic' or 'smoothed', got {gradient!r}")
     if gradient == "smoothed" and (sigma <= 0 or pairs < 1):
         raise ValueError(f"smoothed gradient needs sigma > 0 and pairs >= 1 (got {sigma}, {pairs})")
-    sim, params, qpos0 = simulation.sim, simulation.params, simulation.qpos0
+    model, params, qpos0 = simulation.model, simulation.params, simulation.qpos0
     base = params.gait
     opt = optax.adam(learning_rate)
 
@@ -403,7 +407,7 @@ def make_gait_optimizer(
 
     def loss_fn(z, ckpt=checkpoint):
         d, _ = displacement_per_cycle(
-            sim, params._replace(gait=to_gait(z)), qpos0, heading_deg, t_start, ckpt, n_cycles
+            model, params._replace(gait=to_gait(z)), qpos0, heading_deg, t_start, ckpt, n_cycles
         )
         return -d
 

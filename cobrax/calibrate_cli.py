@@ -21,7 +21,6 @@ from cobrax.config import load_config, to_dict
 
 
 def _make_recording(args):
-    import jax
 
     from cobrax.recording import synthesize, write_trajectory_csv, write_tum
     from cobrax.simulate import make_simulation
@@ -33,9 +32,11 @@ def _make_recording(args):
         raise ValueError("--noise and --drift must be >= 0")
     fmt = args.format or ("csv" if args.out.lower().endswith(".csv") else "tum")
     simulation = make_simulation(cfg)
-    sim = simulation.sim
-    state = sim.init(simulation.params, simulation.qpos0)
-    _, log = jax.jit(sim.rollout)(simulation.params, state)
+    from cobrax import rollout as ro
+
+    model = simulation.model
+    state = ro.init(model, simulation.params, simulation.qpos0)
+    _, log = ro.rollout_jit(model, simulation.params, state)
     t = np.asarray(log.t, np.float64)
     rec, (R, tr) = synthesize(
         t,
@@ -51,11 +52,11 @@ def _make_recording(args):
     (write_trajectory_csv if fmt == "csv" else write_tum)(args.out, rec)
     g = cfg.terrain
     truth = {"model": g.model}
-    ground = simulation.params.ground
     from cobrax.reparam import available_names, resolve
 
-    names = available_names(ground)
-    truth["parameters"] = dict(zip(names, resolve(names, ground).get(ground).tolist()))
+    params = simulation.params
+    names = available_names(params)
+    truth["parameters"] = dict(zip(names, resolve(names, params).get(params).tolist()))
     side = dict(
         recording=os.path.abspath(args.out),
         format=fmt,

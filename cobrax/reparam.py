@@ -1,15 +1,19 @@
-"""Calibration parameters: user names, bounds by reparameterisation, and addressing inside any
-ground-params pytree (SPEC §8).
+"""Calibration parameters: user names, bounds by reparameterisation, and addressing inside the
+simulation's parameters.
 
-A calibrated quantity is named by the user (``kphi``, ``n``, ``mu``, ``k_t``, ...). The
-registry :data:`PARAMS` maps each name to the *field name* it sets in ``SimParams.ground`` and to
-a bound-enforcing map from an unconstrained raw value ``u`` to the physical value θ:
+A calibrated quantity is named by the user (``kphi``, ``n``, ``mu``, ``k_t``, ``mass``, ...). The
+registry :data:`PARAMS` maps each name to the *field name* it sets in one section of
+:class:`cobrax.rollout.SimParams` (``scope``: ``ground`` for the ground law or soil, ``robot`` for
+the robot's physical parameters) and to a bound-enforcing map from an unconstrained raw value
+``u`` to the physical value θ:
 
 * ``"log"``   (moduli, stiffnesses, damping, lengths): θ = exp(u), θ ∈ (0, ∞);
 * ``"logit"`` (a bounded quantity θ ∈ (lo, hi)): θ = lo + (hi - lo)·sigmoid(u).
 
 The optimiser works on ``u`` (any value is admissible, so no projection is needed); the report
-is in θ. The field is found by name anywhere in the ground params pytree (NamedTuples, nested:
+is in θ. :func:`resolve` takes a whole ``SimParams`` (paths then start with ``ground`` or
+``robot``) or a ground-params pytree alone (ground names only). The field is found by name
+anywhere in its section (NamedTuples, nested:
 SCM's ``SCMParams(soil=SoilParams(K_phi, ...), surface)`` or the compliant law's flat
 ``CompliantParams(k_n, ..., mu, ...)``), so new terrain models need no code here as long as their
 params are NamedTuples with these field names. A name whose field the current terrain model does
@@ -34,9 +38,10 @@ class ParamSpec:
     """One calibratable quantity.
 
     Attributes:
-        name: user name (``kphi``).  field: NamedTuple field in the ground params (``K_phi``).
+        name: user name (``kphi``).  field: NamedTuple field in its section (``K_phi``).
         transform: ``"log"`` or ``"logit"``.  lo, hi: bounds of the logit map (physical units).
-        unit: for reports.  doc: one-line meaning.
+        unit: for reports.  doc: one-line meaning.  scope: the ``SimParams`` section that holds
+        the field (``"ground"`` or ``"robot"``).
     """
 
     name: str
@@ -46,10 +51,11 @@ class ParamSpec:
     hi: float = math.inf
     unit: str = ""
     doc: str = ""
+    scope: str = "ground"
 
 
-def _log(name, field, unit, doc):
-    return ParamSpec(name, field, "log", 0.0, math.inf, unit, doc)
+def _log(name, field, unit, doc, scope="ground"):
+    return ParamSpec(name, field, "log", 0.0, math.inf, unit, doc, scope)
 
 
 def _logit(name, field, lo, hi, unit, doc):
@@ -85,6 +91,12 @@ PARAMS: dict[str, ParamSpec] = {
         _log("b", "b", "N*s/m", "rigid-ground damping"),
         _log("w", "w", "m", "rigid-ground transition width"),
         _log("v_crit", "v_crit", "m/s", "rigid-ground stiction velocity"),
+        # the robot (cobrax.rollout.RobotParams)
+        _log("mass", "mass", "kg", "robot total mass (links keep their shares)", "robot"),
+        _log("kp", "kp", "N*m/rad", "servo position gain", "robot"),
+        _log("joint_damping", "joint_damping", "N*m*s/rad", "joint viscous damping", "robot"),
+        _log("torque_limit", "torque_limit", "N*m", "servo torque saturation", "robot"),
+        _log("speed_limit", "speed_limit", "rad/s", "servo set-point rate limit", "robot"),
     ]
 }
 # Chrono / field spellings accepted as aliases of the user names.
@@ -118,17 +130,28 @@ def _set(tree, path, value):
     return tree._replace(**{path[0]: _set(getattr(tree, path[0]), path[1:], value)})
 
 
-def available_names(ground_params) -> list[str]:
-    """User names of the registry that the given ground params pytree can be calibrated in."""
-    fields = _field_paths(ground_params)
-    return [n for n, s in PARAMS.items() if len(fields.get(s.field, ())) == 1]
+def _scoped_paths(params) -> dict[str, dict[str, list[tuple[str, ...]]]]:
+    """scope → field name → paths, for a SimParams (paths from its root) or a ground-params
+    pytree alone (scope ``ground`` only)."""
+    fields = getattr(params, "_fields", ())
+    if "ground" in fields and "robot" in fields:
+        return {s: _field_paths(getattr(params, s), (s,)) for s in ("ground", "robot")}
+    return {"ground": _field_paths(params)}
 
 
-def resolve(names, ground_params, model: str = "this terrain model") -> ParamSet:
-    """Build a :class:`ParamSet` for ``names`` (a list or a comma-separated string).
+def available_names(params) -> list[str]:
+    """User names of the registry that ``params`` (a SimParams or ground params) can be
+    calibrated in."""
+    scoped = _scoped_paths(params)
+    return [n for n, s in PARAMS.items() if len(scoped.get(s.scope, {}).get(s.field, ())) == 1]
+
+
+def resolve(names, params, model: str = "this terrain model") -> ParamSet:
+    """Build a :class:`ParamSet` for ``names`` (a list or a comma-separated string) in
+    ``params``: a SimParams (ground and robot names) or a ground-params pytree (ground names).
 
     Raises ``ValueError`` for an empty list, duplicates, a name not in the registry (listing the
-    valid names) and a name the ground params do not have (listing those they do).
+    valid names) and a name the params do not have (listing those they do).
     """
     if isinstance(names, str):
         names = [s.strip() for s in names.split(",") if s.strip()]
@@ -144,15 +167,16 @@ def resolve(names, ground_params, model: str = "this terrain model") -> ParamSet
             f"unknown parameter name(s) {', '.join(map(repr, unknown))}; known names: "
             f"{', '.join(PARAMS)}"
         )
-    fields = _field_paths(ground_params)
+    scoped = _scoped_paths(params)
     paths = []
     for n in names:
         spec = PARAMS[n]
-        found = fields.get(spec.field, [])
+        found = scoped.get(spec.scope, {}).get(spec.field, [])
         if not found:
+            where = model if spec.scope == "ground" else "these parameters (no robot section)"
             raise ValueError(
-                f"parameter {n!r} (field {spec.field!r}) does not exist in {model}; its "
-                f"calibratable parameters are: {', '.join(available_names(ground_params))}"
+                f"parameter {n!r} (field {spec.field!r}) does not exist in {where}; its "
+                f"calibratable parameters are: {', '.join(available_names(params))}"
             )
         if len(found) > 1:
             raise ValueError(
@@ -165,7 +189,8 @@ def resolve(names, ground_params, model: str = "this terrain model") -> ParamSet
 
 @dataclass(frozen=True)
 class ParamSet:
-    """An ordered set of calibrated parameters and where each lives in the ground params.
+    """An ordered set of calibrated parameters and where each lives in the params it was
+    resolved in (a SimParams or ground params: :meth:`get` and :meth:`apply` take the same kind).
 
     Vectors are (P,) in the order of ``specs``; every method also accepts leading batch axes
     (..., P). Pure JAX in ``to_physical`` / ``to_raw`` / ``apply`` (traceable), NumPy on the host in
@@ -226,22 +251,22 @@ class ParamSet:
                     f"open interval ({s.lo:g}, {s.hi:g})"
                 )
 
-    def get(self, ground_params) -> np.ndarray:
-        """(P,) the current (uniform) values in ``ground_params``, host float64."""
+    def get(self, params) -> np.ndarray:
+        """(P,) the current (uniform) values in ``params``, host float64."""
         vals = []
         for p in self.paths:
-            leaf = np.asarray(_get(ground_params, p), dtype=np.float64)
+            leaf = np.asarray(_get(params, p), dtype=np.float64)
             vals.append(float(np.mean(leaf)))
         return np.asarray(vals)
 
-    def apply(self, ground_params, theta):
-        """``ground_params`` with each parameter set to θ (P,) (broadcast over a spatially
-        varying field's shape, in the field's dtype). Traceable."""
+    def apply(self, params, theta):
+        """``params`` with each parameter set to θ (P,) (broadcast over a spatially varying
+        field's shape, in the field's dtype). Traceable."""
         for j, p in enumerate(self.paths):
-            leaf = _get(ground_params, p)
+            leaf = _get(params, p)
             v = jnp.broadcast_to(jnp.asarray(theta[j], leaf.dtype), jnp.shape(leaf))
-            ground_params = _set(ground_params, p, v)
-        return ground_params
+            params = _set(params, p, v)
+        return params
 
     def sample(
         self,

@@ -1,8 +1,7 @@
-"""From a validated Config to a Simulator, its parameters and outputs on disk."""
+"""From a validated Config to a simulation (model, parameters, initial pose) and outputs on disk."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from typing import NamedTuple
@@ -12,21 +11,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax import io
+from cobrax import rollout as ro
 from cobrax.config import Config, to_dict
 from cobrax.contact.compliant import CompliantGround, CompliantParams
 from cobrax.contact.ground import make_surface
 from cobrax.contact.rigid import RigidGround, RigidParams
 from cobrax.gait import make_gait, read_command_csv
-from cobrax.robot import build_robot, initial_qpos, model_from_urdf
-from cobrax.rollout import Log, SimParams, Simulator
+from cobrax.robot import Robot, build_robot, initial_qpos, model_from_urdf
+from cobrax.rollout import Log, Model, SimParams
 from cobrax.summary import FORCE_BOUND_WEIGHTS, plot_summary, summarize
 
 
 class Simulation(NamedTuple):
-    sim: Simulator
+    """model: the world's :class:`cobrax.rollout.Model`; params: its traced parameters;
+    qpos0: the initial pose; cfg: the validated config; robot: the host-side robot (MuJoCo
+    model, config) the model was built from."""
+
+    model: Model
     params: SimParams
     qpos0: np.ndarray
     cfg: Config
+    robot: Robot
 
 
 def _dtype(cfg: Config):
@@ -116,14 +121,15 @@ def make_simulation(cfg: Config) -> Simulation:
         )
     log_every = int(round(1.0 / (cfg.sim.dt * cfg.sim.log_rate)))
     n_log = max(1, int(round(cfg.sim.duration / (cfg.sim.dt * log_every))))
-    sim = Simulator(robot=robot, ground=ground, log_every=log_every, n_log=n_log)
+    model = ro.make_model(robot, ground, log_every, n_log, dtype)
     init = cfg.sim.init
     z = init.height
     if z is None:
         h, n = sim_surface_height(ground, gparams, init.pos)
         z = h + rcfg.radius / max(n, 1e-6)
     qpos0 = initial_qpos(robot, (init.pos[0], init.pos[1], z), np.deg2rad(init.yaw_deg))
-    return Simulation(sim, SimParams(gait=gait, table=table, ground=gparams), qpos0, cfg)
+    params = SimParams(gait=gait, table=table, ground=gparams, robot=model.ref)
+    return Simulation(model, params, qpos0, cfg, robot)
 
 
 def link_extent(rcfg) -> float:
@@ -133,7 +139,7 @@ def link_extent(rcfg) -> float:
 
 def robot_weight(simulation: Simulation) -> float:
     """The robot's weight (N): total body mass × |gravity| of its MuJoCo model."""
-    m = simulation.sim.robot.mj_model
+    m = simulation.robot.mj_model
     return float(np.sum(m.body_mass) * np.linalg.norm(m.opt.gravity))
 
 
@@ -161,28 +167,27 @@ def run(simulation: Simulation, snapshots: bool = False):
     With ``snapshots`` the rollout runs in equal segments (at most 8, one compiled program) and
     the ground model's ``snapshot(params, state)`` fields are collected at each segment end.
     """
-    sim, params = simulation.sim, simulation.params
-    state = sim.init(params, simulation.qpos0)
+    model, params = simulation.model, simulation.params
+    state = ro.init(model, params, simulation.qpos0)
     t0 = time.perf_counter()
     snaps = []
-    if snapshots and hasattr(sim.ground, "snapshot"):
-        k = _segments(sim.n_log)
-        seg = dataclasses.replace(sim, n_log=sim.n_log // k)
-        roll = jax.jit(seg.rollout)
+    if snapshots and hasattr(model.ground, "snapshot"):
+        k = _segments(model.n_log)
+        seg = model.replace(n_log=model.n_log // k)
         # Each segment's output state is committed to the device, while init leaves a few leaves
         # uncommitted; commit them all (where mjx.make_data put the data), or the second segment
         # compiles the same program again for the changed input placement.
         state = jax.device_put(state, state.data.qvel.sharding)
         logs = []
         for _ in range(k):
-            state, log = roll(params, state)
+            state, log = ro.rollout_jit(seg, params, state)
             logs.append(jax.tree.map(np.asarray, log))
             snaps.append(
-                {"t": float(state.data.time), **sim.ground.snapshot(params.ground, state.ground)}
+                {"t": float(state.data.time), **model.ground.snapshot(params.ground, state.ground)}
             )
         log = jax.tree.map(lambda *x: np.concatenate(x, axis=0), *logs)
     else:
-        state, log = jax.jit(sim.rollout)(params, state)
+        state, log = ro.rollout_jit(model, params, state)
         log = jax.tree.map(np.asarray, log)
     return state, log, time.perf_counter() - t0, snaps
 
@@ -208,11 +213,11 @@ def write_outputs(
         name=cfg.name,
         terrain=cfg.terrain.model,
         duration=cfg.sim.duration,
-        steps=simulation.sim.n_steps,
+        steps=simulation.model.n_steps,
         wall_time_s=wall,
-        steps_per_s=simulation.sim.n_steps / wall if wall > 0 else None,
+        steps_per_s=simulation.model.n_steps / wall if wall > 0 else None,
     )
-    ground = simulation.sim.ground
+    ground = simulation.model.ground
     if hasattr(ground, "diagnostics"):
         diag = ground.diagnostics(final.ground)
         summary["ground_diagnostics"] = diag
@@ -246,7 +251,7 @@ def simulate(cfg: Config, out_dir: str | None = None) -> dict:
     final, log, wall, snaps = run(simulation, snapshots=True)
     out_dir = out_dir or cfg.output.dir
     extra = {}
-    ground = simulation.sim.ground
+    ground = simulation.model.ground
     if snaps:
         extra = {f"snap_{k}": np.stack([s[k] for s in snaps]) for k in snaps[0]}
         extra.update(

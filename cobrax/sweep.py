@@ -29,6 +29,7 @@ parameters, chunking, devices, wall time), written atomically; ``sweep.json`` la
 from __future__ import annotations
 
 import csv
+import functools
 import itertools
 import math
 import os
@@ -45,6 +46,7 @@ from jax.sharding import PartitionSpec as P
 from cobrax import io
 from cobrax.batch import batched_rollout, get_leaf, make_batch, set_leaf
 from cobrax.config import Config, ConfigError, to_dict
+from cobrax.rollout import init, rollout
 from cobrax.soil.params import NONPASSIVE_WARN, nonpassive_sinkage
 from cobrax.summary import summarize
 
@@ -316,9 +318,9 @@ def device_memory() -> int | None:
     return stats.get("bytes_limit") or stats.get("bytes_reservable_limit")
 
 
-def per_world_bytes(sim, params, qpos0) -> int:
+def per_world_bytes(model, params, qpos0) -> int:
     """Bytes of one world's final state + log (``jax.eval_shape``, nothing is run)."""
-    out = jax.eval_shape(lambda p: sim.rollout(p, sim.init(p, qpos0)), params)
+    out = jax.eval_shape(lambda p: rollout(model, p, init(model, p, qpos0)), params)
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(out)))
 
 
@@ -342,31 +344,25 @@ def choose_chunk(n: int, n_dev: int, chunk: int | None, world_bytes=None, mem=No
 
 # ----------------------------------------------------------------------------- the run
 
-_RUNNERS: dict = {}
+#: traces of :func:`_chunk` (a sweep reports how many it caused: 1 at most for all its chunks)
+_TRACES = [0]
 
 
-def _runner(sim, paths: tuple[str, ...], axes, mesh: Mesh):
-    """One jitted ``vmap(rollout) -> Log`` per (simulator, varied leaves, mesh), reused across
-    chunks and sweeps (values and qpos0 are arguments). Returns (fn, trace counter)."""
-    key = (id(sim), paths, mesh)
-    hit = _RUNNERS.get(key)
-    if hit is not None and hit[0] is sim:
-        return hit[1], hit[2]
-    traces = [0]
-    counters = getattr(sim.ground, "counters", None)
+def _chunk(model, p, q0, axes):
+    """``vmap(rollout) -> (Log, ground counters)`` of one chunk of worlds."""
+    _TRACES[0] += 1
+    final, log = batched_rollout(model, p, axes, q0)
+    # per-world ground-model counters that must stay 0 (SCM: footprint left the window or the
+    # grid); only these scalars leave the device, not the final ground state
+    counters = getattr(model.ground, "counters", None)
+    return log, (jax.vmap(counters)(final.ground) if counters is not None else {})
 
-    def fn(p, q0):
-        traces[0] += 1
-        final, log = batched_rollout(sim, p, axes, q0)
-        # per-world ground-model counters that must stay 0 (SCM: footprint left the window or
-        # the grid); only these scalars leave the device, not the final ground state
-        return log, (jax.vmap(counters)(final.ground) if counters is not None else {})
 
-    jf = jax.jit(fn, out_shardings=NamedSharding(mesh, P(BATCH)))
-    if len(_RUNNERS) >= 4:
-        _RUNNERS.pop(next(iter(_RUNNERS)))
-    _RUNNERS[key] = (sim, jf, traces)
-    return jf, traces
+@functools.cache
+def _runner(mesh: Mesh):
+    """:func:`_chunk` jitted with its worlds sharded over ``mesh``; the model, values and qpos0
+    are arguments (``axes`` static), so jit's cache serves every sweep of the same structure."""
+    return jax.jit(_chunk, static_argnames="axes", out_shardings=NamedSharding(mesh, P(BATCH)))
 
 
 def _put(x, sharding):
@@ -492,7 +488,7 @@ def run_sweep(
     simulation = cfg if isinstance(cfg, Simulation) else make_simulation(cfg)
     cfg = simulation.cfg
     f_bound = force_bound(simulation)
-    sim, params, qpos0 = simulation.sim, simulation.params, simulation.qpos0
+    model, params, qpos0 = simulation.model, simulation.params, simulation.qpos0
     resolved, n = resolve(params, variations)
     names = list(variations)
     columns = {k: np.asarray(variations[k], np.float64) for k in names}
@@ -506,14 +502,15 @@ def run_sweep(
     mem = world = None
     if chunk is None:
         mem = device_memory()
-        world = per_world_bytes(sim, params, qpos0) if mem else None
+        world = per_world_bytes(model, params, qpos0) if mem else None
     chunk, source = choose_chunk(n, n_dev, chunk, world, mem)
     n_chunks = -(-n // chunk)
     paths = tuple(resolved)
     _, axes = make_batch(params, {p: v[:1] for p, v in resolved.items()})
-    fn, traces = _runner(sim, paths, axes, mesh)
-    traces0 = traces[0]
+    run_chunk = _runner(mesh)
+    traces0 = _TRACES[0]
     rep, bat = NamedSharding(mesh, P()), NamedSharding(mesh, P(BATCH))
+    model_rep = jax.device_put(model, rep)
     shard_tree = jax.tree.map(lambda _: rep, params)
     for p in paths:
         shard_tree = set_leaf(shard_tree, p, bat)
@@ -542,7 +539,7 @@ def run_sweep(
             vals[p] = v
         bp, _ = make_batch(params, vals)
         bp = jax.tree.map(_put, bp, shard_tree)
-        return lo, hi, fn(bp, q0)
+        return lo, hi, run_chunk(model_rep, bp, q0, axes=axes)
 
     rows: list[dict] = []
 
@@ -620,8 +617,8 @@ def run_sweep(
         "devices": [str(d) for d in mesh.devices.flat],
         "n_devices": n_dev,
         "process_count": jax.process_count(),
-        "traces": traces[0] - traces0,
-        "steps_per_world": sim.n_steps,
+        "traces": _TRACES[0] - traces0,
+        "steps_per_world": model.n_steps,
         "run_time_s": run_s,  # all chunks, compilation included
         "wall_time_s": time.perf_counter() - t_wall,
         # as collected: with a chunk in flight, a collection can wait for the next chunk too
@@ -631,7 +628,7 @@ def run_sweep(
         "first_chunk_s": t_first,  # compilation + the first chunk
         # throughput after compilation: chunks 2.. incl. host-side summaries (None with one chunk)
         "world_steps_per_s": (
-            (n_chunks - 1) * chunk * sim.n_steps / (run_s - t_first) if n_chunks > 1 else None
+            (n_chunks - 1) * chunk * model.n_steps / (run_s - t_first) if n_chunks > 1 else None
         ),
         "n_diverged": sum(r["diverged"] for r in rows),
         "n_nonpassive_soil": n_np,  # variants where Chrono's node law is an energy source > 1 mm

@@ -67,7 +67,7 @@ def main(argv=None):
     rec = cal.synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=0.002, seed=1)
     target = cal.prepare_target(sim, rec)
     data = cprog._target_data([target], dtype)
-    statics = ((target.simulation,), pset, "yaw", ctarg._COMPS["xyz"], None)
+    statics = (pset, "yaw", ctarg._COMPS["xyz"], None)
 
     def residual(u):
         return cprog._residual(u, data, statics)

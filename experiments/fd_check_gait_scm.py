@@ -64,7 +64,7 @@ def main():
 
     def loss(z):
         p = s.params._replace(gait=to_gait(z))
-        return -displacement_per_cycle(s.sim, p, s.qpos0, 90.0, t_start, False, n)[0]
+        return -displacement_per_cycle(s.model, p, s.qpos0, 90.0, t_start, False, n)[0]
 
     steps = [1e-3, 1e-2, 3e-2, 1e-1]
     eps = jnp.asarray([e * sgn for e in steps for sgn in (-1.0, 1.0)], st0.z.dtype)

@@ -49,6 +49,7 @@ import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 from cobrax import io  # noqa: E402
+from cobrax import rollout as ro  # noqa: E402
 from cobrax.brax_env import (  # noqa: E402
     GaitBounds,
     gait_to_yaml_dict,
@@ -133,12 +134,12 @@ def compare(s, gaits: dict, heading_deg: float, t_start: float, train_cycles: in
     links stayed on the SCM grid."""
     names = list(gaits)
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *gaits.values())
-    dt_log = s.sim.dt * s.sim.log_every
-    i0 = min(int(round(t_start / dt_log)), s.sim.n_log - 2)
+    dt_log = s.model.dt * s.model.log_every
+    i0 = min(int(round(t_start / dt_log)), s.model.n_log - 2)
 
     def one(g):
         p = s.params._replace(gait=g, table=None)
-        _, log = s.sim.rollout(p, s.sim.init(p, s.qpos0), False)
+        _, log = ro.rollout(s.model, p, ro.init(s.model, p, s.qpos0), False)
         pos, cyc = cycle_positions(log.t, log.com, g.freq, heading_deg, t_start, dt_log, n)
         power = jnp.mean(jnp.sum(jnp.abs(log.torque * log.qd), -1)[i0:])
         xy = log.xpos[..., :2]
@@ -311,7 +312,7 @@ def main():
     n_tr, n_ev = m["train_cycles"], m["eval_cycles"]
     ov = overrides(m, n_tr)
     s = make_simulation(load_config(CONFIG, ov))
-    print(f"SCM seed sand ({mode}), {s.sim.n_steps} steps/rollout, bounds {BOUNDS}", flush=True)
+    print(f"SCM seed sand ({mode}), {s.model.n_steps} steps/rollout, bounds {BOUNDS}", flush=True)
     os.makedirs(a.out, exist_ok=True)
     T0 = time.perf_counter()
 
@@ -416,8 +417,8 @@ def main():
         "extra_gaits": extra,
         "bounds": meta["bounds"],
         "seeds": SEEDS,
-        "train": {"cycles": n_tr, "overrides": ov, "n_steps": s.sim.n_steps},
-        "eval": {"cycles": n_ev, "overrides": ov_ev, "n_steps": s_ev.sim.n_steps},
+        "train": {"cycles": n_tr, "overrides": ov, "n_steps": s.model.n_steps},
+        "eval": {"cycles": n_ev, "overrides": ov_ev, "n_steps": s_ev.model.n_steps},
         "t_start_s": t_start,
         "heading_deg": a.heading_deg,
         "lr": a.lr,

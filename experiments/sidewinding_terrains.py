@@ -42,7 +42,7 @@ def run_terrain(config, extra):
            "gait.amp_yaw": np.deg2rad([g[2] for g in GAITS]),
            "gait.freq": np.array([g[3] for g in GAITS])}  # fmt: skip
     p, axes = make_batch(s.params, var)
-    final, log = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0))(p)
+    final, log = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0))(p)
     return s, jax.tree.map(np.asarray, log), jax.tree.map(np.asarray, final.ground)
 
 
@@ -70,7 +70,7 @@ def main():
             sm["links_in_contact"] = float(li.in_contact[li.t >= t_settle + t_ramp].sum(1).mean())
             results[name][gname] = sm
         if name == "scm":
-            fields = {"model": s.sim.ground, "ground": ground}
+            fields = {"model": s.model.ground, "ground": ground}
         print(
             name, {g: round(results[name][g]["displacement_per_cycle"], 3) for g in results[name]}
         )

@@ -136,7 +136,7 @@ def test_gait_optimizer_reduces_loss(small_sim, analytic_opt):
     # log at 100 Hz: 0.15 cycles = samples 10 → 25), divided by the cycles actually spanned
     p = s.params._replace(gait=g)
     d, log = jax.jit(
-        lambda p: displacement_per_cycle(s.sim, p, s.qpos0, 90.0, 0.1, False, n_cycles=0.15)
+        lambda p: displacement_per_cycle(s.model, p, s.qpos0, 90.0, 0.1, False, n_cycles=0.15)
     )(p)
     com, t = np.asarray(log.com), np.asarray(log.t)
     np.testing.assert_allclose(float(d), (com[25, 1] - com[10, 1]) / (t[25] - t[10]), rtol=1e-4)

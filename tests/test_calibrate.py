@@ -66,7 +66,7 @@ def problem():
     pset = resolve(NAMES, sim.params.ground)
     p = sim.params._replace(ground=pset.apply(sim.params.ground, TRUTH))
     head = np.asarray(jax.jit(lambda q: head_positions(sim, q))(p))
-    t = np.arange(head.shape[0]) * sim.sim.log_every * sim.sim.dt
+    t = np.arange(head.shape[0]) * sim.model.log_every * sim.model.dt
     quat = np.tile([1.0, 0.0, 0.0, 0.0], (head.shape[0], 1))  # orientation is not fitted
 
     def recording(noise, seed):
@@ -522,7 +522,7 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     assert np.all((tg.frac >= 0) & (tg.frac <= 1)) and tg.index.max() <= t_log.size - 2
     # the residual at the truth (no offset): rounding only
     tg = prepare_target(sim, rec, quality=False)
-    statics = ((sim,), pset, "yaw", ctarg._COMPS["xyz"], None)
+    statics = (pset, "yaw", ctarg._COMPS["xyz"], None)
     data = cprog._target_data([tg], jnp.float64)
     r = np.asarray(cprog._residual(jnp.asarray(pset.to_raw(TRUTH)), data, statics))
     assert r.shape == (3 * tg.index.size,) and np.max(np.abs(r)) < 1e-9, np.max(np.abs(r))

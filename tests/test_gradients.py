@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cobrax import rollout as ro
 from cobrax.batch import get_leaf, set_leaf
 from cobrax.config import load_config
 from cobrax.simulate import make_simulation
@@ -34,7 +35,7 @@ def _check(config, duration, names, rel_step, rtol, fd_on_grad_program=False):
         p = base
         for n, v in zip(names, theta):
             p = set_leaf(p, n, v)
-        _, log = s.sim.rollout(p, s.sim.init(p, s.qpos0))
+        _, log = ro.rollout(s.model, p, ro.init(s.model, p, s.qpos0))
         return log.xpos[-1, 0, 0] + log.xpos[-1, 0, 1]
 
     theta0 = jnp.stack([jnp.asarray(get_leaf(base, n), jnp.float64) for n in names])
@@ -55,7 +56,8 @@ def _check(config, duration, names, rel_step, rtol, fd_on_grad_program=False):
 
 
 def test_grad_rigid_2000_steps(x64):
-    """d(final head x + y)/dθ for contact (μ_s, k, b) and gait (A_yaw, f) parameters over 2000
+    """d(final head x + y)/dθ for contact (μ_s, k, b), gait (A_yaw, f) and robot (mass, servo
+    gain, joint damping) parameters over 2000
     steps (0.2 s settle, 0.3 s ramp, 1.5 s of sidewinding) on the rigid law, whose regularised
     friction and smooth-step normal force are C1 along the trajectory. Relative FD step 1e-6:
     float64 truncation and rounding error ≈1e-9 relative; measured agreement 1e-7 to 1.4e-5
@@ -63,11 +65,20 @@ def test_grad_rigid_2000_steps(x64):
     s = _check(
         "configs/sidewinding_rigid.yaml",
         2.0,
-        ["ground.mu_s", "ground.k", "ground.b", "gait.amp_yaw", "gait.freq"],
+        [
+            "ground.mu_s",
+            "ground.k",
+            "ground.b",
+            "gait.amp_yaw",
+            "gait.freq",
+            "robot.mass",
+            "robot.kp",
+            "robot.joint_damping",
+        ],  # fmt: skip
         1e-6,
         1e-4,
     )
-    assert s.sim.n_steps == 2000
+    assert s.model.n_steps == 2000
 
 
 def test_grad_compliant(x64):
@@ -96,10 +107,10 @@ def test_grad_of_a_step_from_rest_is_finite(terrain):
     from cobrax.bench import simulation_for
 
     s = simulation_for(terrain, 0.01)
-    st = s.sim.init(s.params, s.qpos0)
+    st = ro.init(s.model, s.params, s.qpos0)
 
     def f(ground):
-        _, out = s.sim.step(s.params._replace(ground=ground), st)
+        _, out = ro.step(s.model, s.params._replace(ground=ground), st)
         return jnp.sum(out.wrench)
 
     g = jax.jit(jax.grad(f))(s.params.ground)

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cobrax import rollout as ro
 from cobrax.batch import batched_rollout, make_batch, set_leaf
 from cobrax.config import load_config
 from cobrax.simulate import make_simulation
@@ -18,7 +19,7 @@ def _sim(model="rigid", **over):
 
 def test_static_equilibrium_compliant():
     s = _sim("compliant", **{"sim.duration": 0.6, "sim.log_rate": 100, "gait.t_settle": 5.0})
-    _, log = jax.jit(s.sim.rollout)(s.params, s.sim.init(s.params, s.qpos0))
+    _, log = ro.rollout_jit(s.model, s.params, ro.init(s.model, s.params, s.qpos0))
     total = np.asarray(log.normal_force)[-10:].sum(axis=1)
     np.testing.assert_allclose(total, 6.0 * 9.81, rtol=0.01)
 
@@ -38,13 +39,13 @@ def test_vmap_equals_loop():
         "ground.k": np.array([5e3, 1e4, 2e4]),
     }
     params, axes = make_batch(s.params, vals)
-    _, blog = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0))(params)
-    roll = jax.jit(s.sim.rollout)
+    _, blog = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0))(params)
+    roll = jax.jit(lambda p, st: ro.rollout(s.model, p, st))
     for i in range(3):
         p = s.params
         for k, v in vals.items():
             p = set_leaf(p, k, jnp.asarray(v[i], jnp.float32))
-        _, log = roll(p, s.sim.init(p, s.qpos0))
+        _, log = roll(p, ro.init(s.model, p, s.qpos0))
         # identical programs per world; XLA may fuse the batched version differently, so allow
         # float32 rounding-level differences only
         np.testing.assert_allclose(

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cobrax import rollout as ro
 from cobrax.config import load_config
 from cobrax.rollout import segment_length
 from cobrax.simulate import make_simulation
@@ -35,14 +36,14 @@ def flat():
             ],
         )
     )
-    st = s.sim.init(s.params, s.qpos0)
-    return s, st, jax.jit(lambda p, x: s.sim.rollout(p, x))(s.params, st)
+    st = ro.init(s.model, s.params, s.qpos0)
+    return s, st, jax.jit(lambda p, x: ro.rollout(s.model, p, x))(s.params, st)
 
 
 @pytest.mark.parametrize("mode", [True, "sqrt"])
 def test_flat_equals_checkpointed(flat, mode):
     s, st, (f1, a) = flat
-    f2, b = jax.jit(lambda p, x: s.sim.rollout(p, x, checkpoint=mode))(s.params, st)
+    f2, b = jax.jit(lambda p, x: ro.rollout(s.model, p, x, checkpoint=mode))(s.params, st)
     # the same arithmetic compiled into different loop structures: XLA may fuse and reorder
     # differently, so allow rounding (float64), amplified by the stiff contact and servo gains
     for name in a._fields:
@@ -77,9 +78,11 @@ def test_rollout_holds_one_step(flat, mode):
     M + dt·D: ``robot.fold_damping``), not once per loop level or peeled first step: the step
     is most of the program, so copies multiply compile time."""
     s, st, _ = flat
-    one = _count(jax.make_jaxpr(lambda p, x: s.sim.step(p, x))(s.params, st).jaxpr, "cholesky")
+    one = _count(
+        jax.make_jaxpr(lambda p, x: ro.step(s.model, p, x))(s.params, st).jaxpr, "cholesky"
+    )
     assert one == 1
-    jp = jax.make_jaxpr(lambda p, x: s.sim.rollout(p, x, checkpoint=mode))(s.params, st)
+    jp = jax.make_jaxpr(lambda p, x: ro.rollout(s.model, p, x, checkpoint=mode))(s.params, st)
     assert _count(jp.jaxpr, "cholesky") == one
 
 
@@ -103,13 +106,13 @@ def test_sqrt_schedule_gradient_matches_finite_differences():
             ],
         )
     )
-    assert s.sim.n_log == 6 and segment_length(6) == 2  # √ schedule: 3 segments of 2 intervals
+    assert s.model.n_log == 6 and segment_length(6) == 2  # √ schedule: 3 segments of 2 intervals
     theta0 = jnp.stack([s.params.ground.mu_s, s.params.ground.k])
     scale = np.abs(np.asarray(theta0))
 
     def loss(theta, mode):
         p = s.params._replace(ground=s.params.ground._replace(mu_s=theta[0], k=theta[1]))
-        final, log = s.sim.rollout(p, s.sim.init(p, s.qpos0), checkpoint=mode)
+        final, log = ro.rollout(s.model, p, ro.init(s.model, p, s.qpos0), checkpoint=mode)
         return (
             log.xpos[-1, 0, 0]
             + 1e-3 * jnp.sum(log.peak_normal * jnp.arange(6.0)[:, None])

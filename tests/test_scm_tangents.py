@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cobrax import rollout as ro
 from cobrax.batch import get_leaf, set_leaf
 from cobrax.config import load_config
 from cobrax.simulate import make_simulation
@@ -22,11 +23,11 @@ def test_forward_derivative_over_2s_matches_fd(x64):
     sets = [SCM, "gait.t_settle=0.1", "gait.t_ramp=0.2", "sim.duration=2.0", "sim.log_rate=50",
             "sim.dtype=float64", "output.plot=false"]  # fmt: skip
     s = make_simulation(load_config("configs/sidewinding_scm.yaml", sets))
-    assert s.sim.ground.slip_eps == 0.01
+    assert s.model.ground.slip_eps == 0.01
 
     def lateral(a):
         p = set_leaf(s.params, "gait.amp_yaw", a)
-        _, log = s.sim.rollout(p, s.sim.init(p, s.qpos0))
+        _, log = ro.rollout(s.model, p, ro.init(s.model, p, s.qpos0))
         return log.xpos[-1, 0, 1] - log.xpos[0, 0, 1]
 
     a0 = jnp.asarray(get_leaf(s.params, "gait.amp_yaw"))

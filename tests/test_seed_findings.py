@@ -42,7 +42,7 @@ RIGID_GAITS = {  # Gait 1, Gait 2, and Gait 1's frequency at zero amplitude (the
 def _run(config, extra, gaits=GAITS):
     s = make_simulation(load_config(config, COMMON + extra))
     p, axes = make_batch(s.params, gaits)
-    final, log = jax.jit(lambda p: batched_rollout(s.sim, p, axes, s.qpos0))(p)
+    final, log = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0))(p)
     log = jax.tree.map(np.asarray, log)
     return s, final, log
 

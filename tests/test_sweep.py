@@ -186,8 +186,8 @@ def test_chunk_choice(simulation):
     assert choose_chunk(1000, 1, None) == (CPU_CHUNK, "default")
     assert choose_chunk(5, 4, None) == (8, "default")
     s = simulation
-    world = per_world_bytes(s.sim, s.params, s.qpos0)
-    n_log, nlink = s.sim.n_log, s.sim.robot.cfg.n_links
+    world = per_world_bytes(s.model, s.params, s.qpos0)
+    n_log, nlink = s.model.n_log, s.robot.cfg.n_links
     assert world > n_log * nlink * 6 * 4  # at least the logged wrenches
     c, src = choose_chunk(10**6, 4, None, world, 80e9)
     assert src == "memory estimate" and c % 4 == 0 and 4 <= c <= 8192

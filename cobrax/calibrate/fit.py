@@ -186,7 +186,7 @@ def calibrate(
     if jacobian == "auto":
         jacobian = "secant" if model == "scm" else "tangent"
     theta0 = _initial_guesses(
-        pset, pset.get(targets[0].simulation.params.ground), starts, init, seed, init_ranges,
+        pset, pset.get(targets[0].simulation.params), starts, init, seed, init_ranges,
         init_spread, include_nominal,
     )  # fmt: skip
     u0 = pset.to_raw(theta0)
@@ -208,8 +208,7 @@ def calibrate(
     pruning = _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) if restored else None
 
     # ---- programs, screening, the initial (or restored) state
-    dtype = targets[0].simulation.params.ground.__getattribute__(pset.paths[0][0])
-    dtype = jax.tree.leaves(dtype)[0].dtype
+    dtype = targets[0].simulation.model.link_mass.dtype  # the simulation's float type
     data = _target_data(targets, dtype)
     loss_grad, jac, loss_only = _compiled(
         targets, pset, align_mode, _COMPS[components], grad, jacobian
@@ -452,7 +451,7 @@ def _parameters(targets, param_names):
         raise ValueError(f"all targets must use one terrain model, got {sorted(models)}")
     model = models.pop()
     where = f"terrain model {model!r}"
-    psets = [resolve(param_names, t.simulation.params.ground, where) for t in targets]
+    psets = [resolve(param_names, t.simulation.params, where) for t in targets]
     pset = psets[0]
     if any(p.paths != pset.paths for p in psets):
         raise ValueError("the targets' ground params differ in structure")

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cobrax import rollout as ro
 from cobrax.align import align_jax
 from cobrax.mathx import tie_to
 from cobrax.recording import (
@@ -17,6 +18,7 @@ from cobrax.recording import (
     synthesize,
 )
 from cobrax.reparam import resolve
+from cobrax.rollout import Model
 from cobrax.simulate import Simulation
 
 
@@ -24,30 +26,39 @@ def head_positions(
     simulation: Simulation, params, *, checkpoint: bool | None = None, return_final=False
 ):
     """(n_log, 3) simulated head positions at the log samples, traceable (with
-    ``return_final``: and the final SimState).
+    ``return_final``: and the final SimState). See :func:`model_head_positions`."""
+    return model_head_positions(
+        simulation.model, params, simulation.qpos0, checkpoint=checkpoint, return_final=return_final
+    )
+
+
+def model_head_positions(
+    model: Model, params, qpos0, *, checkpoint: bool | None = None, return_final=False
+):
+    """:func:`head_positions` of ``model`` started at ``qpos0``.
 
     ``checkpoint=None``: a single ``lax.scan`` over integrator steps emitting only the head
     position of the state at each step's start and keeping every ``log_every``-th (the same
-    numbers as ``Simulator.rollout``'s ``Log.xpos[:, 0]``). The flat ``Simulator.rollout`` has the
+    numbers as :func:`cobrax.rollout.rollout`'s ``Log.xpos[:, 0]``). The flat rollout has the
     same single step body but writes the whole log each step; emitting 3 numbers instead keeps
     forward-mode tangents small, so this is the choice for ``jacfwd``. ``True``/``False``:
-    ``Simulator.rollout`` with that ``checkpoint`` flag (reverse mode: ``True`` rematerialises
-    each log interval).
+    :func:`cobrax.rollout.rollout` with that ``checkpoint`` flag (reverse mode: ``True``
+    rematerialises each log interval).
     """
-    sim = simulation.sim
-    state = tie_to(sim.init(params, simulation.qpos0), params.ground)
+    state = tie_to(ro.init(model, params, qpos0), params.ground)
     if checkpoint is not None:
-        final, log = sim.rollout(params, state, checkpoint=checkpoint)
+        final, log = ro.rollout(model, params, state, checkpoint=checkpoint)
         xs = log.xpos[:, 0]
     else:
-        head = sim.robot.link_body[0]
+        head = model.link_body[0]
+        m = ro.robot_model(model, params.robot)
 
         def body(st, _):
-            new, _, d_now = sim._step(params, st)
-            return new, d_now.xpos[head]
+            new, out = ro.advance(m, model, params, st)
+            return new, out.data.xpos[head]
 
-        final, xs = jax.lax.scan(body, state, None, length=sim.n_steps)
-        xs = xs[:: sim.log_every]
+        final, xs = jax.lax.scan(body, state, None, length=model.n_steps)
+        xs = xs[:: model.log_every]
     return (xs, final) if return_final else xs
 
 
@@ -65,12 +76,10 @@ def synthetic_recording(
     """A recording of ``simulation`` run with hidden values ``truth`` (P,) of ``param_names``
     (:mod:`cobrax.reparam` names), sampled at ``rate_hz`` in a random start frame with noise and
     drift (:func:`cobrax.recording.synthesize`): the test bench for :func:`calibrate`."""
-    pset = resolve(param_names, simulation.params.ground)
-    params = simulation.params._replace(
-        ground=pset.apply(simulation.params.ground, np.asarray(truth, np.float64))
-    )
-    sim = simulation.sim
-    _, log = jax.jit(sim.rollout)(params, sim.init(params, simulation.qpos0))
+    pset = resolve(param_names, simulation.params)
+    params = pset.apply(simulation.params, np.asarray(truth, np.float64))
+    model = simulation.model
+    _, log = ro.rollout_jit(model, params, ro.init(model, params, simulation.qpos0))
     return synthesize(
         np.asarray(log.t, np.float64),
         np.asarray(log.xpos[:, 0], np.float64),
@@ -83,10 +92,10 @@ def synthetic_recording(
     )
 
 
-def _ground_flags(simulation: Simulation, final) -> jax.Array:
+def _ground_flags(model: Model, final) -> jax.Array:
     """() int32: the ground model's must-be-zero counters summed (SCM: body-steps whose
     footprint left its window or the grid); 0 for ground models without counters."""
-    counters = getattr(simulation.sim.ground, "counters", None)
+    counters = getattr(model.ground, "counters", None)
     if counters is None:
         return jnp.zeros((), jnp.int32)
     return sum(jnp.asarray(v, jnp.int32) for v in counters(final.ground).values())
@@ -94,19 +103,20 @@ def _ground_flags(simulation: Simulation, final) -> jax.Array:
 
 def _residual_aux(u, data, statics):
     """((N,) stacked residual, (T,) ground flags) for raw parameters u (P,). ``data``:
-    per-target (base SimParams, index (M,), frac (M,), rec_xyz (M, 3), sqrt weight) pytree."""
-    sims, pset, mode, comps, ck = statics
+    per-target (Model, qpos0, base SimParams, index (M,), frac (M,), rec_xyz (M, 3), sqrt
+    weight) pytree (:func:`_target_data`); ``statics``: (pset, mode, comps, checkpoint)."""
+    pset, mode, comps, ck = statics
     theta = pset.to_physical(u)
     blocks, flags = [], []
-    for simulation, (base, index, frac, y, sw) in zip(sims, data):
-        params = base._replace(ground=pset.apply(base.ground, theta))
-        s, final = head_positions(simulation, params, checkpoint=ck, return_final=True)
+    for model, qpos0, base, index, frac, y, sw in data:
+        params = pset.apply(base, theta)
+        s, final = model_head_positions(model, params, qpos0, checkpoint=ck, return_final=True)
         f = frac.astype(s.dtype)[:, None]
         s = s[index] * (1.0 - f) + s[index + 1] * f  # the log at the recorded times
         y = y.astype(s.dtype)
         _, _, aligned, _ = align_jax(s, y, None, mode)
         blocks.append(((aligned - y)[:, comps] * sw).ravel())
-        flags.append(_ground_flags(simulation, final))
+        flags.append(_ground_flags(model, final))
     return jnp.concatenate(blocks), jnp.stack(flags)
 
 
@@ -147,16 +157,18 @@ def secant_jacobian(residual_aux, U, h, central=True):
 
 
 def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
-    """Jitted functions for this problem's structure, cached so that repeated calls (a resumed
-    run, tests, several recordings of the same shape) compile once. ``jac(U, data, h)`` gives
-    (r, J, flags) of every start; ``h`` (a scalar array) is the difference step of the secant
-    modes, unused by the tangent."""
-    key = (tuple(id(t.simulation.sim) for t in targets), pset, mode, comps, grad, jacobian)
+    """Jitted functions ``(U, data, h)`` of this fit, cached by its static settings; the models
+    travel in ``data`` (:func:`_target_data`), so ``jax.jit`` caches the compiled programs by
+    their structure and repeated calls (a resumed run, tests, several recordings of the same
+    shape) compile once. ``jac(U, data, h)`` gives (r, J, flags) of every start; ``h`` (a scalar
+    array) is the difference step of the secant modes, unused by the tangent. ``targets`` is
+    accepted for the call's symmetry with :func:`_target_data` and not used."""
+    del targets
+    key = (pset, mode, comps, grad, jacobian)
     hit = _CACHE.get(key)
     if hit is not None:
-        return hit[0]
-    sims = tuple(t.simulation for t in targets)
-    fwd = (sims, pset, mode, comps, None)
+        return hit
+    fwd = (pset, mode, comps, None)
 
     def res_jac(u, data):
         # one primal pass, P tangents (jvp vmapped over the basis): (r, J (N, P), flags (T,))
@@ -183,10 +195,10 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
         return jnp.sum(r * r) / r.shape[0]
 
     # screening: no tangents; one program for every Jacobian and gradient mode
-    lkey = key[:4] + ("loss_only",)
+    lkey = key[:3] + ("loss_only",)
     if lkey not in _CACHE:
-        _CACHE[lkey] = (jax.jit(jax.vmap(loss_fwd, in_axes=(0, None))), sims)
-    loss_only = _CACHE[lkey][0]
+        _CACHE[lkey] = jax.jit(jax.vmap(loss_fwd, in_axes=(0, None)))
+    loss_only = _CACHE[lkey]
     if grad == "forward":
 
         def loss_grad(u, data, h):
@@ -195,7 +207,7 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
             return jnp.sum(r * r, -1) / n, 2.0 * jnp.einsum("sn,snp->sp", r, J) / n
 
     else:
-        rev = (sims, pset, mode, comps, True)
+        rev = (pset, mode, comps, True)
 
         def loss1(u, data):
             r = _residual(u, data, rev)
@@ -207,8 +219,7 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
             return vg(u, data)
 
     fns = (loss_grad, jac, loss_only)
-    # the Simulator objects are kept alive with the entry so their ids are not reused
-    _CACHE[key] = (fns, sims)
+    _CACHE[key] = fns
     return fns
 
 
@@ -223,16 +234,18 @@ def _compiled_for(fn, u_shape, dtype, data):
     (the jit's own cache does not see ahead-of-time compilations, so repeated calibrations in one
     process would otherwise compile again)."""
     leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
-    key = (id(fn), tuple(u_shape), str(jnp.dtype(dtype)), leaves)
+    key = (fn, tuple(u_shape), str(jnp.dtype(dtype)), jax.tree.structure(data), leaves)
     if key not in _AOT:
         u, h = jax.ShapeDtypeStruct(u_shape, dtype), jax.ShapeDtypeStruct((), dtype)
-        _AOT[key] = (fn.lower(u, data, h).compile(), fn)
-    return _AOT[key][0]
+        _AOT[key] = fn.lower(u, data, h).compile()
+    return _AOT[key]
 
 
 def _target_data(targets, dtype):
     return [
         (
+            t.simulation.model,
+            jnp.asarray(t.simulation.qpos0, dtype),
             t.simulation.params,
             jnp.asarray(t.index),
             jnp.asarray(t.frac, dtype),

@@ -62,7 +62,7 @@ def _nonpassive_at(targets, pset, theta) -> str | None:
         tc = t.simulation.cfg.terrain
         if tc.model != "scm" or (tc.scm or {}).get("node_law", "chrono") != "chrono":
             continue
-        soil = pset.apply(t.simulation.params.ground, jnp.asarray(theta)).soil
+        soil = pset.apply(t.simulation.params, jnp.asarray(theta)).ground.soil
         return nonpassive_message(np.asarray(soil.K_phi), np.asarray(soil.K), np.asarray(soil.n),
                                   "terrain.scm")  # fmt: skip
     return None

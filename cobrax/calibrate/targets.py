@@ -59,8 +59,8 @@ class Target:
 def sample_times(simulation: Simulation) -> np.ndarray:
     """(n_log,) simulation times of the log samples [s]: sample k is the state after
     k·log_every steps (as ``Log.t``)."""
-    sim = simulation.sim
-    return np.arange(sim.n_log) * sim.log_every * sim.dt
+    model = simulation.model
+    return np.arange(model.n_log) * model.log_every * model.dt
 
 
 def prepare_target(
