@@ -33,10 +33,10 @@ and one jitted optax update per iteration. Gradients:
 * ``grad="forward"`` (default; cheapest for P ≲ 10): the residual Jacobian ∂r/∂u (N, P) by
   forward mode through a single ``lax.scan`` over integrator steps; memory is independent of the
   horizon, and ∇L = 2 Jᵀr / N. The same compiled function gives the Gauss–Newton matrix at the end.
-* ``grad="reverse"``: ``jax.value_and_grad`` through ``cobrax.rollout.rollout(checkpoint=True)``, which
-  rematerialises each log interval (``jax.checkpoint``), so memory grows with the number of log
-  samples, not steps: the choice for many parameters or long horizons. The final Jacobian is
-  then one forward-mode evaluation.
+* ``grad="reverse"``: ``jax.value_and_grad`` through
+  ``cobrax.rollout.rollout(checkpoint=True)``, which rematerialises each log interval
+  (``jax.checkpoint``), so memory grows with the number of log samples, not steps: the choice
+  for many parameters or long horizons. The final Jacobian is then one forward-mode evaluation.
 * ``jacobian="secant"``: the LM's J (and ``grad="forward"``'s gradient) by central differences
   instead of tangents; see the caveat below for when.
 
