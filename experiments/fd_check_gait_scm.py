@@ -30,8 +30,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from optimize_gait_scm import BOUNDS, CONFIG, MODES, overrides, seed_gait  # noqa: E402
 
-from cobrax.brax_env import displacement_per_cycle, make_gait_optimizer  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
+from cobrax.gait_opt import displacement_per_cycle, make_gait_optimizer  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
 

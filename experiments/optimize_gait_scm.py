@@ -50,12 +50,12 @@ import yaml  # noqa: E402
 
 from cobrax import io  # noqa: E402
 from cobrax import rollout as ro  # noqa: E402
-from cobrax.brax_env import (  # noqa: E402
+from cobrax.config import apply_overrides, load_config, safe_load  # noqa: E402
+from cobrax.gait_opt import (  # noqa: E402
     GaitBounds,
     gait_to_yaml_dict,
     make_gait_optimizer,
 )
-from cobrax.config import apply_overrides, load_config, safe_load  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
 CONFIG = "configs/sidewinding_scm.yaml"
@@ -115,7 +115,7 @@ def seed_gait(base, name: str):
 def cycle_positions(t, com, freq, heading_deg: float, t_start: float, dt_log: float, n: int):
     """COM position along the heading at the start of the window and after each of ``n`` whole
     cycles (n + 1,), and the cycles actually spanned by each boundary (n + 1,); the same index
-    rule as :func:`cobrax.brax_env.displacement_per_cycle` (works on jax or numpy arrays)."""
+    rule as :func:`cobrax.gait_opt.displacement_per_cycle` (works on jax or numpy arrays)."""
     xp = jnp if isinstance(com, jax.Array) else np
     n_log = com.shape[0]
     i0 = min(int(round(t_start / dt_log)), n_log - 2)

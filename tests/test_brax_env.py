@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_training
 
-from cobrax.brax_env import CobraEnv, GaitBounds, displacement_per_cycle, make_gait_optimizer
+from cobrax.brax_env import CobraEnv
 from cobrax.config import load_config
+from cobrax.gait_opt import GaitBounds, displacement_per_cycle, make_gait_optimizer
 from cobrax.simulate import make_simulation
 
 CONFIG = "configs/sidewinding_rigid.yaml"

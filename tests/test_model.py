@@ -94,3 +94,13 @@ def test_robot_parameters_are_in_the_calibration_registry():
     # ground params alone have no robot section: the error says so and lists what there is
     with pytest.raises(ValueError, match="no robot section.*mu_s"):
         resolve("mass", s.params.ground)
+
+
+def test_public_api_resolves():
+    import cobrax
+
+    for name in cobrax.__all__:
+        assert getattr(cobrax, name) is not None, name
+    # the submodules keep their names (no function shadows them)
+    assert cobrax.rollout.rollout is cobrax.rollout_jit.__wrapped__
+    assert cobrax.calibrate.calibrate and cobrax.simulate.simulate
