@@ -43,7 +43,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from cobrax import io
+from cobrax import io, reparam
 from cobrax.batch import batched_rollout, get_leaf, make_batch, set_leaf
 from cobrax.config import Config, ConfigError, to_dict
 from cobrax.rollout import init, rollout
@@ -108,23 +108,40 @@ def leaf_paths(params) -> dict[str, tuple[int, ...]]:
     return out
 
 
+def _registry_paths(params) -> dict[str, str]:
+    """Calibration-registry name → leaf path for the names these params have
+    (:mod:`cobrax.reparam`: ``kphi`` → ``ground.soil.K_phi``, ``mass`` → ``robot.mass``)."""
+    if "ground" not in getattr(params, "_fields", ()):
+        return {}
+    names = reparam.available_names(params)
+    if not names:
+        return {}
+    pset = reparam.resolve(names, params)
+    return {n: ".".join(p) for n, p in zip(pset.names, pset.paths)}
+
+
 def valid_names(params) -> list[str]:
-    """Names a sweep accepts for these params: aliases whose target exists, then leaf paths
-    (non-scalar leaves annotated with their shape)."""
+    """Names a sweep accepts for these params: aliases whose target exists, the parameter
+    registry's names (:mod:`cobrax.reparam`), then leaf paths (non-scalar leaves annotated with
+    their shape)."""
     paths = leaf_paths(params)
     al = [f"{a} (= {p} in {u})" for a, (p, _, u) in ALIASES.items() if p in paths]
+    reg = [f"{n} (= {p})" for n, p in _registry_paths(params).items() if n not in ALIASES]
     lp = [p if not s else f"{p} {s}" for p, s in paths.items()]
-    return al + lp
+    return al + reg + lp
 
 
 def resolve_name(params, name: str) -> tuple[str, float]:
-    """(leaf path, factor to the leaf's unit) for a path or alias; ConfigError listing the valid
-    names otherwise."""
+    """(leaf path, factor to the leaf's unit) for a path, an alias or a registry name;
+    ConfigError listing the valid names otherwise."""
     paths = leaf_paths(params)
     if name in ALIASES and ALIASES[name][0] in paths:
         return ALIASES[name][0], ALIASES[name][1]
     if name in paths:
         return name, 1.0
+    reg = _registry_paths(params)
+    if name in reg:
+        return reg[name], 1.0
     raise ConfigError(
         f"sweep parameter {name!r}: unknown for this simulation; valid names: "
         + ", ".join(valid_names(params))

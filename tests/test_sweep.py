@@ -178,6 +178,17 @@ def test_api_unknown_name_lists_valid(simulation):
         run_sweep(simulation, {"ground.mu": [0.3]}, progress=False)
 
 
+def test_registry_names_are_sweep_names(simulation):
+    """The calibration registry's names address the same leaves in a sweep (robot and ground)."""
+    from cobrax.sweep import resolve_name, valid_names
+
+    p = simulation.params
+    assert resolve_name(p, "mass") == ("robot.mass", 1.0)
+    assert resolve_name(p, "kp") == ("robot.kp", 1.0)
+    assert resolve_name(p, "mu_s") == ("ground.mu_s", 1.0)
+    assert "joint_damping (= robot.joint_damping)" in valid_names(p)
+
+
 def test_chunk_choice(simulation):
     """Explicit chunks are kept (rounded up to the device count); the default is sized to a
     device's memory from the per-world bytes (jax.eval_shape), or CPU_CHUNK when unknown."""
