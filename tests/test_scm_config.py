@@ -18,6 +18,15 @@ from cobrax.soil import SCMConfig, get_preset, make_scm, memory_report, preset_n
         ({"bulldozing": {"enabled": True, "rngs": 3}}, "terrain.scm.bulldozing.rngs"),
         ({"bulldozing": {"iterations": 1.5}}, "terrain.scm.bulldozing.iterations"),
         ({"overrides": {"Kphi": 1.0}}, "terrain.scm.overrides.Kphi"),
+        # bulldozing values live in the bulldozing section only (an override would be ignored)
+        (
+            {"overrides": {"erosion_angle": 30.0}},
+            "terrain.scm.overrides.erosion_angle: set it in terrain.scm.bulldozing.erosion_angle",
+        ),
+        (
+            {"regions": [{"box": [0, 1, 0, 1], "overrides": {"flow_factor": 0.5}}]},
+            "terrain.scm.regions[0].overrides.flow_factor",
+        ),
         ({"surface": {"kind": "heightmap"}}, "terrain.scm.surface.file"),
         ({"surface": {"kind": "wavy"}}, "terrain.scm.surface.kind"),
         ({"regions": [{"box": [1, 0, 0, 1]}]}, "terrain.scm.regions[0].box"),

@@ -91,10 +91,20 @@ def _overrides(d, path):
         raise ValueError(f"{path}: expected a mapping of soil parameter -> value")
     out = {}
     for k, v in d.items():
+        if k in _BULLDOZING_FIELDS:
+            # one place for each value: the bulldozing section sets these for the whole grid
+            raise ValueError(
+                f"{path}.{k}: set it in terrain.scm.bulldozing.{k} (bulldozing values are "
+                "not soil overrides)"
+            )
         if k not in FIELDS:
-            raise ValueError(f"{path}.{k}: unknown soil parameter; valid: {', '.join(FIELDS)}")
+            valid = ", ".join(f for f in FIELDS if f not in _BULLDOZING_FIELDS)
+            raise ValueError(f"{path}.{k}: unknown soil parameter; valid: {valid}")
         out[k] = _num(v, f"{path}.{k}")
     return out
+
+
+_BULLDOZING_FIELDS = ("erosion_angle", "flow_factor")
 
 
 def _preset(name, path):
