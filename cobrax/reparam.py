@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ParamSpec", "ParamSet", "PARAMS", "available_names", "resolve"]
+__all__ = ["ParamSpec", "ParamSet", "PARAMS", "available_names", "registry", "resolve"]
 
 
 @dataclass(frozen=True)
@@ -342,3 +342,30 @@ def describe(pset: ParamSet) -> list[dict[str, Any]]:
         )
         for s, p in zip(pset.specs, pset.paths)
     ]
+
+
+def registry(params=None) -> list[dict[str, Any]]:
+    """The registry as rows (name, scope, field, transform, bounds, unit, doc); with ``params``
+    (a SimParams) also ``path``: the leaf the name addresses there (None where these params
+    have no such field). ``cobrax params`` prints it."""
+    paths: dict[str, str] = {}
+    if params is not None:
+        names = available_names(params)
+        if names:
+            pset = resolve(names, params)
+            paths = {n: ".".join(p) for n, p in zip(pset.names, pset.paths)}
+    rows = []
+    for s in PARAMS.values():
+        row = dict(
+            name=s.name,
+            scope=s.scope,
+            field=s.field,
+            transform=s.transform,
+            bounds=[s.lo, s.hi if math.isfinite(s.hi) else None],
+            unit=s.unit,
+            doc=s.doc,
+        )
+        if params is not None:
+            row["path"] = paths.get(s.name)
+        rows.append(row)
+    return rows

@@ -1,0 +1,374 @@
+"""The benchmark runner: named suites, one JSON per suite and device, resumable.
+
+    python benchmarks/run.py --list
+    python benchmarks/run.py --suite throughput,calibration          # on a GPU
+    python benchmarks/run.py --suite throughput --quick              # CPU smoke run, tiny sizes
+    python benchmarks/run.py --suite calibration --budget 540        # stop before 540 s of wall
+
+Each suite is a list of cases; each case runs one of the project's benchmark programs
+(``cobrax bench``, ``benchmarks/bench_*.py``, ``experiments/*.py``) in its own process, with its
+own timeout, and its JSON result is stored under the case's name in
+``benchmarks/results/<suite>/<device>.json`` (``--results`` for another folder), written
+atomically after every case together with the device, versions, the command line, the exit
+code and the wall time. A rerun skips the cases already in that file with the same command
+(``--force`` reruns them), so a suite cut off by a device's time limit resumes where it
+stopped. A failing or timed-out case is recorded with its exit code and the tail of its output,
+and the suite goes on. Every GPU case sets ``JAX_DEFAULT_MATMUL_PRECISION=highest``.
+
+Suites (``--list`` prints each case's command):
+
+* ``throughput``: env-steps/s of rigid, compliant and SCM sidewinding beside MJX's own contact
+  on the same robot, in one process per batch size (the baseline is in the same run).
+* ``scm``: the SCM step on the 9 × 8 m grid at 2 cm with bulldozing, batches 4096 and 16384,
+  and a kernel-level profile (``benchmarks/profile_scm.py``).
+* ``gradient``: value-and-gradient / forward over 1 and 5 s of rigid rollout, and gradient
+  memory against the horizon per checkpoint schedule.
+* ``calibration``: the headline calibration (Gait 1 on SCM seed sand, 5 s, 256 starts screened
+  to 32, head pose at 30 Hz with 2 mm noise) with the secant and the tangent Jacobian.
+* ``dem``: DEM throughput (``benchmarks/bench_dem.py``) at three bed sizes and the seed bed.
+* ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``).
+* ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
+  full mode; resumes from its own checkpoint in ``runs/tumble_full``, so several calls finish it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PY = sys.executable
+SCM = "configs/sidewinding_scm.yaml"
+
+
+def _bench(out, *args):
+    return [PY, "-m", "cobrax", "bench", *args, "--out", out]
+
+
+def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
+    """name → cases ``{"name", "argv", "json" (the file the case writes), "timeout"}``; with
+    ``quick`` every case is shrunk to a CPU-sized smoke run."""
+
+    def case(name, argv, out, timeout):
+        return {"name": name, "argv": argv, "json": out, "timeout": timeout}
+
+    j = lambda name: os.path.join(tmp, f"{name}.json")  # noqa: E731
+    if quick:
+        b = ["--batches", "1,4", "--steps", "20", "--repeats", "1"]
+        return {
+            "throughput": [
+                case("b4", _bench(j("b4"), "--terrains", "native,rigid", *b), j("b4"), 600)
+            ],
+            "scm": [
+                case(
+                    "scm_small",
+                    _bench(j("scm_small"), "--terrains", "scm", *b),
+                    j("scm_small"),
+                    600,
+                )
+            ],
+            "gradient": [
+                case(
+                    "grad",
+                    _bench(
+                        j("grad"),
+                        "--terrains",
+                        "rigid",
+                        "--batches",
+                        "1",
+                        "--steps",
+                        "10",
+                        "--grad",
+                        "rigid",
+                        "--grad-batch",
+                        "2",
+                        "--grad-duration",
+                        "0.05",
+                    ),
+                    j("grad"),
+                    600,
+                )
+            ],
+            "calibration": [],
+            "dem": [],
+            "sweep": [],
+            "tumble-full": [],
+        }
+    thr = [
+        case(
+            f"b{n}",
+            _bench(
+                j(f"b{n}"),
+                "--terrains",
+                "native,rigid,compliant,scm",
+                "--batches",
+                str(n),
+                "--steps",
+                "500",
+                "--scm-steps",
+                "200",
+            ),
+            j(f"b{n}"),
+            540,
+        )
+        for n in (1024, 4096, 16384)
+    ]
+    scm = [
+        case(
+            f"scm{n}",
+            _bench(j(f"scm{n}"), "--terrains", "native,scm", "--batches", str(n), "--steps", "200"),
+            j(f"scm{n}"),
+            540,
+        )
+        for n in (4096, 16384)
+    ] + [
+        case(
+            "profile",
+            [
+                PY,
+                "benchmarks/profile_scm.py",
+                "--batch",
+                "4096",
+                "--out",
+                os.path.join(tmp, "profile"),
+            ],
+            os.path.join(tmp, "profile", "profile_scm.json"),
+            540,
+        )
+    ]
+    grad = [
+        case(
+            f"grad{d:g}s",
+            _bench(
+                j(f"grad{d:g}s"),
+                "--terrains",
+                "native,rigid",
+                "--batches",
+                "256",
+                "--grad",
+                "rigid",
+                "--grad-batch",
+                "256",
+                "--grad-duration",
+                str(d),
+            ),
+            j(f"grad{d:g}s"),
+            540,
+        )
+        for d in (1.0, 5.0)
+    ] + [
+        case(
+            "memory",
+            _bench(j("memory"), "--terrains", "rigid", "--batches", "1", "--horizons", "1,2,4"),
+            j("memory"),
+            540,
+        )
+    ]
+    cal = [
+        case(
+            f"headline_{jac}",
+            [
+                PY,
+                "benchmarks/bench_calibrate.py",
+                "--starts",
+                "256",
+                "--keep",
+                "32",
+                "--duration",
+                "5",
+                "--steps",
+                "12",
+                "--tol",
+                "1e-4",
+                "--stop",
+                "settled",
+                "--jacobian",
+                jac,
+                "--out",
+                os.path.join(tmp, f"cal_{jac}"),
+            ],
+            os.path.join(tmp, f"cal_{jac}", "bench_calibrate.json"),
+            540,
+        )
+        for jac in ("secant", "tangent")
+    ]
+    dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]
+    sweep = [
+        case(
+            "soil_sweep",
+            [PY, "experiments/soil_sweep.py", "--out", os.path.join(tmp, "sweep"), "--no-progress"],
+            os.path.join(tmp, "sweep", "soil_sweep.json"),
+            540,
+        )
+    ]
+    tumble = [
+        case(
+            "seed_case",
+            [
+                PY,
+                "experiments/tumbling_terrains.py",
+                "--terrains",
+                "dem",
+                "--out",
+                "runs/tumble_full",
+                "--max-wall",
+                "480",
+            ],
+            "runs/tumble_full/tumbling_runs/dem/summary.json",
+            560,
+        )
+    ]
+    return {
+        "throughput": thr,
+        "scm": scm,
+        "gradient": grad,
+        "calibration": cal,
+        "dem": dem,
+        "sweep": sweep,
+        "tumble-full": tumble,
+    }
+
+
+def device_name() -> str:
+    """A file-name-safe name of the first device (``h100-80gb-hbm3``, ``cpu``)."""
+    import jax
+
+    d = jax.devices()[0]
+    name = getattr(d, "device_kind", d.platform) if d.platform != "cpu" else "cpu"
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
+
+
+def _meta() -> dict:
+    import jax
+
+    d = jax.devices()[0]
+    return {
+        "device": getattr(d, "device_kind", d.platform),
+        "platform": d.platform,
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "host": platform.node(),
+    }
+
+
+def portable(argv) -> list[str]:
+    """The command as recorded: the interpreter as ``python`` and paths relative to the
+    repository, so a results file carried to another machine still matches its cases."""
+    out = []
+    for a in argv:
+        if a == PY:
+            a = "python"
+        elif os.path.isabs(a) and a.startswith(ROOT + os.sep):
+            a = os.path.relpath(a, ROOT)
+        out.append(a)
+    return out
+
+
+def _load(path: str) -> dict:
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
+
+
+def run_suite(name, cases, path, *, force=False, budget=None, log=print) -> dict:
+    """Run ``cases`` into the suite file ``path`` (resuming); returns the suite record."""
+    from cobrax.io import write_json
+
+    rec = _load(path) or {"suite": name, **_meta(), "cases": {}}
+    t0 = time.perf_counter()
+    env = dict(os.environ, JAX_DEFAULT_MATMUL_PRECISION="highest", PYTHONUNBUFFERED="1")
+    for c in cases:
+        done = rec["cases"].get(c["name"])
+        cmd = portable(c["argv"])
+        if done and done.get("command") == cmd and done.get("rc") == 0 and not force:
+            log(f"[{name}] {c['name']}: done earlier, skipped")
+            continue
+        left = None if budget is None else budget - (time.perf_counter() - t0)
+        if left is not None and left < 30:
+            log(f"[{name}] {c['name']}: not started, {left:.0f} s of the budget left")
+            break
+        timeout = c["timeout"] if left is None else min(c["timeout"], int(left))
+        log(f"[{name}] {c['name']}: {' '.join(cmd)}")
+        if os.path.exists(c["json"]):
+            os.remove(c["json"])  # a result left by an earlier, cut-off attempt is not this one
+        ts = time.perf_counter()
+        try:
+            p = subprocess.run(
+                c["argv"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
+            )
+            rc, tail = p.returncode, (p.stdout + p.stderr)[-2000:]
+        except subprocess.TimeoutExpired as e:
+            out = (e.stdout or b"") + (e.stderr or b"")
+            rc, tail = "timeout", out.decode(errors="replace")[-2000:]
+        entry = {"command": cmd, "rc": rc, "wall_s": round(time.perf_counter() - ts, 1)}
+        if os.path.exists(c["json"]):
+            entry["result"] = _load(c["json"])
+        if rc != 0 or "result" not in entry:
+            entry["output_tail"] = tail
+        rec["cases"][c["name"]] = entry
+        write_json(path, rec)
+        log(f"[{name}] {c['name']}: rc {rc}, {entry['wall_s']} s")
+    return rec
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--suite", default="", help="comma-separated suite names (see --list)")
+    ap.add_argument("--list", action="store_true", help="print the suites and their commands")
+    ap.add_argument("--quick", action="store_true", help="CPU-sized smoke cases")
+    ap.add_argument("--force", action="store_true", help="rerun cases already recorded")
+    ap.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        help="wall seconds for all suites; a case not started in time is left",
+    )
+    ap.add_argument(
+        "--results",
+        default=os.path.join(ROOT, "benchmarks", "results"),
+        help="folder of the suite files (<results>/<suite>/<device>.json)",
+    )
+    ap.add_argument(
+        "--tmp",
+        default=os.path.join(ROOT, "runs", "bench_cases"),
+        help="folder of the cases' own outputs",
+    )
+    a = ap.parse_args(argv)
+    table = suites(a.quick, a.tmp)
+    if a.list:
+        for name, cases in table.items():
+            print(name)
+            for c in cases:
+                print(f"  {c['name']}: {' '.join(portable(c['argv']))}  (timeout {c['timeout']} s)")
+        return 0
+    names = [s for s in a.suite.split(",") if s]
+    unknown = [s for s in names if s not in table]
+    if not names or unknown:
+        print(
+            f"run.py: --suite: expected names from {', '.join(table)}; got {a.suite!r}",
+            file=sys.stderr,
+        )
+        return 2
+    os.makedirs(a.tmp, exist_ok=True)
+    dev = device_name() + ("-quick" if a.quick else "")
+    t0 = time.perf_counter()
+    for s in names:
+        left = None if a.budget is None else a.budget - (time.perf_counter() - t0)
+        path = os.path.join(a.results, s, f"{dev}.json")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        run_suite(s, table[s], path, force=a.force, budget=left, log=lambda m: print(m, flush=True))
+        print(f"[{s}] -> {path}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

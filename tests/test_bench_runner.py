@@ -1,0 +1,80 @@
+"""benchmarks/run.py: a suite records each case's JSON, exit code and wall time atomically,
+skips finished cases on a rerun, records a failing case and goes on, and names bad suites."""
+
+import importlib.util
+import json
+import os
+import sys
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "bench_run", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "run.py")
+)
+run = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(run)
+
+WRITE = "import json, sys; json.dump({'value': float(sys.argv[2])}, open(sys.argv[1], 'w'))"
+
+
+def _case(name, out, *args, timeout=60):
+    return {"name": name, "argv": [sys.executable, "-c", *args], "json": out, "timeout": timeout}
+
+
+def test_suite_records_resumes_and_survives_a_failure(tmp_path):
+    a, b = str(tmp_path / "a.json"), str(tmp_path / "b.json")
+    cases = [
+        _case("ok", a, WRITE, a, "1.5"),
+        _case("fails", b, "import sys; print('boom'); sys.exit(3)"),
+    ]
+    path = str(tmp_path / "suite" / "cpu.json")
+    os.makedirs(os.path.dirname(path))
+    logs = []
+    rec = run.run_suite("demo", cases, path, log=logs.append)
+    saved = json.load(open(path))
+    assert saved == rec
+    assert saved["cases"]["ok"]["rc"] == 0 and saved["cases"]["ok"]["result"] == {"value": 1.5}
+    assert saved["cases"]["fails"]["rc"] == 3 and "boom" in saved["cases"]["fails"]["output_tail"]
+    assert "device" in saved and "jax" in saved
+    # a rerun keeps the finished case (its result file may be gone) and retries the failed one
+    os.remove(a)
+    logs.clear()
+    rec = run.run_suite("demo", cases, path, log=logs.append)
+    assert rec["cases"]["ok"]["result"] == {"value": 1.5}
+    assert any("ok: done earlier, skipped" in m for m in logs)
+    assert any("fails: rc 3" in m for m in logs)
+    # a changed command is not the recorded case: it runs again
+    cases[0] = _case("ok", a, WRITE, a, "2.5")
+    rec = run.run_suite("demo", cases, path, log=logs.append)
+    assert rec["cases"]["ok"]["result"] == {"value": 2.5}
+
+
+def test_budget_leaves_cases_unstarted_and_timeout_is_recorded(tmp_path):
+    path = str(tmp_path / "cpu.json")
+    slow = _case("slow", str(tmp_path / "s.json"), "import time; time.sleep(30)", timeout=1)
+    rec = run.run_suite("demo", [slow], path, log=lambda m: None)
+    assert rec["cases"]["slow"]["rc"] == "timeout"
+    logs = []
+    rec = run.run_suite("demo", [slow], path, budget=10, log=logs.append)
+    assert any("not started" in m for m in logs)
+
+
+def test_every_suite_is_listed_and_a_bad_name_exits_2(capsys):
+    assert run.main(["--list"]) == 0
+    out = capsys.readouterr().out
+    for s in ("throughput", "scm", "gradient", "calibration", "dem", "sweep", "tumble-full"):
+        assert s in out
+    for s, cases in run.suites(False, "/tmp/x").items():
+        for c in cases:  # every case's program exists
+            prog = c["argv"][1]
+            assert prog == "-m" or os.path.exists(os.path.join(run.ROOT, prog)), (s, prog)
+    assert run.main(["--suite", "nope"]) == 2
+    assert "--suite" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("quick", [True, False])
+def test_suites_write_inside_the_tmp_folder(quick, tmp_path):
+    for cases in run.suites(quick, str(tmp_path)).values():
+        for c in cases:
+            if c["name"] != "seed_case":  # the tumbling case keeps its resumable run folder
+                assert c["json"].startswith(str(tmp_path))
