@@ -18,7 +18,8 @@ and the suite goes on. Every GPU case sets ``JAX_DEFAULT_MATMUL_PRECISION=highes
 Suites (``--list`` prints each case's command):
 
 * ``throughput``: env-steps/s of rigid, compliant and SCM sidewinding beside MJX's own contact
-  on the same robot, in one process per batch size (the baseline is in the same run).
+  on the same robot, in one process per batch size (the baseline is in the same run); SCM at
+  batches 4096 and 1024 (16384 SCM worlds of the 9 × 8 m grid need ~94 GB: the ``scm`` suite).
 * ``scm``: the SCM step on the 9 × 8 m grid at 2 cm with bulldozing, batches 4096 and 16384,
   and a kernel-level profile (``benchmarks/profile_scm.py``).
 * ``gradient``: value-and-gradient / forward over 1 and 5 s of rigid rollout, and gradient
@@ -105,7 +106,7 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             _bench(
                 j(f"b{n}"),
                 "--terrains",
-                "native,rigid,compliant,scm",
+                terr,
                 "--batches",
                 str(n),
                 "--steps",
@@ -116,7 +117,11 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             j(f"b{n}"),
             540,
         )
-        for n in (1024, 4096, 16384)
+        for n, terr in (
+            (4096, "native,rigid,compliant,scm"),
+            (16384, "native,rigid,compliant"),
+            (1024, "native,rigid,compliant,scm"),
+        )
     ]
     scm = [
         case(
