@@ -9,11 +9,21 @@
 
 Importing :mod:`cobrax` applies both; it must therefore be imported before the first JAX
 computation (the CLI, tests and experiments do so).
+
+It also silences the two lines ``Failed to import warp: No module named 'warp'`` and
+``Failed to import mujoco_warp: No module named 'warp'`` that ``mujoco.mjx.warp`` prints on
+stdout when the optional Warp backend is not installed (cobrax does not use it), so the CLI's
+stdout stays parseable: :class:`_QuietImport` runs that one module's code with stdout captured,
+drops exactly those lines and passes anything else it printed on to stderr.
 """
 
 from __future__ import annotations
 
+import contextlib
+import importlib.abc
+import io
 import os
+import sys
 
 _FLAG = "--xla_cpu_use_fusion_emitters"
 
@@ -36,6 +46,70 @@ def configure() -> None:
     import jax
 
     jax.config.update("jax_default_matmul_precision", os.environ["JAX_DEFAULT_MATMUL_PRECISION"])
+    quiet_import(WARP_MODULE, WARP_NOISE)
+
+
+# what mujoco.mjx.warp prints (with print(), on stdout) when the optional warp package is absent
+WARP_MODULE = "mujoco.mjx.warp"
+WARP_NOISE = (
+    "Failed to import warp: No module named 'warp'",
+    "Failed to import mujoco_warp: No module named 'warp'",
+)
+
+
+class _QuietLoader(importlib.abc.Loader):
+    """Wraps a module's loader: its code runs with stdout captured; captured lines equal to one
+    of ``drop`` are discarded, every other line goes to stderr."""
+
+    def __init__(self, loader, drop):
+        self.loader, self.drop = loader, frozenset(drop)
+
+    def create_module(self, spec):
+        return self.loader.create_module(spec)
+
+    def exec_module(self, module):
+        buf = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(buf):
+                self.loader.exec_module(module)
+        finally:
+            module.__loader__ = module.__spec__.loader = self.loader
+            rest = [ln for ln in buf.getvalue().splitlines() if ln.strip() not in self.drop]
+            if rest:
+                print("\n".join(rest), file=sys.stderr)
+
+    def __getattr__(self, name):  # get_resource_reader, is_package, ... of the real loader
+        return getattr(self.loader, name)
+
+
+class _QuietImport(importlib.abc.MetaPathFinder):
+    """Finds module ``name`` with the other finders and gives it a :class:`_QuietLoader`."""
+
+    def __init__(self, name, drop):
+        self.name, self.drop = name, tuple(drop)
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname != self.name:
+            return None
+        for finder in sys.meta_path:
+            if finder is self or not hasattr(finder, "find_spec"):
+                continue
+            spec = finder.find_spec(fullname, path, target)
+            if spec is not None:
+                if spec.loader is not None and hasattr(spec.loader, "exec_module"):
+                    spec.loader = _QuietLoader(spec.loader, self.drop)
+                return spec
+        return None
+
+
+def quiet_import(name: str, drop) -> None:
+    """Drop the lines ``drop`` that importing module ``name`` prints on stdout (once per process;
+    nothing to do if it is imported already)."""
+    if name in sys.modules:
+        return
+    if any(isinstance(f, _QuietImport) and f.name == name for f in sys.meta_path):
+        return
+    sys.meta_path.insert(0, _QuietImport(name, drop))
 
 
 def enable_x64(on: bool = True) -> None:

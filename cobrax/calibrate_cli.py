@@ -13,18 +13,18 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 import numpy as np
 
 from cobrax import io
 from cobrax.config import load_config, to_dict
+from cobrax.console import say, warn_config
 
 
 def _make_recording(args):
-    import jax
-
     from cobrax.recording import synthesize, write_trajectory_csv, write_tum
-    from cobrax.simulate import make_simulation
+    from cobrax.simulate import make_simulation, run
 
     cfg = load_config(args.config, args.set)
     if args.rate <= 0:
@@ -32,10 +32,12 @@ def _make_recording(args):
     if args.noise < 0 or args.drift < 0:
         raise ValueError("--noise and --drift must be >= 0")
     fmt = args.format or ("csv" if args.out.lower().endswith(".csv") else "tum")
+    warn_config(cfg)
+    io.check_out_file(args.out)
+    t0 = time.perf_counter()
+    say(f"building the simulation ({cfg.terrain.model} ground, {cfg.robot.n_links} links)...")
     simulation = make_simulation(cfg)
-    sim = simulation.sim
-    state = sim.init(simulation.params, simulation.qpos0)
-    _, log = jax.jit(sim.rollout)(simulation.params, state)
+    _, log, _, _ = run(simulation, progress=say)
     t = np.asarray(log.t, np.float64)
     rec, (R, tr) = synthesize(
         t,
@@ -69,6 +71,7 @@ def _make_recording(args):
         config=to_dict(cfg),
     )
     io.write_json(args.out + ".truth.json", side)
+    say(f"done in {time.perf_counter() - t0:.1f} s")
     print(f"wrote {len(rec)} samples to {args.out} and the hidden truth to {args.out}.truth.json")
     return 0
 
@@ -97,7 +100,10 @@ def _calibrate(args):
             init_ranges[name.strip()] = (float(lo), float(hi))
         except ValueError:
             raise ValueError(f"--init-range {s!r}: expected name=lo:hi") from None
+    warn_config(*(cfg for cfg, _ in targets))
+    io.check_out_dir(args.out)  # not cleared: it may hold the checkpoints --resume continues
     # validate every recording before any simulation is built or anything written
+    say(f"reading {len(targets)} recording(s) and building their simulations...")
     prepared = []
     for cfg, path in targets:
         simulation = make_simulation(cfg)
@@ -142,22 +148,44 @@ def _calibrate(args):
 
 def add_parsers(subparsers) -> None:
     """Register ``make-recording`` and ``calibrate`` on an argparse subparsers object."""
-    m = subparsers.add_parser(
-        "make-recording", help="simulate a hidden truth and write a synthetic recording"
+    from cobrax.cli import SET_HELP, add_command
+
+    m = add_command(
+        subparsers,
+        "make-recording",
+        "simulate a hidden truth and write a synthetic recording",
+        "Simulate the config (the hidden truth), sample the head pose at --rate in a random "
+        "start frame with optional noise and drift, and write it as a TUM or CSV recording, with "
+        "the truth (parameters, start frame, config) beside it in FILE.truth.json.",
     )
-    m.add_argument("config")
-    m.add_argument("--out", required=True, help="recording file (.tum or .csv)")
-    m.add_argument("--format", choices=["tum", "csv"])
+    m.add_argument("config", help="YAML config of the hidden truth")
+    m.add_argument("--out", required=True, metavar="FILE", help="recording file (.tum or .csv)")
+    m.add_argument(
+        "--format", choices=["tum", "csv"], help="file format (default: from the extension)"
+    )
     m.add_argument("--rate", type=float, default=30.0, help="recording rate [Hz]")
     m.add_argument("--noise", type=float, default=0.0, help="position noise σ [m]")
     m.add_argument("--drift", type=float, default=0.0, help="linear drift rate [m/s]")
-    m.add_argument("--seed", type=int, default=0)
-    m.add_argument("--set", action="append", metavar="KEY=VALUE", help="hidden-truth override")
+    m.add_argument("--seed", type=int, default=0, help="seed of the start frame and the noise")
+    m.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="hidden-truth override; " + SET_HELP
+    )
     m.set_defaults(fn=_make_recording)
 
-    c = subparsers.add_parser("calibrate", help="fit ground/soil parameters to recordings")
-    c.add_argument("config")
-    c.add_argument("--recorded", nargs="+", required=True, metavar="FILE")
+    c = add_command(
+        subparsers,
+        "calibrate",
+        "fit ground/soil parameters to recordings",
+        "Fit ground or soil parameters of the config so the simulated head trajectory matches "
+        "the recorded ones (TUM or CSV), by Levenberg-Marquardt (or an optax optimiser) from "
+        "several starts, with uncertainties and identifiability. Writes calibration.json and "
+        "fit.png to --out; checkpoints in OUT/checkpoints let --resume continue an interrupted "
+        "run.",
+    )
+    c.add_argument("config", help="YAML config of the simulation to fit")
+    c.add_argument(
+        "--recorded", nargs="+", required=True, metavar="FILE", help="recordings (.tum or .csv)"
+    )
     c.add_argument(
         "--recorded-set",
         action="append",
@@ -165,7 +193,7 @@ def add_parsers(subparsers) -> None:
         help="per-recording config overrides, once per --recorded file, in order",
     )
     c.add_argument("--params", required=True, help="comma-separated names, e.g. kphi,n,c,phi,k")
-    c.add_argument("--starts", type=int, default=4)
+    c.add_argument("--starts", type=int, default=4, help="initial guesses (multi-start)")
     c.add_argument(
         "--keep",
         type=int,
@@ -213,14 +241,29 @@ def add_parsers(subparsers) -> None:
         help="--stop best: a still-moving start whose (mean-square) loss is >= R times the best "
         "converged start's no longer keeps the run going (R > 1; default 2)",
     )
-    c.add_argument("--lr", type=float, default=0.05)
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--lr", type=float, default=0.05, help="learning rate of the optax optimisers")
+    c.add_argument("--seed", type=int, default=0, help="seed of the initial guesses")
     c.add_argument(
         "--optimizer", default="lm", help="lm (Levenberg–Marquardt) | adam | adamw | sgd | lion"
     )
-    c.add_argument("--align", choices=["yaw", "se3"], default="yaw")
-    c.add_argument("--components", choices=["xyz", "xy"], default="xyz")
-    c.add_argument("--grad", choices=["forward", "reverse"], default="forward")
+    c.add_argument(
+        "--align",
+        choices=["yaw", "se3"],
+        default="yaw",
+        help="unknown start frame of the recordings: yaw and translation, or a full rigid motion",
+    )
+    c.add_argument(
+        "--components",
+        choices=["xyz", "xy"],
+        default="xyz",
+        help="head position components fitted",
+    )
+    c.add_argument(
+        "--grad",
+        choices=["forward", "reverse"],
+        default="forward",
+        help="forward-mode Jacobian, or reverse mode through a checkpointed rollout",
+    )
     c.add_argument(
         "--jacobian",
         choices=["auto", "tangent", "secant", "onesided"],
@@ -231,10 +274,28 @@ def add_parsers(subparsers) -> None:
     )
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
     c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")
-    c.add_argument("--init-range", action="append", metavar="NAME=LO:HI")
-    c.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override (all)")
-    c.add_argument("--out", required=True)
-    c.add_argument("--resume", action="store_true")
-    c.add_argument("--checkpoint-every", type=int, default=10)
-    c.add_argument("--max-steps-this-run", type=int)
+    c.add_argument(
+        "--init-range",
+        action="append",
+        metavar="NAME=LO:HI",
+        help="draw the initial guesses of parameter NAME from [LO, HI] (repeatable)",
+    )
+    c.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="for every recording: " + SET_HELP
+    )
+    c.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    c.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the last checkpoint in OUT/checkpoints (same settings)",
+    )
+    c.add_argument(
+        "--checkpoint-every", type=int, default=10, help="iterations between checkpoints"
+    )
+    c.add_argument(
+        "--max-steps-this-run",
+        type=int,
+        metavar="K",
+        help="stop after K iterations of this run, leaving a checkpoint for --resume",
+    )
     c.set_defaults(fn=_calibrate)

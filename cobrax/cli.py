@@ -1,14 +1,21 @@
-"""Command line: ``cobrax simulate|export-model|render ...``. Errors in input exit with status 2
-and one message naming the field; nothing is written."""
+"""Command line: ``cobrax COMMAND`` (simulate, export-model, render, make-recording, calibrate,
+tumble, sweep, bench).
+
+Errors in input (the config, an option, an unwritable output location) exit with status 2 and
+one message naming the field or file, before any work and with nothing written; warnings and
+progress go to stderr, so stdout holds only the result. Ctrl-C exits with status 130."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 
 import cobrax  # noqa: F401  (JAX/XLA settings before any JAX work)
+from cobrax import io
 from cobrax.config import ConfigError, load_config
+from cobrax.console import say, warn_config
 
 
 def _simulate(args):
@@ -17,9 +24,14 @@ def _simulate(args):
         overrides.append(f"sim.duration={args.duration}")
     cfg = load_config(args.config, overrides)
     out = args.out or cfg.output.dir
+    warn_config(cfg)
+    io.check_out_dir(out, clear=("summary.json",))
+    t0 = time.perf_counter()
     from cobrax.simulate import simulate
 
-    s = simulate(cfg, out)
+    say(f"building the simulation ({cfg.terrain.model} ground, {cfg.robot.n_links} links)...")
+    s = simulate(cfg, out, progress=say)
+    say(f"done in {time.perf_counter() - t0:.1f} s")
     keys = [
         "name",
         "terrain",
@@ -35,15 +47,17 @@ def _simulate(args):
         "wall_time_s",
     ]
     print(json.dumps({k: s[k] for k in keys}, indent=2))
-    print(f"outputs in {out}/ (rollout.npz, head.csv, summary.json, summary.png)")
+    say(f"outputs in {out}/ (rollout.npz, head.csv, config.json, summary.png, summary.json)")
     return 1 if s["diverged"] else 0
 
 
 def _export(args):
     cfg = load_config(args.config, args.set) if args.config else load_config(None, args.set, raw={})
-    from cobrax.robot import export_model
+    io.check_out_file(args.out)
+    from cobrax.robot import to_mjcf, to_urdf
 
-    export_model(cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity), args.format, args.out)
+    rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
+    io.write_text(args.out, (to_mjcf if args.format == "mjcf" else to_urdf)(rcfg))
     print(f"wrote {args.format} model to {args.out}")
     return 0
 
@@ -56,6 +70,8 @@ def _tumble(args):
             raw = safe_load(f)
     except OSError as e:
         raise ConfigError(f"{args.config}: cannot read config: {e.strerror}") from None
+    if raw is None:
+        raise ConfigError(f"{args.config}: the config is empty; start from configs/tumble_*.yaml")
     if not isinstance(raw, dict):
         raise ConfigError(f"{args.config}: top level must be a mapping")
     from cobrax.config import apply_overrides
@@ -66,6 +82,7 @@ def _tumble(args):
         from cobrax.dem.tumble import run_tumble
 
         out = args.out or raw.get("output", {}).get("dir", "runs/tumble_dem")
+        io.check_out_dir(out)  # not cleared: the folder may hold the checkpoint to resume from
         summary = run_tumble(
             raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
         )
@@ -82,7 +99,11 @@ def _tumble(args):
         from cobrax.tumbling import run_rigid_tumble
 
         out = args.out or raw.get("output", {}).get("dir", "runs/tumble_rigid")
+        io.check_out_dir(out, clear=("summary.json",))
+        t0 = time.perf_counter()
         summary = run_rigid_tumble(raw, out, duration=args.duration, progress=not args.quiet)
+        if not args.quiet:
+            say(f"done in {time.perf_counter() - t0:.1f} s")
     print(json.dumps(summary, indent=2, default=str)[:4000])
     print(f"outputs in {out}/")
     return 0
@@ -100,6 +121,8 @@ def _sweep(args):
         raise ConfigError(f"--chunk: must be >= 1, got {args.chunk}")
     sw.maybe_initialize_distributed()  # COBRAX_DISTRIBUTED=1: before any JAX computation
     cfg = load_config(args.config, args.set or [])
+    warn_config(cfg)
+    io.check_out_dir(args.out)
     from cobrax.simulate import make_simulation
 
     simulation = make_simulation(cfg)
@@ -125,6 +148,7 @@ def _sweep(args):
 def _render(args):
     from cobrax.render import GLUnavailable, render_run
 
+    io.check_out_file(args.out)
     try:
         r = render_run(
             args.run_dir,
@@ -169,6 +193,7 @@ def _bench(args):
     from cobrax import bench
 
     out = args.out or bench.default_out()
+    io.check_out_file(out)
     bench.run_bench(
         out,
         terrains=args.terrains,
@@ -195,46 +220,107 @@ def _bench(args):
     return 0
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default where it has one worth showing (not None or a store_true's
+    False) and its help text does not state it already."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if "default" in text.lower() or d is None or d is False or d is argparse.SUPPRESS:
+            return text
+        if not action.option_strings and action.nargs not in ("?", "*"):
+            return text
+        if isinstance(d, list):
+            return text + f" (default: {','.join(map(str, d)) or 'none'})"
+        return text + " (default: %(default)s)"
+
+
+def add_command(sub, name, help, description=None):
+    """A subcommand with its one-line ``help`` (in ``cobrax --help``) and a ``description``
+    (its own --help; default: the help line)."""
+    return sub.add_parser(
+        name, help=help, description=description or help, formatter_class=HelpFormatter
+    )
+
+
+SET_HELP = "override a config field (repeatable), e.g. gait.freq=0.3 or terrain.model=scm"
+
+
 def build_parser():
-    p = argparse.ArgumentParser(prog="cobrax", description=__doc__)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("simulate", help="run one rollout from a YAML config")
-    s.add_argument("config")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field")
-    s.add_argument("--duration", type=float)
-    s.add_argument("--out")
+    p = argparse.ArgumentParser(
+        prog="cobrax",
+        description="Simulate the COBRA snake robot on rigid, compliant and deformable (SCM) "
+        "ground with MuJoCo MJX, calibrate ground parameters to recordings, sweep and benchmark. "
+        "Input errors exit with status 2 and one message, before any work; progress and "
+        "warnings go to stderr, results to stdout. 'cobrax COMMAND --help' for each command.",
+        formatter_class=HelpFormatter,
+    )
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND", help="what to run")
+    s = add_command(
+        sub,
+        "simulate",
+        "run one rollout from a YAML config",
+        "Run one rollout of the robot on the config's terrain (rigid, compliant or SCM) and write "
+        "rollout.npz, head.csv, config.json, summary.png (and sinkage.png on SCM) and, last, "
+        "summary.json to the output folder; an old summary.json there is removed first. The "
+        "summary's main numbers are printed on stdout as JSON; progress goes to stderr. Exit "
+        "status 1 if the rollout diverged.",
+    )
+    s.add_argument("config", help="YAML config (see configs/*.yaml)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    s.add_argument(
+        "--duration", type=float, metavar="S", help="simulated seconds (default: sim.duration)"
+    )
+    s.add_argument("--out", metavar="DIR", help="output folder (default: output.dir)")
     s.set_defaults(fn=_simulate)
-    e = sub.add_parser("export-model", help="write the robot as MJCF or URDF")
-    e.add_argument("--format", choices=["mjcf", "urdf"], required=True)
-    e.add_argument("--out", required=True)
+    e = add_command(
+        sub,
+        "export-model",
+        "write the robot as MJCF or URDF",
+        "Write the robot model (links, joints, actuators) built from a config's robot section as "
+        "a MuJoCo MJCF or a URDF file.",
+    )
+    e.add_argument("--format", choices=["mjcf", "urdf"], required=True, help="file format")
+    e.add_argument("--out", required=True, metavar="FILE", help="file to write")
     e.add_argument("--config", help="config whose robot section to use (default: SPEC values)")
-    e.add_argument("--set", action="append", metavar="KEY=VALUE")
+    e.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     e.set_defaults(fn=_export)
-    r = sub.add_parser(
+    r = add_command(
+        sub,
         "render",
-        help="render a run directory (robot + terrain) to .gif or .mp4 (MuJoCo offscreen GL)",
-        description="Render RUN_DIR (written by cobrax simulate --out RUN_DIR) with MuJoCo's "
+        "render a run directory (robot + terrain) to .gif or .mp4 (MuJoCo offscreen GL)",
+        "Render RUN_DIR (written by cobrax simulate --out RUN_DIR) with MuJoCo's "
         "offscreen renderer: the robot from rollout.npz, the ground as a plane or, for SCM, a "
         "height field that follows the terrain snapshots. MUJOCO_GL selects the GL backend "
         "(default egl). .mp4 needs imageio or ffmpeg; .gif needs only Pillow.",
     )
-    r.add_argument("run_dir")
+    r.add_argument("run_dir", help="output folder of cobrax simulate")
     r.add_argument("--out", required=True, help="output file, .gif or .mp4")
-    r.add_argument("--fps", type=float, default=15.0)
-    r.add_argument("--width", type=int, default=480)
-    r.add_argument("--height", type=int, default=320)
+    r.add_argument("--fps", type=float, default=15.0, help="frames per second of the video")
+    r.add_argument("--width", type=int, default=480, help="frame width in pixels")
+    r.add_argument("--height", type=int, default=320, help="frame height in pixels")
     r.add_argument("--start", type=float, help="first frame time in s (default: log start)")
     r.add_argument("--end", type=float, help="last frame time in s (default: log end)")
     r.set_defaults(fn=_render)
     from cobrax.calibrate_cli import add_parsers
 
     add_parsers(sub)
-    t = sub.add_parser("tumble", help="tumbling wheel on a DEM bed or the rigid-incline ring")
-    t.add_argument("config")
-    t.add_argument("--duration", type=float)
-    t.add_argument("--out")
-    t.add_argument("--set", action="append", metavar="KEY=VALUE")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t = add_command(
+        sub,
+        "tumble",
+        "tumbling wheel on a DEM bed or the rigid-incline ring",
+        "The tumbling case: a wheel on a DEM particle bed (model: dem; checkpointed, a rerun "
+        "resumes) or a ring rolling down a rigid, compliant or SCM incline (model: rigid). "
+        "Writes CSV, plots and summary.json (last) to the output folder.",
+    )
+    t.add_argument("config", help="YAML config (see configs/tumble_*.yaml)")
+    t.add_argument(
+        "--duration", type=float, metavar="S", help="simulated seconds (default: the config's)"
+    )
+    t.add_argument("--out", metavar="DIR", help="output folder (default: output.dir)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    t.add_argument("--quiet", action="store_true", help="no progress bar or phase lines")
     t.add_argument(
         "--max-wall",
         type=float,
@@ -243,50 +329,92 @@ def build_parser():
         "same command to resume",
     )
     t.set_defaults(fn=_tumble)
-    w = sub.add_parser(
+    w = add_command(
+        sub,
         "sweep",
-        help="run a grid / random sweep of parameters as batched, sharded rollouts",
-        description="Sweep SimParams leaves (dotted paths such as gait.amp_yaw, ground.mu_s, "
+        "run a grid / random sweep of parameters as batched, sharded rollouts",
+        "Sweep SimParams leaves (dotted paths such as gait.amp_yaw, ground.mu_s, "
         "ground.k, ground.soil.K_phi, or aliases amp_yaw_deg, amp_pitch_deg, phase_step_deg, "
         "phase0_deg in degrees and freq in Hz). Grid: Cartesian product; random: uniform draws; "
         "both: every grid point x the same --n draws. Writes sweep.csv, sweep.json, sweep.png. "
         "Multi-host: COBRAX_DISTRIBUTED=1 calls jax.distributed.initialize().",
     )
-    w.add_argument("config")
-    w.add_argument("--grid", action="append", metavar="NAME=V1,V2,...|LO:HI:NUM")
-    w.add_argument("--random", action="append", metavar="NAME=LO:HI")
+    w.add_argument("config", help="YAML config of the base simulation")
+    w.add_argument(
+        "--grid",
+        action="append",
+        metavar="NAME=V1,V2,...|LO:HI:NUM",
+        help="a grid axis: listed values or NUM evenly spaced from LO to HI (repeatable)",
+    )
+    w.add_argument(
+        "--random",
+        action="append",
+        metavar="NAME=LO:HI",
+        help="a parameter drawn uniformly from [LO, HI] (repeatable)",
+    )
     w.add_argument("--n", type=int, help="random draws (default 16)")
-    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--seed", type=int, default=0, help="seed of the random draws")
     w.add_argument("--chunk", type=int, help="worlds per compiled call (default: from memory)")
-    w.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field")
-    w.add_argument("--plot-metric", default="displacement_per_cycle")
-    w.add_argument("--out", required=True)
+    w.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    w.add_argument(
+        "--plot-metric", default="displacement_per_cycle", help="summary metric for sweep.png"
+    )
+    w.add_argument("--out", required=True, metavar="DIR", help="output folder")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(fn=_sweep)
-    b = sub.add_parser(
+    b = add_command(
+        sub,
         "bench",
-        help="env-steps/s, gradient cost and memory per variant, beside MJX's own contact",
-        description="Throughput of vmapped Gait-1 rollouts per terrain and batch (float32) with "
+        "env-steps/s, gradient cost and memory per variant, beside MJX's own contact",
+        "Throughput of vmapped Gait-1 rollouts per terrain and batch (float32) with "
         "MJX's native contact as the baseline in the same process; optionally forward vs "
         "backward cost and memory (cobrax.bench). Writes JSON (after every case) and a plot.",
     )
-    b.add_argument("--terrains", type=_csv(str), default=["rigid", "compliant", "native"])
-    b.add_argument("--batches", type=_csv(int), default=[1, 64])
+    b.add_argument(
+        "--terrains",
+        type=_csv(str),
+        default=["rigid", "compliant", "native"],
+        help="comma-separated terrains: rigid, compliant, scm, native (MJX's contact)",
+    )
+    b.add_argument("--batches", type=_csv(int), default=[1, 64], help="comma-separated batches")
     b.add_argument("--steps", type=int, default=500, help="steps per timed rollout (dt 1 ms)")
-    b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--repeats", type=int, default=3, help="timed repeats (median)")
     b.add_argument("--scm-batches", type=_csv(int), help="batches for scm (default --batches)")
     b.add_argument("--scm-steps", type=int, help="steps for scm (default --steps)")
     b.add_argument("--grad", type=_csv(str), default=[], help="terrains for the gradient cost")
-    b.add_argument("--grad-batch", type=int, default=64)
+    b.add_argument("--grad-batch", type=int, default=64, help="batch of the gradient cases")
     b.add_argument("--grad-duration", type=float, default=5.0, help="seconds of rollout")
-    b.add_argument("--grad-checkpoints", type=_checkpoints, default=[False, True])
+    b.add_argument(
+        "--grad-checkpoints",
+        type=_checkpoints,
+        default=[False, True],
+        help="rematerialisation of the gradient cases, comma-separated: none, interval, sqrt "
+        "(default: none,interval)",
+    )
     b.add_argument("--horizons", type=_csv(float), default=[], help="memory-vs-horizon seconds")
-    b.add_argument("--horizon-checkpoints", type=_checkpoints, default=[False, True, "sqrt"])
-    b.add_argument("--config", default="configs/sidewinding_rigid.yaml")
-    b.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override")
+    b.add_argument(
+        "--horizon-checkpoints",
+        type=_checkpoints,
+        default=[False, True, "sqrt"],
+        help="rematerialisation of the horizon cases, as --grad-checkpoints "
+        "(default: none,interval,sqrt)",
+    )
+    b.add_argument(
+        "--config", default="configs/sidewinding_rigid.yaml", help="config of the benchmark robot"
+    )
+    b.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     b.add_argument("--out", help="JSON path (default benchmarks/results/bench_<card>.json)")
     b.set_defaults(fn=_bench)
     return p
+
+
+def _interrupted(args) -> str:
+    if args.cmd == "calibrate":
+        return (
+            f"cobrax: interrupted; rerun the same command with --resume to continue from the "
+            f"last checkpoint in {args.out}/checkpoints"
+        )
+    return "cobrax: interrupted"
 
 
 def main(argv=None):
@@ -299,6 +427,13 @@ def main(argv=None):
     except (ValueError, FileNotFoundError) as e:
         print(f"cobrax: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a file that cannot be read or written (after the checks up front)
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"cobrax: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\n{_interrupted(args)}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -428,8 +428,11 @@ def load_config(
             raise ConfigError(f"{path}: cannot read config: {e.strerror}") from None
         except yaml.YAMLError as e:
             raise ConfigError(f"{path}: invalid YAML: {e}") from None
-        if raw is None:
-            raw = {}
+        if raw is None:  # an empty file (or only comments) is a mistake, not "all defaults"
+            raise ConfigError(
+                f"{path}: the config is empty; give at least one section (e.g. 'name: run'), or "
+                f"copy one of configs/*.yaml"
+            )
         if not isinstance(raw, dict):
             raise ConfigError(f"{path}: top level must be a mapping, got {type(raw).__name__}")
         _resolve_paths(raw, os.path.dirname(os.path.abspath(path)))
@@ -440,6 +443,34 @@ def load_config(
 
         SCMConfig.from_dict(cfg.terrain.scm or {}, path="terrain.scm")
     return cfg
+
+
+def config_warnings(cfg: Config) -> list[str]:
+    """What is valid but probably not meant, one line each (the CLI prints them on stderr):
+
+    * a duration that ends inside the gait's settle + ramp: the metrics, measured from
+      ``t_settle + t_ramp`` on, then fall back to the whole log, the settling phase;
+    * the rigid law's dynamic friction above its static one (``mu_d > mu_s``): the law is
+      defined for it (the slip friction then rises from ``mu_s`` to ``mu_d`` with the slip
+      speed), fits and sweeps may pass through it, so it is not refused, but real surfaces have
+      ``mu_d <= mu_s``.
+    """
+    out = []
+    g = cfg.gait
+    t0 = g.t_settle + g.t_ramp
+    if g.csv is None and cfg.sim.duration <= t0:
+        out.append(
+            f"sim.duration {cfg.sim.duration:g} s ends inside the gait's settle + ramp "
+            f"(gait.t_settle {g.t_settle:g} s + gait.t_ramp {g.t_ramp:g} s): the per-cycle "
+            f"metrics cover the settling phase"
+        )
+    r = cfg.terrain.rigid
+    if cfg.terrain.model == "rigid" and r.mu_d > r.mu_s:
+        out.append(
+            f"terrain.rigid.mu_d {r.mu_d:g} > terrain.rigid.mu_s {r.mu_s:g}: dynamic friction "
+            f"above static (the slip friction then rises with the slip speed)"
+        )
+    return out
 
 
 def to_dict(cfg) -> dict:

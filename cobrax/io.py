@@ -19,17 +19,87 @@ def atomic_path(path: str, suffix: str = ""):
     os.close(fd)
     try:
         yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
+        os.chmod(tmp, file_mode())  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
 
 
+class OutputError(ValueError):
+    """An output location that cannot be written (the CLI exits with status 2)."""
+
+
+def _probe(folder: str) -> None:
+    fd, probe = tempfile.mkstemp(dir=folder, prefix=".tmp-probe-")
+    os.close(fd)
+    os.unlink(probe)
+
+
+def _file_above(path: str) -> str | None:
+    """The nearest existing ancestor of ``path`` when it is not a folder (else None)."""
+    d = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(d):
+        d = os.path.dirname(d)
+    return None if os.path.isdir(d) else d
+
+
+def check_out_dir(path: str, clear: tuple[str, ...] = ()) -> None:
+    """Before any work: make sure folder ``path`` can take outputs (created with its parents if
+    missing, then a probe file written and removed in it) and remove the files ``clear`` an
+    earlier run left there, e.g. ``summary.json``, whose presence marks a complete run, so a
+    rerun that dies midway never leaves the old one beside its new files.
+
+    Raises:
+        OutputError: naming ``path`` (an existing file, a read-only or unreachable folder).
+    """
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise OutputError(f"output folder {path}: exists and is not a folder")
+    above = _file_above(path)
+    if above is not None:
+        raise OutputError(f"output folder {path}: cannot write there: {above} is a file")
+    try:
+        os.makedirs(path, exist_ok=True)
+        _probe(path)
+        for name in clear:
+            f = os.path.join(path, name)
+            if os.path.lexists(f):
+                os.unlink(f)
+    except OSError as e:
+        raise OutputError(f"output folder {path}: cannot write there: {e.strerror}") from None
+
+
+def check_out_file(path: str) -> None:
+    """Before any work: make sure file ``path`` can be written (not a folder; its folder created
+    if missing and writable). Raises :class:`OutputError` naming ``path``."""
+    if os.path.isdir(path):
+        raise OutputError(f"output file {path}: is a folder")
+    above = _file_above(path)
+    if above is not None:
+        raise OutputError(f"output file {path}: cannot write there: {above} is a file")
+    d = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(d, exist_ok=True)
+        _probe(d)
+    except OSError as e:
+        raise OutputError(f"output file {path}: cannot write there: {e.strerror}") from None
+
+
+def file_mode() -> int:
+    """The mode a plain ``open(path, "w")`` gives a new file: 0o666 less the umask (0o644 under
+    the usual 022), where :func:`tempfile.mkstemp` gives 0o600."""
+    return 0o666 & ~_umask()
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def write_text(path: str, text: str) -> None:
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def write_json(path: str, obj) -> None:

@@ -21,6 +21,7 @@ what is wrong, so that a bad trial fails loudly instead of being silently fitted
 from __future__ import annotations
 
 import csv
+import io as _io
 import math
 import os
 import re
@@ -30,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from cobrax.io import file_mode
 
 __all__ = [
     "RecordingError",
@@ -511,7 +514,7 @@ def read_tum(
     """
     source = str(path)
     rows, lines = [], []
-    with open(path, encoding="utf-8") as f:
+    with _open_text(path, source) as f:
         for lineno, raw in enumerate(f, start=1):
             line = raw.split("#", 1)[0].strip()
             if not line:
@@ -565,6 +568,25 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+def _open_text(path, source, newline=None):
+    """The whole file as a text stream (UTF-8): a file that cannot be read or is not UTF-8
+    raises :class:`RecordingError` naming it (and, for bad bytes, their line)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise RecordingError(f"{source}: cannot read the recording: {e.strerror}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise RecordingError(
+            f"{source}, line {line}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset "
+            f"{e.start}); save the recording as UTF-8 or ASCII"
+        ) from None
+    return _io.StringIO(text, newline=newline)
+
+
 def _atomic_write_text(path, text: str) -> None:
     path = Path(path)
     if path.is_dir():
@@ -572,12 +594,16 @@ def _atomic_write_text(path, text: str) -> None:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise RecordingError(f"{path}: cannot write a recording: folder {parent} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot write a recording: {e.strerror}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, file_mode())  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -593,7 +619,7 @@ def _atomic_write_text(path, text: str) -> None:
 def _read_csv_table(path, delimiter, needed: Sequence[str | int], source):
     """Header-row CSV -> (header, (M, len(needed)) float array, row line numbers). ``needed``
     names columns by header name (exact, then case-insensitive) or by 0-based index."""
-    with open(path, encoding="utf-8", newline="") as f:
+    with _open_text(path, source, newline="") as f:
         reader = csv.reader(f, delimiter=delimiter)
         header = None
         for row in reader:
@@ -763,7 +789,7 @@ def read_joint_csv(
         :class:`JointRecording` with ``q`` (N, nj) in radians and ``names`` from the header.
     """
     source = str(path) if source is None else source
-    with open(path, encoding="utf-8", newline="") as f:
+    with _open_text(path, source, newline="") as f:
         first = next(
             (r for r in csv.reader(f, delimiter=delimiter) if r and not r[0].startswith("#")),
             None,

@@ -155,24 +155,31 @@ def _segments(n_log: int, most: int = 8) -> int:
     return max(k for k in range(1, most + 1) if n_log % k == 0)
 
 
-def run(simulation: Simulation, snapshots: bool = False):
+def run(simulation: Simulation, snapshots: bool = False, progress=None):
     """Jit and run one rollout; returns (final state, Log as numpy, wall seconds, snapshots).
 
     With ``snapshots`` the rollout runs in equal segments (at most 8, one compiled program) and
     the ground model's ``snapshot(params, state)`` fields are collected at each segment end.
+    ``progress``: a callable taking one line per phase (compiling, simulating), e.g.
+    :func:`cobrax.console.say`; wall seconds include the compile.
     """
+    from cobrax.console import compile_jit, quiet
+
+    say = progress or quiet
     sim, params = simulation.sim, simulation.params
     state = sim.init(params, simulation.qpos0)
     t0 = time.perf_counter()
     snaps = []
+    seconds = sim.n_steps * float(simulation.cfg.sim.dt)
     if snapshots and hasattr(sim.ground, "snapshot"):
         k = _segments(sim.n_log)
         seg = dataclasses.replace(sim, n_log=sim.n_log // k)
-        roll = jax.jit(seg.rollout)
         # Each segment's output state is committed to the device, while init leaves a few leaves
         # uncommitted; commit them all (where mjx.make_data put the data), or the second segment
-        # compiles the same program again for the changed input placement.
+        # would need a program for another input placement.
         state = jax.device_put(state, state.data.qvel.sharding)
+        roll = compile_jit(seg.rollout, params, state, progress=say)
+        say(f"simulating {seconds:g} s in {k} segments...")
         logs = []
         for _ in range(k):
             state, log = roll(params, state)
@@ -182,9 +189,13 @@ def run(simulation: Simulation, snapshots: bool = False):
             )
         log = jax.tree.map(lambda *x: np.concatenate(x, axis=0), *logs)
     else:
-        state, log = jax.jit(sim.rollout)(params, state)
+        roll = compile_jit(sim.rollout, params, state, progress=say)
+        say(f"simulating {seconds:g} s...")
+        state, log = roll(params, state)
         log = jax.tree.map(np.asarray, log)
-    return state, log, time.perf_counter() - t0, snaps
+    wall = time.perf_counter() - t0
+    say(f"simulated in {wall:.1f} s (with the compile)")
+    return state, log, wall, snaps
 
 
 def write_outputs(
@@ -240,11 +251,14 @@ def write_outputs(
     return summary
 
 
-def simulate(cfg: Config, out_dir: str | None = None) -> dict:
-    """Build, run and write a simulation; returns the summary dict."""
-    simulation = make_simulation(cfg)
-    final, log, wall, snaps = run(simulation, snapshots=True)
+def simulate(cfg: Config, out_dir: str | None = None, progress=None) -> dict:
+    """Build, run and write a simulation; returns the summary dict. ``out_dir`` is checked
+    (:func:`cobrax.io.check_out_dir`) and an old ``summary.json`` removed from it before any
+    work; the new one is written last. ``progress``: see :func:`run`."""
     out_dir = out_dir or cfg.output.dir
+    io.check_out_dir(out_dir, clear=("summary.json",))
+    simulation = make_simulation(cfg)
+    final, log, wall, snaps = run(simulation, snapshots=True, progress=progress)
     extra = {}
     ground = simulation.sim.ground
     if snaps:
@@ -255,13 +269,12 @@ def simulate(cfg: Config, out_dir: str | None = None) -> dict:
                 for k, v in ground.snapshot(simulation.params.ground, final.ground).items()
             }
         )
-    summary = write_outputs(out_dir, simulation, log, final, wall, extra)
-    if snaps and cfg.output.plot:
-        import matplotlib.pyplot as plt
+        if cfg.output.plot:  # before write_outputs, which writes summary.json last
+            import matplotlib.pyplot as plt
 
-        from cobrax.soil.plots import plot_terrain
+            from cobrax.soil.plots import plot_terrain
 
-        fig = plot_terrain(ground, extra, np.asarray(log.xpos))
-        io.save_figure(fig, os.path.join(out_dir, "sinkage.png"))
-        plt.close(fig)
-    return summary
+            fig = plot_terrain(ground, extra, np.asarray(log.xpos))
+            io.save_figure(fig, os.path.join(out_dir, "sinkage.png"))
+            plt.close(fig)
+    return write_outputs(out_dir, simulation, log, final, wall, extra)

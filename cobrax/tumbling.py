@@ -270,7 +270,8 @@ def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32):
 
 
 def run_rigid_tumble(raw: dict, out_dir: str, duration=None, progress=True) -> dict:
-    """Validate, run and write the rigid-incline tumbling case; returns the summary."""
+    """Validate, run and write the rigid-incline tumbling case; returns the summary.
+    ``progress``: a line per phase (compiling, simulating) on stderr."""
     if duration is not None:
         raw = dict(raw)
         raw["sim"] = dict(raw.get("sim") or {}, duration=float(duration))
@@ -279,11 +280,17 @@ def run_rigid_tumble(raw: dict, out_dir: str, duration=None, progress=True) -> d
         from cobrax.soil import SCMConfig
 
         SCMConfig.from_dict(cfg.terrain.scm or {}, path="terrain.scm")
+    from cobrax.console import compile_jit, quiet, say
+
+    say = say if progress else quiet
     tum, params, st, frame = make_tumbler(cfg)
     t0 = time.perf_counter()
-    final, rec = jax.jit(tum.rollout)(params, st)
+    roll = compile_jit(tum.rollout, params, st, progress=say)
+    say(f"simulating {tum.n_log * tum.log_every * tum.dt:g} s of tumbling...")
+    final, rec = roll(params, st)
     rec = jax.tree.map(np.asarray, rec)
     wall = time.perf_counter() - t0
+    say(f"simulated in {wall:.1f} s (with the compile)")
     summary = summarize_tumble(cfg, tum, rec, frame)
     summary.update(wall_time_s=wall)
     write_tumble_outputs(out_dir, cfg, tum, rec, frame, summary)

@@ -1,7 +1,9 @@
 """Config validation and the CLI: one clear error naming the field, exit code 2, nothing
 written."""
 
+import json
 import os
+import re
 import subprocess
 import sys
 
@@ -100,6 +102,15 @@ def test_cli_simulate_writes_outputs(tmp_path):
         timeout=300,
     )
     assert r.returncode == 0, r.stderr
+    # stdout: the summary's JSON and nothing else (no "Failed to import warp" from mujoco.mjx);
+    # stderr: the short-duration warning and one line per phase
+    assert set(json.loads(r.stdout)) >= {"net_displacement", "diverged", "steps"}
+    assert "warp" not in r.stderr
+    err = r.stderr.splitlines()
+    assert err[0].startswith("cobrax: warning: sim.duration 0.3 s ends inside the gait's settle")
+    for phase in ("building the simulation", "compiling the rollout", "simulating 0.3 s"):
+        assert any(ln.startswith(f"cobrax: {phase}") for ln in err), (phase, err)
+    assert any(re.fullmatch(r"cobrax: done in \d+\.\d s", ln) for ln in err), err
     for f in ("rollout.npz", "head.csv", "summary.json", "summary.png", "config.json"):
         assert (out / f).exists(), f
     head = np.loadtxt(out / "head.csv", delimiter=",", skiprows=1)

@@ -220,6 +220,45 @@ def test_joint_csv_bad_recordings(tmp_path):
         rc.read_joint_csv(p)
 
 
+def test_unreadable_and_non_utf8_recordings_name_the_file(tmp_path):
+    """Bytes that are not UTF-8 (a Latin-1 degree sign in a comment, line 2) and a path that
+    cannot be read: one RecordingError naming the file (the CLI prints it, exit 2), for every
+    reader."""
+    rows = b"0,0,0,0,1,0,0,0\n0.1,0,0,0,1,0,0,0\n"
+    cases = [
+        (rc.read_tum, "r.tum", b"# t tx ty tz qx qy qz qw\n# 20\xb0C\n0 0 0 0 0 0 0 1\n"),
+        (rc.read_mocap_csv, "m.csv", b"t,x,y,z,qw,qx,qy,qz\n#\xb0\n" + rows),
+        (rc.read_joint_csv, "j.csv", b"t,q0\n\xff\n0,0\n0.02,0\n"),
+    ]
+    for read, name, data in cases:
+        p = tmp_path / name
+        p.write_bytes(data)
+        with pytest.raises(RecordingError, match=r"line 2: not UTF-8 text \(byte 0x(b0|ff)") as e:
+            read(p)
+        assert str(e.value).startswith(str(p))
+        with pytest.raises(RecordingError, match="cannot read the recording") as e:
+            read(tmp_path / "missing" / name)
+        assert str(tmp_path / "missing" / name) in str(e.value)
+    (tmp_path / "adir.tum").mkdir()
+    with pytest.raises(RecordingError, match=r"adir.tum: cannot read the recording"):
+        rc.read_trajectory(tmp_path / "adir.tum")  # a folder
+
+
+def test_written_recordings_get_the_usual_file_mode(tmp_path):
+    """0666 less the umask, as any file a program creates (the atomic writer's temporary file
+    is 0600): 0644 under umask 022, 0640 under 027."""
+    tr = _sim_traj(5, 0.4)
+    for mask, mode in ((0o022, 0o644), (0o027, 0o640)):
+        old = os.umask(mask)
+        try:
+            for name, write in (("a.tum", rc.write_tum), ("a.csv", rc.write_trajectory_csv)):
+                p = tmp_path / f"{mask:o}{name}"
+                write(p, tr)
+                assert os.stat(p).st_mode & 0o777 == mode, (name, oct(os.stat(p).st_mode))
+        finally:
+            os.umask(old)
+
+
 def test_writers_leave_nothing_on_bad_target_or_bad_data(tmp_path, monkeypatch):
     tr = _sim_traj(10)
     # target is a directory

@@ -48,6 +48,9 @@ def test_scm_outputs(resting):
     out, summary, a = resting
     for f in ("rollout.npz", "head.csv", "summary.json", "summary.png", "sinkage.png"):
         assert (out / f).exists(), f
+    # summary.json last: its presence marks a complete output folder
+    newest = max(out.iterdir(), key=lambda p: p.stat().st_mtime_ns)
+    assert newest.name == "summary.json"
     ny, nx = 60, 120
     assert a["final_level"].shape == (ny, nx)
     assert a["snap_pressure"].ndim == 3 and a["snap_pressure"].shape[1:] == (ny, nx)

@@ -13,9 +13,12 @@ def raw():
         return safe_load(f)
 
 
-def test_rigid_wheel_descends_omega_r_t(raw, tmp_path):
+def test_rigid_wheel_descends_omega_r_t(raw, tmp_path, capsys):
     """μ = 0.6 > tan 24°: no slip, so the wheel travels ω r t = 2.20 m in 14 s (within 1 %)."""
     s = run_rigid_tumble(raw, str(tmp_path))
+    err = capsys.readouterr().err.splitlines()  # the phases, on stderr (progress=True)
+    assert err[0] == "cobrax: compiling the rollout..."
+    assert err[2].startswith("cobrax: simulating 14 s")
     assert not s["diverged"]
     assert abs(s["no_slip_distance"] - np.pi / 4 * 0.2 * 14) < 1e-9
     assert s["descent_distance"] == pytest.approx(s["no_slip_distance"], rel=0.01)
