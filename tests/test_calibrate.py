@@ -82,12 +82,15 @@ def _fit(sim, rec, **kw):
     kw.setdefault("optimizer", "lm")
     kw.setdefault("steps", 6)
     kw.setdefault("starts", 2)
-    return calibrate([prepare_target(sim, rec)], NAMES, seed=0, progress=False, **kw)
+    kw.setdefault("progress", False)
+    return calibrate([prepare_target(sim, rec)], NAMES, seed=0, **kw)
 
 
-def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path):
+def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path, capsys):
     sim, recording = problem
-    res = _fit(sim, recording(0.0, 1), out_dir=str(tmp_path), steps=STEPS_MAX)
+    res = _fit(sim, recording(0.0, 1), out_dir=str(tmp_path), steps=STEPS_MAX, progress=True)
+    # the bar names the compile its first iteration waits for (it would sit at 0 % silently)
+    assert "compiling the first iteration..." in capsys.readouterr().err
     est = res.as_dict()
     nominal = res.theta0[0]
     assert np.all(np.abs(nominal[:2] / TRUTH[:2] - 1) >= 0.15)  # not started at the truth
@@ -212,14 +215,17 @@ def test_identifiability_on_a_known_jacobian():
     assert d["sigma_log"] == pytest.approx(5.0, rel=0.2)
 
 
-def test_resume_equals_uninterrupted(problem, tmp_path):
+def test_resume_equals_uninterrupted(problem, tmp_path, capsys):
     sim, recording = problem
     rec = recording(0.0, 3)
     # keep=2 of 3: the initial guesses are screened by their loss and the 2 best are optimised
     # (2 starts, as the other fits here, so the compiled 2-start programs are reused)
     # LM, so the checkpoint carries its whole per-start state (damping, ν, proposed step, flags)
     kw = dict(steps=3, checkpoint_every=1, plot=False, starts=3, keep=2)
-    full = _fit(sim, rec, out_dir=str(tmp_path / "a"), **kw)
+    full = _fit(sim, rec, out_dir=str(tmp_path / "a"), progress=True, **kw)
+    err = capsys.readouterr().err
+    assert "cobrax: compiling the loss and screening 3 starts for the 2 best..." in err
+    assert "compiling the first iteration" not in err  # it compiled during the screening
     sc = full.report["screening"]
     assert sc["candidates"] == 3
     assert sc["kept"] == [int(i) for i in np.argsort(sc["candidate_losses"])[:2]]

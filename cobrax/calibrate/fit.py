@@ -219,15 +219,21 @@ def calibrate(
     screening = None
     jac_run = jac
     t_screen = t_wait = None
+    compiled_ahead = False
     if keep < starts:
         ahead = None
         if update is None and pruning is None:  # the LM's program compiles while screening
             ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+        if progress:
+            from cobrax.console import say
+
+            say(f"compiling the loss and screening {starts} starts for the {keep} best...")
         t0 = time.perf_counter()
         screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
         t_screen = time.perf_counter() - t0
         if ahead is not None:
             jac_run = ahead.result()
+            compiled_ahead = True
         t_wait = time.perf_counter() - t0 - t_screen
         kept = np.asarray(screening["kept"])
         theta0, u0 = theta0[kept], u0[kept]
@@ -261,6 +267,8 @@ def calibrate(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=steps, initial=done0, desc="calibrate", unit="it", dynamic_ncols=True)
+        if not compiled_ahead:  # the first iteration compiles the program: say so, not 0 %
+            bar.set_postfix_str("compiling the first iteration...", refresh=True)
     t_iter = []
     last = None  # (u, r, J, flags) of the last LM evaluation
     # (r, J, flags) at each start's accepted point and whether this process evaluated it there:
