@@ -32,7 +32,7 @@ def _make_recording(args):
     if args.noise < 0 or args.drift < 0:
         raise ValueError("--noise and --drift must be >= 0")
     fmt = args.format or ("csv" if args.out.lower().endswith(".csv") else "tum")
-    warn_config(cfg)
+    warn_config(cfg, metrics=False)  # no summary metrics here
     io.check_out_file(args.out)
     t0 = time.perf_counter()
     say(f"building the simulation ({cfg.terrain.model} ground, {cfg.robot.n_links} links)...")
@@ -100,7 +100,7 @@ def _calibrate(args):
             init_ranges[name.strip()] = (float(lo), float(hi))
         except ValueError:
             raise ValueError(f"--init-range {s!r}: expected name=lo:hi") from None
-    warn_config(*(cfg for cfg, _ in targets))
+    warn_config(*(cfg for cfg, _ in targets), metrics=False)  # fits the whole trajectory
     io.check_out_dir(args.out)  # not cleared: it may hold the checkpoints --resume continues
     # validate every recording before any simulation is built or anything written
     say(f"reading {len(targets)} recording(s) and building their simulations...")

@@ -445,11 +445,12 @@ def load_config(
     return cfg
 
 
-def config_warnings(cfg: Config) -> list[str]:
+def config_warnings(cfg: Config, metrics: bool = True) -> list[str]:
     """What is valid but probably not meant, one line each (the CLI prints them on stderr):
 
-    * a duration that ends inside the gait's settle + ramp: the metrics, measured from
-      ``t_settle + t_ramp`` on, then fall back to the whole log, the settling phase;
+    * with ``metrics`` (commands that report summary metrics: simulate, sweep), a duration that
+      ends inside the gait's settle + ramp: the metrics, measured from ``t_settle + t_ramp`` on,
+      then fall back to the whole log, the settling phase;
     * the rigid law's dynamic friction above its static one (``mu_d > mu_s``): the law is
       defined for it (the slip friction then rises from ``mu_s`` to ``mu_d`` with the slip
       speed), fits and sweeps may pass through it, so it is not refused, but real surfaces have
@@ -458,7 +459,7 @@ def config_warnings(cfg: Config) -> list[str]:
     out = []
     g = cfg.gait
     t0 = g.t_settle + g.t_ramp
-    if g.csv is None and cfg.sim.duration <= t0:
+    if metrics and g.csv is None and cfg.sim.duration <= t0:
         out.append(
             f"sim.duration {cfg.sim.duration:g} s ends inside the gait's settle + ramp "
             f"(gait.t_settle {g.t_settle:g} s + gait.t_ramp {g.t_ramp:g} s): the per-cycle "

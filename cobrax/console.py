@@ -18,11 +18,11 @@ def warn(msg: str) -> None:
     print(f"cobrax: warning: {msg}", file=sys.stderr, flush=True)
 
 
-def warn_config(*cfgs) -> None:
+def warn_config(*cfgs, metrics: bool = True) -> None:
     """:func:`cobrax.config.config_warnings` of each config, each distinct line once."""
     from cobrax.config import config_warnings
 
-    for w in dict.fromkeys(w for cfg in cfgs for w in config_warnings(cfg)):
+    for w in dict.fromkeys(w for cfg in cfgs for w in config_warnings(cfg, metrics)):
         warn(w)
 
 

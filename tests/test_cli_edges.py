@@ -241,6 +241,8 @@ def test_config_warnings():
     assert w.startswith("sim.duration 2.5 s ends inside the gait's settle + ramp")
     assert "gait.t_settle 2 s + gait.t_ramp 1 s" in w and "settling phase" in w
     assert config_warnings(load_config(CFG, ["sim.duration=3.5"])) == []
+    # make-recording and calibrate report no per-cycle metrics
+    assert config_warnings(load_config(CFG, ["sim.duration=2.5"]), metrics=False) == []
     (w,) = config_warnings(load_config(CFG, ["terrain.rigid.mu_d=0.6"]))
     assert w.startswith("terrain.rigid.mu_d 0.6 > terrain.rigid.mu_s 0.5")
     # the rigid section is unused on other terrains
@@ -288,10 +290,16 @@ def test_ctrl_c_in_calibrate_names_resume(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cobrax.calibrate, "prepare_target", lambda *a, **k: None)
     monkeypatch.setattr(cobrax.calibrate, "calibrate", interrupted)
     out = tmp_path / "fit"
-    argv = ["calibrate", CFG, "--recorded", "r.tum", "--params", "mu_d", "--out", str(out)]
+    argv = ["calibrate", CFG, "--recorded", "r.tum", "r2.tum", "--params", "mu_d"]
+    argv += ["--set", "terrain.rigid.mu_d=0.7", "--set", "sim.duration=1", "--out", str(out)]
     assert main(argv) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err
+    # the two targets' warning once; no settle-phase warning (a fit reports no per-cycle metrics)
+    assert [ln for ln in err.splitlines() if "warning" in ln] == [
+        "cobrax: warning: terrain.rigid.mu_d 0.7 > terrain.rigid.mu_s 0.5: dynamic friction "
+        "above static (the slip friction then rises with the slip speed)"
+    ]
     last = err.rstrip().splitlines()[-1]
     assert last == (
         "cobrax: interrupted; rerun the same command with --resume to continue from the last "

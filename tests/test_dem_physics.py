@@ -342,6 +342,8 @@ def test_wheel_on_dem_bed_runs_and_balances_forces(wheel_run):
     assert summ["error"] is None and summ["complete"]
     for f in ("log.csv", "log.npz", "summary.json", "distance.png", "forces.png"):
         assert (out / f).exists()
+    mtime = {f: (out / f).stat().st_mtime_ns for f in ("summary.json", "forces.png", "log.npz")}
+    assert mtime["summary.json"] == max(mtime.values())  # last: it marks a complete run
     log = np.load(out / "log.npz", allow_pickle=False)["log"]
     assert log.shape == (12, len(tumble.LOG_COLUMNS))
     assert len(list((out / "snapshots").glob("*.npz"))) == 2

@@ -566,8 +566,8 @@ def run_tumble(
         "jax_backend": jax.default_backend(),
         "config": cfg,
     }
-    io.write_json(os.path.join(out_dir, "summary.json"), summary)
     _plots(out_dir, log, w)
+    io.write_json(os.path.join(out_dir, "summary.json"), summary)  # last: marks the run written
     return summary
 
 
