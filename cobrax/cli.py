@@ -47,7 +47,10 @@ def _simulate(args):
         "wall_time_s",
     ]
     print(json.dumps({k: s[k] for k in keys}, indent=2))
-    say(f"outputs in {out}/ (rollout.npz, head.csv, config.json, summary.png, summary.json)")
+    files = ["rollout.npz", "head.csv", "config.json"]
+    if cfg.output.plot:
+        files += ["summary.png"] + (["sinkage.png"] if cfg.terrain.model == "scm" else [])
+    say(f"outputs in {out}/ ({', '.join([*files, 'summary.json'])})")
     return 1 if s["diverged"] else 0
 
 
