@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -214,7 +215,6 @@ def _bench(args):
         config=args.config,
         sets=args.set or [],
     )
-    import os
 
     plots = [
         p for p in (out.rsplit(".", 1)[0] + x for x in (".png", "_memory.png")) if os.path.exists(p)
@@ -420,6 +420,17 @@ def _interrupted(args) -> str:
     return "cobrax: interrupted"
 
 
+def _exit_now(status: int) -> None:
+    """Exit without the interpreter's shutdown. After Ctrl-C in the middle of a JAX trace or
+    compile that shutdown can take minutes and then crash (measured: calibrate interrupted while
+    compiling its first iteration exited with status 139 three minutes later); nothing is lost
+    by skipping it: outputs are written atomically and an unfinished orbax checkpoint is not
+    committed, so --resume ignores it."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
@@ -436,6 +447,8 @@ def main(argv=None):
         return 2
     except KeyboardInterrupt:
         print(f"\n{_interrupted(args)}", file=sys.stderr)
+        if argv is None:  # run as the program, not called in-process: leave at once
+            _exit_now(130)
         return 130
 
 
