@@ -305,3 +305,30 @@ def test_ctrl_c_in_calibrate_names_resume(tmp_path, capsys, monkeypatch):
         "cobrax: interrupted; rerun the same command with --resume to continue from the last "
         f"checkpoint in {out}/checkpoints"
     )
+
+
+def test_ctrl_c_as_a_program_exits_130_at_once(tmp_path):
+    """Run as the program (argv from sys.argv), the interrupt skips the interpreter's shutdown
+    (os._exit): status 130, the message last, no traceback, atexit handlers not run."""
+    import subprocess
+
+    script = f"""
+import atexit, sys
+import cobrax.calibrate, cobrax.simulate
+from cobrax import cli
+
+def interrupted(*a, **k):
+    raise KeyboardInterrupt
+
+cobrax.simulate.make_simulation = lambda cfg: None
+cobrax.calibrate.prepare_target = lambda *a, **k: None
+cobrax.calibrate.calibrate = interrupted
+atexit.register(lambda: print("shutdown ran", file=sys.stderr))
+sys.argv = ["cobrax", "calibrate", {CFG!r}, "--recorded", "r.tum", "--params", "mu_d",
+            "--out", {str(tmp_path / "fit")!r}]
+sys.exit(cli.main())
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 130, r.stderr
+    assert r.stdout == "" and "Traceback" not in r.stderr and "shutdown ran" not in r.stderr
+    assert r.stderr.rstrip().splitlines()[-1].startswith("cobrax: interrupted; rerun the same")
