@@ -92,6 +92,16 @@ def file_mode() -> int:
 
 
 def _umask() -> int:
+    """The process's umask, read without changing it where the system says it (Linux), since
+    setting it to read it would leave other threads' new files without one meanwhile (orbax
+    writes checkpoints from its own threads)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
     mask = os.umask(0)
     os.umask(mask)
     return mask
