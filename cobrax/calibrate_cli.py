@@ -134,15 +134,18 @@ def _calibrate(args):
         max_steps_this_run=args.max_steps_this_run,
     )
     if res is None:
-        print(f"stopped early; resume with --resume (checkpoints in {args.out}/checkpoints)")
+        say(f"stopped early; resume with --resume (checkpoints in {args.out}/checkpoints)")
         return 0
     rep = res.report
-    print(json.dumps({"parameters": rep["parameters"], "best_loss": rep["best_loss"]}, indent=2))
-    print(f"stopped after {rep['iterations']} iterations: {rep['stop_reason']}")
     bad = rep["identifiability"]["unidentifiable_parameters"]
+    # stdout: JSON only; the same in words on stderr
+    result = dict(parameters=rep["parameters"], best_loss=rep["best_loss"])
+    result.update(iterations=rep["iterations"], stop_reason=rep["stop_reason"])
+    print(json.dumps(dict(result, unidentifiable_parameters=bad), indent=2))
+    say(f"stopped after {rep['iterations']} iterations: {rep['stop_reason']}")
     if bad:
-        print(f"unidentifiable from these data: {', '.join(bad)}")
-    print(f"report in {args.out}/calibration.json, plot in {args.out}/fit.png")
+        say(f"unidentifiable from these data: {', '.join(bad)}")
+    say(f"report in {args.out}/calibration.json, plot in {args.out}/fit.png")
     return 0
 
 

@@ -91,9 +91,9 @@ def _tumble(args):
             raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
         )
         if not summary.get("complete", True):
-            print("stopped early with a checkpoint; rerun the same command to resume")
+            say("stopped early with a checkpoint; rerun the same command to resume")
         elif summary.get("ended") == "end_of_bed":
-            print(
+            say(
                 f"the wheel reached the end of the bed after {summary['duration']:.2f} s of "
                 f"drive (simulation.stop_before_end); the run ends there"
             )
@@ -108,8 +108,9 @@ def _tumble(args):
         summary = run_rigid_tumble(raw, out, duration=args.duration, progress=not args.quiet)
         if not args.quiet:
             say(f"done in {time.perf_counter() - t0:.1f} s")
-    print(json.dumps(summary, indent=2, default=str)[:4000])
-    print(f"outputs in {out}/")
+    # stdout: the summary as JSON, whole (the config it echoes is in OUT/summary.json)
+    print(json.dumps({k: v for k, v in summary.items() if k != "config"}, indent=2, default=str))
+    say(f"outputs in {out}/")
     return 0
 
 

@@ -332,3 +332,44 @@ sys.exit(cli.main())
     assert r.returncode == 130, r.stderr
     assert r.stdout == "" and "Traceback" not in r.stderr and "shutdown ran" not in r.stderr
     assert r.stderr.rstrip().splitlines()[-1].startswith("cobrax: interrupted; rerun the same")
+
+
+def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
+    """The rigid tumble's and calibrate's results: the whole JSON on stdout (the tumble's not cut
+    at 4000 characters, without the config it echoes), the words on stderr."""
+    import types
+
+    import cobrax.calibrate
+    import cobrax.simulate
+    import cobrax.tumbling
+
+    big = {"name": "ring", "descent_distance": 2.2, "config": {"x": "y" * 5000}}
+    big["log"] = list(range(2000))
+    monkeypatch.setattr(cobrax.tumbling, "run_rigid_tumble", lambda raw, out, **k: dict(big))
+    assert main(["tumble", "configs/tumble_rigid.yaml", "--out", str(tmp_path / "t")]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {k: v for k, v in big.items() if k != "config"}
+    assert err.splitlines()[-1] == f"cobrax: outputs in {tmp_path / 't'}/"
+
+    report = dict(parameters={"mu_d": {"value": 0.3}}, best_loss=1e-9, iterations=4)
+    report.update(stop_reason="converged", identifiability={"unidentifiable_parameters": ["k"]})
+    fake = types.SimpleNamespace(report=report)
+    monkeypatch.setattr(cobrax.simulate, "make_simulation", lambda cfg: None)
+    monkeypatch.setattr(cobrax.calibrate, "prepare_target", lambda *a, **k: None)
+    monkeypatch.setattr(cobrax.calibrate, "calibrate", lambda *a, **k: fake)
+    fit = tmp_path / "fit"
+    argv = ["calibrate", CFG, "--recorded", "r.tum", "--params", "mu_d", "--out", str(fit)]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {
+        "parameters": {"mu_d": {"value": 0.3}},
+        "best_loss": 1e-9,
+        "iterations": 4,
+        "stop_reason": "converged",
+        "unidentifiable_parameters": ["k"],
+    }
+    assert err.splitlines()[-3:] == [
+        "cobrax: stopped after 4 iterations: converged",
+        "cobrax: unidentifiable from these data: k",
+        f"cobrax: report in {fit}/calibration.json, plot in {fit}/fit.png",
+    ]
