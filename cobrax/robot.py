@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import copy
 import os
-import tempfile
 from dataclasses import dataclass
 
 import jax.numpy as jnp
@@ -35,6 +34,7 @@ import numpy as np
 from mujoco import mjx
 
 from cobrax.contact.base import LinkShape
+from cobrax.io import write_text
 
 
 @dataclass(frozen=True)
@@ -261,25 +261,11 @@ def model_from_urdf(path: str, cfg: RobotConfig) -> mujoco.MjModel:
     return spec.compile()
 
 
-def write_text_atomic(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def export_model(cfg: RobotConfig, fmt: str, out: str) -> None:
     if fmt == "mjcf":
-        write_text_atomic(out, to_mjcf(cfg))
+        write_text(out, to_mjcf(cfg))
     elif fmt == "urdf":
-        write_text_atomic(out, to_urdf(cfg))
+        write_text(out, to_urdf(cfg))
     else:
         raise ValueError(f"--format: expected mjcf or urdf, got {fmt!r}")
 
