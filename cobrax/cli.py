@@ -174,6 +174,32 @@ def _render(args):
     return 0
 
 
+def _params(args):
+    """The parameter registry; with a config, the leaf each name addresses in its simulation."""
+    from cobrax.reparam import registry
+
+    params = None
+    if args.config:
+        from cobrax.simulate import make_simulation
+
+        params = make_simulation(load_config(args.config, args.set)).params
+    rows = registry(params)
+    if params is not None:
+        rows = [r for r in rows if r["path"] is not None]
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    where = "path" if params is not None else "scope"
+    w = max(len(r["name"]) for r in rows)
+    wp = max(len(str(r[where])) for r in rows)
+    for r in rows:
+        lo, hi = r["bounds"]
+        bounds = f"({lo:g}, {'inf' if hi is None else f'{hi:g}'})"
+        print(f"{r['name']:<{w}}  {r[where]:<{wp}}  {r['transform']:<5}  {bounds:<11}  "
+              f"{r['unit']:<10}  {r['doc']}")  # fmt: skip
+    return 0
+
+
 def _csv(kind):
     def parse(text):
         try:
@@ -409,6 +435,19 @@ def build_parser():
     b.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     b.add_argument("--out", help="JSON path (default benchmarks/results/bench_<card>.json)")
     b.set_defaults(fn=_bench)
+    q = add_command(
+        sub,
+        "params",
+        "list the parameter registry (names for --params, --grid and sweeps)",
+        "List every named parameter that calibrate (--params), design and sweep (--grid, "
+        "--random) accept: its section (ground or robot), raw-coordinate transform (log, or "
+        "logit between bounds), bounds, unit and meaning. With a config, only the names its "
+        "simulation has, each with the parameter leaf it sets (e.g. kphi -> ground.soil.K_phi).",
+    )
+    q.add_argument("config", nargs="?", help="YAML config: show the names it has and their leaves")
+    q.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    q.add_argument("--json", action="store_true", help="print the rows as JSON")
+    q.set_defaults(fn=_params)
     return p
 
 

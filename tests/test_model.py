@@ -104,3 +104,17 @@ def test_public_api_resolves():
     # the submodules keep their names (no function shadows them)
     assert cobrax.rollout.rollout is cobrax.rollout_jit.__wrapped__
     assert cobrax.calibrate.calibrate and cobrax.simulate.simulate
+
+
+def test_cli_params_lists_the_registry(capsys):
+    import json
+
+    from cobrax.cli import main
+
+    assert main(["params"]) == 0
+    out = capsys.readouterr().out
+    assert "kphi" in out and "joint_damping" in out and "logit" in out
+    assert main(["params", RIGID, "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert rows["mass"]["path"] == "robot.mass" and rows["mu_s"]["path"] == "ground.mu_s"
+    assert "kphi" not in rows  # rigid ground has no soil
