@@ -121,12 +121,12 @@ def main(argv=None):
     # the loss at the hidden truth, by the screening program (same shapes: no new compile):
     # below the fit's, the optimiser missed it; above, the data prefer the fit
     jac_mode = res.report["settings"]["jacobian"]
-    _, _, loss_only = cprog._compiled(
-        [target], pset, "yaw", ctarg._COMPS["xyz"], "forward", jac_mode
+    _, _, loss_only = cprog.compiled_programs(
+        [target], pset, "yaw", ctarg.COMPONENTS["xyz"], "forward", jac_mode
     )
     dtype = jnp.float64 if a.dtype == "float64" else jnp.float32
     u_truth = jnp.asarray(np.tile(pset.to_raw(truth[None]), (a.starts, 1)), dtype)
-    loss_truth = float(np.asarray(loss_only(u_truth, cprog._target_data([target], dtype)))[0])
+    loss_truth = float(np.asarray(loss_only(u_truth, cprog.target_data([target], dtype)))[0])
     dof = res.report["uncertainty"]["dof"]
     best_loss = float(res.report["best_loss"])
     out = {

@@ -64,10 +64,10 @@ def main(argv=None):
     rec = cal.synthetic_recording(
         sim, PARAMS, np.asarray(TRUTH), rate_hz=30.0, noise_sigma=0.002, seed=1
     )
-    targets = ctarg._as_targets([cal.prepare_target(sim, rec)])
-    data = cprog._target_data(targets, dt)
-    _, jac, loss_only = cprog._compiled(
-        targets, pset, "yaw", ctarg._COMPS["xyz"], "forward", a.jacobian
+    targets = ctarg.as_targets([cal.prepare_target(sim, rec)])
+    data = cprog.target_data(targets, dt)
+    _, jac, loss_only = cprog.compiled_programs(
+        targets, pset, "yaw", ctarg.COMPONENTS["xyz"], "forward", a.jacobian
     )
     h = jnp.asarray(cal.SECANT_STEP, dt)
     rng = np.random.default_rng(0)

@@ -105,7 +105,7 @@ def scm_case(batch: int, steps: int):
     from cobrax.batch import batched_rollout
 
     s = bench.simulation_for("scm", steps * 1e-3)
-    params, axes = bench._variants(s, "scm", batch)
+    params, axes = bench.variants(s, "scm", batch)
     fn = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
     return fn, (params,)
 

@@ -45,7 +45,7 @@ def main(argv=None):
         sx, sy = (float(v) for v in size.split("x"))
         sets = [f"terrain.scm.size=[{sx}, {sy}]", "terrain.scm.center=[0.85, 0.6]"]
         s = bench.simulation_for("scm", a.steps * 1e-3, sets=sets)
-        params, axes = bench._variants(s, "scm", a.batch)
+        params, axes = bench.variants(s, "scm", a.batch)
         fn = jax.jit(lambda p, s=s, axes=axes: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
         compiled = fn.lower(params).compile()
         m = s.model.ground

@@ -27,8 +27,8 @@ pset = resolve(PARAMS, sim.params.ground)
 rec = cal.synthetic_recording(
     sim, PARAMS, np.array([65000.0, 0.7, 40.0, 31.0, 0.03]), rate_hz=30.0, noise_sigma=0.002, seed=1
 )
-targets = ctarg._as_targets([cal.prepare_target(sim, rec)])
-data = cprog._target_data(targets, jnp.float32)
+targets = ctarg.as_targets([cal.prepare_target(sim, rec)])
+data = cprog.target_data(targets, jnp.float32)
 u = jnp.asarray(pset.to_raw(np.array([[50000.0, 0.6, 25.0, 28.0, 0.04]] * 2)), jnp.float32)
 orig = cprog.tie_to
 n = {"c": 0}
@@ -43,10 +43,12 @@ def counted(*a, **k):
 batching._batch_jaxpr_axes = counted
 for _rep in range(2):
     for name in ("tie", "plain"):
-        cprog._CACHE.clear()
+        cprog.clear_cache()
         n["c"] = 0
         cprog.tie_to = orig if name == "tie" else (lambda t, s: t)
-        _, jac, loss_only = cprog._compiled(targets, pset, "yaw", ctarg._COMPS["xyz"], "forward")
+        _, jac, loss_only = cprog.compiled_programs(
+            targets, pset, "yaw", ctarg.COMPONENTS["xyz"], "forward"
+        )
         t0 = time.perf_counter()
         jac.trace(u, data, jnp.asarray(cal.SECANT_STEP, jnp.float32))
         tj = time.perf_counter() - t0

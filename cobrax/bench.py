@@ -105,7 +105,7 @@ def simulation_for(
     return s
 
 
-def _variants(s, terrain: str, batch: int):
+def variants(s, terrain: str, batch: int):
     path, lo, hi = VARIED[terrain]
     return make_batch(s.params, {path: np.linspace(lo, hi, batch)})
 
@@ -115,7 +115,7 @@ def throughput(terrain, batch, steps, repeats=3, config=DEFAULT_CONFIG, sets=())
     if terrain == "native":
         return native_throughput(batch, steps, repeats, config)
     s = simulation_for(terrain, steps * 1e-3, config, sets=sets)
-    params, axes = _variants(s, terrain, batch)
+    params, axes = variants(s, terrain, batch)
     fn = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
     first, dt = time_call(fn, (params,), repeats)
     n = batch * s.model.n_steps
@@ -215,7 +215,7 @@ def _memory(compiled, batch: int) -> dict:
 
 
 def _grad_programs(s, terrain: str, batch: int, checkpoint):
-    params, axes = _variants(s, terrain, batch)
+    params, axes = variants(s, terrain, batch)
     loss = _loss_fn(s, checkpoint)
     theta = {k: get_leaf(params, k) for k in GRAD_PARAMS[terrain]}
     ax = ({k: get_leaf(axes, k) for k in theta}, axes)

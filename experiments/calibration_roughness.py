@@ -66,11 +66,11 @@ def main(argv=None):
     truth = np.asarray(TRUTH, np.float64)
     rec = cal.synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=0.002, seed=1)
     target = cal.prepare_target(sim, rec)
-    data = cprog._target_data([target], dtype)
-    statics = (pset, "yaw", ctarg._COMPS["xyz"], None)
+    data = cprog.target_data([target], dtype)
+    statics = (pset, "yaw", ctarg.COMPONENTS["xyz"], None)
 
     def residual(u):
-        return cprog._residual(u, data, statics)
+        return cprog.residual_vector(u, data, statics)
 
     u0 = pset.to_raw(np.array([[fit[n] for n in pset.names]]))[0]
     u1 = pset.to_raw(truth[None])[0]
@@ -80,7 +80,7 @@ def main(argv=None):
     r0, jd = jax.jit(lambda u, t: jax.jvp(residual, (u,), (t,)))(u0, d)
     r0, jd = np.asarray(r0, np.float64), np.asarray(jd, np.float64)
     n = r0.size
-    dof = cal.residual_dof(n, len(pset.names), ctarg._N_ALIGN["yaw"])
+    dof = cal.residual_dof(n, len(pset.names), ctarg.N_ALIGN["yaw"])
     L0 = float(r0 @ r0 / n)
     out = dict(
         fit=fit, truth=dict(zip(pset.names, truth.tolist())), duration_s=a.duration,

@@ -467,11 +467,11 @@ def test_onesided_fit_reports_the_central_covariance(problem):
     assert res.report["settings"]["timing"]["central_jacobian_s"] > 0
     pset = resolve(NAMES, sim.params.ground)
     u = jnp.asarray(pset.to_raw(res.theta_starts))
-    data = cprog._target_data([target], jnp.float64)
-    args = ((target,), pset, "yaw", ctarg._COMPS["xyz"], "forward")
+    data = cprog.target_data([target], jnp.float64)
+    args = ((target,), pset, "yaw", ctarg.COMPONENTS["xyz"], "forward")
     b = res.best_start
     dl = np.asarray(pset.dlogtheta_du(u[b]))
-    jac = cprog._compiled(*args, "onesided")[1]  # the fit's own program: no new compile
+    jac = cprog.compiled_programs(*args, "onesided")[1]  # the fit's own program: no new compile
     Js = {}
     for sign in (1.0, -1.0):
         r, J, _ = jac(u, data, jnp.asarray(sign * h, jnp.float64))
@@ -528,9 +528,9 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     assert np.all((tg.frac >= 0) & (tg.frac <= 1)) and tg.index.max() <= t_log.size - 2
     # the residual at the truth (no offset): rounding only
     tg = prepare_target(sim, rec, quality=False)
-    statics = (pset, "yaw", ctarg._COMPS["xyz"], None)
-    data = cprog._target_data([tg], jnp.float64)
-    r = np.asarray(cprog._residual(jnp.asarray(pset.to_raw(TRUTH)), data, statics))
+    statics = (pset, "yaw", ctarg.COMPONENTS["xyz"], None)
+    data = cprog.target_data([tg], jnp.float64)
+    r = np.asarray(cprog.residual_vector(jnp.asarray(pset.to_raw(TRUTH)), data, statics))
     assert r.shape == (3 * tg.index.size,) and np.max(np.abs(r)) < 1e-9, np.max(np.abs(r))
     # too few recorded samples inside the window: a clear error naming the count
     with pytest.raises(RecordingError, match="only 2 recorded samples"):
@@ -545,7 +545,7 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     final losses equal a fresh evaluation at the reported estimates."""
     sim, recording = problem
     calls = []
-    orig = cprog._compiled
+    orig = cprog.compiled_programs
 
     def counted(*a):
         lg, jac, lo = orig(*a)
@@ -556,16 +556,16 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
 
         return lg, jac_counted, lo
 
-    monkeypatch.setattr(cfit, "_compiled", counted)
+    monkeypatch.setattr(cfit, "compiled_programs", counted)
     rec = recording(0.002, 5)
     res = _fit(sim, rec, steps=7, stop="all", tol=0.0, plot=False)
     n = res.report["iterations"]
     assert n == 7 and len(calls) == n + 1, (len(calls), n)
     target = prepare_target(sim, rec)
     pset = resolve(NAMES, sim.params.ground)
-    _, _, loss_only = orig((target,), pset, "yaw", ctarg._COMPS["xyz"], "forward")
+    _, _, loss_only = orig((target,), pset, "yaw", ctarg.COMPONENTS["xyz"], "forward")
     u = jnp.asarray(pset.to_raw(res.theta_starts))
-    fresh = np.asarray(loss_only(u, cprog._target_data([target], jnp.float64)))
+    fresh = np.asarray(loss_only(u, cprog.target_data([target], jnp.float64)))
     np.testing.assert_allclose(res.final_losses, fresh, rtol=1e-9)
 
 

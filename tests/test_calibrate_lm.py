@@ -10,10 +10,10 @@ import pytest
 from cobrax.calibrate.lm import (
     LM_REASONS,
     TrainState,
-    _lm_init,
-    _lm_step,
-    _lm_update,
-    _run_should_stop,
+    lm_init,
+    lm_step,
+    lm_update,
+    run_should_stop,
 )
 
 
@@ -26,19 +26,17 @@ def _x64():
 
 
 def _run_rule(res_jac, u0, steps, tol=1e-8, rule="all", basin_ratio=2.0):
-    """Drive _lm_update as calibrate does: evaluate at state.u, update, stop when the run-level
-    rule says so (_run_should_stop). Returns (state, iterations run, stop reason or None)."""
+    """Drive lm_update as calibrate does: evaluate at state.u, update, stop when the run-level
+    rule says so (run_should_stop). Returns (state, iterations run, stop reason or None)."""
     u = jnp.asarray(u0, jnp.float64)
-    state = TrainState(
-        u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((steps, len(u)), jnp.nan)
-    )
+    state = TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((steps, len(u)), jnp.nan))
     for it in range(steps + 1):
         lm = state.opt_state
-        why = _run_should_stop(lm.conv, lm.L, rule, basin_ratio)
+        why = run_should_stop(lm.conv, lm.L, rule, basin_ratio)
         if why is not None or it == steps:
             return state, it, why
         r, J = jax.vmap(res_jac)(state.u)
-        state = _lm_update(state, r, J, tol)
+        state = lm_update(state, r, J, tol)
 
 
 def _run(res_jac, u0, steps, tol=1e-8):
@@ -105,7 +103,7 @@ def test_trust_region_bound_keeps_identified_step():
     would shrink it with the flat one)."""
     J = jnp.asarray([[1.0, 0.0], [0.0, 1e-8]])
     r = jnp.asarray([-0.3, -1.0])
-    du = np.asarray(_lm_step(J.T @ J, J.T @ r, jnp.asarray(1e-3)))
+    du = np.asarray(lm_step(J.T @ J, J.T @ r, jnp.asarray(1e-3)))
     assert np.max(np.abs(du)) <= 0.5 + 1e-12
     assert np.abs(du[1]) == pytest.approx(0.5)
     assert du[0] == pytest.approx(0.3 / (1 + 1e-3), rel=1e-4)
@@ -114,7 +112,7 @@ def test_trust_region_bound_keeps_identified_step():
     # (unboxed step ≈ (0.1, 1.0); clipped: (0.1, 0.5); boxed optimum: (0.35, 0.5))
     A = jnp.asarray([[1.0, 0.5], [0.5, 1.0]])
     b = jnp.asarray([-0.6, -1.05])
-    du = np.asarray(_lm_step(A, b, jnp.asarray(0.0)))
+    du = np.asarray(lm_step(A, b, jnp.asarray(0.0)))
     assert du[1] == pytest.approx(0.5)
     assert du[0] == pytest.approx((0.6 - 0.5 * 0.5) / (1 + 1e-6), rel=1e-6)
     # a correlated pair (a sloppy combination): the step stays a descent direction of the
@@ -122,11 +120,11 @@ def test_trust_region_bound_keeps_identified_step():
     J = jnp.asarray([[1.0, 1.0], [1.0, 1.0 + 1e-6], [0.5, 0.5]])
     r = jnp.asarray([-0.2, 0.1, -0.3])
     A, b = J.T @ J, J.T @ r
-    du = _lm_step(A, b, jnp.asarray(1e-3))
+    du = lm_step(A, b, jnp.asarray(1e-3))
     assert float(jnp.max(jnp.abs(du))) <= 0.5 + 1e-12
     assert float(2 * b @ du + du @ A @ du) < 0  # predicted reduction > 0
     # inside the bound: the plain damped Gauss–Newton step
-    du = _lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
+    du = lm_step(jnp.eye(2), jnp.asarray([-0.1, 0.2]), jnp.asarray(1e-3))
     np.testing.assert_allclose(np.asarray(du), np.array([0.1, -0.2]) / (1 + 1e-3), rtol=1e-5)
 
 
@@ -139,12 +137,12 @@ def test_float32_linear_problem_stops_at_default_tol():
     )
     u = jnp.zeros((2, 3), jnp.float32).at[1].set(0.4)
     state = TrainState(
-        u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((20, 2), jnp.nan, jnp.float32)
+        u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((20, 2), jnp.nan, jnp.float32)
     )
     for _ in range(20):
         if np.all(np.asarray(state.opt_state.conv)):
             break
-        state = _lm_update(state, *jax.vmap(lambda v: (M @ v - y, M))(state.u), 1e-4)
+        state = lm_update(state, *jax.vmap(lambda v: (M @ v - y, M))(state.u), 1e-4)
     lm = state.opt_state
     assert lm.u.dtype == jnp.float32 and np.all(np.asarray(lm.conv) == 1), lm
     assert int(state.step) <= 8
@@ -156,12 +154,12 @@ def test_rejection_returns_halves_the_box_and_raises_damping():
     """A worse trial is rejected: the start goes back to its accepted point, the next step is
     bounded by half the box (a step pinned at the box would not shrink with λ alone), λ·ν."""
     u = jnp.zeros((1, 1))
-    state = TrainState(u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+    state = TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
     J = jnp.asarray([[[-1.0]]])
-    state = _lm_update(state, jnp.asarray([[1.0]]), J, 1e-4)  # accepted; GN step 1 → box 0.5
+    state = lm_update(state, jnp.asarray([[1.0]]), J, 1e-4)  # accepted; GN step 1 → box 0.5
     assert float(state.u[0, 0]) == pytest.approx(0.5)
     lam0 = float(state.opt_state.lam[0])
-    state = _lm_update(state, jnp.asarray([[2.0]]), J, 1e-4)  # worse: rejected
+    state = lm_update(state, jnp.asarray([[2.0]]), J, 1e-4)  # worse: rejected
     lm = state.opt_state
     assert float(lm.u[0, 0]) == 0.0 and float(lm.L[0]) == 1.0
     assert float(lm.radius[0]) == pytest.approx(0.25) and float(state.u[0, 0]) == pytest.approx(
@@ -193,11 +191,11 @@ def test_poorly_predicted_acceptance_shrinks_the_box():
 
     def after(L_new):
         u = jnp.zeros((1, 1))
-        st = TrainState(u, _lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
-        st = _lm_update(st, jnp.asarray([[1.0]]), J, 1e-4)  # first: L = 1, box 0.5
+        st = TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+        st = lm_update(st, jnp.asarray([[1.0]]), J, 1e-4)  # first: L = 1, box 0.5
         st = st._replace(opt_state=st.opt_state._replace(radius=jnp.asarray([0.25])))
         pred = float(st.opt_state.pred[0])
-        st = _lm_update(st, jnp.asarray([[np.sqrt(L_new)]]), J, 1e-4)
+        st = lm_update(st, jnp.asarray([[np.sqrt(L_new)]]), J, 1e-4)
         return (1.0 - L_new) / pred, float(st.opt_state.radius[0])
 
     rho, r = after(1.0 - 0.9 * 0.75)  # pred = 0.75 for the 0.5 step from L = 1
@@ -216,7 +214,7 @@ def test_run_should_stop_rules():
     the lowest-loss start has converged and no moving start lies in [1.1, basin_ratio) times the
     best (within 10 % it confirms the best, beyond basin_ratio it is in a worse basin); NaN/inf
     losses count as the worst; 'converged' wins when both hold."""
-    f = _run_should_stop
+    f = run_should_stop
     c = np.array([1, 0, 0], np.int32)
     far = np.array([1.0, 2.0, 50.0])  # the moving starts at exactly 2x and 50x the best
     assert f(c, far, "all") is None
@@ -332,10 +330,10 @@ def test_multistart_interval_widens_by_equally_good_starts():
 
 
 def test_settled_rule_counts_chi2_units_of_the_best_loss():
-    """_settled: the running minimum over all starts' evaluated losses must fall by >= 1 unit of
+    """is_settled: the running minimum over all starts' evaluated losses must fall by >= 1 unit of
     chi2 (dof dL / L_b) within the last 3 iterations to go on; NaN rows (not yet evaluated) and
     diverged starts do not count."""
-    from cobrax.calibrate.lm import _settled
+    from cobrax.calibrate.lm import is_settled
 
     dof = 1000
     lb = 1e-6
@@ -343,16 +341,16 @@ def test_settled_rule_counts_chi2_units_of_the_best_loss():
     h = np.full((8, 2), np.nan)
     h[:, 1] = np.inf  # a diverged start
     h[:5, 0] = [lb + 50 * u, lb + 10 * u, lb + 1.5 * u, lb + 0.9 * u, lb]
-    assert _settled(h, 3, dof) is None  # too few iterations
-    assert _settled(h, 4, dof) is None  # 50 -> 0.9 units within the last 3
-    assert _settled(h, 5, dof) is None  # 10 -> 0: 10 units
+    assert is_settled(h, 3, dof) is None  # too few iterations
+    assert is_settled(h, 4, dof) is None  # 50 -> 0.9 units within the last 3
+    assert is_settled(h, 5, dof) is None  # 10 -> 0: 10 units
     h[5, 0] = lb + 3 * u  # a rejected trial: the minimum stays
-    assert _settled(h, 6, dof) is None  # 1.5 units since iteration 2
+    assert is_settled(h, 6, dof) is None  # 1.5 units since iteration 2
     h[6, 0] = lb - 0.2 * u
-    assert _settled(h, 7, dof) is None  # from row 3 (0.9) to -0.2: 1.1 units
+    assert is_settled(h, 7, dof) is None  # from row 3 (0.9) to -0.2: 1.1 units
     h[6, 0] = lb - 0.05 * u
-    assert _settled(h, 7, dof) == "settled"  # 0.9 -> -0.05: 0.95 units
-    assert _settled(h, 7, dof, chi2=0.5) is None
+    assert is_settled(h, 7, dof) == "settled"  # 0.9 -> -0.05: 0.95 units
+    assert is_settled(h, 7, dof, chi2=0.5) is None
     # the model still promises >= 1 unit (a run of rejected trials, not a plateau): go on
-    assert _settled(h, 7, dof, pred_best=1.5 * u) is None
-    assert _settled(h, 7, dof, pred_best=0.5 * u) == "settled"
+    assert is_settled(h, 7, dof, pred_best=1.5 * u) is None
+    assert is_settled(h, 7, dof, pred_best=0.5 * u) == "settled"

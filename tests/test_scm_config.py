@@ -108,14 +108,14 @@ def test_nonpassive_soil_warns_at_build_and_in_sweeps():
     np.testing.assert_allclose(s, [0.02**2.5, 0.8**2.5, 0.8**2.5], rtol=1e-6)
     s = _nonpassive(sim, {}, 2)
     np.testing.assert_allclose(s, [0.02**2.5] * 2, rtol=1e-6)
-    # The calibration report's soil_check at an estimate (cobrax.calibrate._nonpassive_at).
+    # The calibration report's soil_check at an estimate (cobrax.calibrate.nonpassive_at).
     from types import SimpleNamespace
 
-    from cobrax.calibrate.report import _nonpassive_at
+    from cobrax.calibrate.report import nonpassive_at
     from cobrax.reparam import resolve
 
     pset = resolve("kphi,n", sim.params.ground)
     tgt = [SimpleNamespace(simulation=sim)]
-    assert _nonpassive_at(tgt, pset, np.array([5e4, 0.6])) is None
-    assert "0.572 m" in _nonpassive_at(tgt, pset, np.array([2e6, 0.6]))
-    assert _nonpassive_at(tgt, pset, np.array([2e6, 1.1])) is None
+    assert nonpassive_at(tgt, pset, np.array([5e4, 0.6])) is None
+    assert "0.572 m" in nonpassive_at(tgt, pset, np.array([2e6, 0.6]))
+    assert nonpassive_at(tgt, pset, np.array([2e6, 1.1])) is None

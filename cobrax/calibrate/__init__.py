@@ -14,17 +14,17 @@ L(θ) = Σ_i ‖r_i‖² / N, N = Σ_i M_i·|comps|.
 
 Optimisation. θ = g(u) by a bounded reparameterisation (log for moduli, sigmoid for n, φ, μ);
 Levenberg–Marquardt (``optimizer="lm"``, default) or optax (adam, ...) runs on u for S starts at
-once (``jax.vmap`` over the starts axis). LM (:func:`_lm_update`) accepts a point by the gain
+once (``jax.vmap`` over the starts axis). LM (:func:`lm_update`) accepts a point by the gain
 ratio ρ = actual / predicted loss reduction and updates its damping by Nielsen's rule, bounds
-each step by a box trust region (|Δu_j| ≤ 0.5, active-set solution, :func:`_lm_step`),
+each step by a box trust region (|Δu_j| ≤ 0.5, active-set solution, :func:`lm_step`),
 stops a start once it meets ``tol`` (relative loss change, scaled gradient or step); the run ends
 when every optimised start has converged (``stop="all"``), or with ``stop="best"`` as soon as the
 lowest-loss start has converged and every start still moving is either at least ``basin_ratio``
-times worse or within 10 % and Δχ² ≤ 4 of its loss (:func:`_run_should_stop`), or after
+times worse or within 10 % and Δχ² ≤ 4 of its loss (:func:`run_should_stop`), or after
 ``steps`` iterations (``stop_reason`` and ``iterations`` in the report); ``stop="settled"`` adds
 a noise-level test: stop once the lowest loss has fallen by less than one unit of χ²
 (N ΔL / σ²) over the last 3 iterations and the best start's next step predicts less than that
-too (:func:`_settled`).
+too (:func:`is_settled`).
 All starts run in one vmapped program, so an iteration costs the same however many are still
 moving: the ``"best"`` rule stops paying for starts in worse basins.
 The loop is pure: ``state = TrainState(u, opt_state, step)``, one jitted evaluation of all starts
@@ -86,7 +86,7 @@ deterministic function of the state, the answer equals that of an uninterrupted 
 
 Extra loss terms (sinkage against a measured depth, encoder joint angles against the simulated
 q) are not implemented: :func:`calibrate` takes only head-trajectory targets. The hook is
-``Target``: a term would add its residual block beside the head residual in ``_residual``.
+``Target``: a term would add its residual block beside the head residual in ``residual_vector``.
 """
 
 from cobrax.calibrate.fit import calibrate

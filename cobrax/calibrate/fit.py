@@ -17,47 +17,47 @@ from cobrax import io
 from cobrax.calibrate.lm import (
     STOP_RULES,
     TrainState,
-    _lm_init,
-    _lm_update,
-    _make_update,
-    _optimizer,
-    _run_should_stop,
-    _settled,
+    is_settled,
+    lm_init,
+    lm_update,
+    make_optimizer,
+    make_update,
+    run_should_stop,
 )
 from cobrax.calibrate.programs import (
-    _AHEAD,
+    COMPILE_AHEAD,
     JACOBIANS,
     SECANT_STEP,
-    _compiled,
-    _compiled_for,
-    _target_data,
+    compiled_for,
+    compiled_programs,
+    target_data,
 )
 from cobrax.calibrate.report import (
     PRUNING_NOTE,
     SCREENING_NOTE,
     CalibrationResult,
-    _check_estimate,
-    _fitted,
-    _plot,
-    _report,
-    _stop_report,
-    _timing,
+    build_report,
+    check_estimate,
+    fitted_positions,
+    plot_fit,
+    stop_report,
+    timing_report,
 )
 from cobrax.calibrate.state import (
-    _check_resume,
-    _choose_pruning,
-    _dropped_history,
-    _latest_step,
-    _manager,
-    _restored_pruning,
-    _run_config,
-    _run_config_path,
-    _screen,
-    _take_rows,
-    _take_starts,
-    _to_host,
+    check_resume,
+    checkpoint_manager,
+    choose_pruning,
+    dropped_history,
+    latest_step,
+    make_run_config,
+    restored_pruning,
+    run_config_path,
+    screen_starts,
+    take_rows,
+    take_starts,
+    to_host,
 )
-from cobrax.calibrate.targets import _COMPS, _N_ALIGN, _as_targets
+from cobrax.calibrate.targets import COMPONENTS, N_ALIGN, as_targets
 from cobrax.calibrate.uncertainty import convergence, estimate, residual_dof
 from cobrax.reparam import resolve
 
@@ -115,12 +115,12 @@ def calibrate(
             per-start arrays then refer to the pruned starts, and ``report["pruning"]`` lists
             every optimised start's losses up to the pruning.
         steps: most optimiser iterations.  lr: step (optax optimizers).
-        tol: Levenberg–Marquardt convergence tolerance (:func:`_lm_update`: relative loss
+        tol: Levenberg–Marquardt convergence tolerance (:func:`lm_update`: relative loss
             change of an accepted step, |cos| of the residual with each Jacobian column, largest
             raw step). A start that meets it stops moving; the run stops early by ``stop``,
             else after ``steps`` (``report["stop_reason"] == "max_steps"``). 0 disables the
             test. The optax optimizers ignore it.
-        stop: the run-level stop rule (LM only; :func:`_run_should_stop`). ``"all"``: stop when
+        stop: the run-level stop rule (LM only; :func:`run_should_stop`). ``"all"``: stop when
             every optimised start has converged (``stop_reason == "converged"``). ``"best"``:
             also stop as soon as the start with the lowest accepted loss (NaN/inf worst) has
             converged and every start still moving has a loss ≥ ``basin_ratio`` × the best's
@@ -134,7 +134,7 @@ def calibrate(
             optimizers have no per-start convergence: ``"best"`` is a ValueError there.
             ``"settled"``: ``"best"``'s rules, and also stop when the lowest loss has fallen by
             less than one unit of χ² (N ΔL / σ²) over the last 3 iterations and the best start's
-            next step predicts less than that too (:func:`_settled`;
+            next step predicts less than that too (:func:`is_settled`;
             ``"settled"``): the fit is converged at the noise level, its remaining moves inside
             the reported intervals. Starts then end at their accepted points.
         basin_ratio: the factor of ``stop="best"`` (a finite number > 1; on the mean-square
@@ -143,7 +143,7 @@ def calibrate(
             ``include_nominal``).  init: (S, P) explicit physical initial guesses instead.
         init_ranges, init_spread: see :meth:`cobrax.reparam.ParamSet.sample`.
         optimizer: optax ``adam`` | ``adamw`` | ``sgd`` | ``lion``, or ``lm`` (Levenberg–Marquardt
-            on the residual Jacobian, :func:`_lm_update`; ``lr`` unused; converges in far fewer
+            on the residual Jacobian, :func:`lm_update`; ``lr`` unused; converges in far fewer
             iterations for small P).  align_mode: ``yaw`` | ``se3``.
         components: ``xyz`` or ``xy`` (head coordinates in the residual).
         grad: ``forward`` | ``reverse`` (module docstring).
@@ -181,7 +181,7 @@ def calibrate(
         grad=grad, jacobian=jacobian, secant_step=secant_step,
         max_steps_this_run=max_steps_this_run,
     )  # fmt: skip
-    targets = _as_targets(targets)
+    targets = as_targets(targets)
     model, pset = _parameters(targets, param_names)
     if jacobian == "auto":
         jacobian = "secant" if model == "scm" else "tangent"
@@ -201,20 +201,20 @@ def calibrate(
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
         theta0=theta0.tolist(),
     )  # fmt: skip
-    run_cfg = _run_config(targets, pset, settings)
-    restored = out_dir is not None and _check_resume(out_dir, resume, run_cfg)
+    run_cfg = make_run_config(targets, pset, settings)
+    restored = out_dir is not None and check_resume(out_dir, resume, run_cfg)
     # the saved choice of the pruned starts: restored here if the last checkpoint came after it
     # (the run then needs no program for the unpruned starts), else made at the pruning
-    pruning = _restored_pruning(out_dir, prune_to, _latest_step(out_dir)) if restored else None
+    pruning = restored_pruning(out_dir, prune_to, latest_step(out_dir)) if restored else None
 
     # ---- programs, screening, the initial (or restored) state
     dtype = targets[0].simulation.model.link_mass.dtype  # the simulation's float type
-    data = _target_data(targets, dtype)
-    loss_grad, jac, loss_only = _compiled(
-        targets, pset, align_mode, _COMPS[components], grad, jacobian
+    data = target_data(targets, dtype)
+    loss_grad, jac, loss_only = compiled_programs(
+        targets, pset, align_mode, COMPONENTS[components], grad, jacobian
     )
     h = jnp.asarray(secant_step, dtype)
-    update = _make_update(opt) if opt is not None else None
+    update = make_update(opt) if opt is not None else None
     screening = None
     jac_run = jac
     t_screen = t_wait = None
@@ -222,13 +222,13 @@ def calibrate(
     if keep < starts:
         ahead = None
         if update is None and pruning is None:  # the LM's program compiles while screening
-            ahead = _AHEAD.submit(_compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+            ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
         if progress:
             from cobrax.console import say
 
             say(f"compiling the loss and screening {starts} starts for the {keep} best...")
         t0 = time.perf_counter()
-        screening = _screen(loss_only, u0, data, dtype, keep, out_dir, restored)
+        screening = screen_starts(loss_only, u0, data, dtype, keep, out_dir, restored)
         t_screen = time.perf_counter() - t0
         if ahead is not None:
             jac_run = ahead.result()
@@ -239,7 +239,7 @@ def calibrate(
     u = jnp.asarray(u0, dtype)
     state = TrainState(
         u,
-        jax.vmap(opt.init)(u) if opt is not None else _lm_init(u),
+        jax.vmap(opt.init)(u) if opt is not None else lm_init(u),
         jnp.asarray(0, jnp.int32),
         jnp.full((steps, keep), jnp.nan, dtype),
     )
@@ -247,14 +247,14 @@ def calibrate(
     if out_dir is not None:
         import orbax.checkpoint as ocp
 
-        mngr = _manager(out_dir)
-        io.write_json(_run_config_path(out_dir), run_cfg)
+        mngr = checkpoint_manager(out_dir)
+        io.write_json(run_config_path(out_dir), run_cfg)
         if restored:
             if pruning is not None:  # checkpointed after the pruning: the pruned shapes
-                state = _take_starts(state, pruning["kept"])
+                state = take_starts(state, pruning["kept"])
                 theta0 = theta0[np.asarray(pruning["kept"])]
                 jac_run = jac
-            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_host(state))
+            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, to_host(state))
             state = mngr.restore(mngr.latest_step(), args=ocp.args.StandardRestore(abstract))
             state = TrainState(*jax.tree.map(jnp.asarray, tuple(state)))
 
@@ -274,27 +274,27 @@ def calibrate(
     # the final report then needs no second evaluation of points it has already seen
     acc, known = None, np.zeros(state.u.shape[0], bool)
 
-    n_resid = sum(t.index.size for t in targets) * len(_COMPS[components])
-    dof = residual_dof(n_resid, len(pset.names), _N_ALIGN[align_mode] * len(targets))
+    n_resid = sum(t.index.size for t in targets) * len(COMPONENTS[components])
+    dof = residual_dof(n_resid, len(pset.names), N_ALIGN[align_mode] * len(targets))
 
     def run_stop(st):  # the stop rule's reason, or None to go on (optax: never early)
         if update is not None:
             return None
         rule = "best" if stop == "settled" else stop
-        why = _run_should_stop(st.opt_state.conv, st.opt_state.L, rule, basin_ratio, dof=dof)
+        why = run_should_stop(st.opt_state.conv, st.opt_state.L, rule, basin_ratio, dof=dof)
         if why is None and stop == "settled":
             L = np.asarray(st.opt_state.L, np.float64)
             b = int(np.argmin(np.where(np.isfinite(L), L, np.inf)))
             hist = np.asarray(st.history, np.float64)
             if pruning is not None:  # the pruned starts' losses count for the running best
-                hist = np.concatenate([hist, _dropped_history(pruning, hist.shape[0])], 1)
-            why = _settled(hist, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
+                hist = np.concatenate([hist, dropped_history(pruning, hist.shape[0])], 1)
+            why = is_settled(hist, int(st.step), dof, np.asarray(st.opt_state.pred)[b])
         return why
 
     # n_full: the iterations run at the unpruned size (0: resumed after the pruning)
     ahead_prune, t_prune_wait, n_full = None, None, (None if pruning is None else 0)
     if prune_to is not None and pruning is None:  # compile the pruned starts' Jacobian now
-        ahead_prune = _AHEAD.submit(_compiled_for, jac, (prune_to, u0.shape[1]), dtype, data)
+        ahead_prune = COMPILE_AHEAD.submit(compiled_for, jac, (prune_to, u0.shape[1]), dtype, data)
 
     it = done0
     stop_reason = run_stop(state)
@@ -304,10 +304,10 @@ def calibrate(
         if update is None:
             u_eval = state.u
             r, J, fl = jac_run(u_eval, data, h)
-            state = _lm_update(state, r, J, tol)
+            state = lm_update(state, r, J, tol)
             last = (u_eval, r, J, fl)
             took = np.all(np.asarray(state.opt_state.u) == np.asarray(u_eval), axis=1)
-            acc = last[1:] if acc is None else _take_rows(took, last[1:], acc)
+            acc = last[1:] if acc is None else take_rows(took, last[1:], acc)
             known |= took
         else:
             loss, g = loss_grad(state.u, data, h)
@@ -324,13 +324,13 @@ def calibrate(
             t0 = time.perf_counter()
             jac_run = ahead_prune.result()
             t_prune_wait, n_full = time.perf_counter() - t0, len(t_iter)
-            pruning = _choose_pruning(state, prune_to, out_dir)
+            pruning = choose_pruning(state, prune_to, out_dir)
             sel = np.asarray(pruning["kept"])
-            state, theta0, known = _take_starts(state, sel), theta0[sel], known[sel]
+            state, theta0, known = take_starts(state, sel), theta0[sel], known[sel]
             acc = tuple(a[sel] for a in acc)
             last = tuple(a[sel] for a in last)
         if mngr is not None and (it % checkpoint_every == 0 or it == end or stop_now):
-            mngr.save(it, args=ocp.args.StandardSave(_to_host(state)))
+            mngr.save(it, args=ocp.args.StandardSave(to_host(state)))
     if bar is not None:
         bar.close()
     if mngr is not None:
@@ -353,20 +353,20 @@ def calibrate(
         Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
         t_central = time.perf_counter() - t0
     est = estimate(
-        pset, u_fin, r_all, Ju_all, _N_ALIGN[align_mode] * len(targets), rel_threshold,
+        pset, u_fin, r_all, Ju_all, N_ALIGN[align_mode] * len(targets), rel_threshold,
         max_sigma_log,
     )  # fmt: skip
     history = np.asarray(state.history, np.float64)[:n_done]
     wall = time.perf_counter() - t_wall
     settings = dict(
-        settings, timing=_timing(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central)
+        settings, timing=timing_report(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central)
     )
-    report = _report(
+    report = build_report(
         pset, est.theta, est.sigma, est.sigma_log, est.interval, est.analysis, theta0,
         est.theta_starts, est.final, est.best, history, targets, settings,
         wall, float(est.final[est.best]),
     )  # fmt: skip
-    _check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
+    check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
     if screening is not None:
         report["screening"] = dict(screening, note=SCREENING_NOTE)
     if pruning is not None:
@@ -380,18 +380,18 @@ def calibrate(
     )
     report["iterations"] = n_done
     report["stop_reason"] = stop_reason or "max_steps"
-    report["stop"] = _stop_report(report["stop_reason"], n_done, steps, tol, stop, basin_ratio, lm)
+    report["stop"] = stop_report(report["stop_reason"], n_done, steps, tol, stop, basin_ratio, lm)
     if not conv["confirmed"]:
         warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
     res = CalibrationResult(
         pset.names, est.theta, est.sigma, est.sigma_log, est.interval,
         est.analysis["identifiable"], est.theta_starts, est.final, est.best, history, theta0,
-        est.analysis, r_all[est.best], _fitted(r_all[est.best], targets, components),
+        est.analysis, r_all[est.best], fitted_positions(r_all[est.best], targets, components),
         wall, report,
     )  # fmt: skip
     if out_dir is not None:
         if plot:
-            _plot(os.path.join(out_dir, "fit.png"), res, targets)
+            plot_fit(os.path.join(out_dir, "fit.png"), res, targets)
         io.write_json(os.path.join(out_dir, "calibration.json"), report)
     return res
 
@@ -427,10 +427,10 @@ def _check_arguments(
         raise ValueError(f"lr must be > 0, got {lr}")
     if not (tol >= 0 and math.isfinite(tol)):
         raise ValueError(f"tol must be a number >= 0, got {tol}")
-    if align_mode not in _N_ALIGN:
-        raise ValueError(f"align_mode must be one of {sorted(_N_ALIGN)}, got {align_mode!r}")
-    if components not in _COMPS:
-        raise ValueError(f"components must be one of {sorted(_COMPS)}, got {components!r}")
+    if align_mode not in N_ALIGN:
+        raise ValueError(f"align_mode must be one of {sorted(N_ALIGN)}, got {align_mode!r}")
+    if components not in COMPONENTS:
+        raise ValueError(f"components must be one of {sorted(COMPONENTS)}, got {components!r}")
     if grad not in ("forward", "reverse"):
         raise ValueError(f"grad must be 'forward' or 'reverse', got {grad!r}")
     if jacobian not in JACOBIANS:
@@ -440,7 +440,7 @@ def _check_arguments(
         raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
     if max_steps_this_run is not None and max_steps_this_run < 1:
         raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
-    opt = _optimizer(optimizer, lr)
+    opt = make_optimizer(optimizer, lr)
     if opt is None and grad != "forward":
         raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
     if opt is not None and stop != "all":
@@ -517,7 +517,7 @@ def _final_evaluation(state, last, acc, known, stop_reason, is_lm, jac_run, data
         if back.any():
             u_fin = jnp.where(jnp.asarray(back)[:, None], lm.u, u_fin)
             if known[back].all():  # evaluated there already: take those rows
-                r_all, Ju_all, flags_all = _take_rows(back, acc, (r_all, Ju_all, flags_all))
+                r_all, Ju_all, flags_all = take_rows(back, acc, (r_all, Ju_all, flags_all))
             else:
                 r_all, Ju_all, flags_all = jac_run(u_fin, data, h)
     return u_fin, np.asarray(r_all, np.float64), np.asarray(Ju_all, np.float64), flags_all

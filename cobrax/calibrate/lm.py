@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cobrax.calibrate.uncertainty import _confirm_band
+from cobrax.calibrate.uncertainty import confirm_band
 
 
 class TrainState(NamedTuple):
@@ -47,7 +47,7 @@ class LMState(NamedTuple):
     radius: jax.Array
 
 
-#: per-start stopping reasons of :func:`_lm_update` (``LMState.reason``)
+#: per-start stopping reasons of :func:`lm_update` (``LMState.reason``)
 LM_REASONS = {
     0: None,
     1: "ftol: an accepted step changed the loss by <= tol (relative), actual and predicted",
@@ -66,7 +66,7 @@ _MAX_STEP = 0.5  # trust-region bound on |du_j| in raw units (a factor e^0.5 for
 _STALL_RADIUS = _MAX_STEP / 32
 
 
-def _lm_init(u):
+def lm_init(u):
     p = u.shape[-1]
     z = jnp.zeros_like(u[..., 0])
     i = jnp.zeros(u.shape[:-1], jnp.int32)
@@ -76,7 +76,7 @@ def _lm_init(u):
     )  # fmt: skip
 
 
-def _lm_step(A, b, lam, max_step=_MAX_STEP):
+def lm_step(A, b, lam, max_step=_MAX_STEP):
     """The damped Gauss–Newton step in a box trust region |du_j| ≤ ``max_step`` (raw units).
 
     Minimises the damped model q(du) = bᵀdu + ½ duᵀ H du, H = A + λ D, D = diag A
@@ -114,7 +114,7 @@ def _lm_step(A, b, lam, max_step=_MAX_STEP):
 
 
 @jax.jit
-def _lm_update(state: TrainState, r, J, tol=1e-4):
+def lm_update(state: TrainState, r, J, tol=1e-4):
     """One pure Levenberg–Marquardt iteration for all starts from the residual r (S, N) and
     Jacobian J (S, N, P) evaluated at ``state.u`` (the points proposed last iteration).
 
@@ -124,7 +124,7 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     ν ← 2; otherwise the start returns to its accepted point with λ ← λ·ν, ν ← 2ν and the box
     radius is halved. On acceptance the radius doubles (up to 0.5) for ρ > 3/4, halves for
     ρ < 1/4 and stays otherwise (Nocedal & Wright, Alg. 4.1). The next
-    step is :func:`_lm_step` (Marquardt scaling, box trust region).
+    step is :func:`lm_step` (Marquardt scaling, box trust region).
     Convergence (any of, with
     ``tol``): an accepted step whose actual and predicted relative loss reductions are both
     ≤ tol (ftol); every |cos| between the residual and a Jacobian column ≤ tol (gtol, MINPACK's
@@ -133,7 +133,7 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
     (stall: the loss is at a noise or
     non-smooth plateau the Gauss–Newton model cannot see; off with tol = 0). A converged start
     stays at its accepted point (later evaluations repeat it) and its state is frozen; the
-    caller's stop rule (:func:`_run_should_stop`) reads ``conv`` and ``L``."""
+    caller's stop rule (:func:`run_should_stop`) reads ``conv`` and ``L``."""
 
     def one(u, lm, r, J):
         n = r.shape[0]
@@ -160,7 +160,7 @@ def _lm_update(state: TrainState, r, J, tol=1e-4):
         grow = jnp.where(rho > 0.75, 2.0, jnp.where(rho < 0.25, 0.5, 1.0))
         grow = jnp.where(first, 1.0, grow)
         radius = jnp.where(ok, jnp.minimum(grow * lm.radius, _MAX_STEP), 0.5 * lm.radius)
-        du = _lm_step(A, b, lam, radius)
+        du = lm_step(A, b, lam, radius)
         pred = -(2.0 * (b @ du) + du @ (A @ du)) / n
         # convergence tests
         scale = jnp.maximum(lm.L, tiny)
@@ -196,7 +196,7 @@ SETTLE_WINDOW = 3
 SETTLE_CHI2 = 1.0
 
 
-def _run_should_stop(
+def run_should_stop(
     conv, L, rule: str = "all", basin_ratio: float = 2.0, confirm: float = 0.1,
     dof: int | None = None,
 ) -> str | None:  # fmt: skip
@@ -226,13 +226,13 @@ def _run_should_stop(
     if not math.isfinite(lb) or not bool(np.any(conv & (L == lb))):
         return None
     Lm = L[~conv]
-    confirm = _confirm_band(confirm, dof)
+    confirm = confirm_band(confirm, dof)
     if bool(np.any((Lm >= (1.0 + confirm) * lb) & (Lm < basin_ratio * lb))):
         return None
     return "best_converged"
 
 
-def _settled(history, n_done: int, dof: int, pred_best: float | None = None,
+def is_settled(history, n_done: int, dof: int, pred_best: float | None = None,
              window: int = SETTLE_WINDOW, chi2: float = SETTLE_CHI2) -> str | None:  # fmt: skip
     """The ``stop="settled"`` test: ``"settled"`` when the lowest loss evaluated so far has
     fallen by less than ``chi2`` units of χ² over the last ``window`` iterations and the
@@ -266,7 +266,7 @@ def _settled(history, n_done: int, dof: int, pred_best: float | None = None,
     return "settled" if (old - lb) * dof / lb < chi2 else None
 
 
-def _optimizer(name: str, lr: float) -> optax.GradientTransformation | None:
+def make_optimizer(name: str, lr: float) -> optax.GradientTransformation | None:
     if name in ("lm", "gauss-newton"):
         return None
     makers = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw, "lion": optax.lion}
@@ -275,7 +275,7 @@ def _optimizer(name: str, lr: float) -> optax.GradientTransformation | None:
     return makers[name](lr)
 
 
-def _make_update(opt):
+def make_update(opt):
     @jax.jit
     def update(state: TrainState, loss, grads):
         """One pure optax step for all starts: (state, loss (S,), grads (S, P)) → state."""

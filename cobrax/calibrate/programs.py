@@ -101,10 +101,10 @@ def _ground_flags(model: Model, final) -> jax.Array:
     return sum(jnp.asarray(v, jnp.int32) for v in counters(final.ground).values())
 
 
-def _residual_aux(u, data, statics):
+def residual_and_flags(u, data, statics):
     """((N,) stacked residual, (T,) ground flags) for raw parameters u (P,). ``data``:
     per-target (Model, qpos0, base SimParams, index (M,), frac (M,), rec_xyz (M, 3), sqrt
-    weight) pytree (:func:`_target_data`); ``statics``: (pset, mode, comps, checkpoint)."""
+    weight) pytree (:func:`target_data`); ``statics``: (pset, mode, comps, checkpoint)."""
     pset, mode, comps, ck = statics
     theta = pset.to_physical(u)
     blocks, flags = [], []
@@ -120,11 +120,17 @@ def _residual_aux(u, data, statics):
     return jnp.concatenate(blocks), jnp.stack(flags)
 
 
-def _residual(u, data, statics):
-    return _residual_aux(u, data, statics)[0]
+def residual_vector(u, data, statics):
+    return residual_and_flags(u, data, statics)[0]
 
 
 _CACHE: dict = {}
+
+
+def clear_cache() -> None:
+    """Forget the cached programs (the next fit traces and compiles again: for timing studies)."""
+    _CACHE.clear()
+    _AOT.clear()
 
 
 #: ``jacobian=`` choices of :func:`calibrate` (``auto``: ``secant`` on SCM ground, whose
@@ -156,13 +162,13 @@ def secant_jacobian(residual_aux, U, h, central=True):
     return r_all[:, 0], J, fl.reshape(S, K, -1)[:, 0]
 
 
-def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
+def compiled_programs(targets, pset, mode, comps, grad, jacobian="tangent"):
     """Jitted functions ``(U, data, h)`` of this fit, cached by its static settings; the models
-    travel in ``data`` (:func:`_target_data`), so ``jax.jit`` caches the compiled programs by
+    travel in ``data`` (:func:`target_data`), so ``jax.jit`` caches the compiled programs by
     their structure and repeated calls (a resumed run, tests, several recordings of the same
     shape) compile once. ``jac(U, data, h)`` gives (r, J, flags) of every start; ``h`` (a scalar
     array) is the difference step of the secant modes, unused by the tangent. ``targets`` is
-    accepted for the call's symmetry with :func:`_target_data` and not used."""
+    accepted for the call's symmetry with :func:`target_data` and not used."""
     del targets
     key = (pset, mode, comps, grad, jacobian)
     hit = _CACHE.get(key)
@@ -173,7 +179,7 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
     def res_jac(u, data):
         # one primal pass, P tangents (jvp vmapped over the basis): (r, J (N, P), flags (T,))
         def push(t):
-            return jax.jvp(lambda v: _residual_aux(v, data, fwd), (u,), (t,), has_aux=True)
+            return jax.jvp(lambda v: residual_and_flags(v, data, fwd), (u,), (t,), has_aux=True)
 
         r, J, flags = jax.vmap(push, out_axes=(None, 1, None))(jnp.eye(u.shape[0], dtype=u.dtype))
         return r, J, flags
@@ -182,7 +188,7 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
         central = jacobian == "secant"
 
         def jac_secant(U, data, h):
-            res = lambda v: _residual_aux(v, data, fwd)  # noqa: E731
+            res = lambda v: residual_and_flags(v, data, fwd)  # noqa: E731
             return secant_jacobian(res, U, h.astype(U.dtype), central)
 
         jac = jax.jit(jac_secant)
@@ -191,7 +197,7 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
         jac = jax.jit(lambda U, data, h: tangents(U, data))
 
     def loss_fwd(u, data):
-        r = _residual(u, data, fwd)
+        r = residual_vector(u, data, fwd)
         return jnp.sum(r * r) / r.shape[0]
 
     # screening: no tangents; one program for every Jacobian and gradient mode
@@ -210,7 +216,7 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
         rev = (pset, mode, comps, True)
 
         def loss1(u, data):
-            r = _residual(u, data, rev)
+            r = residual_vector(u, data, rev)
             return jnp.sum(r * r) / r.shape[0]
 
         vg = jax.jit(jax.vmap(jax.value_and_grad(loss1), in_axes=(0, None)))
@@ -224,11 +230,11 @@ def _compiled(targets, pset, mode, comps, grad, jacobian="tangent"):
 
 
 #: one background thread that compiles the Jacobian program while the screening runs
-_AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cobrax-compile")
+COMPILE_AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cobrax-compile")
 _AOT: dict = {}
 
 
-def _compiled_for(fn, u_shape, dtype, data):
+def compiled_for(fn, u_shape, dtype, data):
     """``fn`` (jitted, ``fn(u, data, h)``) compiled ahead of time for u of ``u_shape``,
     ``data``'s shapes and a scalar h of ``dtype``, cached
     (the jit's own cache does not see ahead-of-time compilations, so repeated calibrations in one
@@ -241,7 +247,7 @@ def _compiled_for(fn, u_shape, dtype, data):
     return _AOT[key]
 
 
-def _target_data(targets, dtype):
+def target_data(targets, dtype):
     return [
         (
             t.simulation.model,

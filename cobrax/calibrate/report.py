@@ -12,7 +12,7 @@ import numpy as np
 
 from cobrax import io
 from cobrax.calibrate.lm import LM_REASONS
-from cobrax.calibrate.targets import _COMPS
+from cobrax.calibrate.targets import COMPONENTS
 from cobrax.calibrate.uncertainty import DELTA_CHI2_2SIGMA
 from cobrax.soil.params import nonpassive_message
 
@@ -55,7 +55,7 @@ class CalibrationResult:
         return dict(zip(self.names, self.theta.tolist()))
 
 
-def _nonpassive_at(targets, pset, theta) -> str | None:
+def nonpassive_at(targets, pset, theta) -> str | None:
     """:func:`cobrax.soil.params.nonpassive_message` for the first SCM target with Chrono's node
     law, its soil set to the estimate θ; None if passive or not SCM."""
     for t in targets:
@@ -68,10 +68,10 @@ def _nonpassive_at(targets, pset, theta) -> str | None:
     return None
 
 
-def _fitted(r, targets, components):
+def fitted_positions(r, targets, components):
     """Aligned simulated head positions (M, 3) per target, rebuilt from the residual: the
     fitted coordinates are y + r/√w; an unfitted z is shown as recorded."""
-    comps = _COMPS[components]
+    comps = COMPONENTS[components]
     out, k = [], 0
     for t in targets:
         m = t.index.size * len(comps)
@@ -90,7 +90,7 @@ def _jsonable(x):
     )  # fmt: skip
 
 
-def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history, targets, settings, wall, loss):  # noqa: E501  # fmt: skip
+def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history, targets, settings, wall, loss):  # noqa: E501  # fmt: skip
     def fin(v):
         v = float(v)
         return v if math.isfinite(v) else None
@@ -157,7 +157,7 @@ def _report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, 
     )
 
 
-def _plot(path, res: CalibrationResult, targets):
+def plot_fit(path, res: CalibrationResult, targets):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -200,7 +200,7 @@ PRUNING_NOTE = (
 )
 
 
-def _timing(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central) -> dict:
+def timing_report(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central) -> dict:
     """The report's ``settings.timing``: ``t_iter`` the iterations' wall times, the first
     ``n_full`` of them before the pruning (None: no pruning; 0: resumed after it)."""
     return dict(
@@ -221,7 +221,7 @@ def _timing(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central) -> dict:
     )
 
 
-def _check_estimate(report: dict, targets, pset, theta, flags) -> None:
+def check_estimate(report: dict, targets, pset, theta, flags) -> None:
     """The report's ``ground_check`` (the best rollout's ground-model counters ``flags``, one per
     target) and ``soil_check`` (Chrono's node law passive at θ), each with a warning when it
     fails."""
@@ -239,7 +239,7 @@ def _check_estimate(report: dict, targets, pset, theta, flags) -> None:
             "flagged invalid in calibration.json (ground_check)",
             stacklevel=3,
         )
-    msg = _nonpassive_at(targets, pset, theta)
+    msg = nonpassive_at(targets, pset, theta)
     report["soil_check"] = dict(
         passive=msg is None,
         note="SCM with node_law chrono: whether the best estimate keeps Chrono's node law passive "
@@ -251,7 +251,7 @@ def _check_estimate(report: dict, targets, pset, theta, flags) -> None:
         warnings.warn(f"calibration: at the best estimate {msg}", stacklevel=3)
 
 
-def _stop_report(reason, n_done, steps, tol, stop, basin_ratio, lm) -> dict:
+def stop_report(reason, n_done, steps, tol, stop, basin_ratio, lm) -> dict:
     """The report's ``stop`` entry; ``lm``: the LM state (None for optax) for ``per_start``."""
     out = dict(
         reason=reason,

@@ -33,7 +33,7 @@ def _rec_digest(t: Target) -> str:
     return h.hexdigest()[:16]
 
 
-def _take_rows(rows, new, old):
+def take_rows(rows, new, old):
     """Per start (leading axis): ``new``'s entries where ``rows``, ``old``'s elsewhere."""
     rows = jnp.asarray(rows)
     return jax.tree.map(
@@ -41,7 +41,7 @@ def _take_rows(rows, new, old):
     )
 
 
-def _run_config(targets, pset, settings) -> dict:
+def make_run_config(targets, pset, settings) -> dict:
     return dict(
         params=describe(pset),
         settings=settings,
@@ -64,14 +64,14 @@ def _ckpt_dir(out_dir):
     return os.path.join(os.path.abspath(out_dir), "checkpoints")
 
 
-def _run_config_path(out_dir):
+def run_config_path(out_dir):
     return os.path.join(_ckpt_dir(out_dir), "run_config.json")
 
 
-def _check_resume(out_dir, resume: bool, run_cfg: dict) -> bool:
+def check_resume(out_dir, resume: bool, run_cfg: dict) -> bool:
     """Whether ``out_dir`` holds checkpoints to resume from (True) or none (False); a ValueError
     when it holds some and ``resume`` is off, or their run configuration is not ``run_cfg``."""
-    have = os.path.isdir(_ckpt_dir(out_dir)) and _latest_step(out_dir) is not None
+    have = os.path.isdir(_ckpt_dir(out_dir)) and latest_step(out_dir) is not None
     if have and not resume:
         raise ValueError(
             f"{out_dir}: holds checkpoints of an earlier run; pass resume=True (--resume) to "
@@ -79,7 +79,7 @@ def _check_resume(out_dir, resume: bool, run_cfg: dict) -> bool:
         )
     if not have:
         return False
-    cfg_path = _run_config_path(out_dir)
+    cfg_path = run_config_path(out_dir)
     with open(cfg_path) as f:
         old = json.load(f)
     # a run checkpointed before the stop rule existed ran under today's defaults
@@ -93,18 +93,18 @@ def _check_resume(out_dir, resume: bool, run_cfg: dict) -> bool:
     return True
 
 
-def _manager(out_dir):
+def checkpoint_manager(out_dir):
     import orbax.checkpoint as ocp
 
     opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
     return ocp.CheckpointManager(_ckpt_dir(out_dir), options=opts)
 
 
-def _to_host(tree):
+def to_host(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-def _take_starts(state: TrainState, sel) -> TrainState:
+def take_starts(state: TrainState, sel) -> TrainState:
     """``state`` restricted to the starts ``sel`` (the per-start rows; history's columns)."""
     sel = np.asarray(sel)
     return TrainState(
@@ -113,7 +113,7 @@ def _take_starts(state: TrainState, sel) -> TrainState:
     )  # fmt: skip
 
 
-def _latest_step(out_dir) -> int | None:
+def latest_step(out_dir) -> int | None:
     """The last finished checkpoint's step in ``out_dir`` (orbax names them by step)."""
     steps = [int(e) for e in os.listdir(_ckpt_dir(out_dir)) if e.isdigit()]
     return max(steps, default=None)
@@ -133,7 +133,7 @@ def _pruning_path(out_dir) -> str:
     return os.path.join(_ckpt_dir(out_dir), "pruning.json")
 
 
-def _choose_pruning(state: TrainState, n: int, out_dir) -> dict:
+def choose_pruning(state: TrainState, n: int, out_dir) -> dict:
     """The ``n`` starts of lowest accepted loss (``LMState.L``; NaN/inf worst; stable; kept in
     their order, so start 0 stays first when kept), with every start's accepted loss and loss
     history so far. Saved to ``DIR/checkpoints/pruning.json`` before the checkpoint of that
@@ -152,7 +152,7 @@ def _choose_pruning(state: TrainState, n: int, out_dir) -> dict:
     return out
 
 
-def _restored_pruning(out_dir, prune_to, step) -> dict | None:
+def restored_pruning(out_dir, prune_to, step) -> dict | None:
     """The saved pruning if the checkpoint at ``step`` was written after it, else None."""
     path = _pruning_path(out_dir)
     if prune_to is None or step is None or not os.path.isfile(path):
@@ -162,7 +162,7 @@ def _restored_pruning(out_dir, prune_to, step) -> dict | None:
     return pruning if step >= pruning["after"] else None
 
 
-def _dropped_history(pruning: dict, steps: int) -> np.ndarray:
+def dropped_history(pruning: dict, steps: int) -> np.ndarray:
     """(steps, dropped) losses of the starts the pruning dropped: theirs up to it, NaN after."""
     rows = [[np.nan if v is None else v for v in row] for row in pruning["history"]]
     h = np.asarray(rows, np.float64).reshape(pruning["after"], -1)
@@ -172,7 +172,7 @@ def _dropped_history(pruning: dict, steps: int) -> np.ndarray:
     return out
 
 
-def _screen(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:
+def screen_starts(loss_only, u0, data, dtype, keep: int, out_dir, restored) -> dict:
     """Loss at every initial guess and the ``keep`` lowest (stable order, NaN last). Saved to
     (and on resume read from) ``DIR/checkpoints/screening.json``, so a resumed run optimises the
     same starts even where the device's float sums are not bit-reproducible."""

@@ -17,8 +17,8 @@ from cobrax.recording import (
 )
 from cobrax.simulate import Simulation
 
-_COMPS = {"xyz": (0, 1, 2), "xy": (0, 1)}
-_N_ALIGN = {"yaw": 4, "se3": 6}
+COMPONENTS = {"xyz": (0, 1, 2), "xy": (0, 1)}
+N_ALIGN = {"yaw": 4, "se3": 6}
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +135,7 @@ def prepare_target(
     )
 
 
-def _as_targets(items) -> list[Target]:
+def as_targets(items) -> list[Target]:
     out = []
     for i, it in enumerate(items):
         if isinstance(it, Target):

@@ -107,10 +107,10 @@ def identifiability(
 DELTA_CHI2_2SIGMA = 4.0
 
 
-def _confirm_band(rel: float, dof: int | None, delta_chi2: float = DELTA_CHI2_2SIGMA) -> float:
+def confirm_band(rel: float, dof: int | None, delta_chi2: float = DELTA_CHI2_2SIGMA) -> float:
     """The relative loss band within which another start confirms the best (L ≤ (1 + band)·L_b):
     ``rel``, and given the residual ``dof`` also Δχ² = dof·ΔL/L_b ≤ ``delta_chi2``. Shared by
-    the run's stop rule (:func:`_run_should_stop`) and the report (:func:`convergence`)."""
+    the run's stop rule (:func:`run_should_stop`) and the report (:func:`convergence`)."""
     return rel if dof is None else min(rel, delta_chi2 / max(dof, 1))
 
 
@@ -191,7 +191,7 @@ def convergence(
     change = float((seq[-1 - k] - lb) / total) if k > 0 and total > 0 else (0.0 if k else None)
     # losses under 1e-9 of the starting loss are rounding level: equal for this purpose
     floor = 1e-9 * float(seq[0]) if seq.size else 0.0
-    rel = _confirm_band(near, dof, delta_chi2)
+    rel = confirm_band(near, dof, delta_chi2)
     n_near = int(np.sum(final <= max((1.0 + rel) * lb, floor)))
     settled = bool(best_converged) or (change is not None and change <= stall)
     ok = n_near >= 2 and settled

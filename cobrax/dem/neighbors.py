@@ -60,7 +60,7 @@ def cell_coords(grid: Grid, x):
     return jnp.clip(c, 0, dims - 1)
 
 
-def _hash(grid: Grid, c):
+def cell_hash(grid: Grid, c):
     nx, ny, _ = grid.dims
     return (c[..., 2] * ny + c[..., 1]) * nx + c[..., 0]
 
@@ -74,7 +74,7 @@ def build_neighbors(grid: Grid, x, radius, owner, skin, K: int, W: int, chunk: i
     n = x.shape[0]
     x = jax.lax.stop_gradient(x)
     c = cell_coords(grid, x)
-    h = _hash(grid, c)
+    h = cell_hash(grid, c)
     order = jnp.argsort(h).astype(jnp.int32)
     hs = h[order]
     cells = jnp.arange(grid.n_cells, dtype=jnp.int32)
@@ -89,7 +89,7 @@ def build_neighbors(grid: Grid, x, radius, owner, skin, K: int, W: int, chunk: i
         ci = c[i]
         nc = ci[None, :] + offs  # (27, 3)
         inside = jnp.all((nc >= 0) & (nc < dims), axis=-1)
-        cid = jnp.where(inside, _hash(grid, jnp.clip(nc, 0, dims - 1)), 0)
+        cid = jnp.where(inside, cell_hash(grid, jnp.clip(nc, 0, dims - 1)), 0)
         st, ct = start[cid], jnp.where(inside, count[cid], 0)
         slot = st[:, None] + win[None, :]
         ok = win[None, :] < ct[:, None]

@@ -306,10 +306,12 @@ def rebuild(model: DEMModel, p: DEMParams, s: DEMState) -> DEMState:
     )
     xi, age = remap_history(s.nbr, nbr, ns, s.pair_xi, s.pair_age)
     # Largest cell occupancy, for reallocating W (cheap: one segment_sum over cells).
-    from cobrax.dem.neighbors import _hash, cell_coords
+    from cobrax.dem.neighbors import cell_coords, cell_hash
 
     occ = jax.ops.segment_sum(
-        jnp.ones(ns, jnp.int32), _hash(model.grid, cell_coords(model.grid, xs)), model.grid.n_cells
+        jnp.ones(ns, jnp.int32),
+        cell_hash(model.grid, cell_coords(model.grid, xs)),
+        model.grid.n_cells,
     )
     f = s.flags
     flags = f._replace(
