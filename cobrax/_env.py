@@ -3,7 +3,7 @@
 * ``--xla_cpu_use_fusion_emitters=false`` (jaxlib 0.7–0.10 only; 0.11 rejects the flag): XLA's
   CPU fusion emitters generate code
   that makes a vmapped ``mjx.step`` about 1000x slower per world on CPU (see the design notes,
-  MJX.md). The flag is appended to any existing ``XLA_FLAGS`` unless the user set it already.
+  docs/mjx.md). The flag is appended to any existing ``XLA_FLAGS`` unless the user set it already.
 * matmul precision ``highest``: with the default (TF32 on Ampere/Hopper GPUs) MJX snake rollouts
   went NaN within 200 steps. Users can override with ``JAX_DEFAULT_MATMUL_PRECISION``.
 

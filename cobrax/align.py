@@ -14,7 +14,8 @@ between simulated positions s_i and recorded positions r_i, in one of two modes:
 
 :func:`align` is the NumPy host version (validates input). :func:`align_jax` is the same closed
 form in JAX, differentiable, for the calibration loss inside ``jax.grad``; it assumes valid input
-(STYLE 3). :func:`align_time_offset` additionally searches a bounded time offset on the host.
+(docs/code-style.md §3). :func:`align_time_offset` additionally searches a bounded time offset on
+the host.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""CLI subcommands ``cobrax make-recording`` and ``cobrax calibrate`` (SPEC §8).
+"""CLI subcommands ``cobrax make-recording`` and ``cobrax calibrate`` (docs/model.md §8).
 
 Register them from :mod:`cobrax.cli`'s ``build_parser`` with one line after the other
 subcommands::

@@ -313,7 +313,9 @@ def build_parser():
     )
     e.add_argument("--format", choices=["mjcf", "urdf"], required=True, help="file format")
     e.add_argument("--out", required=True, metavar="FILE", help="file to write")
-    e.add_argument("--config", help="config whose robot section to use (default: SPEC values)")
+    e.add_argument(
+        "--config", help="config whose robot section to use (default: docs/model.md §1's robot)"
+    )
     e.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     e.set_defaults(fn=_export)
     r = add_command(

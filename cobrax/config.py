@@ -172,7 +172,7 @@ class SurfaceSection:
 
 @dataclass
 class RigidSection:
-    """The seed's Simscape values (SPEC §3)."""
+    """The seed's Simscape values (docs/model.md §3)."""
 
     k: float = 1e4
     b: float = 1e3

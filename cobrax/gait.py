@@ -1,4 +1,4 @@
-"""Sidewinding gaits (SPEC §2) and time-indexed joint-command tables.
+"""Sidewinding gaits (docs/model.md §2) and time-indexed joint-command tables.
 
 Joint k = 0..n_joints-1 along the body::
 
@@ -40,7 +40,7 @@ class GaitParams(NamedTuple):
     t_ramp: jnp.ndarray
 
 
-# name: (A_pitch deg, A_yaw deg, default frequency Hz) — SPEC §2 table
+# name: (A_pitch deg, A_yaw deg, default frequency Hz) — docs/model.md §2 table
 PRESETS = {"gait1": (40.0, 20.0, 0.4), "gait2": (60.0, 30.0, 0.3)}
 
 

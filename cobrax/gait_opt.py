@@ -137,7 +137,7 @@ def make_gait_optimizer(
     pairs: int = 8,
     seed: int = 0,
 ):
-    """Pure optax loop on bounded gait parameters (STYLE §12).
+    """Pure optax loop on bounded gait parameters (docs/code-style.md §12).
 
     Returns ``(init, train_step, to_gait)``: ``init(gait) -> GaitOptState`` starts from a gait
     (clipped into the bounds), ``train_step(state) -> (state, metrics)`` is one adam step on

@@ -1,9 +1,9 @@
 """Recorded head trajectories and joint recordings: read, validate, write, resample, quality-check
-and synthesise (SPEC §8, the "recorded data in" half of calibration).
+and synthesise (docs/model.md §8, the "recorded data in" half of calibration).
 
 Everything here runs on the host in NumPy float64: recordings are data, prepared once before a
-calibration and handed to the traced loss as arrays (STYLE 3). Frame alignment, which the loss
-calls inside ``jax.grad``, lives in :mod:`cobrax.align`.
+calibration and handed to the traced loss as arrays (docs/code-style.md §3). Frame alignment, which
+the loss calls inside ``jax.grad``, lives in :mod:`cobrax.align`.
 
 Conventions
 -----------

@@ -1,8 +1,8 @@
 """The COBRA snake robot: a serial chain of capsule links built from a config.
 
-Geometry (SPEC §1): ``n_links`` rigid links of equal length ``length / n_links`` in a chain along
-the body's +x axis, link 0 (the head, the tracked link) first. Link ``i`` has its body frame at
-its proximal end (for i > 0 the joint to link i-1), its centre of mass and capsule at
+Geometry (docs/model.md §1): ``n_links`` rigid links of equal length ``length / n_links`` in a chain
+along the body's +x axis, link 0 (the head, the tracked link) first. Link ``i`` has its body frame
+at its proximal end (for i > 0 the joint to link i-1), its centre of mass and capsule at
 ``(L/2, 0, 0)``; the capsule's segment runs along the link, ``half_length = L/2 - radius`` so that
 capsule + caps span exactly L. Joint k (k = 0..n_links-2) connects link k to link k+1 at
 ``(L, 0, 0)`` of link k; its hinge axis is the body y axis ("pitch", vertical bending) or z axis
@@ -39,7 +39,7 @@ from cobrax.io import write_text
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """Host-side robot description (all SI units). SPEC §1 defaults."""
+    """Host-side robot description (all SI units). docs/model.md §1 defaults."""
 
     n_links: int = 12
     length: float = 1.7  # total body length (m)

@@ -1,5 +1,6 @@
 """Rigid tumbling: COBRA's closed ring (or the seed's equivalent wheel) rolling down an incline,
-on any ground model of the common interface (rigid, compliant, SCM). SPEC §6, seed finding R6.
+on any ground model of the common interface (rigid, compliant, SCM). docs/model.md §6, seed finding
+R6.
 
 The body is a rigid ring of N capsules whose centre lines form a regular N-gon in the body's x–z
 plane (axle = body y):
@@ -10,7 +11,7 @@ plane (axle = body y):
   I_yy = 0.75 m r²) as a fine ring (default N = 36 capsules of radius 0.015 m) whose outer
   envelope has the wheel's perimeter 2πr, so a no-slip roll covers exactly ω r t.
 
-Motion (SPEC §6): rotation about the axle either prescribed (θ̇ = ω) or free (I_yy θ̇̇ = τ_y);
+Motion (docs/model.md §6): rotation about the axle either prescribed (θ̇ = ω) or free (I_yy θ̇̇ = τ_y);
 the other two rotations are locked; translation is free (down-slope and normal) and the lateral
 (axle-direction) translation is free for the ring (so lateral drift shows) or locked (wheel).
 The integrator is semi-implicit Euler with the ground forces from the state at t_n, as the robot

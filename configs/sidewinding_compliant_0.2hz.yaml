@@ -1,4 +1,4 @@
-# Gait 1 at 0.2 Hz on the compliant contact-implicit law (SPEC §4), stiff ("rigid-like") set.
+# Gait 1 at 0.2 Hz on the compliant contact-implicit law (docs/model.md §4), stiff ("rigid-like") set.
 # The seed gives no values; these are per link (split over its 3 contact spheres):
 #   k_n 1e4 N/m (≈1 mm sinkage under the robot's weight), d_n 100 N·s/m (ζ≈0.2 per link),
 #   k_t 5e3 N/m, d_t 50 N·s/m, μ 0.45 (the seed's robot–soil friction), α 20 1/s, ε_v 1 mm/s.

@@ -1,4 +1,4 @@
-# Gait 1 at 0.4 Hz on the seed's rigid ground (Simscape law, SPEC §3).
+# Gait 1 at 0.4 Hz on the seed's rigid ground (Simscape law, docs/model.md §3).
 name: sidewinding_rigid_gait1_0.4Hz
 gait:
   preset: gait1          # A_pitch 40°, A_yaw 20°

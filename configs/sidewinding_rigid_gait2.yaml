@@ -1,4 +1,4 @@
-# Gait 2 at 0.3 Hz on the seed's rigid ground (Simscape law, SPEC §3).
+# Gait 2 at 0.3 Hz on the seed's rigid ground (Simscape law, docs/model.md §3).
 name: sidewinding_rigid_gait2_0.3Hz
 gait:
   preset: gait2          # A_pitch 60°, A_yaw 30°

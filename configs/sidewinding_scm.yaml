@@ -1,4 +1,4 @@
-# Gait 1 at 0.4 Hz on SCM seed sand (SPEC §5): the README's main job.
+# Gait 1 at 0.4 Hz on SCM seed sand (docs/model.md §5): the README's main job.
 # 9 m x 8 m grid at 2 cm, bulldozing 25°, flow 1.0, 2 erosion iterations, 3 propagation rings.
 name: sidewinding_scm_gait1_0.4Hz
 gait: {preset: gait1, freq: 0.4, phase_step_deg: 30, signs: alternate_pairs, t_settle: 2.0, t_ramp: 1.0}

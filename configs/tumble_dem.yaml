@@ -1,6 +1,6 @@
-# DEM tumbling case (SPEC §6): the rigid wheel rolling down a 24° granular slope.
+# DEM tumbling case (docs/model.md §6): the rigid wheel rolling down a 24° granular slope.
 # Run: cobrax tumble configs/tumble_dem.yaml [--duration S] [--out DIR]
-# The bed is flat and gravity is tilted by slope_deg (DEM.md §3.1). The domain is 5 x 1 x 3 m as
+# The bed is flat and gravity is tilted by slope_deg (docs/dem.md §3.1). The domain is 5 x 1 x 3 m as
 # in the seed, but grains fill only up to bed.fill_height (settles to ~0.3 m, ~25k clumps at the
 # seed's scale 0.02, i.e. 4 cm equivalent diameter). Set grains.scale smaller for the grain-size
 # study (clump count grows as scale^-3; change bed.cache too).
@@ -22,7 +22,7 @@ wheel:
   omega: 0.7853981633974483    # rad/s, prescribed (pi/4)
   x0: 0.6                      # m, initial down-slope position of the axle
   drop_height: 0.005           # m, gap between rim and bed surface at release
-  sides: 0                     # 0: smooth cylinder (SPEC §6); 12: the ring of 12 straight links
+  sides: 0                     # 0: smooth cylinder (docs/model.md §6); 12: the ring of 12 straight links
   link_radius: null            # m; with sides: a hollow hoop of capsule links of this radius
                                # (COBRA's links: 0.04) instead of a solid prism
 bed:

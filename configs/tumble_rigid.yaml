@@ -1,5 +1,5 @@
-# Rigid tumbling (SPEC §6, R6): the seed's equivalent wheel (r 0.20 m, 6 kg) on a rigid 24°
-# incline with the Simscape law (SPEC §3), friction μ = 0.6 > tan 24°: it cannot slip and
+# Rigid tumbling (docs/model.md §6, R6): the seed's equivalent wheel (r 0.20 m, 6 kg) on a rigid 24°
+# incline with the Simscape law (docs/model.md §3), friction μ = 0.6 > tan 24°: it cannot slip and
 # travels ω r t = 2.20 m in 14 s. Set body.kind: ring for COBRA's closed 12-link ring, and
 # motion.prescribed: false for free rolling. terrain.model may be rigid, compliant or scm.
 name: tumble_rigid_wheel

@@ -1,5 +1,5 @@
-"""Why the small CPU DEM bed does not reproduce R6 (SPEC §7): the wheel (r 0.20 m, 6 kg) on a 24°
-granular slope, dropped with its spin locked (ω = 0), then driven at ω = π/4.
+"""Why the small CPU DEM bed does not reproduce R6 (docs/model.md §7): the wheel (r 0.20 m, 6 kg) on
+a 24° granular slope, dropped with its spin locked (ω = 0), then driven at ω = π/4.
 
     python experiments/r6_dem_diagnosis.py --list
     python experiments/r6_dem_diagnosis.py small small_pinned small_spin_locked --out OUT
@@ -105,7 +105,7 @@ CASES = {
     "dense": {"settle_mu": 0.0},
     "dense_x20": {"settle_mu": 0.0, "x0": 0.20},
     "dense_mu0.1": {"settle_mu": 0.1},
-    # slip against slope (DEM.md §3.7 step 9): the same bed and wheel under gravity tilted by
+    # slip against slope (docs/dem.md §3.7 step 9): the same bed and wheel under gravity tilted by
     # 0-20° instead of 24° (the bed is settled flat either way); where does slip change sign?
     "slope0": {"slope": 0.0},
     "slope8": {"slope": 8.0},

@@ -1,5 +1,5 @@
-"""R7's peak force against the rolling body on rigid ground (SPEC §6-7): does the choice of rigid
-body decide "DEM attenuates peak impact forces relative to stiff ground"?
+"""R7's peak force against the rolling body on rigid ground (docs/model.md §6–§7): does the choice
+of rigid body decide "DEM attenuates peak impact forces relative to stiff ground"?
 
 The tumbling comparison (tumbling_terrains.py) rolls the seed's equivalent wheel, a fine 36-gon
 of capsules, on the rigid incline. The seed's rigid model (Simscape) rolled COBRA's closed ring

@@ -4,8 +4,8 @@
         --out plate.csv [--soil seed_sand] [--set K_phi=6e4] [--spacing 0.02] [--dt 1e-3]
 
 The plate starts just touching the soil, centred half a cell off the node lines so that no ray
-grazes an edge (CHRONO_SCM.md 4.6): a 0.2 m plate at 2 cm covers exactly 10 x 10 nodes. A drop
-overshoots the quasi-static Bekker-Wong sinkage (plastic memory, CHRONO_SCM.md 6); the summary
+grazes an edge (docs/scm.md §4 item 6): a 0.2 m plate at 2 cm covers exactly 10 x 10 nodes. A drop
+overshoots the quasi-static Bekker-Wong sinkage (plastic memory, docs/scm.md §6); the summary
 prints both. CSV columns t,x,z,fx,fz (SI; z of the plate centre, f the soil force on the plate).
 """
 

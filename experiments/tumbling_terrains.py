@@ -1,6 +1,6 @@
-"""Tumbling (SPEC §6, findings R6/R7): the seed's equivalent wheel (r 0.20 m, 6 kg, prescribed
-ω = π/4 rad/s) down a 24° slope on (a) rigid ground with the seed's law (μ = 0.6 > tan 24°),
-(b) an over-damped compliant ground and (c) the DEM granular bed.
+"""Tumbling (docs/model.md §6, findings R6/R7): the seed's equivalent wheel (r 0.20 m, 6 kg,
+prescribed ω = π/4 rad/s) down a 24° slope on (a) rigid ground with the seed's law (μ = 0.6 > tan
+24°), (b) an over-damped compliant ground and (c) the DEM granular bed.
 
     python experiments/tumbling_terrains.py --quick   # CPU, ~1 min: 4 s rigid/compliant, tiny bed
     python experiments/tumbling_terrains.py           # full (GPU for the DEM): 14 s, seed bed
@@ -245,14 +245,14 @@ def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None):
     if "rigid" in terrains:
         raw = rigid_raw(s["duration"])
         m, series["rigid"] = run_ground(raw, os.path.join(runs, "rigid"), s["t_skip"])
-        m["parameters"] = {"law": "rigid (seed Simscape, SPEC §3)", **raw["terrain"]["rigid"],
-                           "dt": raw["sim"]["dt"]}  # fmt: skip
+        m["parameters"] = {"law": "rigid (seed Simscape, docs/model.md §3)",
+                           **raw["terrain"]["rigid"], "dt": raw["sim"]["dt"]}  # fmt: skip
         results["rigid"] = m
     if "compliant" in terrains:
         raw = compliant_raw(s["duration"])
         m, series["compliant"] = run_ground(raw, os.path.join(runs, "compliant"), s["t_skip"])
         m["parameters"] = {
-            "law": "compliant (SPEC §4), over-damped",
+            "law": "compliant (docs/model.md §4), over-damped",
             **COMPLIANT_OVERDAMPED,
             "dt": COMPLIANT_DT,
             "vertical_mode": vertical_damping_ratio(raw),

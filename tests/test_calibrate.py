@@ -1,4 +1,4 @@
-"""Calibration against synthetic recordings on the rigid ground (SPEC §8).
+"""Calibration against synthetic recordings on the rigid ground (docs/model.md §8).
 
 Why the rigid law: it is C1 along trajectories (AD = central FD to 1e-7 over 2000 steps), so
 Gauss–Newton steps and σ's mean what they say. The compliant law's stick/slip switch is

@@ -135,7 +135,7 @@ def test_rigid_passivity(x64):
 
 
 def test_compliant_passivity(x64):
-    """f·u + d/dt(½ k_n δ² + ½ k_t |σ|²) ≤ 0 per contact (SPEC §4), in continuous time: the
+    """f·u + d/dt(½ k_n δ² + ½ k_t |σ|²) ≤ 0 per contact (docs/model.md §4), in continuous time: the
     spring's storage rate uses σ̇ = (σ_next − σ)/dt."""
     rng = np.random.default_rng(3)
     g, u_n, u_t, sigma, m_e = _states(rng)

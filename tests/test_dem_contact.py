@@ -1,4 +1,5 @@
-"""Single-contact checks of the DEM-Engine Hertz–Mindlin law (DEM.md §1.1, §3.7 step 1), float64."""
+"""Single-contact checks of the DEM-Engine Hertz–Mindlin law (docs/dem.md §1.1, §3.7 step 1),
+float64."""
 
 import math
 
@@ -29,7 +30,8 @@ def _mats(E=1e8, cor=0.4, mu=0.5, crr=0.0):
 
 
 def test_effective_moduli_match_dem_md_numbers():
-    # DEM.md §1.1: grain-grain E = 1e8, nu = 0.3 -> E* = 5.49e7, G* = 1.13e7; CoR 0.1 -> beta -0.591
+    # docs/dem.md §1.1: grain-grain E = 1e8, nu = 0.3 -> E* = 5.49e7, G* = 1.13e7; CoR 0.1 -> beta
+    # -0.591
     e, g = materials.effective_moduli(1e8, 0.3, 1e8, 0.3)
     assert e == pytest.approx(5.4945e7, rel=1e-4)
     assert g == pytest.approx(1.13e7, rel=2e-3)
@@ -87,7 +89,7 @@ def test_force_overlap_curve_is_hertz():
 
 
 def _ref_contact(delta, n, v, ra, rb, xi, age, R, m, E, G, beta, mu, crr, h):
-    """Plain per-contact NumPy transcription of FullHertzianForceModel.cu (DEM.md §1.1)."""
+    """Plain per-contact NumPy transcription of FullHertzianForceModel.cu (docs/dem.md §1.1)."""
     force = np.zeros(3)
     roll = np.zeros(3)
     if delta <= 0:

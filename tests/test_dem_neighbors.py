@@ -1,4 +1,4 @@
-"""Cell/neighbour list vs brute force, overflow flags, history remap (DEM.md §2.3, §3.5)."""
+"""Cell/neighbour list vs brute force, overflow flags, history remap (docs/dem.md §2.3, §3.5)."""
 
 import jax.numpy as jnp
 import numpy as np

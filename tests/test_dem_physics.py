@@ -1,6 +1,6 @@
-"""Small-bed physics checks on CPU (DEM.md §3.7 steps 1–4, 9–10; SPEC §7 R6).
+"""Small-bed physics checks on CPU (docs/dem.md §3.7 steps 1–4, 9–10; docs/model.md §7, R6).
 
-Grains are the seed's 4 cm clumps (scale 0.02) but softened to E = 1e7 Pa (DEM.md §3.3 calls
+Grains are the seed's 4 cm clumps (scale 0.02) but softened to E = 1e7 Pa (docs/dem.md §3.3 calls
 1e7 the safe floor) so that a step of 2.5e-4 s (≈ 0.18 t_Rayleigh of a 16 mm sphere at E = 1e7,
 instead of the seed's 5e-6 s at E = 1e8) keeps the whole file within the CPU budget. Beds are a
 few hundred clumps; one bed is prepared per session and shared.
@@ -135,7 +135,7 @@ def test_wheel_on_rigid_plane_descends_omega_r_t():
 # The shared small bed (one per test session, prepared once by the module fixture): seed grains
 # (scale 0.02, 4 cm clumps), E softened to 1e7, h = 2.5e-4 s. Stable-step scaling: the Rayleigh
 # time t_R = πr√(ρ/G)/(0.1631ν + 0.8766) ∝ r/√E is 1.41e-3 s for r = 16 mm at E = 1e7 (4.5e-4 s
-# at the seed's 1e8), so h = 2.5e-4 ≈ 0.18 t_R, inside the 0.1–0.2 t_R of DEM.md §3.3; h ∝ r/√E
+# at the seed's 1e8), so h = 2.5e-4 ≈ 0.18 t_R, inside the 0.1–0.2 t_R of docs/dem.md §3.3; h ∝ r/√E
 # keeps that fraction for other grains/moduli. Bed 0.8 × 0.24 m, ~0.094 m deep, 233 clumps,
 # poured from an HCP lattice of pitch 2.45 × scale and settled until every clump is < 1 cm/s.
 CFG = {
@@ -272,7 +272,7 @@ def _tilt(cfg, bed, slope, n_frames):
 
 
 def test_tilted_bed_stays_put_at_24_deg_and_flows_at_50_deg(small_bed):
-    """Angle-of-repose bracket (DEM.md §3.7 steps 3–4; μ = 0.67, C_rr = 0.05 must give a repose
+    """Angle-of-repose bracket (docs/dem.md §3.7 steps 3–4; μ = 0.67, C_rr = 0.05 must give a repose
     angle > 24°). Gravity is tilted suddenly over the flat settled bed (as DEME WheelSlopeSlip
     does). The loose pour (φ ≈ 0.44) first re-consolidates under the new load direction for
     ≈ 0.45 s (median shift ≈ 1.2 cm, mostly down-slope compaction against the end wall: this
@@ -362,8 +362,8 @@ def test_wheel_on_dem_bed_runs_and_balances_forces(wheel_run):
     "The seed bed at full scale (H100, 23k clumps) does the same: slip -3.0 over 1.5 s.",
 )
 def test_wheel_on_dem_bed_descends_less_than_rigid_R6(wheel_run):
-    """SPEC §7 R6 on the small bed: DEM descent < ωRt. Strict xfail: it documents that the tiny
-    bed does not reproduce R6 and will flag the day it does."""
+    """docs/model.md §7, R6 on the small bed: DEM descent < ωRt. Strict xfail: it documents that the
+    tiny bed does not reproduce R6 and will flag the day it does."""
     _, summ, _ = wheel_run
     assert summ["distance"] < summ["rigid_distance_omega_r_t"]
 

@@ -1,6 +1,6 @@
 """Forward-mode derivative of the wheel's descent (cobrax.dem.sensitivity.descent_jvp) against a
 central finite difference, on a tiny system: the spinning wheel set down on a single layer of
-flat clumps on the tilted floor (DEM.md §3.6)."""
+flat clumps on the tilted floor (docs/dem.md §3.6)."""
 
 import math
 

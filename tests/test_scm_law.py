@@ -1,4 +1,4 @@
-"""Per-node SCM law (CHRONO_SCM.md 2.4) against a plain NumPy loop, and its invariants."""
+"""Per-node SCM law (docs/scm.md §2.4) against a plain NumPy loop, and its invariants."""
 
 import math
 

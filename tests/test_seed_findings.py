@@ -1,4 +1,4 @@
-"""The seed thesis' sidewinding findings (SPEC §7) asserted as inequalities on quick runs:
+"""The seed thesis' sidewinding findings (docs/model.md §7) asserted as inequalities on quick runs:
 Gait 1 (40°/20°, 0.4 Hz) and Gait 2 (60°/30°, 0.3 Hz), 0.5 s settle + 0.5 s ramp + 6 s, on the
 seed's rigid law and on SCM seed sand with bulldozing (3 × 2.4 m grid at 2 cm). No numbers
 from the thesis are hard-coded; only the orderings it reports.
@@ -77,7 +77,7 @@ def runs(rigid_run):
 
 
 def test_static_equilibrium_rigid(rigid_run):
-    """Lying flat and still: normal forces sum to m·g within 1 % (SPEC test)."""
+    """Lying flat and still: normal forces sum to m·g within 1 % (docs/model.md §7)."""
     s, log = rigid_run
     t = log.t[0]
     sel = (t > 0.3) & (t < 0.5)

@@ -235,6 +235,6 @@ def test_summarize_flags_a_chattering_world(simulation):
     from cobrax.simulate import force_bound, robot_weight
 
     full = make_simulation(load_config(CFG, SETS[len(SMALL) :]))  # the config's robot
-    assert robot_weight(full) == pytest.approx(6.0 * 9.81, rel=0.02)  # SPEC: 6 kg robot
+    assert robot_weight(full) == pytest.approx(6.0 * 9.81, rel=0.02)  # docs/model.md §1: 6 kg robot
     assert force_bound(full) == pytest.approx(5 * robot_weight(full))
     assert robot_weight(simulation) == pytest.approx(3.0 * 9.81, rel=0.02)  # the 6-link one

@@ -1,4 +1,5 @@
-"""Rigid tumbling (SPEC §6, R6): the equivalent wheel and the closed ring on a 24° incline."""
+"""Rigid tumbling (docs/model.md §6, R6): the equivalent wheel and the closed ring on a 24°
+incline."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The seed's tumbling findings (SPEC §7 R6/R7) as inequalities on the quick runs of
+"""The seed's tumbling findings (docs/model.md §7, R6/R7) as inequalities on the quick runs of
 experiments/tumbling_terrains.py: the wheel (r 0.20 m, 6 kg, ω = π/4) on a 24° slope, 4 s on
 rigid ground (seed law, μ = 0.6) and on the over-damped compliant ground, 0.3 s drop + 0.8 s on
 the small CPU DEM bed (233 clumps of 4 cm grains, E = 1e7). Only orderings, no thesis numbers.

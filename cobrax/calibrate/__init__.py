@@ -1,4 +1,5 @@
-"""Calibrate ground / soil parameters by gradient against recorded head trajectories (SPEC §8).
+"""Calibrate ground / soil parameters by gradient against recorded head trajectories (docs/model.md
+§8).
 
 Problem. For targets i = 1..T (one simulation config + one recording each, e.g. several gaits or
 frequencies fitted jointly) and parameters θ (P,) (:mod:`cobrax.reparam` names), the residual is

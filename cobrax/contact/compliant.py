@@ -1,4 +1,4 @@
-"""Compliant contact-implicit law (the seed's RA-L formulation, SPEC §4).
+"""Compliant contact-implicit law (the seed's RA-L formulation, docs/model.md §4).
 
 Per contact sphere i with signed distance g, frame [n, t1, t2] and velocity u (u_N = n·u,
 u_T = (t1·u, t2·u)), tangential spring state σ ∈ R² (carried in the simulation state)::

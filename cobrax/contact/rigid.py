@@ -1,4 +1,4 @@
-"""The seed's rigid-ground law (Simscape Multibody spatial contact force, SPEC §3).
+"""The seed's rigid-ground law (Simscape Multibody spatial contact force, docs/model.md §3).
 
 Per contact sphere, penetration d = max(0, −g) and rate ḋ = −u·n::
 

@@ -1,5 +1,5 @@
 """Particle-resolved DEM granular bed (3-sphere clumps, DEM-Engine Hertz–Mindlin law) with an
-analytic cylinder wheel, for the tumbling case (SPEC §6, design notes DEM.md).
+analytic cylinder wheel, for the tumbling case (docs/model.md §6, docs/dem.md).
 
 Modules: ``materials`` (pair coefficients), ``clumps`` (templates, quaternions), ``contact``
 (force law), ``neighbors`` (cell/neighbour list), ``wheel`` (cylinder), ``simulate`` (step and

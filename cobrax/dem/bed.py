@@ -1,9 +1,9 @@
 """Granular-bed preparation: HCP lattice fill, settling under gravity, atomic ``.npz`` IO
-(DEM.md §1.2 HCPSampler, §3.1).
+(docs/dem.md §1.2 HCPSampler, §3.1).
 
 The fill is paid once: :func:`get_bed` loads a saved bed whose metadata match the request and
 otherwise prepares and saves one. Beds are flat (settled under vertical gravity); the slope is
-made later by tilting gravity (DEM.md §3.1).
+made later by tilting gravity (docs/dem.md §3.1).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Rigid multi-sphere clump templates (DEM.md §1.2) and quaternion helpers.
+"""Rigid multi-sphere clump templates (docs/dem.md §1.2) and quaternion helpers.
 
 A template lists component-sphere centres (relative to the clump centre of mass, in its
 principal frame) and radii, plus the template volume and principal MOI per unit density, as

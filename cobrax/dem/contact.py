@@ -1,5 +1,5 @@
 """Chrono DEM-Engine's default Hertz–Mindlin contact law (``FullHertzianForceModel.cu``),
-elementwise over any batch of contacts (DEM.md §1.1).
+elementwise over any batch of contacts (docs/dem.md §1.1).
 
 Notation (per contact, A the body the force acts on, B the other one):
 
@@ -19,8 +19,8 @@ Notation (per contact, A the body the force acts on, B the other one):
   t_col = π√(m*/(k′(1−d²))).
 * Out of contact (δ ≤ 0) the force is zero and ξ, age are zeroed.
 
-Note on t_col: DEM.md quotes k′ = (4/3)E*·R*^{1/4} and γ′ ∝ √(5/3)·R*^{1/8}; the version of
-``FullHertzianForceModel.cu`` read for this implementation (projectchrono/DEM-Engine,
+Note on t_col: Some descriptions of DEM-Engine give k′ = (4/3)E*·R*^{1/4} and γ′ ∝ √(5/3)·R*^{1/8};
+the version of ``FullHertzianForceModel.cu`` read for this implementation (projectchrono/DEM-Engine,
 commit 0499318) takes k′ = (4/3)E*·√R* and γ′ ∝ R*^{1/4}. This module follows that source.
 
 All square roots are gradient safe (double ``where``) so ``jax.jvp``/``grad`` stay finite at δ = 0.
@@ -74,7 +74,7 @@ def collision_time(E, beta, R, m):
 def hertz_mindlin(
     delta, n, v_rel, rot_a, rot_b, xi, age, R, m, E, G, beta, mu, crr, h, active=True
 ):
-    """One step of the DEM-Engine Hertz–Mindlin law for a batch of contacts (DEM.md §1.1).
+    """One step of the DEM-Engine Hertz–Mindlin law for a batch of contacts (docs/dem.md §1.1).
 
     delta: (...,) overlap; n: (..., 3) unit normal B→A; v_rel: (..., 3) contact-point velocity of
     A minus B; rot_a, rot_b: (..., 3) rotational parts ω_A×r_A, ω_B×r_B (for rolling resistance);
@@ -151,5 +151,6 @@ def hertz_elastic_force(delta, R, E):
 
 
 def hertz_collision_time(m, R, E, v):
-    """Analytic duration of an elastic Hertz impact, 2.87 (m*²/(R*E*²v))^{1/5} (DEM.md §3.7)."""
+    """Analytic duration of an elastic Hertz impact, 2.87 (m*²/(R*E*²v))^{1/5} (docs/dem.md
+    §3.7)."""
     return 2.87 * (m * m / (R * E * E * v)) ** 0.2

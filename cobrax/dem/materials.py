@@ -1,4 +1,4 @@
-"""DEM materials and the pairwise contact coefficients of Chrono DEM-Engine (DEM.md §1.1).
+"""DEM materials and the pairwise contact coefficients of Chrono DEM-Engine (docs/dem.md §1.1).
 
 Material ids are fixed: ``TERRAIN`` (grains), ``WHEEL`` (the analytic cylinder) and ``BOUNDARY``
 (floor and walls). E and ν are per material; CoR, μ and C_rr are pairwise tables. A pair value
@@ -100,7 +100,7 @@ def make_materials(materials: dict, pairs: dict | None = None, dtype=jnp.float32
 
 
 def effective_moduli(E_a, nu_a, E_b, nu_b):
-    """DEM-Engine ``matProxy2ContactParam`` (DEM.md §1.1): returns (E*, G*) with
+    """DEM-Engine ``matProxy2ContactParam`` (docs/dem.md §1.1): returns (E*, G*) with
 
     1/E* = (1-ν_A²)/E_A + (1-ν_B²)/E_B,   1/G* = 2(2-ν_A)(1+ν_A)/E_A + 2(2-ν_B)(1+ν_B)/E_B.
     """
@@ -112,7 +112,8 @@ def effective_moduli(E_a, nu_a, E_b, nu_b):
 
 
 def beta_from_cor(cor):
-    """β = ln(CoR)/√(ln²CoR + π²) (negative), with CoR clamped at a tiny value (DEM.md §1.1)."""
+    """β = ln(CoR)/√(ln²CoR + π²) (negative), with CoR clamped at a tiny value (docs/dem.md
+    §1.1)."""
     loge = jnp.log(jnp.maximum(cor, TINY))
     return loge / jnp.sqrt(loge * loge + jnp.pi**2)
 

@@ -1,4 +1,4 @@
-"""Fixed-capacity cell list → dense, both-sided neighbour list (DEM.md §2.3, §3.5 step 2–3).
+"""Fixed-capacity cell list → dense, both-sided neighbour list (docs/dem.md §2.3, §3.5 step 2–3).
 
 Layout: ``nbr`` (N, K) int32, the ids of the spheres within r_i + r_j + skin of sphere i that
 belong to another owner, in increasing id order, padded with N. Every pair appears twice (once

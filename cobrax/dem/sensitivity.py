@@ -1,10 +1,10 @@
-"""Forward-mode sensitivities of the wheel's descent to material parameters (DEM.md §3.6).
+"""Forward-mode sensitivities of the wheel's descent to material parameters (docs/dem.md §3.6).
 
 ``descent_jvp`` pushes one tangent through a short-horizon rollout (``jax.jvp`` of
 :func:`cobrax.dem.simulate.advance`): O(1) extra memory, ≈ 2–3× the primal cost. It holds
 the neighbour list and capacities fixed over the horizon (integers carry no tangent; the force is
-zero at the list boundary, DEM.md §2.3 item 8e) and reports the overflow flags so a caller can
-reject a horizon whose list overflowed. Granular flow is chaotic and the Coulomb cap is
+zero at the list boundary, docs/dem.md §2.3 item 8(e)) and reports the overflow flags so a caller
+can reject a horizon whose list overflowed. Granular flow is chaotic and the Coulomb cap is
 piecewise, so use short horizons (≲ 10³ steps) or ensemble averages; derivatives are of the
 time-discrete simulation.
 """

@@ -1,4 +1,4 @@
-"""The DEM time step and the chunked, overflow-safe time loop (DEM.md §1.1, §3.5).
+"""The DEM time step and the chunked, overflow-safe time loop (docs/dem.md §1.1, §3.5).
 
 Static structure lives in :class:`DEMModel` (counts, capacities, grid, rebuild period, flags
 that change the compiled program); traced data in :class:`DEMParams` (materials, masses,
@@ -41,12 +41,12 @@ class DEMModel:
     n_clumps, template (one clump template per bed), grid (cell list), K (neighbour slots per
     sphere), W (cell window), skin (neighbour-list margin, m), rebuild_every (steps between
     rebuilds), n_planes, wheel (whether the analytic wheel exists), wheel_sides (0: the smooth
-    cylinder of SPEC §6; N ≥ 3: a regular prism of N faces, the closed ring of N straight links,
-    :func:`cobrax.dem.wheel.polygon_ring_sdf`), wheel_link_radius (> 0 with wheel_sides: a hollow
-    hoop of capsule links of this radius instead, :func:`cobrax.dem.wheel.hoop_sdf`), gyroscopic
-    (add −ω×Iω to the clump Euler equations; DEM-Engine omits it, so the default is off for parity),
-    build_chunk (spheres per batch in the neighbour build), reduce (how contact forces and
-    torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows", "flat"
+    cylinder of docs/model.md §6; N ≥ 3: a regular prism of N faces, the closed ring of N straight
+    links, :func:`cobrax.dem.wheel.polygon_ring_sdf`), wheel_link_radius (> 0 with wheel_sides: a
+    hollow hoop of capsule links of this radius instead, :func:`cobrax.dem.wheel.hoop_sdf`),
+    gyroscopic (add −ω×Iω to the clump Euler equations; DEM-Engine omits it, so the default is off
+    for parity), build_chunk (spheres per batch in the neighbour build), reduce (how contact forces
+    and torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows", "flat"
     or "auto", which is "fused" on the CPU and "flat" elsewhere — the fastest of each, measured
     in session 6; same numbers, different kernels).
     """
@@ -493,7 +493,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
     else:
         f_wheel, wheel = zero3, wh
 
-    # clump reduction and extended-Taylor integration (DEM.md §1.1)
+    # clump reduction and extended-Taylor integration (docs/dem.md §1.1)
     if groups:
         f_c, t_c = _clump_sums(groups, nc, S, model.reduce)
     else:

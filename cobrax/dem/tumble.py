@@ -1,5 +1,5 @@
-"""Run driver for the DEM tumbling case (SPEC §6): the analytic wheel rolling down a 24° granular
-slope (gravity tilted over a flat settled bed, DEM.md §3.1).
+"""Run driver for the DEM tumbling case (docs/model.md §6): the analytic wheel rolling down a 24°
+granular slope (gravity tilted over a flat settled bed, docs/dem.md §3.1).
 
 ``run_tumble(cfg, out_dir, duration=None, progress=True)`` validates the config, loads (or
 prepares and caches) the settled bed, drops the wheel onto it (spin locked at 0 for

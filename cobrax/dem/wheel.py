@@ -1,14 +1,14 @@
-"""The analytic cylinder wheel (DEM.md §3.1, SPEC §6), and two other shapes of the rolling body:
-the solid prism of N straight faces (:func:`polygon_ring_sdf`) and the hollow hoop of N capsule
-links (:func:`hoop_sdf`), the COBRA rolling configuration with open space inside the ring.
+"""The analytic cylinder wheel (docs/dem.md §3.1, docs/model.md §6), and two other shapes of the
+rolling body: the solid prism of N straight faces (:func:`polygon_ring_sdf`) and the hollow hoop of
+N capsule links (:func:`hoop_sdf`), the COBRA rolling configuration with open space inside the ring.
 
 Geometry: a solid cylinder of radius R and width w, axle along world y (lateral translation and
 all rotations but the prescribed spin are locked, so the axle never tilts). Motion: the spin
 ω_y is prescribed (π/4 rad/s in the seed; positive ω_y rolls towards +x, the down-slope
 direction), y is locked, x and z are free under gravity and contact forces.
-Inertia (SPEC §6): I_yy = 0.75 m R², I_xx = I_zz = m(0.4R² + w²/12); with the spin prescribed and
-the other rotations locked it does not enter the dynamics, but it is kept for completeness and
-for the wheel mass m* used in the contact law.
+Inertia (docs/model.md §6): I_yy = 0.75 m R², I_xx = I_zz = m(0.4R² + w²/12); with the spin
+prescribed and the other rotations locked it does not enter the dynamics, but it is kept for
+completeness and for the wheel mass m* used in the contact law.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class WheelState(NamedTuple):
 
 
 def wheel_params(radius=0.20, width=0.12, mass=6.0, omega=jnp.pi / 4, dtype=jnp.float32):
-    """SPEC §6 wheel with I_yy = 0.75 m R², I_xx = I_zz = m(0.4 R² + w²/12)."""
+    """docs/model.md §6 wheel with I_yy = 0.75 m R², I_xx = I_zz = m(0.4 R² + w²/12)."""
     ixx = mass * (0.4 * radius**2 + width**2 / 12.0)
     return WheelParams(
         jnp.asarray(radius, dtype),
