@@ -58,9 +58,12 @@ def headline_overrides(
     ]
 
 
-def headline_simulation(duration: float, size=(3.0, 2.4), center=(0.85, 0.6), dtype="float32"):
-    """The headline problem's Simulation (Gait 1 on SCM seed sand, float32 by default)."""
-    over = headline_overrides(duration, size, center, dtype)
+def headline_simulation(
+    duration: float, size=(3.0, 2.4), center=(0.85, 0.6), dtype="float32", sets=()
+):
+    """The headline problem's Simulation (Gait 1 on SCM seed sand, float32 by default); ``sets``:
+    further config overrides (e.g. the smooth SCM options), applied last."""
+    over = headline_overrides(duration, size, center, dtype) + list(sets)
     return make_simulation(load_config("configs/sidewinding_scm.yaml", over))
 
 
@@ -92,11 +95,13 @@ def main(argv=None):
         "--init-from",
         help="a bench_calibrate.json: start one LM run at its fit (--starts 1) instead of drawing",
     )
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override on top of the headline problem (repeatable)")  # fmt: skip
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
     cx, cy = (float(v) for v in a.center.split(","))
-    sim = headline_simulation(a.duration, (sx, sy), (cx, cy), a.dtype)
+    sim = headline_simulation(a.duration, (sx, sy), (cx, cy), a.dtype, a.set)
     pset = resolve(PARAMS, sim.params.ground)
     truth = np.asarray(TRUTH, np.float64)
     t0 = time.perf_counter()
@@ -133,6 +138,7 @@ def main(argv=None):
         **device_meta(),
         "case": "SCM seed sand, Gait 1 0.4 Hz, forward-mode LM",
         "sim_dtype": a.dtype,
+        "sets": a.set,
         "params": pset.names,
         "truth": dict(zip(pset.names, truth.tolist())),
         "fit": res.as_dict(),
