@@ -82,8 +82,8 @@ def test_spatial_soil_incline_and_memory(tmp_path):
 
 
 def test_nonpassive_soil_warns_at_build_and_in_sweeps():
-    """Chrono's node law with K_phi s^n > K s over more than 1 mm of sinkage (README: the
-    K_phi = 2e6 chatter) warns when the terrain is built, naming the fix; the passive law and
+    """Chrono's node law with K_phi s^n > K s over more than 1 mm of sinkage (docs/scm.md §8:
+    the K_phi = 2e6 chatter) warns when the terrain is built, naming the fix; the passive law and
     seed sand (57 um) do not; a sweep counts and flags such variants."""
     import warnings
 
