@@ -109,9 +109,9 @@ def _cycle_work(soil, s1, passive, n=400):
 
 @pytest.mark.parametrize("K_phi,K", [(2e6, 2.5e6), (5e4, 2.5e6), (1.56e6, 4e7)])
 def test_passive_law_never_returns_more_work_than_it_took(K_phi, K):
-    """Diagnosis of the K_phi = 2e6 chatter (docs/scm.md §8): where K s < K_phi s^n (n < 1) Chrono's law
-    sets sigma = Bekker above the elastic trial, s_p < 0, and a load/unload cycle gives back more
-    work than it took; :func:`nonpassive_sinkage` predicts where. The passive law never does
+    """Diagnosis of the K_phi = 2e6 chatter (docs/scm.md §8): where K s < K_phi s^n (n < 1) Chrono's
+    law sets sigma = Bekker above the elastic trial, s_p < 0, and a load/unload cycle gives back
+    more work than it took; :func:`nonpassive_sinkage` predicts where. The passive law never does
     (up to the trapezoid rule's error at the contact kink, ~K ds^2)."""
     from cobrax.soil.params import nonpassive_sinkage
 
