@@ -207,6 +207,8 @@ class SCMConfig:
     window: int | str = "auto"
     sharpness: float | None = None
     slip_eps: float = 0.0
+    contact_ramp: float = 0.0
+    damping_ramp: float = 0.0
     test_height: float = 0.1
     window_transfer: str = "auto"
     node_law: str = "chrono"
@@ -241,6 +243,9 @@ class SCMConfig:
             kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
         if "slip_eps" in d:
             kw["slip_eps"] = _num(d["slip_eps"], f"{path}.slip_eps", nonneg=True)
+        for k in ("contact_ramp", "damping_ramp"):
+            if k in d:
+                kw[k] = _num(d[k], f"{path}.{k}", nonneg=True)
         if "test_height" in d:
             kw["test_height"] = _num(d["test_height"], f"{path}.test_height", positive=True)
         if "window_transfer" in d:

@@ -84,7 +84,7 @@ import numpy as np
 
 from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
 from cobrax.contact.ground import Surface, SurfaceParams, make_surface
-from cobrax.mathx import safe_norm, safe_pow
+from cobrax.mathx import safe_norm, safe_pow, smoothstep
 from cobrax.soil import bulldozing as bz
 from cobrax.soil import windows
 from cobrax.soil.config import SCMConfig
@@ -179,7 +179,8 @@ class NodeResult(NamedTuple):
 
 
 def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt,
-             sharpness=None, passive=False) -> NodeResult:  # fmt: skip
+             sharpness=None, passive=False, contact_ramp=0.0,
+             damping_ramp=0.0) -> NodeResult:  # fmt: skip
     """Chrono's per-node update (CHRONO_SCM.md 2.4, steps 2-11), elementwise on broadcastable
     arrays. hit: bool, node hit by its owner body; z_hit: hit z; level/level0/sp/sy/j: node state;
     ca = n0.z; vn = v.N; vt = |v_t|; oob = 1/b of the node's patch; dt step.
@@ -215,14 +216,18 @@ def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt,
         sig = wy * bek + (1.0 - wy) * sig_t
         sy_new = wy * bek + (1.0 - wy) * sy
         sp_new = wy * (s - bek / K) + (1.0 - wy) * sp
-    sig = sig + soil.R * (-vn)
+    damp = soil.R * (-vn)
+    if damping_ramp > 0.0:
+        damp = damp * smoothstep(s - sp, damping_ramp)
+    sig = sig + damp
     j_new = j + vt * dt
     tan_phi = jnp.tan(soil.phi_deg * (math.pi / 180.0))
     tau = (soil.c + sig * tan_phi) * (1.0 - jnp.exp(-j_new / soil.k))
     blend = lambda new, old: old + w * (new - old)
+    wf = w * smoothstep(s - sp, contact_ramp) if contact_ramp > 0.0 else w
     return NodeResult(
         level=blend(z_hit, level), sp=blend(sp_new, sp), sy=blend(sy_new, sy), j=blend(j_new, j),
-        sigma=w * sig, tau=w * tau, weight=w, s=w * s,
+        sigma=wf * sig, tau=wf * tau, weight=w, s=w * s,
     )  # fmt: skip
 
 
@@ -256,6 +261,8 @@ class SCMModel:
     sharpness: float | None = None
     test_height: float = 0.1
     slip_eps: float = 0.0
+    contact_ramp: float = 0.0
+    damping_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
 
@@ -353,7 +360,8 @@ class SCMModel:
         res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
                        N[..., 2], vn, vt,
                        patch.oob[:, None, None], dt, self.sharpness,
-                       self.node_law == "passive")  # fmt: skip
+                       self.node_law == "passive", self.contact_ramp,
+                       self.damping_ramp)  # fmt: skip
         Ac = d * d
         F = Ac * (res.sigma[..., None] * N + res.tau[..., None] * T)
         force = jnp.sum(F, axis=(1, 2))
@@ -565,6 +573,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         surface=surf, spatial_fields=spatial, bulldozing=cfg.bulldozing.enabled,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
+        contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
         transfer=cfg.window_transfer, node_law=cfg.node_law,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)

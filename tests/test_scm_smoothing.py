@@ -1,0 +1,98 @@
+"""The smooth SCM options (terrain.scm.contact_ramp, damping_ramp): validated, off by default,
+and tending to Chrono's exact law as their width goes to 0."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cobrax.soil.config import SCMConfig
+from cobrax.soil.params import soil_params
+from cobrax.soil.scm import make_scm, node_law
+
+pytestmark = pytest.mark.usefixtures("x64")
+
+
+def _nodes(seed=0, n=4000):
+    """Random consistent node states around contact onset: a past deepest sinkage s_last
+    (sigma_y = Bekker(s_last), s_p = s_last - sigma_y / K, as after a yield) and trial
+    penetrations s - s_p from -1 mm to 3 mm (half of them within 10 um of 0): elastic reloading,
+    yielding, not touching; loading and unloading velocities."""
+    rng = np.random.default_rng(seed)
+    K, oob = 2.5e6, 20.0
+    s_last = rng.uniform(0.0, 0.02, n)
+    sy = (25.0 * oob + 5e4) * s_last**0.6  # seed sand K_c, K_phi, n
+    sp = s_last - sy / K
+    e = np.concatenate([rng.uniform(-1e-3, 3e-3, n // 2), rng.uniform(-1e-5, 1e-5, n - n // 2)])
+    s = sp + e
+    a = dict(hit=rng.uniform(size=n) < 0.9, z_hit=-s, level=-sp, level0=np.zeros(n), sp=sp,
+             sy=sy, j=rng.uniform(0, 0.05, n), ca=np.ones(n), vn=rng.normal(0, 0.05, n),
+             vt=np.abs(rng.normal(0, 0.05, n)), oob=np.full(n, oob))  # fmt: skip
+    return {k: jnp.asarray(v) for k, v in a.items()}, e
+
+
+def _law(a, **kw):
+    soil = soil_params("seed_sand", dtype=jnp.float64)
+    return node_law(soil, a["hit"], a["z_hit"], a["level"], a["level0"], a["sp"], a["sy"],
+                    a["j"], a["ca"], a["vn"], a["vt"], a["oob"], 1e-3, **kw)  # fmt: skip
+
+
+@pytest.mark.parametrize("field", ["contact_ramp", "damping_ramp"])
+def test_ramp_tends_to_exact_law(field):
+    a, e = _nodes()
+    exact = _law(a)
+    errs = []
+    for w in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7):
+        r = _law(a, **{field: w})
+        for f in ("level", "sp", "sy", "j", "weight", "s"):  # the state update is the exact one
+            np.testing.assert_array_equal(getattr(r, f), getattr(exact, f))
+        diff = np.maximum(np.abs(r.sigma - exact.sigma), np.abs(r.tau - exact.tau))
+        # only nodes inside the ramp (0 < s - s_p < w) differ, and by at most their force
+        assert np.all(diff[(e >= w) | (e <= 0)] == 0.0)
+        errs.append(float(np.sum(diff)))
+    assert all(b < a for a, b in zip(errs, errs[1:]))
+    assert errs[-1] < 1e-2 * errs[0]
+    # below the smallest positive trial penetration the ramp changes nothing at all
+    wmin = 0.5 * float(np.min(e[e > 0]))
+    r = _law(a, **{field: wmin})
+    np.testing.assert_array_equal(r.sigma, exact.sigma)
+    np.testing.assert_array_equal(r.tau, exact.tau)
+
+
+def test_contact_ramp_is_continuous_at_onset():
+    """The node force of the ramp is continuous in the penetration at s = s_p (damping and
+    cohesion included); the exact law jumps there by R |v_n| and c (1 - exp(-j/k))."""
+    base, _ = _nodes(n=2)
+    a = {k: v[:1] for k, v in base.items()}
+    a.update(hit=jnp.asarray([True]), vn=jnp.asarray([-0.05]), j=jnp.asarray([0.04]))
+    sp = float(a["sp"][0])
+    at = lambda e, **kw: _law({**a, "z_hit": jnp.asarray([-(sp + e)])}, **kw)
+    for kw, jumps in (({}, True), ({"contact_ramp": 1e-4}, False)):
+        lo, hi = at(-1e-12, **kw), at(1e-12, **kw)
+        jump = abs(float(hi.sigma[0] - lo.sigma[0])) + abs(float(hi.tau[0] - lo.tau[0]))
+        assert (jump > 100.0) if jumps else (jump < 1e-3)
+
+
+def test_damping_ramp_is_continuous_at_onset():
+    base, _ = _nodes(n=2)
+    a = {k: v[:1] for k, v in base.items()}
+    a.update(hit=jnp.asarray([True]), vn=jnp.asarray([-0.05]), j=jnp.asarray([0.0]))
+    sp = float(a["sp"][0])
+    at = lambda e, **kw: _law({**a, "z_hit": jnp.asarray([-(sp + e)])}, **kw)
+    exact_jump = float(at(1e-12).sigma[0] - at(-1e-12).sigma[0])
+    ramp_jump = float(at(1e-12, damping_ramp=1e-4).sigma[0] - at(-1e-12).sigma[0])
+    assert exact_jump == pytest.approx(5e3 * 0.05, rel=1e-3)  # R |v_n| of seed sand
+    assert abs(ramp_jump) < 1e-3
+
+
+def test_defaults_are_exact_and_validated():
+    cfg = SCMConfig.from_dict({})
+    assert cfg.contact_ramp == 0.0 and cfg.damping_ramp == 0.0
+    model, _ = make_scm({"size": [0.4, 0.4], "window": 8}, 1)
+    assert model.contact_ramp == 0.0 and model.damping_ramp == 0.0
+    model, _ = make_scm({"size": [0.4, 0.4], "window": 8, "contact_ramp": 1e-4}, 1)
+    assert model.contact_ramp == 1e-4
+    for field in ("contact_ramp", "damping_ramp"):
+        with pytest.raises(ValueError, match=rf"terrain\.scm\.{field}: must be >= 0"):
+            SCMConfig.from_dict({field: -1e-4})
+        with pytest.raises(ValueError, match=rf"terrain\.scm\.{field}: expected a number"):
+            SCMConfig.from_dict({field: "wide"})
