@@ -72,6 +72,7 @@ VARIANTS = {
 
 
 def build(a, variant):
+    """(Simulation of the variant's SCM section, its SimParams with the soil overrides)."""
     changes, soil_over, _ = VARIANTS[variant]
     kw = dict(bulldozing=not a.no_bulldozing, slip_eps=a.slip_eps, extra=a.scm_extra)
     kw.update(changes)
@@ -86,40 +87,55 @@ def build(a, variant):
         "sim.dtype=float64",
         "output.plot=false",
     ]
-    s = make_simulation(load_config(CONFIG, sets))
-    g = s.params.ground
+    key = tuple(sets)
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = programs(make_simulation(load_config(CONFIG, sets)), a)
+    prog = _PROGRAMS[key]
+    g = prog["params"].ground
     if soil_over:
         dt = jnp.asarray(g.soil.K_phi).dtype
         soil = g.soil._replace(**{k: jnp.asarray(v, dt) for k, v in soil_over.items()})
-        s = s._replace(params=s.params._replace(ground=g._replace(soil=soil)))
-    return s
+        return prog, prog["params"]._replace(ground=g._replace(soil=soil))
+    return prog, prog["params"]
 
 
-def scalars_fn(s, a):
-    """f(x) -> ((3 H,) scalars, flags): the single place that runs the rollout."""
+_PROGRAMS: dict = {}
+
+
+def programs(s, a):
+    """The compiled programs of one SCM set-up, shared by the variants that differ only in soil
+    values: ``track(x, base)`` (head track, ground flags, gait frequency) and
+    ``jvp(x, v, base, ref)`` (scalars and their tangent). This is the one place that runs the
+    rollout (:func:`cobrax.gradcheck.head_track`)."""
     x0, apply, ns = gradcheck.soil_and_gait(s)
     dt_log = 1.0 / a.log_rate
     idx = [int(round(h / dt_log)) for h in a.horizons]
     i0 = int(round((a.t_settle + a.t_ramp) / dt_log))
-    ref_shift = np.zeros(x0.shape[0])
-    ref_shift[0], ref_shift[2] = np.log(1.3), np.log(0.7)  # K_phi x 1.3, c x 0.7
 
-    def track(x):
-        p = apply(x)
+    def track(x, base):
+        p = apply(x, base)
         return gradcheck.head_track(s, p) + (p.gait.freq,)
 
-    ref, ref_flags, _ = jax.jit(track)(x0 + jnp.asarray(ref_shift, x0.dtype))
-
-    def f(x):
-        xs, flags, freq = track(x)
+    def scalars(xs, freq, ref):
         out = []
         for i, h in zip(idx, a.horizons):
             out.append(xs[i, 1] - xs[0, 1])
             out.append(jnp.sqrt(jnp.mean(jnp.sum((xs[: i + 1] - ref[: i + 1]) ** 2, -1))))
             out.append((xs[i, 1] - xs[i0, 1]) / (freq * (h - (a.t_settle + a.t_ramp))))
-        return jnp.stack(out), flags
+        return jnp.stack(out)
 
-    return f, x0, ns, int(ref_flags)
+    def f(x, base, ref):
+        xs, _, freq = track(x, base)
+        return scalars(xs, freq, ref)
+
+    return dict(
+        x0=x0,
+        ns=ns,
+        params=s.params,
+        track=jax.jit(track),
+        scalars=scalars,
+        jvp=jax.jit(lambda x, v, base, ref: jax.jvp(lambda y: f(y, base, ref), (x,), (v,))),
+    )
 
 
 def directions(rng, n_dirs, ns, nx):
@@ -136,17 +152,19 @@ def directions(rng, n_dirs, ns, nx):
 
 def run_variant(a, variant, steps):
     t0 = time.perf_counter()
-    s = build(a, variant)
-    f, x0, ns, ref_flags = scalars_fn(s, a)
-    jvp = jax.jit(lambda x, v: jax.jvp(lambda y: f(y)[0], (x,), (v,)))
-    primal_full = jax.jit(f)
-    flags = [ref_flags]
+    prog, base = build(a, variant)
+    x0, ns = prog["x0"], prog["ns"]
+    ref_shift = np.zeros(x0.shape[0])
+    ref_shift[0], ref_shift[2] = np.log(1.3), np.log(0.7)  # K_phi x 1.3, c x 0.7
+    ref, ref_flags, _ = prog["track"](x0 + jnp.asarray(ref_shift, x0.dtype), base)
+    flags = [int(ref_flags)]
 
     def primal(x):
-        vals, fl = primal_full(x)
+        xs, fl, freq = prog["track"](x, base)
         flags.append(int(fl))
-        return vals
+        return prog["scalars"](xs, freq, ref)
 
+    jvp = lambda x, v: prog["jvp"](x, v, base, ref)
     rows = []
     rng = np.random.default_rng(a.seed)
     for name, v in directions(rng, a.dirs, ns, x0.shape[0]):
@@ -170,7 +188,7 @@ def run_variant(a, variant, steps):
                 )
             )
             print(f"{variant:14s} {name:6s} {rows[-1]['scalar']:8s} H={h:<5g} "
-                  f"t={res and rows[-1]['tangent']:+.4g} trend={res['trend']:+.4g} "
+                  f"t={rows[-1]['tangent']:+.4g} trend={res['trend']:+.4g} "
                   f"range={res['range']} rough={rough[k]:.3g}", flush=True)  # fmt: skip
     return dict(
         variant=variant,
@@ -180,6 +198,16 @@ def run_variant(a, variant, steps):
         seconds=time.perf_counter() - t0,
         rows=rows,
     )
+
+
+def summary(results):
+    """Median roughness per variant, scalar and horizon (attribution table)."""
+    out = {}
+    for res in results:
+        for r in res["rows"]:
+            key = f"{res['variant']}/{r['scalar']}/{r['horizon']:g}"
+            out.setdefault(key, []).append(r["roughness"])
+    return {k: dict(median=float(np.median(v)), max=float(np.max(v))) for k, v in out.items()}
 
 
 def plot(results, steps, path):
@@ -245,13 +273,18 @@ def main(argv=None):
     a.size = a.size or [2.4, 1.4]
     a.center = a.center or [0.8, 0.4]
     steps = tuple(sorted(a.steps))
-    results = [run_variant(a, v.strip(), steps) for v in a.variants.split(",") if v.strip()]
+    results = []
+    for v in [v.strip() for v in a.variants.split(",") if v.strip()]:
+        results.append(run_variant(a, v, steps))
+        r = results[-1]
+        print(f"{v}: {r['seconds']:.0f} s, ground flags {r['ground_flags_max']}", flush=True)
     out = dict(
         args=vars(a),
         steps=steps,
         scalars=SCALARS,
         rtol=a.rtol,
         goal="agree within rtol at every step in [1e-4, 0.05]",
+        roughness=summary(results),
         results=results,
     )
     io.write_json(a.out + ".json", out)

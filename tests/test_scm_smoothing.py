@@ -43,9 +43,10 @@ def test_ramp_tends_to_exact_law(field):
     errs = []
     for w in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7):
         r = _law(a, **{field: w})
-        for f in ("level", "sp", "sy", "j", "weight", "s"):  # the state update is the exact one
+        for f in ("level", "sp", "sy", "weight", "s"):  # these state updates are the exact ones
             np.testing.assert_array_equal(getattr(r, f), getattr(exact, f))
         diff = np.maximum(np.abs(r.sigma - exact.sigma), np.abs(r.tau - exact.tau))
+        diff = np.maximum(diff, 1e6 * np.abs(r.j - exact.j))  # j: the increment is ramped too
         # only nodes inside the ramp (0 < s - s_p < w) differ, and by at most their force
         assert np.all(diff[(e >= w) | (e <= 0)] == 0.0)
         errs.append(float(np.sum(diff)))
@@ -54,8 +55,8 @@ def test_ramp_tends_to_exact_law(field):
     # below the smallest positive trial penetration the ramp changes nothing at all
     wmin = 0.5 * float(np.min(e[e > 0]))
     r = _law(a, **{field: wmin})
-    np.testing.assert_array_equal(r.sigma, exact.sigma)
-    np.testing.assert_array_equal(r.tau, exact.tau)
+    for f in ("sigma", "tau", "j"):
+        np.testing.assert_array_equal(getattr(r, f), getattr(exact, f))
 
 
 def test_contact_ramp_is_continuous_at_onset():
@@ -96,3 +97,85 @@ def test_defaults_are_exact_and_validated():
             SCMConfig.from_dict({field: -1e-4})
         with pytest.raises(ValueError, match=rf"terrain\.scm\.{field}: expected a number"):
             SCMConfig.from_dict({field: "wide"})
+
+
+def _bulldoze_case(seed=1):
+    """Random levels, three bodies' windows (two overlapping), touched blocks with pressures
+    from 1 Pa to 1e4 Pa (sigma / K from 4e-7 to 4e-3 m at K = 2.5e6)."""
+    rng = np.random.default_rng(seed)
+    ny = nx = 48
+    W = 10
+    origin = np.array([[12, 14], [17, 18], [30, 10]])
+    level = rng.normal(0, 0.01, (ny, nx))
+    sigma = np.zeros((ny, nx))
+    touched = np.zeros((3, W, W), bool)
+    press = np.zeros((3, W, W))
+    for b, (ox, oy) in enumerate(origin):
+        blk = np.zeros((W, W), bool)
+        blk[3:7, 2:8] = True
+        touched[b] = blk & (sigma[oy : oy + W, ox : ox + W] == 0)
+        p = 10.0 ** rng.uniform(0, 4, (W, W))
+        press[b] = np.where(touched[b], p, 0.0)
+        sigma[oy : oy + W, ox : ox + W][touched[b]] = p[touched[b]]
+    dsp = np.where(touched, rng.uniform(0, 1e-3, (3, W, W)), 0.0)
+    return level, sigma, origin, touched, press, dsp, W
+
+
+def _bz(level, sigma, origin, t_core, dsp_sum, W, **kw):
+    from cobrax.soil.bulldozing import bulldoze
+
+    a = [jnp.asarray(x) for x in (level, level, sigma, origin, t_core, dsp_sum)]
+    new, _ = bulldoze(*a, 25.0, 1.0, nx=48, ny=48, window=W, spacing=0.02, iterations=3,
+                      rings=2, **kw)  # fmt: skip
+    return np.asarray(new)
+
+
+def test_touch_ramp_tends_to_exact_bulldozing():
+    from cobrax.mathx import smoothstep
+
+    level, sigma, origin, touched, press, dsp, W = _bulldoze_case()
+    K = 2.5e6
+    exact = _bz(level, sigma, origin, touched, dsp.sum(axis=(1, 2)), W)
+    assert np.sum(np.abs(exact - level)) > 1e-3  # material moved
+    errs = []
+    for w in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7):
+        t = np.asarray(smoothstep(jnp.asarray(press) / K, w))
+        new = _bz(level, sigma, origin, t, (t * dsp).sum(axis=(1, 2)), W, touch_ramp=w,
+                  stiffness=K)  # fmt: skip
+        # exactly conservative: the raise adds the weighted displaced volume, erosion moves it
+        assert new.sum() - level.sum() == pytest.approx(float((t * dsp).sum()), abs=1e-12)
+        errs.append(float(np.max(np.abs(new - exact))))
+    assert all(b < a for a, b in zip(errs, errs[1:]))
+    assert errs[-1] < 1e-14  # below the smallest sigma / K (4e-7 m) the weights are 0 / 1
+
+
+def test_touch_ramp_is_continuous_when_a_node_is_first_touched():
+    """A boundary node taking a vanishing pressure: the exact bulldozing jumps (the node leaves
+    the boundary and the erosion domain), the smooth one does not."""
+    level, sigma, origin, touched, press, dsp, W = _bulldoze_case()
+    K, w = 2.5e6, 1e-4
+    ox, oy = origin[2]
+    sig2 = sigma.copy()
+    sig2[oy + 5, ox + 1] = 1e-6  # the node left of body 2's block, 4e-13 m of "penetration"
+    t2 = touched.copy()
+    t2[2, 5, 1] = True
+    a = _bz(level, sigma, origin, touched, dsp.sum(axis=(1, 2)), W)
+    b = _bz(level, sig2, origin, t2, dsp.sum(axis=(1, 2)), W)
+    assert np.max(np.abs(a - b)) > 1e-5
+    from cobrax.mathx import smoothstep
+
+    tw = lambda s: np.asarray(smoothstep(jnp.asarray(s) / K, w))
+    p2 = press.copy()
+    p2[2, 5, 1] = 1e-6
+    a = _bz(level, sigma, origin, tw(press), (tw(press) * dsp).sum((1, 2)), W, touch_ramp=w,
+            stiffness=K)  # fmt: skip
+    b = _bz(level, sig2, origin, tw(p2), (tw(p2) * dsp).sum((1, 2)), W, touch_ramp=w,
+            stiffness=K)  # fmt: skip
+    assert np.max(np.abs(a - b)) < 1e-12
+
+
+def test_touch_ramp_validated():
+    assert SCMConfig.from_dict({}).bulldozing.touch_ramp == 0.0
+    assert SCMConfig.from_dict({"bulldozing": {"touch_ramp": 1e-4}}).bulldozing.touch_ramp == 1e-4
+    with pytest.raises(ValueError, match=r"terrain\.scm\.bulldozing\.touch_ramp: must be >= 0"):
+        SCMConfig.from_dict({"bulldozing": {"touch_ramp": -1.0}})

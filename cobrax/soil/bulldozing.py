@@ -33,6 +33,7 @@ import math
 
 import jax.numpy as jnp
 
+from cobrax.mathx import smoothstep
 from cobrax.soil import windows
 
 
@@ -57,15 +58,39 @@ def edge_ownership(dor, size):
     return ~jnp.any(lower & hh, axis=0), ~jnp.any(lower & vv, axis=0)
 
 
+def soft_dilate4(m):
+    """4-neighbour dilation of weights (..., R, C) in [0, 1]: the max over the node and its
+    4-neighbours (outside: 0). Equals :func:`dilate4` on 0/1 weights; continuous in m."""
+    p = jnp.pad(m, [(0, 0)] * (m.ndim - 2) + [(1, 1), (1, 1)])
+    return jnp.maximum(
+        jnp.maximum(m, jnp.maximum(p[..., :-2, 1:-1], p[..., 2:, 1:-1])),
+        jnp.maximum(p[..., 1:-1, :-2], p[..., 1:-1, 2:]),
+    )
+
+
 def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle, flow_factor, *,
-             nx, ny, window, spacing, iterations, rings, index=False):  # fmt: skip
+             nx, ny, window, spacing, iterations, rings, index=False, touch_ramp=0.0,
+             stiffness=None):  # fmt: skip
     """Apply boundary raise and erosion; returns new (level, level0), grid arrays (ny, nx).
 
     sigma: (ny, nx) this step's pressure; origin: (nb, 2) core window origins (ix, iy);
     touched_core: (nb, W, W) nodes touched by each body in its core window; dsp_sum: (nb,)
     sum of this step's plastic sinkage increments over them. index: move windows by per-node
     indices instead of slices (:func:`cobrax.soil.windows.use_index`).
+
+    touch_ramp > 0 (m, config ``bulldozing.touch_ramp``; needs ``stiffness`` K, Pa/m): the smooth
+    formulation. "Touched" becomes a weight t = smoothstep(sigma / K, touch_ramp) (pressure as an
+    elastic penetration; touched_core then holds these weights and dsp_sum their weighted sum),
+    boundary and erosion-domain masks become weights through :func:`soft_dilate4` and products
+    with 1 - t, the boundary raise is shared in proportion to the boundary weights (exactly
+    conservative as before) and each erosion edge's flux is scaled by its weight. With 0/1
+    weights every step is the exact one, so touch_ramp -> 0 recovers the exact bulldozing.
     """
+    if touch_ramp > 0.0:
+        return _bulldoze_smooth(level, level0, sigma, origin, touched_core, dsp_sum,
+                                erosion_angle, flow_factor, nx=nx, ny=ny, window=window,
+                                spacing=spacing, iterations=iterations, rings=rings, index=index,
+                                touch_ramp=touch_ramp, stiffness=stiffness)  # fmt: skip
     P = rings + 2
     Q = rings + 1
     Wd = window + 2 * P
@@ -99,6 +124,52 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
         fh = jnp.where(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0, 0.0)
         dyv = h[:, :-1, :] - h[:, 1:, :]
         fv = jnp.where(act_v, jnp.sign(dyv) * jnp.maximum(jnp.abs(dyv) - dylim, 0.0) / 8.0, 0.0)
+        delta = jnp.zeros_like(h)
+        delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
+        delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
+        level = windows.add(level, dor, delta, index=index)
+        level0 = windows.add(level0, dor, delta, index=index)
+    return level, level0
+
+
+def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angle, flow_factor, *,
+                     nx, ny, window, spacing, iterations, rings, index, touch_ramp,
+                     stiffness):  # fmt: skip
+    """:func:`bulldoze` with touched / boundary / domain weights instead of masks."""
+    P = rings + 2
+    Q = rings + 1
+    Wd = window + 2 * P
+    dor = origin - P
+    ve = windows.inside(dor - Q, Wd + 2 * Q, (ny, nx)).astype(level.dtype)
+    sig_e = windows.gather(sigma, dor - Q, Wd + 2 * Q, index=index)
+    T_e = smoothstep(sig_e / stiffness, touch_ramp) * ve
+    B_e = soft_dilate4(T_e) * (1.0 - T_e) * ve
+    D_e = B_e
+    for _ in range(rings):
+        D_e = soft_dilate4(D_e)
+    D_e = D_e * (1.0 - T_e) * ve
+    crop = (slice(None), slice(Q, Q + Wd), slice(Q, Q + Wd))
+    D, T, valid = D_e[crop], T_e[crop], ve[crop]
+
+    Tb = jnp.zeros(T.shape, level.dtype).at[:, P : P + window, P : P + window].set(t_core)
+    Bb = soft_dilate4(Tb) * (1.0 - T) * valid
+    nB = jnp.sum(Bb, axis=(1, 2))
+    share = jnp.where(nB[:, None, None] > 0, Bb / jnp.where(nB > 0, nB, 1.0)[:, None, None], 0.0)
+    dh = flow_factor * dsp_sum[:, None, None] * share
+    level = windows.add(level, dor, dh, index=index)
+    level0 = windows.add(level0, dor, dh, index=index)
+
+    own_h, own_v = edge_ownership(dor, Wd)
+    free = valid * (1.0 - T)
+    act_h = own_h * free[:, :, :-1] * free[:, :, 1:] * jnp.maximum(D[:, :, :-1], D[:, :, 1:])
+    act_v = own_v * free[:, :-1, :] * free[:, 1:, :] * jnp.maximum(D[:, :-1, :], D[:, 1:, :])
+    dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
+    for _ in range(iterations):
+        h = windows.gather(level, dor, Wd, index=index)
+        dyh = h[:, :, :-1] - h[:, :, 1:]
+        fh = act_h * jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0
+        dyv = h[:, :-1, :] - h[:, 1:, :]
+        fv = act_v * jnp.sign(dyv) * jnp.maximum(jnp.abs(dyv) - dylim, 0.0) / 8.0
         delta = jnp.zeros_like(h)
         delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
         delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)

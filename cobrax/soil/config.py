@@ -150,6 +150,7 @@ class BulldozingConfig:
     flow_factor: float = 1.0
     iterations: int = 2
     rings: int = 3
+    touch_ramp: float = 0.0
 
     @classmethod
     def from_dict(cls, d, path):
@@ -170,6 +171,8 @@ class BulldozingConfig:
             kw["iterations"] = _int(d["iterations"], f"{path}.iterations", 0)
         if "rings" in d:
             kw["rings"] = _int(d["rings"], f"{path}.rings", 0)
+        if "touch_ramp" in d:
+            kw["touch_ramp"] = _num(d["touch_ramp"], f"{path}.touch_ramp", nonneg=True)
         return cls(**kw)
 
 

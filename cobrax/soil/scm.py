@@ -220,11 +220,14 @@ def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt,
     if damping_ramp > 0.0:
         damp = damp * smoothstep(s - sp, damping_ramp)
     sig = sig + damp
-    j_new = j + vt * dt
+    # contact_ramp: the node force and the shear-displacement increment ramp in over the first
+    # contact_ramp (m) of elastic trial penetration s - s_p (= sigma_trial / K)
+    wf = smoothstep(s - sp, contact_ramp) if contact_ramp > 0.0 else 1.0
+    j_new = j + wf * vt * dt
+    wf = w * wf
     tan_phi = jnp.tan(soil.phi_deg * (math.pi / 180.0))
     tau = (soil.c + sig * tan_phi) * (1.0 - jnp.exp(-j_new / soil.k))
     blend = lambda new, old: old + w * (new - old)
-    wf = w * smoothstep(s - sp, contact_ramp) if contact_ramp > 0.0 else w
     return NodeResult(
         level=blend(z_hit, level), sp=blend(sp_new, sp), sy=blend(sy_new, sy), j=blend(j_new, j),
         sigma=wf * sig, tau=wf * tau, weight=w, s=w * s,
@@ -263,6 +266,7 @@ class SCMModel:
     slip_eps: float = 0.0
     contact_ramp: float = 0.0
     damping_ramp: float = 0.0
+    touch_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
 
@@ -402,12 +406,18 @@ class SCMModel:
 
         level0 = state.level0
         if self.bulldozing:
-            dsp = jnp.where(touched, res.sp - sp_w, 0.0)
+            Ks = None
+            if self.touch_ramp > 0.0:  # smooth touched weights (bulldozing.touch_ramp, m)
+                Ks = soil_scalar(jnp.maximum(params.soil.K, params.soil.K_phi))
+                touched = smoothstep(res.sigma / Ks, self.touch_ramp)
+                dsp = touched * (res.sp - sp_w)
+            else:
+                dsp = jnp.where(touched, res.sp - sp_w, 0.0)
             level, level0 = bz.bulldoze(
                 level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
                 nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
-                rings=self.rings, index=ix,
+                rings=self.rings, index=ix, touch_ramp=self.touch_ramp, stiffness=Ks,
             )  # fmt: skip
 
         out = TerrainOutput(
@@ -574,7 +584,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
         contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
-        transfer=cfg.window_transfer, node_law=cfg.node_law,
+        touch_ramp=cfg.bulldozing.touch_ramp, transfer=cfg.window_transfer, node_law=cfg.node_law,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
     if msg and cfg.node_law == "chrono":
