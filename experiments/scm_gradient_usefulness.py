@@ -47,8 +47,8 @@ CONFIG = "configs/sidewinding_scm.yaml"
 SCALARS = ("head_y", "residual", "gait")
 
 
-def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra=""):
-    bz = "{enabled: true}" if bulldozing else "{enabled: false}"
+def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra="", touch_ramp=0.0):
+    bz = f"{{enabled: true, touch_ramp: {touch_ramp}}}" if bulldozing else "{enabled: false}"
     return (
         f"terrain.scm={{soil: seed_sand, size: [{size[0]}, {size[1]}], center: [{center[0]}, "
         f"{center[1]}], spacing: {spacing}, window: auto, slip_eps: {slip_eps}, "
@@ -56,6 +56,8 @@ def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra="")
     )
 
 
+SMOOTH = {"extra": ", contact_ramp: 2.0e-4", "touch_ramp": 2.0e-4}
+SMOOTH_OWNER = {"extra": ", contact_ramp: 2.0e-4, owner_ramp: 2.0e-3", "touch_ramp": 2.0e-4}
 #: name: (SCM section changes, soil parameter overrides (traced: no recompile), what it removes)
 VARIANTS = {
     "exact": ({}, {}, "the exact law (slip_eps 0.01 as the baseline, bulldozing on)"),
@@ -68,11 +70,20 @@ VARIANTS = {
     "sharpness": ({"extra": ", sharpness: 2.0e4"}, {}, "onset + yield gates as sigmoids"),
     "contact_ramp": ({"extra": ", contact_ramp: 1.0e-4"}, {}, "node force ramps in over 0.1 mm"),
     "damping_ramp": ({"extra": ", damping_ramp: 1.0e-4"}, {}, "damping ramps in over 0.1 mm"),
+    "touch_ramp": ({"touch_ramp": 2.0e-4}, {}, "bulldozing touched set ramps in over 0.2 mm"),
+    "smooth": (SMOOTH, {}, "contact_ramp and bulldozing.touch_ramp 0.2 mm"),
+    "smooth_no_b": (SMOOTH, {"K_c": 0.0}, "smooth, and K_c = 0 (b off)"),
+    "owner_ramp": ({"extra": ", owner_ramp: 2.0e-3"}, {}, "shared nodes' force split over 2 mm"),
+    "smooth_owner": (SMOOTH_OWNER, {}, "smooth and owner_ramp 2 mm"),
+    "smooth_owner_no_b": (SMOOTH_OWNER, {"K_c": 0.0}, "smooth, owner_ramp 2 mm, K_c = 0"),
+    "smooth_no_bz": ({**SMOOTH, "bulldozing": False}, {}, "smooth, bulldozing off"),
+    "smooth_no_b_bz": ({**SMOOTH, "bulldozing": False}, {"K_c": 0.0}, "smooth, no b, no bz"),
 }
 
 
 def build(a, variant):
-    """(Simulation of the variant's SCM section, its SimParams with the soil overrides)."""
+    """(programs of the variant's SCM section, its SimParams with the soil overrides, the raw
+    point x0 of those parameters)."""
     changes, soil_over, _ = VARIANTS[variant]
     kw = dict(bulldozing=not a.no_bulldozing, slip_eps=a.slip_eps, extra=a.scm_extra)
     kw.update(changes)
@@ -95,8 +106,11 @@ def build(a, variant):
     if soil_over:
         dt = jnp.asarray(g.soil.K_phi).dtype
         soil = g.soil._replace(**{k: jnp.asarray(v, dt) for k, v in soil_over.items()})
-        return prog, prog["params"]._replace(ground=g._replace(soil=soil))
-    return prog, prog["params"]
+        base = prog["params"]._replace(ground=g._replace(soil=soil))
+        # the raw point of the overridden soil (its calibrated fields are set from x)
+        x0, _, _ = gradcheck.soil_and_gait(prog["simulation"]._replace(params=base))
+        return prog, base, x0
+    return prog, prog["params"], prog["x0"]
 
 
 _PROGRAMS: dict = {}
@@ -132,6 +146,7 @@ def programs(s, a):
         x0=x0,
         ns=ns,
         params=s.params,
+        simulation=s,
         track=jax.jit(track),
         scalars=scalars,
         jvp=jax.jit(lambda x, v, base, ref: jax.jvp(lambda y: f(y, base, ref), (x,), (v,))),
@@ -152,8 +167,8 @@ def directions(rng, n_dirs, ns, nx):
 
 def run_variant(a, variant, steps):
     t0 = time.perf_counter()
-    prog, base = build(a, variant)
-    x0, ns = prog["x0"], prog["ns"]
+    prog, base, x0 = build(a, variant)
+    ns = prog["ns"]
     ref_shift = np.zeros(x0.shape[0])
     ref_shift[0], ref_shift[2] = np.log(1.3), np.log(0.7)  # K_phi x 1.3, c x 0.7
     ref, ref_flags, _ = prog["track"](x0 + jnp.asarray(ref_shift, x0.dtype), base)

@@ -179,3 +179,52 @@ def test_touch_ramp_validated():
     assert SCMConfig.from_dict({"bulldozing": {"touch_ramp": 1e-4}}).bulldozing.touch_ramp == 1e-4
     with pytest.raises(ValueError, match=r"terrain\.scm\.bulldozing\.touch_ramp: must be >= 0"):
         SCMConfig.from_dict({"bulldozing": {"touch_ramp": -1.0}})
+
+
+def _two_capsules(owner_ramp, dz2=0.0):
+    """One step of two horizontal capsules (axis x) whose footprints overlap around x = 0; the
+    second is tilted about y, and placed so that both bottoms are at the same height on the node
+    column x = 0 (there the lowest body changes). dz2 moves the second one up. Returns (nbody, 6)
+    wrenches and the new level."""
+    from cobrax.contact.base import Kinematics, LinkShape
+    from cobrax.soil.raycast import ray_capsule
+
+    model, params = make_scm({"size": [0.5, 0.3], "spacing": 0.02, "window": 14,
+                              "owner_ramp": owner_ramp}, 2, dtype=jnp.float64)  # fmt: skip
+    rot = jnp.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # axis rot[:, 2] = +x
+    t = 0.05
+    c, s_ = np.cos(t), np.sin(t)
+    tilt = jnp.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]]) @ rot
+    r, hl = 0.03, 0.06
+    c1 = jnp.array([-0.05, 0.0, r - 0.004])
+    c2 = jnp.array([0.05, 0.0, r - 0.004])
+    xy0 = jnp.array([0.0, 0.0])
+    gap = ray_capsule(xy0, c1, rot[:, 2], r, hl) - ray_capsule(xy0, c2, tilt[:, 2], r, hl)
+    c2 = c2.at[2].add(gap + dz2)
+    center = jnp.stack([c1, c2])
+    kin = Kinematics(center=center, rot=jnp.stack([rot, tilt]), com=center,
+                     vel=jnp.array([[0.02, 0.0, -0.01], [0.0, 0.01, -0.02]]),
+                     omega=jnp.zeros((2, 3)))  # fmt: skip
+    shape = LinkShape(radius=jnp.full(2, r), half_length=jnp.full(2, hl), mass=jnp.ones(2))
+    out, st = model.step(params, model.init(params), kin, shape, 1e-3)
+    return np.asarray(out.wrench), np.asarray(st.level)
+
+
+def test_owner_ramp_tends_to_exact_owner_and_is_continuous():
+    # body 2 0.1 mm higher on the column x = 0: no shared node is a tie
+    exact, lev = _two_capsules(0.0, 1e-4)
+    assert np.all(np.abs(exact[:, 2]) > 1.0)  # both bodies loaded
+    errs = []
+    for w in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6):
+        wr, lv = _two_capsules(w, 1e-4)
+        np.testing.assert_array_equal(lv, lev)  # the state update is the exact one
+        # the node forces are split, not created: the total vertical force stays within 0.5 %
+        # (a shared node's force is evaluated with each body's velocity and patch)
+        assert wr[:, 2].sum() == pytest.approx(exact[:, 2].sum(), rel=5e-3)
+        errs.append(float(np.max(np.abs(wr - exact))))
+    # measured: 0.35, 0.38, 0.21, 3.5e-5, 0 N (the closest shared node is 0.1 mm from a tie)
+    assert errs[0] > 1e-2 and errs[2] > errs[3] > errs[4] and errs[4] < 1e-9
+    # moving the second body by 0.2 um moves the owner of the column x = 0: the exact wrench
+    # of each body jumps by whole node forces, the shared one changes by o(1)
+    jump = lambda w: np.max(np.abs(_two_capsules(w, -1e-7)[0] - _two_capsules(w, 1e-7)[0]))
+    assert jump(0.0) > 100 * jump(2e-3)

@@ -212,6 +212,7 @@ class SCMConfig:
     slip_eps: float = 0.0
     contact_ramp: float = 0.0
     damping_ramp: float = 0.0
+    owner_ramp: float = 0.0
     test_height: float = 0.1
     window_transfer: str = "auto"
     node_law: str = "chrono"
@@ -246,7 +247,7 @@ class SCMConfig:
             kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
         if "slip_eps" in d:
             kw["slip_eps"] = _num(d["slip_eps"], f"{path}.slip_eps", nonneg=True)
-        for k in ("contact_ramp", "damping_ramp"):
+        for k in ("contact_ramp", "damping_ramp", "owner_ramp"):
             if k in d:
                 kw[k] = _num(d[k], f"{path}.{k}", nonneg=True)
         if "test_height" in d:

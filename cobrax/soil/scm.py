@@ -267,6 +267,7 @@ class SCMModel:
     contact_ramp: float = 0.0
     damping_ramp: float = 0.0
     touch_ramp: float = 0.0
+    owner_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
 
@@ -315,6 +316,25 @@ class SCMModel:
         z = jnp.stack(z)
         ok = in_window(z, level[None], TEST_DOWN, self.test_height)
         return jnp.where(ok, z, MISS)
+
+    def _shared_forces(self, z_all, z_hit, hit_any, soil, lev, lev0, sp_w, sy_w, j_w, N, vn, vt,
+                       patch, dt):  # fmt: skip
+        """Node pressure and shear (nbody, W, W) that each body's window applies to its body when
+        a node hit by several bodies is shared among them (``owner_ramp`` w > 0): body b gets
+        the share exp(-(z_b - z_min)/w) / sum_b' exp(-(z_b' - z_min)/w) of the node force
+        computed with the lowest hit z_min (the state update stays with the lowest body). Tends
+        to the exact owner (the lowest body takes all) as w -> 0; continuous where the lowest
+        body changes."""
+        nb = self.n_bodies
+        ok = z_all < 0.5 * MISS
+        ex = jnp.where(ok, jnp.exp(-jnp.where(ok, z_all - z_hit[None], 0.0) / self.owner_ramp), 0.0)
+        share = ex[jnp.arange(nb), jnp.arange(nb)] / jnp.maximum(jnp.sum(ex, axis=0), 1e-300)
+        hit_b = hit_any & ok[jnp.arange(nb), jnp.arange(nb)]
+        rf = node_law(soil, hit_b, jnp.where(hit_b, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
+                      N[..., 2], vn, vt, patch.oob[:, None, None], dt, self.sharpness,
+                      self.node_law == "passive", self.contact_ramp,
+                      self.damping_ramp)  # fmt: skip
+        return share * rf.sigma, share * rf.tau
 
     def step(self, params: SCMParams, state: SCMState, kin: Kinematics, shape: LinkShape, dt,
              half_extents=None):  # fmt: skip
@@ -367,10 +387,14 @@ class SCMModel:
                        self.node_law == "passive", self.contact_ramp,
                        self.damping_ramp)  # fmt: skip
         Ac = d * d
-        F = Ac * (res.sigma[..., None] * N + res.tau[..., None] * T)
+        sig_f, tau_f = res.sigma, res.tau
+        if self.owner_ramp > 0.0:  # soft ownership of shared nodes (config owner_ramp, m)
+            sig_f, tau_f = self._shared_forces(z_all, z_hit, hit_any, soil, lev, lev0, sp_w,
+                                               sy_w, j_w, N, vn, vt, patch, dt)  # fmt: skip
+        F = Ac * (sig_f[..., None] * N + tau_f[..., None] * T)
         force = jnp.sum(F, axis=(1, 2))
         torque = jnp.sum(jnp.cross(r, F), axis=(1, 2))
-        fnorm = safe_norm(jnp.sum(Ac * res.sigma[..., None] * N, axis=(1, 2)))
+        fnorm = safe_norm(jnp.sum(Ac * sig_f[..., None] * N, axis=(1, 2)))
         loaded = res.weight > 0
         touched = res.sigma > 0  # Chrono's bulldozing "touched" test (damping included)
 
@@ -584,7 +608,8 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
         contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
-        touch_ramp=cfg.bulldozing.touch_ramp, transfer=cfg.window_transfer, node_law=cfg.node_law,
+        touch_ramp=cfg.bulldozing.touch_ramp, owner_ramp=cfg.owner_ramp,
+        transfer=cfg.window_transfer, node_law=cfg.node_law,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
     if msg and cfg.node_law == "chrono":
