@@ -63,7 +63,7 @@ VARIANTS = {
     "exact": ({}, {}, "the exact law (slip_eps 0.01 as the baseline, bulldozing on)"),
     "no_damping": ({}, {"R": 0.0}, "damping jump R|v_n| at contact onset and release (R = 0)"),
     "no_patch_b": ({}, {"K_c": 0.0}, "patch b = 2A/L (K_c = 0: the K_c/b term off)"),
-    "no_cohesion": ({}, {"c": 0.0}, "cohesion jump c(1 - exp(-j/k)) at onset (c = 0)"),
+    "no_cohesion": ({}, {"c": 1e-6}, "cohesion jump c(1 - exp(-j/k)) at onset (c = 1e-6 Pa)"),
     "linear_n": ({}, {"n": 1.0, "K_phi": 3.0e5}, "s^n at s = 0 (n = 1, K_phi 3e5: same sinkage)"),
     "no_bulldozing": ({"bulldozing": False}, {}, "bulldozing thresholds (bulldozing off)"),
     "slip_exact": ({"slip_eps": 0.0}, {}, "shear direction at low slip (slip_eps 0: exact)"),

@@ -7,8 +7,9 @@ Example dict (every key optional)::
      "size": [9.0, 8.0], "spacing": 0.02, "center": [0.0, 0.0],
      "surface": {"kind": "flat", "z0": 0.0},          # or incline / heightmap (file: x.npy)
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
-                    "iterations": 2, "rings": 3},
+                    "iterations": 2, "rings": 3, "touch_ramp": 0.0},
      "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
+     "contact_ramp": 0.0, "damping_ramp": 0.0, "owner_ramp": 0.0,
      "window_transfer": "auto", "node_law": "chrono",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
@@ -22,6 +23,18 @@ direction has a derivative ~ tau / |v_t| at low slip, which makes forward/revers
 of a rollout grow without bound after ~1-2 s of sidewinding; 0.01 m/s keeps them bounded over
 4 s (measured against finite differences) at the price of a weaker shear force below 1 cm/s.
 Use it for gradient work over long horizons (calibration, gait optimisation).
+The smooth formulation (each width 0 by default = Chrono's exact law, each tends to it as the
+width -> 0; ``tests/test_scm_smoothing.py``): ``contact_ramp`` (m) ramps a node's force and its
+shear-displacement increment in with a C1 smoothstep over the first ``contact_ramp`` of elastic
+trial penetration s - s_p (= sigma_trial / K), removing the jumps at contact onset and release
+(damping R|v_n|, cohesion, the one-step j increment); ``damping_ramp`` (m) ramps only the damping
+term R(-v_n) that way; ``owner_ramp`` (m) shares the force of a node hit by several bodies among
+them in proportion to exp(-(z_b - z_min) / owner_ramp) of their hit heights instead of giving
+it all to the lowest (the node's state update stays the lowest body's); ``bulldozing.touch_ramp``
+(m) makes bulldozing's "touched" set a weight smoothstep(sigma / K, touch_ramp) and its boundary
+and erosion domain weights (:func:`cobrax.soil.bulldozing.bulldoze`). Keep contact_ramp and
+touch_ramp well below sigma / K of a loaded node (1.3 mm for seed sand at 3 kPa) so steady loads
+are unchanged.
 ``window`` is the side, in nodes, of the square window of nodes each body owns per step (all
 per-step work is in the windows, so the step costs ~ bodies x window^2). "auto" (default) fits it
 to the bodies' size when :func:`~cobrax.soil.scm.make_scm` is given their ``extent`` (the robot

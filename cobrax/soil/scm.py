@@ -68,6 +68,14 @@ K_phi, K_c, n, c, phi, k, K, R):
 * Mohr-Coulomb is not capped separately in SCM: tau = tau_max (1 - exp(-j/k)) is smooth in j.
 * The hit set and b are piecewise constant in the body pose (discrete grid): no gradient flows
   through the choice of nodes, only through the per-node values.
+* Smooth formulation (config, widths in m, 0 = exact; each tends to the exact law as its width
+  -> 0, ``tests/test_scm_smoothing.py``): ``contact_ramp`` (node force and j increment ramp in
+  over the first w of elastic trial penetration s - s_p), ``damping_ramp`` (only the damping),
+  ``owner_ramp`` (a node hit by several bodies shares its force by softmin of their hit heights,
+  :meth:`SCMModel._shared_forces`), ``bulldozing.touch_ramp`` (weights for the touched set, its
+  boundary and the erosion domain, :func:`cobrax.soil.bulldozing.bulldoze`). What each removes of
+  the roughness of a rollout is measured with ``experiments/scm_gradient_usefulness.py``
+  (:mod:`cobrax.gradcheck`, README "Gradients through SCM").
 """
 
 from __future__ import annotations
@@ -196,6 +204,10 @@ def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt,
     s^n (n < 1, s below :func:`cobrax.soil.params.nonpassive_sinkage`): s_p then falls below
     zero and a load/unload cycle returns more work than it took (the node is an energy source).
     With K >> K_phi that region is microscopic (56 um for seed sand) and both laws agree.
+
+    contact_ramp > 0 (m): the returned sigma and tau and the increment of j are multiplied by
+    smoothstep(s - s_p, contact_ramp); damping_ramp > 0 (m): only the damping R(-v_n) is. The
+    other state updates are the exact ones; both tend to the exact law as the width -> 0.
     """
     K = jnp.maximum(soil.K, soil.K_phi)
     s = ca * (level0 - z_hit)
@@ -243,7 +255,9 @@ class SCMModel:
     surface: the undeformed surface kind; spatial_fields: soil fields stored per node;
     bulldozing / iterations / rings: bulldozing switches; sharpness: None (exact law) or the
     sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface;
-    slip_eps: shear-direction regularisation in m/s (0: exact); transfer: how windows move
+    slip_eps: shear-direction regularisation in m/s (0: exact); contact_ramp, damping_ramp,
+    owner_ramp, touch_ramp: widths (m) of the smooth formulation (0: exact, see the module
+    docstring); transfer: how windows move
     between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`);
     node_law: "chrono" (Chrono's per-node law) or "passive" (its plastic branch capped at the
     elastic trial, :func:`node_law`).
@@ -328,7 +342,10 @@ class SCMModel:
         nb = self.n_bodies
         ok = z_all < 0.5 * MISS
         ex = jnp.where(ok, jnp.exp(-jnp.where(ok, z_all - z_hit[None], 0.0) / self.owner_ramp), 0.0)
-        share = ex[jnp.arange(nb), jnp.arange(nb)] / jnp.maximum(jnp.sum(ex, axis=0), 1e-300)
+        tot = jnp.sum(ex, axis=0)
+        share = jnp.where(
+            tot > 0, ex[jnp.arange(nb), jnp.arange(nb)] / jnp.where(tot > 0, tot, 1.0), 0.0
+        )
         hit_b = hit_any & ok[jnp.arange(nb), jnp.arange(nb)]
         rf = node_law(soil, hit_b, jnp.where(hit_b, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
                       N[..., 2], vn, vt, patch.oob[:, None, None], dt, self.sharpness,
