@@ -48,3 +48,33 @@ def test_longest_run_and_no_agreement():
     assert res["range"] == (1e-4, 1e-2)  # the longest run, not the first
     (none,) = gradcheck.agreement(np.array([1.0]), 5.0 + cd, steps)
     assert none["range"] is None and not any(none["agree"])
+
+
+def test_measure_on_short_scm_rollout(x64):
+    """0.3 s of Gait 1 on a small SCM grid: at the smallest step the central differences of the
+    lateral head displacement equal the tangent (exact tangents of the simulated function) along
+    a direction of soil and gait parameters; one compiled jvp program serves every evaluation."""
+    from cobrax.config import load_config
+    from cobrax.simulate import make_simulation
+
+    scm = ("terrain.scm={soil: seed_sand, size: [2.4, 1.2], center: [0.8, 0.3], spacing: 0.04, "
+           "window: 8, slip_eps: 0.01, bulldozing: {enabled: false}}")  # fmt: skip
+    sets = [scm, "gait.t_settle=0.1", "gait.t_ramp=0.2", "sim.duration=0.3", "sim.log_rate=50",
+            "sim.dtype=float64", "output.plot=false"]  # fmt: skip
+    s = make_simulation(load_config("configs/sidewinding_scm.yaml", sets))
+    x0, apply, ns = gradcheck.soil_and_gait(s)
+    assert x0.shape == (ns + 4,) and ns == 5
+
+    def f(x):
+        xs, flags = gradcheck.head_track(s, apply(x))
+        return jnp.stack([xs[-1, 1] - xs[0, 1], flags.astype(xs.dtype)])
+
+    jvp = gradcheck.make_jvp(f)
+    steps = (1e-6, 0.1)
+    v = np.ones(x0.shape[0]) / np.sqrt(x0.shape[0])  # soil and gait together
+    r = gradcheck.ladder(jvp, x0, v, steps)
+    assert r["f_plus"][:, 1].max() == 0 and r["f_minus"][:, 1].max() == 0  # stayed on the grid
+    (res, _) = gradcheck.agreement(r["tangent"], r["cd"], steps, rtol=1e-3)
+    assert np.isfinite(r["tangent"][0]) and abs(r["tangent"][0]) > 1e-6
+    assert res["agree"][0], (r["tangent"][0], r["cd"][:, 0])
+    assert res["range"][0] == 1e-6
