@@ -15,7 +15,8 @@ and a short main job, each run with the exact law and with the smoothing, relati
   t_settle 0.5 s, t_ramp 0.5 s, 2 gait cycles: displacement per cycle, heading, peak sinkage
   (largest link penetration), trench depth (deepest level0 - level of the grid at the end).
 
-``--smooth`` is the SCM keys (YAML flow mapping body) of the smooth formulation. Writes a JSON.
+``--smooth`` is the SCM keys (YAML flow mapping body; ``bulldozing.touch_ramp`` for the nested
+one) of the smooth formulation. Writes a JSON.
 """
 
 from __future__ import annotations
@@ -38,13 +39,25 @@ import yaml  # noqa: E402
 from cobrax import io  # noqa: E402
 
 
+def _nested(extra: dict) -> dict:
+    """{"bulldozing.touch_ramp": w} -> {"bulldozing": {"touch_ramp": w}} (SCM section dict)."""
+    out: dict = {}
+    for k, v in extra.items():
+        head, _, tail = k.partition(".")
+        if tail:
+            out.setdefault(head, {})[tail] = v
+        else:
+            out[k] = v
+    return out
+
+
 def plate(extra: dict) -> dict:
     from cobrax.soil import make_scm
     from cobrax.soil.driver import run_single_body
 
     jax.config.update("jax_enable_x64", True)
     d, half = 0.02, (0.1, 0.1, 0.025)
-    model, params = make_scm({"size": [0.4, 0.4], "spacing": d, "window": 16, **extra}, 1,
+    model, params = make_scm({"size": [0.4, 0.4], "spacing": d, "window": 16, **_nested(extra)}, 1,
                              dtype=jnp.float64, kinds=("box",))  # fmt: skip
     out = {}
     for name, damping, n in (("drop", 0.0, 2000), ("quasi_static", 3000.0, 2500)):
@@ -74,8 +87,9 @@ def drag(extra: dict) -> dict:
     jax.config.update("jax_enable_x64", True)
     r, length, mass, speed, settle, dur = 0.03, 0.14, 0.5, 0.05, 0.5, 2.0
     extent = length + 2 * r
-    cfg = {"size": [max(1.0, 2 * speed * dur + 4 * extent), 1.0], "spacing": 0.02,
-           "bulldozing": {"enabled": True}, **extra}  # fmt: skip
+    ex = _nested(extra)
+    cfg = {"size": [max(1.0, 2 * speed * dur + 4 * extent), 1.0], "spacing": 0.02, **ex,
+           "bulldozing": {"enabled": True, **ex.get("bulldozing", {})}}  # fmt: skip
     model, params = make_scm(cfg, 1, dtype=jnp.float64, kinds=("capsule",), extent=extent / 2)
     n = int(round((settle + dur) / 1e-3))
     traj, st = jax.jit(
