@@ -13,14 +13,20 @@ freq), and for three scalars of the rollout at each horizon H:
 Variants switch one non-smooth element of SCM off or smooth it (attribution, ``--variants``).
 Writes ``<out>.json`` and ``<out>.png`` atomically (:mod:`cobrax.io`).
 
-    # CPU, small grid, horizons 0.5 and 1 s, 2 directions (a few minutes)
+    # CPU, small grid (2.0 x 1.0 m), horizons 0.5 and 1 s, one soil and one gait direction
+    # (about 5 minutes on a free core, most of it compiling)
     PYTHONPATH=. python experiments/scm_gradient_usefulness.py --quick --out runs/gu/quick
-    # the issue's set-up: 2.4 x 1.4 m at 4 cm, bulldozing, slip_eps 0.01, float64, 1/2/5/10 s
+    # the issue's set-up: 2.4 x 1.4 m at 4 cm, bulldozing, slip_eps 0.01, float64, 1/2/5/10 s,
+    # two directions per block (hours on CPU; ``ground_flags_max`` in the JSON must be 0)
     PYTHONPATH=. python experiments/scm_gradient_usefulness.py --out runs/gu/full
-    # attribution at one horizon
-    PYTHONPATH=. python experiments/scm_gradient_usefulness.py --horizons 2 --dirs 2 \\
-        --variants exact,no_damping,no_patch_b,no_cohesion,linear_n,no_bulldozing,\\
-contact_ramp,damping_ramp --out runs/gu/attrib
+    # attribution (the README table: --quick, 0.5 and 1 s, one soil and one gait direction)
+    PYTHONPATH=. python experiments/scm_gradient_usefulness.py --quick --horizons 0.5 1.0 \
+        --dirs 1 --variants exact,no_damping,no_patch_b,no_cohesion,linear_n,contact_ramp,\
+no_bulldozing,damping_ramp,owner_ramp,smooth,smooth_no_b,smooth_no_bz,smooth_no_b_bz \
+        --out runs/gu/attrib
+
+Variants that change only soil values (R, K_c, c, n) share the compiled programs of their SCM
+set-up; each other set-up compiles two (head track; jvp), minutes each on CPU.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ and a short main job, each run with the exact law and with the smoothing, relati
   quasi-static sinkage (body damping 3000 N s/m, compared with Bekker-Wong there).
 * drag: capsule r 0.03 m, segment 0.14 m, 0.5 kg dragged at 0.05 m/s with bulldozing
   (``experiments/scm_drag.py``'s set-up): settled sinkage, mean drag force, rut depth.
-* main: ``configs/sidewinding_scm.yaml`` (Gait 1 at 0.4 Hz, 2 cm, bulldozing) on a 3 x 3 m grid,
+* main: ``configs/sidewinding_scm.yaml`` (Gait 1 at 0.4 Hz, 9 x 8 m at 2 cm, bulldozing),
   t_settle 0.5 s, t_ramp 0.5 s, 2 gait cycles: displacement per cycle, heading, peak sinkage
   (largest link penetration), trench depth (deepest level0 - level of the grid at the end).
 
@@ -126,7 +126,6 @@ def main_job(extra: dict) -> dict:
     from cobrax.summary import summarize
 
     sets = [
-        "terrain.scm.size=[3.0, 3.0]",
         "gait.t_settle=0.5",
         "gait.t_ramp=0.5",
         "sim.duration=6.0",
