@@ -60,7 +60,7 @@ def main(argv=None):
             return scan0(f, init, xs, length=length, **kw)
 
         jax.lax.scan = scan
-    pset = resolve(PARAMS, sim.params.ground)
+    pset = resolve(PARAMS, sim.params)
     rec = cal.synthetic_recording(
         sim, PARAMS, np.asarray(TRUTH), rate_hz=30.0, noise_sigma=0.002, seed=1
     )

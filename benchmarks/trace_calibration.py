@@ -23,7 +23,7 @@ from bench_calibrate import headline_simulation  # noqa: E402
 PARAMS = "kphi,n,c,phi,k"
 dur = sys.argv[1] if len(sys.argv) > 1 else "0.5"
 sim = headline_simulation(float(dur), size=(2.0, 1.6), center=(0.85, 0.6))
-pset = resolve(PARAMS, sim.params.ground)
+pset = resolve(PARAMS, sim.params)
 rec = cal.synthetic_recording(
     sim, PARAMS, np.array([65000.0, 0.7, 40.0, 31.0, 0.03]), rate_hz=30.0, noise_sigma=0.002, seed=1
 )

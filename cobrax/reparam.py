@@ -251,10 +251,18 @@ class ParamSet:
                     f"open interval ({s.lo:g}, {s.hi:g})"
                 )
 
+    def _paths_in(self, params) -> tuple[tuple[str, ...], ...]:
+        """The paths from ``params``' root: a set resolved in ground params alone also works on a
+        whole SimParams (its paths then start at ``ground``)."""
+        fields = getattr(params, "_fields", ())
+        if "ground" in fields and "robot" in fields:
+            return tuple(p if p[0] in ("ground", "robot") else ("ground",) + p for p in self.paths)
+        return self.paths
+
     def get(self, params) -> np.ndarray:
         """(P,) the current (uniform) values in ``params``, host float64."""
         vals = []
-        for p in self.paths:
+        for p in self._paths_in(params):
             leaf = np.asarray(_get(params, p), dtype=np.float64)
             vals.append(float(np.mean(leaf)))
         return np.asarray(vals)
@@ -262,7 +270,7 @@ class ParamSet:
     def apply(self, params, theta):
         """``params`` with each parameter set to θ (P,) (broadcast over a spatially varying
         field's shape, in the field's dtype). Traceable."""
-        for j, p in enumerate(self.paths):
+        for j, p in enumerate(self._paths_in(params)):
             leaf = _get(params, p)
             v = jnp.broadcast_to(jnp.asarray(theta[j], leaf.dtype), jnp.shape(leaf))
             params = _set(params, p, v)

@@ -74,7 +74,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     over = case["base"] + [f"sim.duration={case['duration'][q]}"]
     sim = make_simulation(load_config(case["config"], over))
-    pset = resolve(case["params"], sim.params.ground)
+    pset = resolve(case["params"], sim.params)
     truth = np.asarray(case["truth"], np.float64)
     t0 = time.perf_counter()
     rec = synthetic_recording(sim, case["params"], truth, rate_hz=50.0, noise_sigma=a.noise, seed=1)
@@ -93,7 +93,7 @@ def main(argv=None):
         case=a.case,
         quick=a.quick,
         truth=dict(zip(pset.names, truth.tolist())),
-        nominal=dict(zip(pset.names, pset.get(sim.params.ground).tolist())),
+        nominal=dict(zip(pset.names, pset.get(sim.params).tolist())),
         fit=res.as_dict(),
         interval_2sigma=dict(zip(pset.names, res.interval.tolist())),
         truth_inside_2sigma=dict(

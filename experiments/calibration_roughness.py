@@ -62,7 +62,7 @@ def main(argv=None):
     with open(a.fit) as f:
         fit = json.load(f)["fit"]
     sim = headline_simulation(a.duration, dtype=a.dtype)
-    pset = resolve(PARAMS, sim.params.ground)
+    pset = resolve(PARAMS, sim.params)
     truth = np.asarray(TRUTH, np.float64)
     rec = cal.synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=0.002, seed=1)
     target = cal.prepare_target(sim, rec)

@@ -79,7 +79,7 @@ def main(argv=None):
     sim = make_simulation(
         load_config("configs/sidewinding_scm.yaml", BASE + [f"sim.duration={a.duration}"])
     )
-    pset = resolve(PARAMS, sim.params.ground)
+    pset = resolve(PARAMS, sim.params)
     truth = np.asarray(TRUTH, np.float64)
     rec = synthetic_recording(sim, PARAMS, truth, rate_hz=50.0, noise_sigma=a.noise, seed=1)
     out_dir = os.path.join(a.out, a.label)

@@ -63,8 +63,8 @@ def problem():
     old = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
     sim = make_simulation(load_config(CFG, BASE))
-    pset = resolve(NAMES, sim.params.ground)
-    p = sim.params._replace(ground=pset.apply(sim.params.ground, TRUTH))
+    pset = resolve(NAMES, sim.params)
+    p = pset.apply(sim.params, TRUTH)
     head = np.asarray(jax.jit(lambda q: head_positions(sim, q))(p))
     t = np.arange(head.shape[0]) * sim.model.log_every * sim.model.dt
     quat = np.tile([1.0, 0.0, 0.0, 0.0], (head.shape[0], 1))  # orientation is not fitted
@@ -465,7 +465,7 @@ def test_onesided_fit_reports_the_central_covariance(problem):
                jacobian="onesided", secant_step=h)  # fmt: skip
     assert res.report["settings"]["jacobian"] == "onesided"
     assert res.report["settings"]["timing"]["central_jacobian_s"] > 0
-    pset = resolve(NAMES, sim.params.ground)
+    pset = resolve(NAMES, sim.params)
     u = jnp.asarray(pset.to_raw(res.theta_starts))
     data = cprog.target_data([target], jnp.float64)
     args = ((target,), pset, "yaw", ctarg.COMPONENTS["xyz"], "forward")
@@ -514,7 +514,7 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     the log's own linear interpolant fits the truth to rounding."""
     sim, recording = problem
     t_log = sample_times(sim)
-    pset = resolve(NAMES, sim.params.ground)
+    pset = resolve(NAMES, sim.params)
     head = recording.head
     tr = np.arange(0.013, t_log[-1], 1.0 / 30.0)
     pos = np.stack([np.interp(tr, t_log, head[:, k]) for k in range(3)], 1)
@@ -562,7 +562,7 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     n = res.report["iterations"]
     assert n == 7 and len(calls) == n + 1, (len(calls), n)
     target = prepare_target(sim, rec)
-    pset = resolve(NAMES, sim.params.ground)
+    pset = resolve(NAMES, sim.params)
     _, _, loss_only = orig((target,), pset, "yaw", ctarg.COMPONENTS["xyz"], "forward")
     u = jnp.asarray(pset.to_raw(res.theta_starts))
     fresh = np.asarray(loss_only(u, cprog.target_data([target], jnp.float64)))

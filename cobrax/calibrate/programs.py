@@ -92,7 +92,7 @@ def synthetic_recording(
     )
 
 
-def _ground_flags(model: Model, final) -> jax.Array:
+def ground_flags(model: Model, final) -> jax.Array:
     """() int32: the ground model's must-be-zero counters summed (SCM: body-steps whose
     footprint left its window or the grid); 0 for ground models without counters."""
     counters = getattr(model.ground, "counters", None)
@@ -116,7 +116,7 @@ def residual_and_flags(u, data, statics):
         y = y.astype(s.dtype)
         _, _, aligned, _ = align_jax(s, y, None, mode)
         blocks.append(((aligned - y)[:, comps] * sw).ravel())
-        flags.append(_ground_flags(model, final))
+        flags.append(ground_flags(model, final))
     return jnp.concatenate(blocks), jnp.stack(flags)
 
 

@@ -7,8 +7,9 @@ Example dict (every key optional)::
      "size": [9.0, 8.0], "spacing": 0.02, "center": [0.0, 0.0],
      "surface": {"kind": "flat", "z0": 0.0},          # or incline / heightmap (file: x.npy)
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
-                    "iterations": 2, "rings": 3},
+                    "iterations": 2, "rings": 3, "touch_ramp": 0.0},
      "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
+     "contact_ramp": 0.0, "damping_ramp": 0.0, "owner_ramp": 0.0,
      "window_transfer": "auto", "node_law": "chrono",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
@@ -22,6 +23,18 @@ direction has a derivative ~ tau / |v_t| at low slip, which makes forward/revers
 of a rollout grow without bound after ~1-2 s of sidewinding; 0.01 m/s keeps them bounded over
 4 s (measured against finite differences) at the price of a weaker shear force below 1 cm/s.
 Use it for gradient work over long horizons (calibration, gait optimisation).
+The smooth formulation (each width 0 by default = Chrono's exact law, each tends to it as the
+width -> 0; ``tests/test_scm_smoothing.py``): ``contact_ramp`` (m) ramps a node's force and its
+shear-displacement increment in with a C1 smoothstep over the first ``contact_ramp`` of elastic
+trial penetration s - s_p (= sigma_trial / K), removing the jumps at contact onset and release
+(damping R|v_n|, cohesion, the one-step j increment); ``damping_ramp`` (m) ramps only the damping
+term R(-v_n) that way; ``owner_ramp`` (m) shares the force of a node hit by several bodies among
+them in proportion to exp(-(z_b - z_min) / owner_ramp) of their hit heights instead of giving
+it all to the lowest (the node's state update stays the lowest body's); ``bulldozing.touch_ramp``
+(m) makes bulldozing's "touched" set a weight smoothstep(sigma / K, touch_ramp) and its boundary
+and erosion domain weights (:func:`cobrax.soil.bulldozing.bulldoze`). Keep contact_ramp and
+touch_ramp well below sigma / K of a loaded node (1.3 mm for seed sand at 3 kPa) so steady loads
+are unchanged.
 ``window`` is the side, in nodes, of the square window of nodes each body owns per step (all
 per-step work is in the windows, so the step costs ~ bodies x window^2). "auto" (default) fits it
 to the bodies' size when :func:`~cobrax.soil.scm.make_scm` is given their ``extent`` (the robot
@@ -160,6 +173,7 @@ class BulldozingConfig:
     flow_factor: float = 1.0
     iterations: int = 2
     rings: int = 3
+    touch_ramp: float = 0.0
 
     @classmethod
     def from_dict(cls, d, path):
@@ -180,6 +194,8 @@ class BulldozingConfig:
             kw["iterations"] = _int(d["iterations"], f"{path}.iterations", 0)
         if "rings" in d:
             kw["rings"] = _int(d["rings"], f"{path}.rings", 0)
+        if "touch_ramp" in d:
+            kw["touch_ramp"] = _num(d["touch_ramp"], f"{path}.touch_ramp", nonneg=True)
         return cls(**kw)
 
 
@@ -217,6 +233,9 @@ class SCMConfig:
     window: int | str = "auto"
     sharpness: float | None = None
     slip_eps: float = 0.0
+    contact_ramp: float = 0.0
+    damping_ramp: float = 0.0
+    owner_ramp: float = 0.0
     test_height: float = 0.1
     window_transfer: str = "auto"
     node_law: str = "chrono"
@@ -251,6 +270,9 @@ class SCMConfig:
             kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
         if "slip_eps" in d:
             kw["slip_eps"] = _num(d["slip_eps"], f"{path}.slip_eps", nonneg=True)
+        for k in ("contact_ramp", "damping_ramp", "owner_ramp"):
+            if k in d:
+                kw[k] = _num(d[k], f"{path}.{k}", nonneg=True)
         if "test_height" in d:
             kw["test_height"] = _num(d["test_height"], f"{path}.test_height", positive=True)
         if "window_transfer" in d:

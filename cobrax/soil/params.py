@@ -29,16 +29,17 @@ rule; the gradient then flows to whichever of the two is larger).
 
 Presets (``get_preset(name)``):
 
-* ``seed_sand`` -- the seed thesis' simulation table (SPEC.md section 5), ``seed_sand_c100`` the
+* ``seed_sand`` -- the seed thesis' simulation table (docs/model.md §5), ``seed_sand_c100`` the
   same with c = 100 Pa (the value its text gives).
-* Wong, *Theory of Ground Vehicles*, Table 2.3 (SOILS.md): n, K_c, K_phi, c, phi from the table.
+* Wong, *Theory of Ground Vehicles*, Table 2.3 (docs/scm.md §5): n, K_c, K_phi, c, phi from the
+table.
   The table has no Janosi k, elastic K or damping R; we use the modeller defaults
   ``k = 0.01 m`` for sands / snow / lunar and ``k = 0.025 m`` for loams and clays (Wong gives
   0.6-4 cm, cohesive soils at the high end), ``K = 4e7 Pa/m`` (low end of the 4e7-4e8 range of
   Chrono's demos; then clamped to K_phi where K_phi is larger) and ``R = 3e4 Pa*s/m``
   (Chrono's demos).
 * Other published sets: ``hit_lss1`` (k 10 mm), ``marssim`` (k 15 mm), n for MarsSim is not
-  given in SOILS.md; we use 1.0 and say so here.
+  given in docs/scm.md §5; we use 1.0 and say so here.
 * Chrono demo sets: ``chrono_soft``, ``chrono_viper``, ``chrono_lete``, and ``chrono_default``
   (the constructor defaults).
 """
@@ -140,7 +141,7 @@ for _name, (_n, _kc, _kphi, _c, _phi, _coh) in _WONG.items():
         K_phi=_kphi, K_c=_kc, n=_n, c=_c, phi_deg=_phi,
         k=_WONG_K_COHESIVE if _coh else _WONG_K_SAND, K=_DEFAULT_K, R=_DEFAULT_R,
     )  # fmt: skip
-# SPEC.md section 5 bulldozing values are the defaults for every preset.
+# docs/model.md §5 bulldozing values are the defaults for every preset.
 for _p in PRESETS.values():
     _p.setdefault("erosion_angle", 25.0)
     _p.setdefault("flow_factor", 1.0)
@@ -203,7 +204,7 @@ NONPASSIVE_WARN = 1e-3  # m: warn when Chrono's law is non-passive below this mu
 def nonpassive_sinkage(K_phi, K, n):
     """Sinkage (m) below which Chrono's node law is not passive: s* = (K_phi/K)^(1/(1-n)) for
     n < 1 (there K_phi s^n > K s, the first loading sets s_p < 0 and an unload/reload cycle
-    returns more work than it took; CHRONO_SCM.md 2.4 item 8), 0 for n >= 1. K is clamped to
+    returns more work than it took; docs/scm.md §2.4 step 8), 0 for n >= 1. K is clamped to
     max(K, K_phi) as Chrono does. K_c/b adds to K_phi, so this is a lower bound. Elementwise."""
     K_phi, K, n = (np.asarray(x, dtype=float) for x in (K_phi, K, n))
     K = np.maximum(K, K_phi)

@@ -2,7 +2,7 @@
 
 Chrono's SCM casts, for each grid node at level h, a ray from h - 0.4 m up to h + 0.1 m and
 takes the hit closest to the start, i.e. the **lowest surface crossing** in that window
-(CHRONO_SCM.md section 2.2). Chrono does this through Bullet, whose primitive ray tests are
+(docs/scm.md §2.2). Chrono does this through Bullet, whose primitive ray tests are
 approximate by millimetres; here every shape is intersected exactly and there is no collision
 envelope (Chrono's ``ChSystemSMC`` default, envelope 0).
 

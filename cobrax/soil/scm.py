@@ -1,5 +1,5 @@
 """SCM (Soil Contact Model) deformable terrain in pure JAX, following Chrono's ``SCMTerrain``
-(CHRONO_SCM.md is the spec; section numbers below refer to it).
+(docs/scm.md describes the algorithm; section numbers below refer to it).
 
 Grid. Nodes ``(ix, iy)`` at ``(x0 + ix*d, y0 + iy*d)``, arrays shaped ``(ny, nx)``; with the
 default 9 x 8 m at d = 0.02 m, ``nx, ny = 450, 400`` and node (nx//2, ny//2) sits at the grid
@@ -7,26 +7,26 @@ centre (Chrono puts node (0, 0) at the SCM origin). State (:class:`SCMState`): c
 initial level, plastic sinkage s_p, yield pressure sigma_y, shear displacement j, pressure and
 shear stress of the last step, plus window bookkeeping and overflow counters.
 
-Per step (explicit coupling: forces from the state at t_n, section 1):
+Per step (explicit coupling: forces from the state at t_n, docs/scm.md §1):
 
 1. **Windows.** Each body b owns a static W x W window of nodes centred on its centre node
    (``lax``-style gathers with traced offsets). All per-step work happens in the windows, so the
    cost is ``n_bodies * W^2`` nodes whatever the grid size. For every window node the vertical ray
-   (section 2.2, window [h - 0.4, h + test_height], exact analytic geometry from
+   (§2.2, window [h - 0.4, h + test_height], exact analytic geometry from
    :mod:`cobrax.soil.raycast`) is tested against *all* bodies; the node belongs to the body with the
    lowest hit, and only that body's window processes it. Updates are scattered back as
    **deltas with scatter-add**, so overlapping windows of neighbouring links are well defined and
    every hit node is updated exactly once. A body whose footprint (world AABB) is not inside its
    window while it is within test height of the soil increments ``state.overflow``; one whose
    footprint leaves the grid increments ``state.off_grid``. Nothing is clipped silently.
-2. **Patch and b** (section 2.3): see *deviations*.
-3. **Per-node law** (section 2.4), :func:`node_law`: elastic trial K(s - s_p); skip if < 0;
+2. **Patch and b** (§2.3): see *deviations* (docs/scm.md §7).
+3. **Per-node law** (§2.4), :func:`node_law`: elastic trial K(s - s_p); skip if < 0;
    Bekker (K_c/b + K_phi) s^n if the trial exceeds sigma_y, then sigma_y, s_p updated; damping
    R(-v_n) added after the yield logic (unclamped); Mohr-Coulomb tau_max = c + sigma tan(phi) and
    Janosi tau = tau_max (1 - exp(-j/k)) with j += |v_t| dt (never reset); node force
    A_c (sigma N + tau T) with N the undeformed surface normal and T opposite to the slip; moment
    about the COM with the lever arm from the node at its old level.
-4. **Bulldozing** (section 2.5) optionally, :mod:`cobrax.soil.bulldozing`.
+4. **Bulldozing** (§2.5) optionally, :mod:`cobrax.soil.bulldozing`.
 
 Deliberate deviations from Chrono, and why:
 
@@ -46,7 +46,7 @@ Deliberate deviations from Chrono, and why:
 * **Rays starting inside a body** (entry below h - 0.4) count as no hit (Bullet behaviour).
 * **Bulldozing** is Jacobi (all fluxes from the same levels) and exactly conservative; see
   :mod:`cobrax.soil.bulldozing`.
-* Only bodies passed to ``step`` are hit (Chrono hits any collision model, section 4.10).
+* Only bodies passed to ``step`` are hit (Chrono hits any collision model, docs/scm.md §4 item 10).
 
 Non-smooth points of the exact law and what we do about them (requirement: differentiability in
 K_phi, K_c, n, c, phi, k, K, R):
@@ -68,6 +68,14 @@ K_phi, K_c, n, c, phi, k, K, R):
 * Mohr-Coulomb is not capped separately in SCM: tau = tau_max (1 - exp(-j/k)) is smooth in j.
 * The hit set and b are piecewise constant in the body pose (discrete grid): no gradient flows
   through the choice of nodes, only through the per-node values.
+* Smooth formulation (config, widths in m, 0 = exact; each tends to the exact law as its width
+  -> 0, ``tests/test_scm_smoothing.py``): ``contact_ramp`` (node force and j increment ramp in
+  over the first w of elastic trial penetration s - s_p), ``damping_ramp`` (only the damping),
+  ``owner_ramp`` (a node hit by several bodies shares its force by softmin of their hit heights,
+  :meth:`SCMModel._shared_forces`), ``bulldozing.touch_ramp`` (weights for the touched set, its
+  boundary and the erosion domain, :func:`cobrax.soil.bulldozing.bulldoze`). What each removes of
+  the roughness of a rollout is measured with ``experiments/scm_gradient_usefulness.py``
+  (:mod:`cobrax.gradcheck`, README "Gradients through SCM").
 """
 
 from __future__ import annotations
@@ -84,7 +92,7 @@ import numpy as np
 
 from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
 from cobrax.contact.ground import Surface, SurfaceParams, make_surface
-from cobrax.mathx import safe_norm, safe_pow
+from cobrax.mathx import safe_norm, safe_pow, smoothstep
 from cobrax.soil import bulldozing as bz
 from cobrax.soil import windows
 from cobrax.soil.config import SCMConfig
@@ -179,8 +187,9 @@ class NodeResult(NamedTuple):
 
 
 def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt, oob, dt,
-             sharpness=None, passive=False) -> NodeResult:  # fmt: skip
-    """Chrono's per-node update (CHRONO_SCM.md 2.4, steps 2-11), elementwise on broadcastable
+             sharpness=None, passive=False, contact_ramp=0.0,
+             damping_ramp=0.0) -> NodeResult:  # fmt: skip
+    """Chrono's per-node update (docs/scm.md §2.4, steps 2-11), elementwise on broadcastable
     arrays. hit: bool, node hit by its owner body; z_hit: hit z; level/level0/sp/sy/j: node state;
     ca = n0.z; vn = v.N; vt = |v_t|; oob = 1/b of the node's patch; dt step.
 
@@ -195,6 +204,10 @@ def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt,
     s^n (n < 1, s below :func:`cobrax.soil.params.nonpassive_sinkage`): s_p then falls below
     zero and a load/unload cycle returns more work than it took (the node is an energy source).
     With K >> K_phi that region is microscopic (56 um for seed sand) and both laws agree.
+
+    contact_ramp > 0 (m): the returned sigma and tau and the increment of j are multiplied by
+    smoothstep(s - s_p, contact_ramp); damping_ramp > 0 (m): only the damping R(-v_n) is. The
+    other state updates are the exact ones; both tend to the exact law as the width -> 0.
     """
     K = jnp.maximum(soil.K, soil.K_phi)
     s = ca * (level0 - z_hit)
@@ -215,14 +228,21 @@ def node_law(soil: SoilParams, hit, z_hit, level, level0, sp, sy, j, ca, vn, vt,
         sig = wy * bek + (1.0 - wy) * sig_t
         sy_new = wy * bek + (1.0 - wy) * sy
         sp_new = wy * (s - bek / K) + (1.0 - wy) * sp
-    sig = sig + soil.R * (-vn)
-    j_new = j + vt * dt
+    damp = soil.R * (-vn)
+    if damping_ramp > 0.0:
+        damp = damp * smoothstep(s - sp, damping_ramp)
+    sig = sig + damp
+    # contact_ramp: the node force and the shear-displacement increment ramp in over the first
+    # contact_ramp (m) of elastic trial penetration s - s_p (= sigma_trial / K)
+    wf = smoothstep(s - sp, contact_ramp) if contact_ramp > 0.0 else 1.0
+    j_new = j + wf * vt * dt
+    wf = w * wf
     tan_phi = jnp.tan(soil.phi_deg * (math.pi / 180.0))
     tau = (soil.c + sig * tan_phi) * (1.0 - jnp.exp(-j_new / soil.k))
     blend = lambda new, old: old + w * (new - old)
     return NodeResult(
         level=blend(z_hit, level), sp=blend(sp_new, sp), sy=blend(sy_new, sy), j=blend(j_new, j),
-        sigma=w * sig, tau=w * tau, weight=w, s=w * s,
+        sigma=wf * sig, tau=wf * tau, weight=w, s=w * s,
     )  # fmt: skip
 
 
@@ -235,7 +255,9 @@ class SCMModel:
     surface: the undeformed surface kind; spatial_fields: soil fields stored per node;
     bulldozing / iterations / rings: bulldozing switches; sharpness: None (exact law) or the
     sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface;
-    slip_eps: shear-direction regularisation in m/s (0: exact); transfer: how windows move
+    slip_eps: shear-direction regularisation in m/s (0: exact); contact_ramp, damping_ramp,
+    owner_ramp, touch_ramp: widths (m) of the smooth formulation (0: exact, see the module
+    docstring); transfer: how windows move
     between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`);
     node_law: "chrono" (Chrono's per-node law) or "passive" (its plastic branch capped at the
     elastic trial, :func:`node_law`).
@@ -256,6 +278,10 @@ class SCMModel:
     sharpness: float | None = None
     test_height: float = 0.1
     slip_eps: float = 0.0
+    contact_ramp: float = 0.0
+    damping_ramp: float = 0.0
+    touch_ramp: float = 0.0
+    owner_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
 
@@ -305,6 +331,28 @@ class SCMModel:
         ok = in_window(z, level[None], TEST_DOWN, self.test_height)
         return jnp.where(ok, z, MISS)
 
+    def _shared_forces(self, z_all, z_hit, hit_any, soil, lev, lev0, sp_w, sy_w, j_w, N, vn, vt,
+                       patch, dt):  # fmt: skip
+        """Node pressure and shear (nbody, W, W) that each body's window applies to its body when
+        a node hit by several bodies is shared among them (``owner_ramp`` w > 0): body b gets
+        the share exp(-(z_b - z_min)/w) / sum_b' exp(-(z_b' - z_min)/w) of the node force
+        computed with the lowest hit z_min (the state update stays with the lowest body). Tends
+        to the exact owner (the lowest body takes all) as w -> 0; continuous where the lowest
+        body changes."""
+        nb = self.n_bodies
+        ok = z_all < 0.5 * MISS
+        ex = jnp.where(ok, jnp.exp(-jnp.where(ok, z_all - z_hit[None], 0.0) / self.owner_ramp), 0.0)
+        tot = jnp.sum(ex, axis=0)
+        share = jnp.where(
+            tot > 0, ex[jnp.arange(nb), jnp.arange(nb)] / jnp.where(tot > 0, tot, 1.0), 0.0
+        )
+        hit_b = hit_any & ok[jnp.arange(nb), jnp.arange(nb)]
+        rf = node_law(soil, hit_b, jnp.where(hit_b, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
+                      N[..., 2], vn, vt, patch.oob[:, None, None], dt, self.sharpness,
+                      self.node_law == "passive", self.contact_ramp,
+                      self.damping_ramp)  # fmt: skip
+        return share * rf.sigma, share * rf.tau
+
     def step(self, params: SCMParams, state: SCMState, kin: Kinematics, shape: LinkShape, dt,
              half_extents=None):  # fmt: skip
         """One SCM step for one world. kin/shape: (nbody, ...) with nbody == len(kinds);
@@ -353,12 +401,17 @@ class SCMModel:
         res = node_law(soil, hit, jnp.where(hit, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
                        N[..., 2], vn, vt,
                        patch.oob[:, None, None], dt, self.sharpness,
-                       self.node_law == "passive")  # fmt: skip
+                       self.node_law == "passive", self.contact_ramp,
+                       self.damping_ramp)  # fmt: skip
         Ac = d * d
-        F = Ac * (res.sigma[..., None] * N + res.tau[..., None] * T)
+        sig_f, tau_f = res.sigma, res.tau
+        if self.owner_ramp > 0.0:  # soft ownership of shared nodes (config owner_ramp, m)
+            sig_f, tau_f = self._shared_forces(z_all, z_hit, hit_any, soil, lev, lev0, sp_w,
+                                               sy_w, j_w, N, vn, vt, patch, dt)  # fmt: skip
+        F = Ac * (sig_f[..., None] * N + tau_f[..., None] * T)
         force = jnp.sum(F, axis=(1, 2))
         torque = jnp.sum(jnp.cross(r, F), axis=(1, 2))
-        fnorm = safe_norm(jnp.sum(Ac * res.sigma[..., None] * N, axis=(1, 2)))
+        fnorm = safe_norm(jnp.sum(Ac * sig_f[..., None] * N, axis=(1, 2)))
         loaded = res.weight > 0
         touched = res.sigma > 0  # Chrono's bulldozing "touched" test (damping included)
 
@@ -394,12 +447,18 @@ class SCMModel:
 
         level0 = state.level0
         if self.bulldozing:
-            dsp = jnp.where(touched, res.sp - sp_w, 0.0)
+            Ks = None
+            if self.touch_ramp > 0.0:  # smooth touched weights (bulldozing.touch_ramp, m)
+                Ks = soil_scalar(jnp.maximum(params.soil.K, params.soil.K_phi))
+                touched = smoothstep(res.sigma / Ks, self.touch_ramp)
+                dsp = touched * (res.sp - sp_w)
+            else:
+                dsp = jnp.where(touched, res.sp - sp_w, 0.0)
             level, level0 = bz.bulldoze(
                 level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
                 nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
-                rings=self.rings, index=ix,
+                rings=self.rings, index=ix, touch_ramp=self.touch_ramp, stiffness=Ks,
             )  # fmt: skip
 
         out = TerrainOutput(
@@ -565,6 +624,8 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         surface=surf, spatial_fields=spatial, bulldozing=cfg.bulldozing.enabled,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
+        contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
+        touch_ramp=cfg.bulldozing.touch_ramp, owner_ramp=cfg.owner_ramp,
         transfer=cfg.window_transfer, node_law=cfg.node_law,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
