@@ -36,6 +36,14 @@ def _probe(folder: str) -> None:
     os.unlink(probe)
 
 
+def _nearest_existing(path: str) -> str:
+    """``path`` if it exists, else its nearest existing ancestor."""
+    d = os.path.abspath(path)
+    while not os.path.exists(d):
+        d = os.path.dirname(d)
+    return d
+
+
 def _file_above(path: str) -> str | None:
     """The nearest existing ancestor of ``path`` when it is not a folder (else None)."""
     d = os.path.dirname(os.path.abspath(path))
@@ -45,10 +53,11 @@ def _file_above(path: str) -> str | None:
 
 
 def check_out_dir(path: str, clear: tuple[str, ...] = ()) -> None:
-    """Before any work: make sure folder ``path`` can take outputs (created with its parents if
-    missing, then a probe file written and removed in it) and remove the files ``clear`` an
-    earlier run left there, e.g. ``summary.json``, whose presence marks a complete run, so a
-    rerun that dies midway never leaves the old one beside its new files.
+    """Before any work: make sure folder ``path`` can take outputs (a probe file written and
+    removed in it, or, where it does not exist yet, in its nearest existing ancestor: nothing is
+    created, so a run refused later for another reason leaves no folder behind) and remove the
+    files ``clear`` an earlier run left there, e.g. ``summary.json``, whose presence marks a
+    complete run, so a rerun that dies midway never leaves the old one beside its new files.
 
     Raises:
         OutputError: naming ``path`` (an existing file, a read-only or unreachable folder).
@@ -59,8 +68,7 @@ def check_out_dir(path: str, clear: tuple[str, ...] = ()) -> None:
     if above is not None:
         raise OutputError(f"output folder {path}: cannot write there: {above} is a file")
     try:
-        os.makedirs(path, exist_ok=True)
-        _probe(path)
+        _probe(_nearest_existing(path))
         for name in clear:
             f = os.path.join(path, name)
             if os.path.lexists(f):
@@ -79,8 +87,7 @@ def check_out_file(path: str) -> None:
         raise OutputError(f"output file {path}: cannot write there: {above} is a file")
     d = os.path.dirname(os.path.abspath(path))
     try:
-        os.makedirs(d, exist_ok=True)
-        _probe(d)
+        _probe(_nearest_existing(d))
     except OSError as e:
         raise OutputError(f"output file {path}: cannot write there: {e.strerror}") from None
 

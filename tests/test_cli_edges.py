@@ -76,7 +76,7 @@ def test_help_is_complete():
             if a.option_strings and a.default not in (None, False):
                 assert "default" in shown.lower(), f"{where} {name}: default not shown"
         assert "%(" not in text
-    assert len(seen) == 9  # cobrax and its 8 commands
+    assert len(seen) == 10  # cobrax and its 9 commands
 
 
 def test_help_exits_0_with_the_commands(capsys):
@@ -169,10 +169,11 @@ def test_read_only_output_folder_exits_2(tmp_path, capsys, no_work):
         ro.chmod(0o755)
 
 
-def test_check_out_dir_creates_probes_and_clears(tmp_path):
+def test_check_out_dir_probes_and_clears_creating_nothing(tmp_path):
     d = tmp_path / "a" / "b"
     io.check_out_dir(str(d), clear=("summary.json",))
-    assert d.is_dir() and list(d.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []  # checked, not created: a refused run leaves nothing
+    d.mkdir(parents=True)
     (d / "summary.json").write_text("{}")
     (d / "rollout.npz").write_text("x")
     io.check_out_dir(str(d), clear=("summary.json", "absent.json"))
@@ -180,7 +181,7 @@ def test_check_out_dir_creates_probes_and_clears(tmp_path):
     with pytest.raises(io.OutputError, match="b/rollout.npz: exists and is not a folder"):
         io.check_out_dir(str(d / "rollout.npz"))
     io.check_out_file(str(tmp_path / "c" / "x.json"))
-    assert (tmp_path / "c").is_dir() and list((tmp_path / "c").iterdir()) == []
+    assert not (tmp_path / "c").exists()
 
 
 def test_atomic_writers_give_the_usual_file_mode(tmp_path):
