@@ -7,7 +7,7 @@ A synthetic 30 Hz VIO-like recording (2 mm noise, random start frame) of Gait 1 
 sand with hidden soil parameters, then ``cobrax.calibrate.calibrate`` of (K_φ, n, c, φ, k) with
 ``--starts`` multi-starts (vmapped), Levenberg–Marquardt, float32; ``--jacobian`` as
 ``calibrate``'s (default auto: central differences on this SCM problem, ``tangent`` for the
-forward-mode Jacobian of sessions 3–10).
+forward-mode Jacobian).
 The grid covers the trajectory (``--size``, 2 cm nodes, bulldozing on); the shear direction is
 regularised (``slip_eps`` 0.01 m/s) so the 5 s Jacobian stays bounded. Reports the compile
 time (first iteration) and the wall time of the whole fit, and the estimate vs the truth, in

@@ -1,5 +1,5 @@
 """Tracing time of the calibration programs (Jacobian, screening loss) with and without
-cobrax.mathx.tie_to, and the number of scan batching passes (session 8: 12.1 s / 6 passes untied,
+cobrax.mathx.tie_to, and the number of scan batching passes (measured: 12.1 s / 6 passes untied,
 5.1-6.3 s / 2 passes tied, SCM 0.5 s on the 2-core CPU).
 
 Usage: python benchmarks/trace_calibration.py [DURATION]"""

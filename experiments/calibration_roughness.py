@@ -1,4 +1,4 @@
-"""Does the forward-mode Jacobian describe the headline calibration loss? (issue 4, session 11)
+"""Does the forward-mode Jacobian describe the headline calibration loss?
 
     python experiments/calibration_roughness.py \
         --fit benchmarks/results/gpu_s11/cal_cold/bench_calibrate.json --duration 5
@@ -16,7 +16,7 @@ default). With d = u_truth − u_fit in raw (log / logit) coordinates, from the 
   fit, 1 the truth) in units of χ² relative to the fit (dof · ΔL / L), against the Gauss–Newton
   model built from the tangent at the fit.
 
-Measured (BENCHMARKS.md, session 11): the tangent equals the FD at 1e-6 at 2 s, but the response
+Measured (H200, float64): the tangent equals the FD at 1e-6 at 2 s, but the response
 jumps between 1e-6 and 1e-4, and at 0.1 raw units its slope is 2.8× the tangent (2 s) or 1/13 of
 it with the opposite sign of dL/dt (5 s): hence ``calibrate(jacobian="secant")``.
 """

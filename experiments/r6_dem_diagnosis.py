@@ -92,14 +92,14 @@ CASES = {
     "ring12_deep6.5_x30_1s": {**_DEEP, "fill_height": 0.42, "x0": 0.30, "drive": 1.0, "sides": 12},
     "ring12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12},
     # the hollow hoop of 12 capsule links (COBRA's 4 cm links closed into a loop, outer radius
-    # 0.20 m at the joints): grains can pass under and into the ring (session 16)
+    # 0.20 m at the joints): grains can pass under and into the ring
     "hoop12": {"sides": 12, "link_radius": 0.04},
     "hoop12_x20": {"sides": 12, "link_radius": 0.04, "x0": 0.20},
     "hoop12_x30": {"sides": 12, "link_radius": 0.04, "x0": 0.30},
     "hoop12_pinned": {"sides": 12, "link_radius": 0.04, "pin": "all"},
     "hoop12_spin_locked": {"sides": 12, "link_radius": 0.04, "lock_spin": True},
     "hoop12_fine_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04},
-    # the same on a 1.2 m bed for a 2 s drive: does the hoop settle at or below ωR? (session 17)
+    # the same on a 1.2 m bed for a 2 s drive: does the hoop settle at or below ωR?
     "hoop12_fine_long_x22": {**_FINE, "x0": 0.22, "sides": 12, "link_radius": 0.04, **_LONG},
     # a denser bed: poured with grain friction 0 (or 0.1) while settling, run at the real 0.67
     "dense": {"settle_mu": 0.0},

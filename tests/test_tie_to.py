@@ -1,6 +1,6 @@
 """cobrax.mathx.tie_to: values unchanged; under vmap every array leaf comes out batched (so
 lax.scan's batching rule needs one pass over the step body instead of a fixpoint), which is
-what cut tracing of the calibration's Jacobian program 2x (BENCHMARKS.md, session 8)."""
+what cut tracing of the calibration's Jacobian program 2x (benchmarks/trace_calibration.py)."""
 
 import jax
 import jax.numpy as jnp

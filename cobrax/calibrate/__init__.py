@@ -63,7 +63,7 @@ seed sand, float64, along the line from a fit to the truth) the tangent matches 
 step 1e-6 to 2e-7, but steps of 1e-4 already jump (47× the tangent at 2 s), and at the scale
 of the fit (0.1 raw units) the slope is 2.8× the tangent at 2 s and 1/13 of it, with the
 opposite sign of dL/dt, at 5 s. Gauss–Newton on tangents then stalls far from the minimum and
-its σ's come out too small (the H200 headline, session 11: 21 χ² units above the truth's loss,
+its σ's come out too small (the H200 headline: 21 χ² units above the truth's loss,
 the truth outside the 2σ intervals of φ and k). ``jacobian="secant"`` takes the Jacobian by
 central differences at ``secant_step`` (0.05 raw units: 5 % in a log parameter) from 2P + 1
 forward rollouts per start instead: the slope at the scale the fit moves on. On the rigid law

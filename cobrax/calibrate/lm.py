@@ -248,7 +248,7 @@ def is_settled(history, n_done: int, dof: int, pred_best: float | None = None,
     variance the report estimates) a fall ΔL is Δχ² = N ΔL / σ² = dof ΔL / L_b: less than one
     unit means the best fit moved by less than 1σ of any one parameter combination's profile
     (the data cannot tell the points apart), so more iterations spend time on changes inside
-    the reported intervals. Measured on the headline fit (H100, session 8, 32 starts, 743
+    the reported intervals. Measured on the headline fit (H100, 32 starts, 743
     residuals of the 30 Hz recording then resampled onto the 50 Hz log, 2 mm noise; now 450
     fitted as recorded): the best loss fell 2.63 → 2.48e-6 m² and then by Δχ² < 1 over
     iterations 5-8 (run A) and 2-11 (run B). Noise-free fits (L_b → rounding) keep falling by

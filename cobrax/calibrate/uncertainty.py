@@ -168,7 +168,7 @@ def convergence(
       best and, given the residual ``dof``, also within ``delta_chi2`` units of χ²
       (dof·ΔL/L_b, the multi-start interval's threshold). With 441 dof, 10 % is 44 units: a
       start that far is a statistically different point and confirms nothing (measured on the
-      H200 headline, session 11: the nearest other start ended 15.8 units above the best, and
+      H200 headline: the nearest other start ended 15.8 units above the best, and
       the truth's loss was 21 units below it);
     * settling: the best start's loss decrease over its last ``window`` iterations as a
       fraction of its whole decrease (so a noise-free fit that reaches rounding level counts as

@@ -97,7 +97,7 @@ def hertz_mindlin_soa(
     """:func:`hertz_mindlin` with the vector components *first*: n, v_rel, rot_a, rot_b, xi are
     (3, ...) against (...,) scalars, and so are the force, roll and xi returned. This is the form
     the DEM step uses: each component is then a contiguous (...) array, and per-component work
-    needs no transposes (on the H100, session 6, the component-last step spent ~20 % of its time
+    needs no transposes (on the H100 the component-last step spent ~20 % of its time
     transposing slot arrays between the two layouts)."""
     contact = (delta > 0.0) & active
     vn = _dot0(v_rel, n)

@@ -48,7 +48,7 @@ class DEMModel:
     for parity), build_chunk (spheres per batch in the neighbour build), reduce (how contact forces
     and torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows", "flat"
     or "auto", which is "fused" on the CPU and "flat" elsewhere — the fastest of each, measured
-    in session 6; same numbers, different kernels).
+    on an H100; same numbers, different kernels).
     """
 
     n_clumps: int
@@ -216,7 +216,7 @@ REDUCES = ("auto", "fused", "rows", "flat")
 
 def _rotate(rot, v):
     """rot (..., 3, 3) @ v (..., 3), a batched ``dot_general``. (An elementwise form was
-    measured on the H100 in session 6: the same kernels, the same time.)"""
+    measured on the H100: the same kernels, the same time.)"""
     return jnp.einsum("...ij,...j->...i", rot, v)
 
 
@@ -235,14 +235,14 @@ def _clump_sums(groups, nc: int, S: int, how: str):
     Returns (nc, 3) each. ``how`` picks the form XLA sees (same numbers):
 
     * "fused": per-sphere sums ``sum(cross(r, g), slots)`` then a sum over the S spheres, left
-      to XLA's fusion — on the H100 (session 5, component-last arrays) one loop fusion nesting
+      to XLA's fusion — on the H100 (component-last arrays) one loop fusion nesting
       both reductions with a component-major output was 63 % of the step;
     * "rows": per-component slot sums, then the sphere sum — a nested loop fusion in row
-      layout (1.5× faster step than fused, session 6, component-last);
+      layout (1.5× faster step than fused, component-last);
     * "flat": per component, the products of all slots of a clump's spheres as one (nc, S·M)
       row, one row reduction each (a reduction root, no nesting), materialised before stacking.
 
-    H100, 185k clumps, K = 13, 40 steps (session 6; concatenating the contact groups alone
+    H100, 185k clumps, K = 13, 40 steps (concatenating the contact groups alone
     took "fused" from 308 to 164 ms): component-last arrays fused 164 ms, rows 171 ms, flat
     134 ms; component-first (this code) fused 225 ms, rows 161 ms, flat 84 ms. On this
     repository's 2-core CPU (3,325 clumps): fused 1.3× faster than flat.
