@@ -1,8 +1,9 @@
 """Does the forward-mode Jacobian describe the headline calibration loss?
 
     python experiments/calibration_roughness.py \
-        --fit benchmarks/results/gpu_s11/cal_cold/bench_calibrate.json --duration 5
-    python experiments/calibration_roughness.py --fit benchmarks/results/calibrate_cpu_s10.json \
+        --fit benchmarks/results/calibrate_h200/tangent_cold/bench_calibrate.json --duration 5
+    python experiments/calibration_roughness.py \
+        --fit benchmarks/results/calibrate_cpu_tangent.json \
         --duration 2 --steps 1e-6,1e-4,1e-3,1e-2,1e-1 --line 0 --out runs/roughness_2s.json
 
 The headline problem of ``benchmarks/bench_calibrate.py`` (Gait 1 on SCM seed sand, 30 Hz

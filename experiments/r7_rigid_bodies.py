@@ -11,7 +11,7 @@ means, the first second skipped) with three bodies and prints the same metrics:
 * ``polygon12``: a 12-sided ring of 4 cm capsules with the wheel's rolling perimeter;
 * ``ring12_robot``: COBRA's ring, 12 links of 1.7/12 m, 4 cm capsules (circumradius 0.27 m).
 
-    python experiments/r7_rigid_bodies.py --out docs/results/r7_rigid_bodies_s17   # ~20 s CPU
+    python experiments/r7_rigid_bodies.py --out docs/results/r7_rigid_bodies   # ~20 s CPU
 """
 
 from __future__ import annotations
