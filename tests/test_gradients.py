@@ -111,7 +111,7 @@ def test_grad_of_a_step_from_rest_is_finite(terrain):
 
     def f(ground):
         _, out = ro.step(s.model, s.params._replace(ground=ground), st)
-        return jnp.sum(out.wrench)
+        return jnp.sum(out.ground.wrench)
 
     g = jax.jit(jax.grad(f))(s.params.ground)
     for path, x in jax.tree_util.tree_leaves_with_path(g):
