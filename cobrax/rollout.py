@@ -153,7 +153,10 @@ class Model:
 def make_model(robot: Robot, ground, log_every: int, n_log: int, dtype=None) -> Model:
     """The :class:`Model` of a built robot (:func:`cobrax.robot.build_robot`) on ``ground``;
     ``dtype`` (default: the MJX model's float type) for the reference values."""
-    m = robot.mjx_model
+    # uncommitted copies of the MJX model's arrays (mjx.put_model commits them to a device): a
+    # committed argument makes jit's cache tell apart calls whose other arguments are committed
+    # or not (a fresh array vs an output), so the same program would compile twice
+    m = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), robot.mjx_model)
     dtype = dtype or m.body_mass.dtype
     cfg = robot.cfg
     b = np.asarray(robot.link_body)
