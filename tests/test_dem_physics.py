@@ -3,7 +3,7 @@
 Grains are the seed's 4 cm clumps (scale 0.02) but softened to E = 1e7 Pa (docs/dem.md §3.3 calls
 1e7 the safe floor) so that a step of 2.5e-4 s (≈ 0.18 t_Rayleigh of a 16 mm sphere at E = 1e7,
 instead of the seed's 5e-6 s at E = 1e8) keeps the whole file within the CPU budget. Beds are a
-few hundred clumps; one bed is prepared per session and shared.
+few hundred clumps; one bed is prepared per test run and shared.
 """
 
 import math
@@ -132,7 +132,7 @@ def test_wheel_on_rigid_plane_descends_omega_r_t():
     )
 
 
-# The shared small bed (one per test session, prepared once by the module fixture): seed grains
+# The shared small bed (one per test run, prepared once by the module fixture): seed grains
 # (scale 0.02, 4 cm clumps), E softened to 1e7, h = 2.5e-4 s. Stable-step scaling: the Rayleigh
 # time t_R = πr√(ρ/G)/(0.1631ν + 0.8766) ∝ r/√E is 1.41e-3 s for r = 16 mm at E = 1e7 (4.5e-4 s
 # at the seed's 1e8), so h = 2.5e-4 ≈ 0.18 t_R, inside the 0.1–0.2 t_R of docs/dem.md §3.3; h ∝ r/√E

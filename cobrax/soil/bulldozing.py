@@ -118,18 +118,7 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     act_h = own_h & free[:, :, :-1] & free[:, :, 1:] & (D[:, :, :-1] | D[:, :, 1:])
     act_v = own_v & free[:, :-1, :] & free[:, 1:, :] & (D[:, :-1, :] | D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
-    for _ in range(iterations):
-        h = windows.gather(level, dor, Wd, index=index)
-        dyh = h[:, :, :-1] - h[:, :, 1:]
-        fh = jnp.where(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0, 0.0)
-        dyv = h[:, :-1, :] - h[:, 1:, :]
-        fv = jnp.where(act_v, jnp.sign(dyv) * jnp.maximum(jnp.abs(dyv) - dylim, 0.0) / 8.0, 0.0)
-        delta = jnp.zeros_like(h)
-        delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
-        delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
-        level = windows.add(level, dor, delta, index=index)
-        level0 = windows.add(level0, dor, delta, index=index)
-    return level, level0
+    return _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, _masked)
 
 
 def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angle, flow_factor, *,
@@ -164,12 +153,27 @@ def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angl
     act_h = own_h * free[:, :, :-1] * free[:, :, 1:] * jnp.maximum(D[:, :, :-1], D[:, :, 1:])
     act_v = own_v * free[:, :-1, :] * free[:, 1:, :] * jnp.maximum(D[:, :-1, :], D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
+    return _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, _weighted)
+
+
+def _masked(act, f):
+    return jnp.where(act, f, 0.0)
+
+
+def _weighted(act, f):
+    return act * f
+
+
+def _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, gate):
+    """``iterations`` Jacobi erosion sweeps of the windows at ``dor``: between neighbours whose
+    pair is active (``gate(act, flux)``: a mask, or a weight of the smooth bulldozing), a flux
+    max(|dy| - dylim, 0) / 8 moves downhill; level and initial level move together."""
     for _ in range(iterations):
         h = windows.gather(level, dor, Wd, index=index)
         dyh = h[:, :, :-1] - h[:, :, 1:]
-        fh = act_h * jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0
+        fh = gate(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0)
         dyv = h[:, :-1, :] - h[:, 1:, :]
-        fv = act_v * jnp.sign(dyv) * jnp.maximum(jnp.abs(dyv) - dylim, 0.0) / 8.0
+        fv = gate(act_v, jnp.sign(dyv) * jnp.maximum(jnp.abs(dyv) - dylim, 0.0) / 8.0)
         delta = jnp.zeros_like(h)
         delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
         delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
