@@ -10,6 +10,15 @@
 Importing :mod:`cobrax` applies both; it must therefore be imported before the first JAX
 computation (the CLI, tests and experiments do so).
 
+* a persistent compilation cache: XLA programs compiled by one cobrax process are stored on disk
+  and loaded by the next one that compiles the same program (same model structure, shapes,
+  dtype, JAX version and flags: JAX's own cache key), so a second ``cobrax simulate`` or
+  ``calibrate`` of the same configuration skips XLA compilation (tracing still runs). The cache
+  lives in ``$XDG_CACHE_HOME/cobrax/jax`` (``~/.cache/cobrax/jax``), is capped at
+  :data:`CACHE_MAX_BYTES` with least-recently-used eviction, and is controlled by
+  ``COBRAX_COMPILE_CACHE``: a folder to use instead, or ``off``. A ``JAX_COMPILATION_CACHE_DIR``
+  set by the user is left to JAX.
+
 It also silences the two lines ``Failed to import warp: No module named 'warp'`` and
 ``Failed to import mujoco_warp: No module named 'warp'`` that ``mujoco.mjx.warp`` prints on
 stdout when the optional Warp backend is not installed (cobrax does not use it), so the CLI's
@@ -46,7 +55,33 @@ def configure() -> None:
     import jax
 
     jax.config.update("jax_default_matmul_precision", os.environ["JAX_DEFAULT_MATMUL_PRECISION"])
+    cache = compile_cache_dir()
+    if cache is not None:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+        # programs that compile in under a second are not worth a disk entry
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     quiet_import(WARP_MODULE, WARP_NOISE)
+
+
+CACHE_ENV = "COBRAX_COMPILE_CACHE"
+#: size cap of the persistent compilation cache (least recently used entries are evicted)
+CACHE_MAX_BYTES = 2 * 1024**3
+_OFF = ("off", "0", "false", "no", "none")
+
+
+def compile_cache_dir() -> str | None:
+    """The persistent compilation cache folder cobrax configures, or None (disabled by
+    ``COBRAX_COMPILE_CACHE=off``, or left to JAX because ``JAX_COMPILATION_CACHE_DIR`` is set)."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    value = os.environ.get(CACHE_ENV, "").strip()
+    if value.lower() in _OFF:
+        return None
+    if value:
+        return os.path.abspath(os.path.expanduser(value))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "cobrax", "jax")
 
 
 # what mujoco.mjx.warp prints (with print(), on stdout) when the optional warp package is absent

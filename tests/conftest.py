@@ -1,9 +1,20 @@
 import os
+import shutil
+import tempfile
 
-import jax
-import pytest
+# One persistent compilation cache per test run, fresh at its start (so a run's time is that of a
+# clean machine) and shared by the xdist workers and the subprocesses the tests start (CLI runs,
+# notebook kernels), which inherit the variable: a program compiled in one process is loaded, not
+# recompiled, by the others. Set before cobrax configures JAX; removed by the process that made it.
+_OWN_CACHE = None
+if not os.environ.get("COBRAX_COMPILE_CACHE"):
+    _OWN_CACHE = tempfile.mkdtemp(prefix="cobrax-test-jax-cache-")
+    os.environ["COBRAX_COMPILE_CACHE"] = _OWN_CACHE
 
-import cobrax  # noqa: F401  (sets XLA CPU flags and matmul precision before JAX starts)
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import cobrax  # noqa: E402, F401  (sets XLA CPU flags, matmul precision, the cache)
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -60,6 +71,11 @@ FILE_SECONDS = {
     "test_scm_bulldozing.py": 13,
     "test_dem_neighbors.py": 11,
 }
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def pytest_configure(config):

@@ -38,6 +38,26 @@ def test_quiet_import_drops_exactly_the_warp_lines(tmp_path, monkeypatch, capsys
     assert err == "warp backend: something real went wrong\n"
 
 
+def test_compile_cache_folder(monkeypatch, tmp_path):
+    """COBRAX_COMPILE_CACHE picks the persistent cache's folder or turns it off; a user's own
+    JAX_COMPILATION_CACHE_DIR is left to JAX; the default is under XDG_CACHE_HOME. This run's
+    own setting (conftest: one fresh cache per test run) is what JAX was configured with."""
+    import jax
+
+    assert jax.config.jax_compilation_cache_dir == _env.compile_cache_dir()
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("COBRAX_COMPILE_CACHE", str(tmp_path / "c"))
+    assert _env.compile_cache_dir() == str(tmp_path / "c")
+    for off in ("off", "0", "OFF", "no"):
+        monkeypatch.setenv("COBRAX_COMPILE_CACHE", off)
+        assert _env.compile_cache_dir() is None
+    monkeypatch.delenv("COBRAX_COMPILE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert _env.compile_cache_dir() == str(tmp_path / "xdg" / "cobrax" / "jax")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "j"))
+    assert _env.compile_cache_dir() is None
+
+
 def _parsers(parser, path=("cobrax",)):
     """(command path, parser) of the root and every subcommand, depth first."""
     import argparse
