@@ -251,26 +251,45 @@ def step(model: Model, params: SimParams, state: SimState) -> tuple[SimState, St
     return advance(robot_model(model, params.robot), model, params, state)
 
 
-def advance(m: mjx.Model, model: Model, params: SimParams, state: SimState):
-    """:func:`step` with the robot parameters already applied to the MJX model ``m`` (a rollout
-    applies them once, outside its loop)."""
-    d = mjx.fwd_position(m, state.data)
-    d = mjx.fwd_velocity(m, d)
-    kin = kinematics(model, d)
-    shape = link_shape(model, params.robot, d.qpos.dtype)
-    out, ground = model.ground.step(params.ground, state.ground, kin, shape, model.dt)
-    b = np.asarray(model.link_body)
-    xfrc = d.xfrc_applied.at[b].set(out.wrench.astype(d.qpos.dtype))
-    cmd = command(params, d.time).astype(d.qpos.dtype)
-    dmax = params.robot.speed_limit.astype(d.qpos.dtype) * model.dt
-    target = state.target + jnp.clip(cmd - state.target, -dmax, dmax)
-    d = d.replace(xfrc_applied=xfrc, ctrl=target)
+# The step's pieces are jitted on their own so that every program built from one model
+# structure in a process (rollouts of any length or log rate, batched, forward- or reverse-mode)
+# shares one trace of each: tracing MJX's kinematic tree is most of a rollout's trace time, and
+# nested jit caches the traced step (and its vmap / jvp / partial-eval transforms) by the
+# pieces' own arguments, which do not include the rollout's length. XLA inlines the calls, so
+# the compiled program is the same.
+@jax.jit
+def _kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    return mjx.fwd_velocity(m, mjx.fwd_position(m, d))
+
+
+@jax.jit
+def _dynamics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     d = mjx.fwd_actuation(m, d)
     d = mjx.fwd_acceleration(m, d)
     # no constraints: q̈ = (M + h·D)⁻¹ f_smooth, the implicit-damping Euler acceleration, as
     # the model's armature holds h·D (robot.fold_damping) and the integrator's own damping
     # step (a second factorisation) is off
-    d = d.replace(qacc=d.qacc_smooth)
+    return d.replace(qacc=d.qacc_smooth)
+
+
+@partial(jax.jit, static_argnames=("ground", "dt"))
+def _ground_step(ground, params, state, kin: Kinematics, shape: LinkShape, dt: float):
+    return ground.step(params, state, kin, shape, dt)
+
+
+def advance(m: mjx.Model, model: Model, params: SimParams, state: SimState):
+    """:func:`step` with the robot parameters already applied to the MJX model ``m`` (a rollout
+    applies them once, outside its loop)."""
+    d = _kinematics(m, state.data)
+    kin = kinematics(model, d)
+    shape = link_shape(model, params.robot, d.qpos.dtype)
+    out, ground = _ground_step(model.ground, params.ground, state.ground, kin, shape, model.dt)
+    b = np.asarray(model.link_body)
+    xfrc = d.xfrc_applied.at[b].set(out.wrench.astype(d.qpos.dtype))
+    cmd = command(params, d.time).astype(d.qpos.dtype)
+    dmax = params.robot.speed_limit.astype(d.qpos.dtype) * model.dt
+    target = state.target + jnp.clip(cmd - state.target, -dmax, dmax)
+    d = _dynamics(m, d.replace(xfrc_applied=xfrc, ctrl=target))
     d_now = d
     d = mjx.euler(m, d)
     return SimState(data=d, ground=ground, target=target), StepOutput(ground=out, data=d_now)
