@@ -10,6 +10,7 @@ mapping first (values parsed as YAML scalars/lists), so they are validated the s
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 import types
@@ -66,16 +67,23 @@ class RobotSection:
     speed_limit: float = 3.1
     contact_points: int = 3
     urdf: str | None = None  # load the robot from this URDF instead of building it
+    # servo torque constant (N·m/A): present current → joint torque for servo telemetry
+    # (cobrax.observations.XH540_TORQUE_CONSTANT: XH540-W270 stall torque / current at 12 V)
+    torque_constant: float = 10.6 / 4.4
 
     def validate(self, path):
         self.to_robot_config(1e-3, 9.81).validate(path)
+        tc = self.torque_constant
+        if isinstance(tc, bool) or not isinstance(tc, (int, float)) or not 0 < tc < math.inf:
+            raise ConfigError(f"{path}.torque_constant: must be a number > 0 (N·m/A), got {tc!r}")
         if self.urdf is not None and not os.path.isfile(self.urdf):
             raise ConfigError(f"{path}.urdf: file not found: {self.urdf!r}")
 
     def to_robot_config(self, dt, gravity):
         from cobrax.robot import RobotConfig
 
-        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "urdf"}
+        skip = ("urdf", "torque_constant")  # not part of the MJX model
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
         return RobotConfig(dt=dt, gravity=gravity, **kw)
 
 

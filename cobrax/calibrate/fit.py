@@ -40,6 +40,7 @@ from cobrax.calibrate.report import (
     check_estimate,
     fitted_positions,
     plot_fit,
+    source_report,
     stop_report,
     timing_report,
 )
@@ -57,7 +58,7 @@ from cobrax.calibrate.state import (
     take_starts,
     to_host,
 )
-from cobrax.calibrate.targets import COMPONENTS, N_ALIGN, as_targets
+from cobrax.calibrate.targets import COMPONENTS, N_ALIGN, as_targets, check_sigmas
 from cobrax.calibrate.uncertainty import convergence, estimate, residual_dof
 from cobrax.reparam import resolve
 
@@ -182,6 +183,7 @@ def calibrate(
         max_steps_this_run=max_steps_this_run,
     )  # fmt: skip
     targets = as_targets(targets)
+    whiten = check_sigmas(targets)
     model, pset = _parameters(targets, param_names)
     if jacobian == "auto":
         jacobian = "secant" if model == "scm" else "tangent"
@@ -209,7 +211,7 @@ def calibrate(
 
     # ---- programs, screening, the initial (or restored) state
     dtype = targets[0].simulation.model.link_mass.dtype  # the simulation's float type
-    data = target_data(targets, dtype)
+    data = target_data(targets, dtype, whiten)
     loss_grad, jac, loss_only = compiled_programs(
         targets, pset, align_mode, COMPONENTS[components], grad, jacobian
     )
@@ -274,8 +276,9 @@ def calibrate(
     # the final report then needs no second evaluation of points it has already seen
     acc, known = None, np.zeros(state.u.shape[0], bool)
 
-    n_resid = sum(t.index.size for t in targets) * len(COMPONENTS[components])
-    dof = residual_dof(n_resid, len(pset.names), N_ALIGN[align_mode] * len(targets))
+    n_resid = sum(t.n_resid(len(COMPONENTS[components])) for t in targets)
+    n_nuisance = sum(t.n_nuisance(align_mode) for t in targets)
+    dof = residual_dof(n_resid, len(pset.names), n_nuisance)
 
     def run_stop(st):  # the stop rule's reason, or None to go on (optax: never early)
         if update is not None:
@@ -353,8 +356,7 @@ def calibrate(
         Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
         t_central = time.perf_counter() - t0
     est = estimate(
-        pset, u_fin, r_all, Ju_all, N_ALIGN[align_mode] * len(targets), rel_threshold,
-        max_sigma_log,
+        pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_log
     )  # fmt: skip
     history = np.asarray(state.history, np.float64)[:n_done]
     wall = time.perf_counter() - t_wall
@@ -366,6 +368,7 @@ def calibrate(
         est.theta_starts, est.final, est.best, history, targets, settings,
         wall, float(est.final[est.best]),
     )  # fmt: skip
+    report["sources"] = source_report(r_all[est.best], targets, components, whiten)
     check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
     if screening is not None:
         report["screening"] = dict(screening, note=SCREENING_NOTE)
@@ -386,8 +389,8 @@ def calibrate(
     res = CalibrationResult(
         pset.names, est.theta, est.sigma, est.sigma_log, est.interval,
         est.analysis["identifiable"], est.theta_starts, est.final, est.best, history, theta0,
-        est.analysis, r_all[est.best], fitted_positions(r_all[est.best], targets, components),
-        wall, report,
+        est.analysis, r_all[est.best],
+        fitted_positions(r_all[est.best], targets, components, whiten), wall, report,
     )  # fmt: skip
     if out_dir is not None:
         if plot:

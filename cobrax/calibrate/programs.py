@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -101,22 +102,73 @@ def ground_flags(model: Model, final) -> jax.Array:
     return sum(jnp.asarray(v, jnp.int32) for v in counters(final.ground).values())
 
 
+def model_observables(model: Model, params, qpos0, links, joints: bool, checkpoint=None):
+    """What the residual blocks of one simulation compare, traceable: (xpos (n_log, L, 3) of the
+    links ``links``, q (n_log, nj) and torque (n_log, nj) (None unless ``joints``), the final
+    SimState). The numbers of :func:`cobrax.rollout.rollout`'s ``Log.xpos[:, links]``,
+    ``Log.q``, ``Log.torque`` (the actuator force of each step); ``checkpoint`` as in
+    :func:`model_head_positions` (None: a scan emitting only these)."""
+    state = tie_to(ro.init(model, params, qpos0), params.ground)
+    links = list(links)
+    if checkpoint is not None:
+        final, log = ro.rollout(model, params, state, checkpoint=checkpoint)
+        q, tau = (log.q, log.torque) if joints else (None, None)
+        return log.xpos[:, links], q, tau, final
+    bodies = np.asarray(model.link_body)[links]
+    m = ro.robot_model(model, params.robot)
+
+    def body(st, _):
+        new, out = ro.advance(m, model, params, st)
+        d = out.data
+        return new, (d.xpos[bodies],) + ((d.qpos[7:], d.actuator_force) if joints else ())
+
+    final, xs = jax.lax.scan(body, state, None, length=model.n_steps)
+    xs = [x[:: model.log_every] for x in xs]
+    q, tau = (xs[1], xs[2]) if joints else (None, None)
+    return xs[0], q, tau, final
+
+
+def _interp_log(a, index, frac, slot):
+    """(M, ...) log rows ``a[index, slot]`` interpolated toward ``a[index + 1, slot]``."""
+    f = frac.astype(a.dtype).reshape(frac.shape + (1,) * (a.ndim - 2))
+    return a[index, slot] * (1.0 - f) + a[index + 1, slot] * f
+
+
+def block_residual(b: BlockData, xpos, q, tau, final, mode, comps):
+    """(n,) residual of one observation block (docs/calibration.md §10): head / links: the
+    aligned simulated positions minus the recorded ones, fitted components; servo: the joint
+    angles' then the joint torques' differences; scan: the final SCM level at the covered nodes
+    minus the scan (less their mean difference for a ``world_dz`` scan). Each is scaled by
+    ``b.scale`` (√w, or √w/σ)."""
+    if b.kind in ("head", "links"):
+        s = _interp_log(xpos, b.index, b.frac, b.slot)
+        y = b.y.astype(s.dtype)
+        _, _, aligned, _ = align_jax(s, y, None, mode)
+        return ((aligned - y)[:, comps] * b.scale).ravel()
+    if b.kind == "servo":
+        qs = _interp_log(q, b.index, b.frac, b.slot)
+        ts = _interp_log(tau, b.index, b.frac, b.slot)
+        return jnp.concatenate([(qs - b.y[:, 0]) * b.scale[0], (ts - b.y[:, 1]) * b.scale[1]])
+    d = final.ground.level.reshape(-1)[b.nodes] - b.y
+    if b.free_dz:
+        d = d - jnp.mean(d)
+    return d * b.scale
+
+
 def residual_and_flags(u, data, statics):
-    """((N,) stacked residual, (T,) ground flags) for raw parameters u (P,). ``data``:
-    per-target (Model, qpos0, base SimParams, index (M,), frac (M,), rec_xyz (M, 3), sqrt
-    weight) pytree (:func:`target_data`); ``statics``: (pset, mode, comps, checkpoint)."""
+    """((N,) stacked residual, (T,) ground flags, one per target) for raw parameters u (P,).
+    ``data``: a list of :class:`Group` (one rollout each, :func:`target_data`); ``statics``:
+    (pset, mode, comps, checkpoint)."""
     pset, mode, comps, ck = statics
     theta = pset.to_physical(u)
     blocks, flags = [], []
-    for model, qpos0, base, index, frac, y, sw in data:
-        params = pset.apply(base, theta)
-        s, final = model_head_positions(model, params, qpos0, checkpoint=ck, return_final=True)
-        f = frac.astype(s.dtype)[:, None]
-        s = s[index] * (1.0 - f) + s[index + 1] * f  # the log at the recorded times
-        y = y.astype(s.dtype)
-        _, _, aligned, _ = align_jax(s, y, None, mode)
-        blocks.append(((aligned - y)[:, comps] * sw).ravel())
-        flags.append(ground_flags(model, final))
+    for g in data:
+        params = pset.apply(g.base, theta)
+        xpos, q, tau, final = model_observables(g.model, params, g.qpos0, g.links, g.joints, ck)
+        flag = ground_flags(g.model, final)
+        for b in g.blocks:
+            blocks.append(block_residual(b, xpos, q, tau, final, mode, comps))
+            flags.append(flag)
     return jnp.concatenate(blocks), jnp.stack(flags)
 
 
@@ -247,16 +299,87 @@ def compiled_for(fn, u_shape, dtype, data):
     return _AOT[key]
 
 
-def target_data(targets, dtype):
-    return [
-        (
-            t.simulation.model,
-            jnp.asarray(t.simulation.qpos0, dtype),
-            t.simulation.params,
-            jnp.asarray(t.index),
-            jnp.asarray(t.frac, dtype),
-            jnp.asarray(t.rec_xyz, dtype),
-            jnp.asarray(math.sqrt(t.weight), dtype),
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class BlockData:
+    """One target's residual block on the device (:func:`block_residual`). ``kind`` and
+    ``free_dz`` are static; unused arrays are empty.
+
+    index, frac: (M,) log interval and weight of each row.  slot: (M,) column of the row's
+    link in the group's emitted links, or its joint.  y: (M, 3) positions, (M, 2) angle and
+    torque, or (Q,) scan heights.  scale: () or (2,) √w/σ (√w without σ).  nodes: (Q,) flat SCM
+    node indices of a scan.
+    """
+
+    index: jax.Array
+    frac: jax.Array
+    slot: jax.Array
+    y: jax.Array
+    scale: jax.Array
+    nodes: jax.Array
+    kind: str = field(metadata=dict(static=True))
+    free_dz: bool = field(default=False, metadata=dict(static=True))
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Group:
+    """The targets of one simulation, evaluated by one rollout: its model, initial pose, base
+    parameters and blocks; ``links`` (the link indices whose positions the rollout emits) and
+    ``joints`` (whether it emits joint angles and torques) are static."""
+
+    model: Model
+    qpos0: jax.Array
+    base: object
+    blocks: tuple
+    links: tuple = field(metadata=dict(static=True))
+    joints: bool = field(metadata=dict(static=True))
+
+
+def _block(t, links, whiten, dtype):
+    a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    i64 = lambda x: jnp.asarray(x)  # noqa: E731
+    none = jnp.zeros((0,), jnp.int32)
+    sw = math.sqrt(t.weight)
+    if t.kind in ("head", "links"):
+        link = np.zeros(t.index.size, np.int64) if t.kind == "head" else t.link
+        slot = np.searchsorted(np.asarray(links), link)
+        scale = sw / t.sigma if whiten else sw
+        return BlockData(i64(t.index), a(t.frac), i64(slot), a(t.rec_xyz), a(scale), none, t.kind)
+    if t.kind == "servo":
+        y = np.stack([t.q, t.torque], 1)
+        scale = [sw / t.sigma_q, sw / t.sigma_tau]
+        return BlockData(i64(t.index), a(t.frac), i64(t.joint), a(y), a(scale), none, "servo")
+    empty = jnp.zeros((0,), dtype)
+    return BlockData(
+        none, empty, none, a(t.z), a(sw / t.sigma), i64(t.nodes), "scan", bool(t.free_dz)
+    )
+
+
+def target_data(targets, dtype, whiten: bool = False):
+    """The fit's device data: a list of :class:`Group`, one per simulation (the targets of one
+    simulation, contiguous as :func:`cobrax.calibrate.targets.as_targets` orders them, share one
+    rollout). ``whiten``: scale each block by √w/σ (:func:`cobrax.calibrate.targets.
+    check_sigmas`)."""
+    groups: list[list] = []
+    for t in targets:
+        if groups and groups[-1][0].simulation is t.simulation:
+            groups[-1].append(t)
+        else:
+            groups.append([t])
+    out = []
+    for ts in groups:
+        sim = ts[0].simulation
+        links = set()
+        for t in ts:
+            if t.kind == "head":
+                links.add(0)
+            elif t.kind == "links":
+                links.update(int(k) for k in np.unique(t.link))
+        links = tuple(sorted(links)) or (0,)
+        joints = any(t.kind == "servo" for t in ts)
+        blocks = tuple(_block(t, links, whiten, dtype) for t in ts)
+        out.append(
+            Group(sim.model, jnp.asarray(sim.qpos0, dtype), sim.params, blocks, links, joints)
         )
-        for t in targets
-    ]
+    return out

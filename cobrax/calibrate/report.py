@@ -68,19 +68,59 @@ def nonpassive_at(targets, pset, theta) -> str | None:
     return None
 
 
-def fitted_positions(r, targets, components):
-    """Aligned simulated head positions (M, 3) per target, rebuilt from the residual: the
-    fitted coordinates are y + r/√w; an unfitted z is shown as recorded."""
-    comps = COMPONENTS[components]
+def _scale(t, whiten):
+    return math.sqrt(t.weight) / t.sigma if whiten else math.sqrt(t.weight)
+
+
+def split_residual(r, targets, components):
+    """The residual ``r`` (N,) cut into one block per target (the order of the targets)."""
+    ncomp = len(COMPONENTS[components])
     out, k = [], 0
     for t in targets:
-        m = t.index.size * len(comps)
-        block = r[k : k + m].reshape(t.index.size, len(comps)) / math.sqrt(t.weight)
+        m = t.n_resid(ncomp)
+        out.append(np.asarray(r[k : k + m]))
         k += m
+    return out
+
+
+def fitted_positions(r, targets, components, whiten: bool | None = None):
+    """Aligned simulated positions (M, 3) per head or link-pose target, rebuilt from the
+    residual: the fitted coordinates are y + r/scale (scale √w, or √w/σ when the residual is
+    whitened); an unfitted z is shown as recorded. None for the other kinds."""
+    comps = COMPONENTS[components]
+    if whiten is None:
+        whiten = all(t.sigma is not None for t in targets)
+    out = []
+    for t, block in zip(targets, split_residual(r, targets, components)):
+        if t.kind not in ("head", "links"):
+            out.append(None)
+            continue
         s = t.rec_xyz.copy()
-        s[:, comps] += block
+        s[:, comps] += block.reshape(t.index.size, len(comps)) / _scale(t, whiten)
         out.append(s)
     return out
+
+
+def source_report(r, targets, components, whiten: bool) -> list[dict]:
+    """The report's ``sources``: per target its kind, file, residual count, σ, χ² (the sum of
+    its squared residuals: whitened, a χ² with about that many degrees of freedom at the right
+    σ; in m² otherwise) and its share of the total."""
+    blocks = split_residual(r, targets, components)
+    ss = [float(np.sum(np.asarray(b, np.float64) ** 2)) for b in blocks]
+    tot = sum(ss) or 1.0
+    return [
+        dict(
+            kind=t.kind,
+            source=t.source,
+            residuals=int(b.size),
+            sigma=(list(t.sigma) if isinstance(t.sigma, tuple) else t.sigma),
+            weight=t.weight,
+            chi2=v,
+            chi2_share=v / tot,
+            rms_whitened=(math.sqrt(v / max(b.size, 1)) if whiten else None),
+        )
+        for t, b, v in zip(targets, blocks, ss)
+    ]
 
 
 def _jsonable(x):
@@ -149,12 +189,22 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
             ],
         ),
         targets=[
-            dict(source=t.source, samples=int(t.index.size), weight=t.weight, quality=t.quality)
+            dict(
+                kind=t.kind,
+                source=t.source,
+                samples=_samples(t),
+                weight=t.weight,
+                quality=t.quality,
+            )
             for t in targets
         ],
         settings=settings,
         wall_time_s=wall,
     )
+
+
+def _samples(t) -> int:
+    return int(t.nodes.size if t.kind == "scan" else t.index.size)
 
 
 def plot_fit(path, res: CalibrationResult, targets):
@@ -163,9 +213,11 @@ def plot_fit(path, res: CalibrationResult, targets):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = len(targets)
-    fig, axes = plt.subplots(1, n + 1, figsize=(4.5 * (n + 1), 4.2))
-    for ax, t, s in zip(axes[:n], targets, res.fitted):
+    pairs = [(t, s) for t, s in zip(targets, res.fitted) if s is not None]
+    n = len(pairs)
+    fig, axes = plt.subplots(1, n + 1, figsize=(4.5 * (n + 1), 4.2), squeeze=False)
+    axes = axes[0]
+    for ax, (t, s) in zip(axes[:n], pairs):
         ax.plot(t.rec_xyz[:, 0], t.rec_xyz[:, 1], "k.", ms=3, label="recorded")
         ax.plot(s[:, 0], s[:, 1], "r-", lw=1.5, label="fitted (aligned)")
         ax.set_aspect("equal", "datalim")

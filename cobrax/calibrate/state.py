@@ -27,9 +27,11 @@ _SETTINGS_BEFORE_STOP_RULE = dict(
 
 
 def _rec_digest(t: Target) -> str:
-    h = hashlib.sha256(np.ascontiguousarray(t.rec_xyz).tobytes())
-    h.update(np.ascontiguousarray(t.index).tobytes())
-    h.update(np.ascontiguousarray(t.frac).tobytes())
+    """A digest of the target's fitted data (every array it holds: samples, times, weights)."""
+    h = hashlib.sha256(b"" if t.kind == "head" else t.kind.encode())
+    for nm in ("rec_xyz", "index", "frac", "link", "joint", "q", "torque", "nodes", "z"):
+        if hasattr(t, nm):
+            h.update(np.ascontiguousarray(getattr(t, nm)).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -50,10 +52,17 @@ def make_run_config(targets, pset, settings) -> dict:
                 source=t.source,
                 weight=t.weight,
                 time_offset=t.time_offset,
-                samples=int(t.index.size),
-                t_window=[float(t.t[0]), float(t.t[-1])],
+                samples=int(t.nodes.size if t.kind == "scan" else t.index.size),
+                t_window=None if t.kind == "scan" else [float(t.t[0]), float(t.t[-1])],
                 data_sha256=_rec_digest(t),
                 config=to_dict(t.simulation.cfg),
+            )
+            | (
+                {}
+                if t.kind == "head" and t.sigma is None
+                else dict(
+                    kind=t.kind, sigma=list(t.sigma) if isinstance(t.sigma, tuple) else t.sigma
+                )
             )
             for t in targets
         ],
