@@ -34,10 +34,11 @@ def _make_recording(args):
     fmt = args.format or ("csv" if args.out.lower().endswith(".csv") else "tum")
     warn_config(cfg, metrics=False)  # no summary metrics here
     io.check_out_file(args.out)
+    extra = _check_extra_outputs(args, cfg)
     t0 = time.perf_counter()
     say(f"building the simulation ({cfg.terrain.model} ground, {cfg.robot.n_links} links)...")
     simulation = make_simulation(cfg)
-    _, log, _, _ = run(simulation, progress=say)
+    final, log, _, _ = run(simulation, progress=say)
     t = np.asarray(log.t, np.float64)
     rec, (R, tr) = synthesize(
         t,
@@ -70,17 +71,146 @@ def _make_recording(args):
         seed=args.seed,
         config=to_dict(cfg),
     )
+    side.update(_write_extra_outputs(args, cfg, extra, simulation, log, final))
     io.write_json(args.out + ".truth.json", side)
     say(f"done in {time.perf_counter() - t0:.1f} s")
     print(f"wrote {len(rec)} samples to {args.out} and the hidden truth to {args.out}.truth.json")
     return 0
 
 
+def _check_extra_outputs(args, cfg) -> dict:
+    """The extra observation files of ``make-recording`` (kind -> path), validated before the
+    simulation runs: a scan only on SCM ground, link names known."""
+    from cobrax.observations import link_names
+
+    out = {}
+    for kind, path in (("links", args.links_out), ("servo", args.servo_out),
+                       ("scan", args.scan_out)):  # fmt: skip
+        if path is not None:
+            io.check_out_file(path)
+            out[kind] = path
+    if "scan" in out and cfg.terrain.model != "scm":
+        raise ValueError(
+            f"--scan-out: a terrain scan needs SCM ground (terrain.model: scm), the config is "
+            f"on {cfg.terrain.model!r} ground, which does not deform"
+        )
+    known = link_names(cfg.robot.n_links)
+    names = [n.strip() for n in (args.links or ",".join(known)).split(",") if n.strip()]
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise ValueError(f"--links: unknown link name(s) {bad}; expected names among {known}")
+    out["link_ids"] = [known.index(n) for n in names]
+    for nm in ("link_noise", "scan_noise"):
+        v = getattr(args, nm)
+        if v is not None and v < 0:
+            raise ValueError(f"--{nm.replace('_', '-')} must be >= 0, got {v}")
+    if args.servo_rate is not None and args.servo_rate <= 0:
+        raise ValueError(f"--servo-rate must be > 0, got {args.servo_rate}")
+    return out
+
+
+def _write_extra_outputs(args, cfg, extra, simulation, log, final) -> dict:
+    """Write the link-pose, servo and scan files asked for; their entries of FILE.truth.json."""
+    from cobrax import observations as ob
+
+    side = {}
+    t = np.asarray(log.t, np.float64)
+    seed = args.seed + 1  # the head recording's start frame and noise stay those of --seed
+    if "links" in extra:
+        noise = args.noise if args.link_noise is None else args.link_noise
+        rec, (R, tr) = ob.synthesize_link_poses(
+            t, log.xpos, log.xquat, extra["link_ids"], rate_hz=args.rate, noise_sigma=noise,
+            seed=seed, source=extra["links"], return_frame=True,
+        )  # fmt: skip
+        ob.write_link_poses(extra["links"], rec)
+        side["links"] = dict(path=os.path.abspath(extra["links"]), noise_sigma=noise,
+                             start_frame=dict(R=R.tolist(), t=tr.tolist()))  # fmt: skip
+        print(f"wrote {len(rec)} link-pose rows to {extra['links']}")
+    if "servo" in extra:
+        rate = args.rate if args.servo_rate is None else args.servo_rate
+        kt = cfg.robot.torque_constant
+        rec = ob.synthesize_servo_log(
+            t, log.q, log.torque, rate_hz=rate, torque_constant=kt, seed=seed + 1,
+            source=extra["servo"],
+        )  # fmt: skip
+        ob.write_servo_log(extra["servo"], rec)
+        side["servo"] = dict(path=os.path.abspath(extra["servo"]), rate_hz=rate,
+                             torque_constant=kt)  # fmt: skip
+        print(f"wrote {len(rec)} servo rows to {extra['servo']}")
+    if "scan" in extra:
+        g = simulation.model.ground
+        noise = args.scan_noise or 0.0
+        scan = ob.synthesize_scan(
+            g.x0 + g.spacing * np.arange(g.nx), g.y0 + g.spacing * np.arange(g.ny),
+            np.asarray(final.ground.level, np.float64),
+            noise_sigma=noise, seed=seed + 2, source=extra["scan"],
+        )  # fmt: skip
+        ob.write_scan(extra["scan"], scan)
+        side["scan"] = dict(path=os.path.abspath(extra["scan"]), noise_sigma=noise)
+        print(f"wrote a {g.ny} x {g.nx} terrain scan to {extra['scan']}")
+    return side
+
+
+#: keys of a ``--recorded KEY=VALUE,...`` spec
+RECORDED_KEYS = (
+    "kind", "path", "sigma", "weight", "time_offset", "sigma_q", "sigma_current",
+    "torque_constant",
+)  # fmt: skip
+
+
+def parse_recorded(spec: str) -> dict:
+    """One ``--recorded`` item: a plain path (a head trajectory, .tum/.txt/.csv) or
+    ``kind=K,path=P[,sigma=S][,weight=W][,time_offset=T]`` (servo: ``sigma_q``,
+    ``sigma_current``, ``torque_constant`` instead of ``sigma``). ValueError naming the item."""
+    from cobrax.observations import KINDS
+
+    if "=" not in spec:
+        return dict(kind="head", path=spec)
+    out: dict = {}
+    for tok in spec.split(","):
+        key, eq, val = tok.partition("=")
+        key = key.strip()
+        if not eq or key not in RECORDED_KEYS:
+            raise ValueError(
+                f"--recorded {spec!r}: {tok!r} is not KEY=VALUE with KEY one of {RECORDED_KEYS}"
+            )
+        if key in out:
+            raise ValueError(f"--recorded {spec!r}: {key} given twice")
+        if key in ("kind", "path"):
+            out[key] = val.strip()
+        else:
+            try:
+                out[key] = float(val)
+            except ValueError:
+                raise ValueError(f"--recorded {spec!r}: {key}={val!r} is not a number") from None
+    if "path" not in out:
+        raise ValueError(f"--recorded {spec!r}: path=... is missing")
+    kind = out.setdefault("kind", "head")
+    if kind not in KINDS:
+        raise ValueError(f"--recorded {spec!r}: kind {kind!r} is not one of {list(KINDS)}")
+    servo_only = {"sigma_q", "sigma_current", "torque_constant"} & set(out)
+    if servo_only and kind != "servo":
+        raise ValueError(f"--recorded {spec!r}: {sorted(servo_only)} apply to kind=servo only")
+    if kind == "servo" and "sigma" in out:
+        raise ValueError(f"--recorded {spec!r}: kind=servo takes sigma_q= and sigma_current=")
+    if kind == "scan" and "time_offset" in out:
+        raise ValueError(f"--recorded {spec!r}: a scan has no time (time_offset)")
+    return out
+
+
+def _prepare_kwargs(item: dict, time_offset: float) -> dict:
+    kw = {k: v for k, v in item.items() if k not in ("kind", "path")}
+    if item["kind"] != "scan":
+        kw.setdefault("time_offset", time_offset)
+    return kw
+
+
 def _calibrate(args):
-    from cobrax.calibrate import calibrate, prepare_target
+    from cobrax.calibrate import calibrate
+    from cobrax.calibrate.targets import prepare
     from cobrax.simulate import make_simulation
 
-    recs = list(args.recorded)
+    recs = [parse_recorded(s) for s in args.recorded]
     sets = list(args.recorded_set or [])
     if sets and len(sets) != len(recs):
         raise ValueError(
@@ -88,10 +218,10 @@ def _calibrate(args):
             f"recording (use '' for none), in the same order"
         )
     targets = []
-    for i, path in enumerate(recs):
+    for i, item in enumerate(recs):
         extra = [s for s in (sets[i].split(",") if sets else []) if s.strip()]
         cfg = load_config(args.config, list(args.set or []) + extra)
-        targets.append((cfg, path))
+        targets.append((cfg, item, tuple(extra)))
     init_ranges = {}
     for s in args.init_range or []:
         name, _, rng = s.partition("=")
@@ -100,14 +230,21 @@ def _calibrate(args):
             init_ranges[name.strip()] = (float(lo), float(hi))
         except ValueError:
             raise ValueError(f"--init-range {s!r}: expected name=lo:hi") from None
-    warn_config(*(cfg for cfg, _ in targets), metrics=False)  # fits the whole trajectory
+    warn_config(*(cfg for cfg, _, _ in targets), metrics=False)  # fits the whole trajectory
     io.check_out_dir(args.out)  # not cleared: it may hold the checkpoints --resume continues
     # validate every recording before any simulation is built or anything written
     say(f"reading {len(targets)} recording(s) and building their simulations...")
-    prepared = []
-    for cfg, path in targets:
-        simulation = make_simulation(cfg)
-        prepared.append(prepare_target(simulation, path, time_offset=args.time_offset))
+    prepared, sims = [], {}
+    for cfg, item, extra in targets:
+        if item["kind"] == "scan" and cfg.terrain.model != "scm":
+            raise ValueError(
+                f"--recorded {item['path']}: a terrain scan needs SCM ground (terrain.model: "
+                f"scm), the config is on {cfg.terrain.model!r} ground, which does not deform"
+            )
+        if extra not in sims:  # the recordings of one config share one simulation (one rollout)
+            sims[extra] = make_simulation(cfg)
+        kw = _prepare_kwargs(item, args.time_offset)
+        prepared.append(prepare(item["kind"], sims[extra], item["path"], **kw))
     res = calibrate(
         prepared,
         args.params,
@@ -173,6 +310,19 @@ def add_parsers(subparsers) -> None:
     m.add_argument(
         "--set", action="append", metavar="KEY=VALUE", help="hidden-truth override; " + SET_HELP
     )
+    m.add_argument("--links-out", metavar="FILE", help="also write motion capture of --links (CSV)")
+    m.add_argument(
+        "--links", metavar="NAMES", help="tracked links for --links-out, e.g. link0,link5 (all)"
+    )
+    m.add_argument("--link-noise", type=float, help="link position noise σ [m] (default --noise)")
+    m.add_argument(
+        "--servo-out", metavar="FILE", help="also write servo telemetry (position, current; CSV)"
+    )
+    m.add_argument("--servo-rate", type=float, help="servo log rate [Hz] (default --rate)")
+    m.add_argument(
+        "--scan-out", metavar="FILE", help="also write the final SCM height field as a scan (.npz)"
+    )
+    m.add_argument("--scan-noise", type=float, help="scan height noise σ [m] (default 0)")
     m.set_defaults(fn=_make_recording)
 
     c = add_command(
@@ -187,7 +337,16 @@ def add_parsers(subparsers) -> None:
     )
     c.add_argument("config", help="YAML config of the simulation to fit")
     c.add_argument(
-        "--recorded", nargs="+", required=True, metavar="FILE", help="recordings (.tum or .csv)"
+        "--recorded",
+        nargs="+",
+        action="extend",
+        required=True,
+        metavar="FILE|SPEC",
+        help="recordings (repeatable): a head trajectory FILE (.tum or .csv), or "
+        "kind=head|links|servo|scan,path=FILE[,sigma=S][,weight=W][,time_offset=T] "
+        "(servo: sigma_q=RAD,sigma_current=A[,torque_constant=NM_PER_A]); the noise sigma "
+        "defaults to the file header's; combining kinds needs a sigma for each. Recordings "
+        "with the same --recorded-set share one simulation",
     )
     c.add_argument(
         "--recorded-set",

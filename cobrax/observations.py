@@ -468,14 +468,14 @@ def read_servo_log(
         raise ValueError(f"current_unit must be one of {list(_CURRENT_UNITS)}, got {cu!r}")
     _, tscale, ascale = parse_units(units)
     iscale = _CURRENT_UNITS[cu]
+    sq = _meta_float(meta, "sigma_rad", source)
+    si = _meta_float(meta, "sigma_a", source)
     if data.shape[0] == 0:
         raise RecordingError(f"{source}: no data rows")
     known = joint_names(n_links)
     ids = _name_index(names, known, source, lines, "joint")
     _per_name_time(data[:, 0], ids, source, lines, "joint", known, min_rows)
     t, q, cur = data[:, 0] * tscale, data[:, 1] * ascale, data[:, 2] * iscale
-    sq = _meta_float(meta, "sigma_rad", source)
-    si = _meta_float(meta, "sigma_a", source)
     if check_units:
         u = _parse_units(units)
         for i in np.unique(ids):
