@@ -85,9 +85,11 @@ names, settings, per-target config and recording). ``resume=True`` restores the 
 checks that the run config is the same, and continues; because every iteration is a
 deterministic function of the state, the answer equals that of an uninterrupted run.
 
-Extra loss terms (sinkage against a measured depth, encoder joint angles against the simulated
-q) are not implemented: :func:`calibrate` takes only head-trajectory targets. The hook is
-``Target``: a term would add its residual block beside the head residual in ``residual_vector``.
+Other observations (docs/calibration.md §10): poses of several links (:class:`LinkTarget`), servo
+telemetry (:class:`ServoTarget`: joint angle and torque k_t·I) and a post-run terrain scan on SCM
+(:class:`ScanTarget`: the final height field) are targets too, each a residual block beside the
+head's (:func:`cobrax.calibrate.programs.block_residual`); the targets of one simulation share
+one rollout, and with a noise σ per source every block is whitened (√w/σ).
 """
 
 from cobrax.calibrate.fit import calibrate
@@ -100,7 +102,18 @@ from cobrax.calibrate.programs import (
     synthetic_recording,
 )
 from cobrax.calibrate.report import CalibrationResult
-from cobrax.calibrate.targets import Target, prepare_target, sample_times
+from cobrax.calibrate.targets import (
+    LinkTarget,
+    ScanTarget,
+    ServoTarget,
+    Target,
+    prepare,
+    prepare_link_target,
+    prepare_scan_target,
+    prepare_servo_target,
+    prepare_target,
+    sample_times,
+)
 from cobrax.calibrate.uncertainty import (
     convergence,
     identifiability,
@@ -110,6 +123,13 @@ from cobrax.calibrate.uncertainty import (
 
 __all__ = [
     "Target",
+    "LinkTarget",
+    "ServoTarget",
+    "ScanTarget",
+    "prepare",
+    "prepare_link_target",
+    "prepare_servo_target",
+    "prepare_scan_target",
     "TrainState",
     "CalibrationResult",
     "prepare_target",

@@ -99,9 +99,13 @@ def calibrate(
     """Fit ``param_names`` to the targets; see the module docstring for the maths.
 
     Args:
-        targets: list of :class:`Target`, or of ``(Simulation, recording[, prepare_kwargs])``
-            (prepared with :func:`prepare_target`). All must use the same terrain model; each
-            target's base parameters (gait, other ground params) come from its own config.
+        targets: list of :class:`Target` (or :class:`LinkTarget`, :class:`ServoTarget`,
+            :class:`ScanTarget`: docs/calibration.md §10; reordered so that the targets of one
+            simulation are together, and evaluated by one rollout), or of
+            ``(Simulation, recording[, prepare_kwargs])`` (prepared with :func:`prepare_target`).
+            With a noise σ on any target every one needs it, and each block is whitened. All
+            must use the same terrain model; each target's base parameters (gait, other ground
+            params) come from its own config.
         param_names: list or comma-separated string of :mod:`cobrax.reparam` names.
         starts: multi-start size: initial guesses drawn (vmapped).
         keep: screen the starts first: evaluate the loss at every initial guess (forward
