@@ -41,7 +41,10 @@ class ParamSpec:
         name: user name (``kphi``).  field: NamedTuple field in its section (``K_phi``).
         transform: ``"log"`` or ``"logit"``.  lo, hi: bounds of the logit map (physical units).
         unit: for reports.  doc: one-line meaning.  scope: the ``SimParams`` section that holds
-        the field (``"ground"`` or ``"robot"``).
+        the field (``"ground"`` or ``"robot"``).  section: where in the scope the field must sit
+        when it names different quantities in different models: the NamedTuple fields above it
+        (``("soil",)`` for the SCM soil's Janosi ``k``, ``()`` for a field of the ground law
+        itself, as the rigid law's stiffness ``k``); None: anywhere.
     """
 
     name: str
@@ -52,10 +55,11 @@ class ParamSpec:
     unit: str = ""
     doc: str = ""
     scope: str = "ground"
+    section: tuple[str, ...] | None = None
 
 
-def _log(name, field, unit, doc, scope="ground"):
-    return ParamSpec(name, field, "log", 0.0, math.inf, unit, doc, scope)
+def _log(name, field, unit, doc, scope="ground", section=None):
+    return ParamSpec(name, field, "log", 0.0, math.inf, unit, doc, scope, section)
 
 
 def _logit(name, field, lo, hi, unit, doc):
@@ -71,7 +75,7 @@ PARAMS: dict[str, ParamSpec] = {
         _logit("n", "n", 0.1, 2.0, "-", "Bekker sinkage exponent"),
         _log("c", "c", "Pa", "Mohr-Coulomb cohesion"),
         _logit("phi", "phi_deg", 5.0, 50.0, "deg", "Mohr-Coulomb friction angle"),
-        _log("k", "k", "m (SCM) / N/m (rigid)", "Janosi shear modulus (SCM); stiffness (rigid)"),
+        _log("k", "k", "m", "Janosi shear deformation modulus", section=("soil",)),
         _log("K", "K", "Pa/m", "SCM elastic unload/reload stiffness"),
         _log("R", "R", "Pa*s/m", "SCM vertical damping"),
         _logit("erosion_angle", "erosion_angle", 1.0, 89.0, "deg", "bulldozing repose angle"),
@@ -88,6 +92,7 @@ PARAMS: dict[str, ParamSpec] = {
         _log("alpha", "alpha", "1/s", "tangential spring decay in slip"),
         _log("eps_v", "eps_v", "m/s", "slip velocity floor"),
         # rigid ground (cobrax.contact.rigid.RigidParams)
+        _log("k_rigid", "k", "N/m", "rigid-ground normal stiffness", section=()),
         _log("b", "b", "N*s/m", "rigid-ground damping"),
         _log("w", "w", "m", "rigid-ground transition width"),
         _log("v_crit", "v_crit", "m/s", "rigid-ground stiction velocity"),
@@ -139,11 +144,20 @@ def _scoped_paths(params) -> dict[str, dict[str, list[tuple[str, ...]]]]:
     return {"ground": _field_paths(params)}
 
 
+def _matching(spec: ParamSpec, scoped, params) -> list[tuple[str, ...]]:
+    """The paths of ``spec``'s field in ``params`` that sit in its ``section``."""
+    found = scoped.get(spec.scope, {}).get(spec.field, [])
+    if spec.section is None:
+        return found
+    skip = 1 if "robot" in getattr(params, "_fields", ()) else 0  # the scope's own name
+    return [p for p in found if tuple(p[skip:-1]) == spec.section]
+
+
 def available_names(params) -> list[str]:
     """User names of the registry that ``params`` (a SimParams or ground params) can be
     calibrated in."""
     scoped = _scoped_paths(params)
-    return [n for n, s in PARAMS.items() if len(scoped.get(s.scope, {}).get(s.field, ())) == 1]
+    return [n for n, s in PARAMS.items() if len(_matching(s, scoped, params)) == 1]
 
 
 def resolve(names, params, model: str = "this terrain model") -> ParamSet:
@@ -171,7 +185,7 @@ def resolve(names, params, model: str = "this terrain model") -> ParamSet:
     paths = []
     for n in names:
         spec = PARAMS[n]
-        found = scoped.get(spec.scope, {}).get(spec.field, [])
+        found = _matching(spec, scoped, params)
         if not found:
             where = model if spec.scope == "ground" else "these parameters (no robot section)"
             raise ValueError(

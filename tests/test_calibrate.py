@@ -5,7 +5,7 @@ Gauss–Newton steps and σ's mean what they say. The compliant law's stick/slip
 discontinuous: its loss along k_t is a jagged valley with plateaus and local minima (a k_t fit
 stalled at 3900–4300 vs 3000 and its branch-local σ excluded the truth), see cobrax.calibrate.
 
-Problem: 12-link robot, Gait 1 at 1 Hz, 1.2 s at dt 2 ms (gait from 0.2 s, ramp 0.2 s), log
+Problem: 6-link robot (0.85 m, 3 kg), Gait 1 at 1 Hz, 1.2 s at dt 2 ms (gait from 0.2 s, ramp 0.2 s), log
 50 Hz, float64, 2 starts (the config's nominal values + one random draw), parameters
 mu_s, mu_d, v_crit. Hidden truth mu_s 0.6, mu_d 0.4 (nominal 0.5, 0.3), v_crit 1 mm/s. In this
 motion almost every contact slides faster than v_crit, so mu_d is strongly identified while
@@ -50,6 +50,11 @@ BASE = [
     "gait.t_ramp=0.2",
     "gait.freq=1.0",
     "sim.dtype=float64",
+    # a 6-link, 5-joint robot: what is checked here (the fit machinery, σ's, stop rules, resume)
+    # does not depend on the number of links, and MJX's compile time grows with it
+    "robot.n_links=6",
+    "robot.length=0.85",
+    "robot.mass=3.0",
 ]
 NAMES = "mu_s,mu_d,v_crit"
 TRUTH = np.array([0.6, 0.4, 1e-3])

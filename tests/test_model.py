@@ -28,6 +28,7 @@ SETS = [
 ]
 REFERENCE = os.path.join(os.path.dirname(__file__), "data", "rollout_reference.npz")
 RIGID = "configs/sidewinding_rigid.yaml"
+SCM = "configs/sidewinding_scm.yaml"
 
 
 def _sim(config=RIGID, extra=()):
@@ -94,6 +95,15 @@ def test_robot_parameters_are_in_the_calibration_registry():
     # ground params alone have no robot section: the error says so and lists what there is
     with pytest.raises(ValueError, match="no robot section.*mu_s"):
         resolve("mass", s.params.ground)
+    # one name, one quantity: 'k' is SCM's Janosi modulus only; the rigid law's stiffness, a
+    # field also called k, is 'k_rigid'
+    assert resolve("k_rigid", s.params).paths == (("ground", "k"),)
+    assert resolve("k_rigid", s.params.ground).paths == (("k",),)
+    with pytest.raises(ValueError, match="'k'.*does not exist.*k_rigid"):
+        resolve("k", s.params)
+    scm = make_simulation(load_config(SCM, ["output.plot=false"]))
+    assert resolve("k", scm.params).paths == (("ground", "soil", "k"),)
+    assert "k_rigid" not in available_names(scm.params)
 
 
 def test_public_api_resolves():
