@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cobrax import reparam
 from cobrax import rollout as ro
 from cobrax.batch import batched_rollout, get_leaf, make_batch, set_leaf
 from cobrax.config import load_config
@@ -45,12 +46,12 @@ from cobrax.simulate import make_simulation
 TERRAINS = ("none", "rigid", "compliant", "scm", "native")
 DEFAULT_CONFIG = "configs/sidewinding_rigid.yaml"
 # the varied parameter per terrain (one value per world) and its range
-VARIED = {
-    "none": ("gait.amp_yaw", 0.2, 0.4),
-    "native": ("gait.amp_yaw", 0.2, 0.4),
-    "rigid": ("ground.mu_s", 0.3, 0.6),
-    "compliant": ("ground.mu", 0.3, 0.6),
-    "scm": ("ground.soil.K_phi", 0.04e6, 0.06e6),
+VARIED = {  # registry names (cobrax.reparam) and their range over the batch
+    "none": ("amp_yaw", 0.2, 0.4),
+    "native": ("amp_yaw", 0.2, 0.4),
+    "rigid": ("mu_s", 0.3, 0.6),
+    "compliant": ("mu", 0.3, 0.6),
+    "scm": ("kphi", 0.04e6, 0.06e6),
 }
 SCM_TERRAIN = "terrain.scm={soil: seed_sand, bulldozing: {enabled: true}}"
 
@@ -106,8 +107,9 @@ def simulation_for(
 
 
 def variants(s, terrain: str, batch: int):
-    path, lo, hi = VARIED[terrain]
-    return make_batch(s.params, {path: np.linspace(lo, hi, batch)})
+    name, lo, hi = VARIED[terrain]
+    (path,) = reparam.resolve(name, s.params).paths
+    return make_batch(s.params, {".".join(path): np.linspace(lo, hi, batch)})
 
 
 def throughput(terrain, batch, steps, repeats=3, config=DEFAULT_CONFIG, sets=()):
@@ -179,12 +181,12 @@ def native_throughput(batch: int, steps: int, repeats: int = 3, config=DEFAULT_C
     return {"steps_per_s": batch * steps / dt, "wall_s": dt, "compile_s": first - dt}
 
 
-# the parameters the gradient benchmark differentiates (those a calibration fits)
+# the parameters the gradient benchmark differentiates (those a calibration fits), registry names
 GRAD_PARAMS = {
-    "none": ("gait.amp_yaw", "gait.amp_pitch", "gait.phase_step"),
-    "rigid": ("ground.k", "ground.b", "ground.mu_s", "ground.mu_d", "ground.v_crit"),
-    "compliant": ("ground.k_n", "ground.d_n", "ground.k_t", "ground.d_t", "ground.mu"),
-    "scm": tuple(f"ground.soil.{n}" for n in ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")),
+    "none": ("amp_yaw", "amp_pitch", "phase_step"),
+    "rigid": ("k_rigid", "b", "mu_s", "mu_d", "v_crit"),
+    "compliant": ("k_n", "d_n", "k_t", "d_t", "mu"),
+    "scm": ("kphi", "kc", "n", "c", "phi", "k", "K", "R"),
 }
 
 
@@ -217,7 +219,8 @@ def _memory(compiled, batch: int) -> dict:
 def _grad_programs(s, terrain: str, batch: int, checkpoint):
     params, axes = variants(s, terrain, batch)
     loss = _loss_fn(s, checkpoint)
-    theta = {k: get_leaf(params, k) for k in GRAD_PARAMS[terrain]}
+    paths = reparam.resolve(GRAD_PARAMS[terrain], s.params).paths
+    theta = {k: get_leaf(params, k) for k in (".".join(p) for p in paths)}
     ax = ({k: get_leaf(axes, k) for k in theta}, axes)
     fwd = jax.jit(jax.vmap(loss, in_axes=ax))
     vg = jax.jit(jax.vmap(jax.value_and_grad(loss), in_axes=ax))

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from cobrax import reparam
 from cobrax import rollout as ro
 from cobrax.gait import GaitParams
 from cobrax.rollout import Model, SimParams
@@ -26,7 +27,11 @@ from cobrax.simulate import Simulation
 @dataclass(frozen=True)
 class GaitBounds:
     """Ranges (lo, hi) of the bounded gait parameters, degrees / Hz. A range with lo == hi fixes
-    that parameter. Vector layout ``[amp_pitch, amp_yaw, phase_step, freq, offsets (n_j)]``."""
+    that parameter. Vector layout ``[amp_pitch, amp_yaw, phase_step, freq, offsets (n_j)]``: the
+    parameter registry's gait names (:data:`NAMES`, :mod:`cobrax.reparam`), then the offsets."""
+
+    #: registry names (scope ``gait``) of the vector's first four entries
+    NAMES = ("amp_pitch", "amp_yaw", "phase_step", "freq")
 
     amp_pitch_deg: tuple[float, float] = (0.0, 60.0)
     amp_yaw_deg: tuple[float, float] = (0.0, 45.0)
@@ -49,17 +54,15 @@ class GaitBounds:
         nj = base.signs.shape[0]
         lo, hi = self.arrays(nj, base.freq.dtype)
         x = lo + 0.5 * (jnp.clip(a, -1.0, 1.0).astype(lo.dtype) + 1.0) * (hi - lo)
-        return base._replace(
-            amp_pitch=x[0], amp_yaw=x[1], phase_step=x[2], freq=x[3], offsets=x[4:]
-        )
+        fields = {reparam.PARAMS[n].field: x[i] for i, n in enumerate(self.NAMES)}
+        return base._replace(**fields, offsets=x[4:])
 
     def from_gait(self, g: GaitParams) -> jax.Array:
         """Inverse of :meth:`to_gait` (clipped into [-1, 1]; fixed fields map to 0)."""
         nj = g.signs.shape[0]
         lo, hi = self.arrays(nj, g.freq.dtype)
-        x = jnp.concatenate(
-            [jnp.stack([g.amp_pitch, g.amp_yaw, g.phase_step, g.freq]), g.offsets]
-        ).astype(lo.dtype)
+        head = jnp.stack([getattr(g, reparam.PARAMS[n].field) for n in self.NAMES])
+        x = jnp.concatenate([head, g.offsets]).astype(lo.dtype)
         span = hi - lo
         a = jnp.where(span > 0, 2.0 * (x - lo) / jnp.where(span > 0, span, 1.0) - 1.0, 0.0)
         return jnp.clip(a, -1.0, 1.0)

@@ -4,8 +4,8 @@ simulation's parameters.
 A calibrated quantity is named by the user (``kphi``, ``n``, ``mu``, ``k_t``, ``mass``, ...). The
 registry :data:`PARAMS` maps each name to the *field name* it sets in one section of
 :class:`cobrax.rollout.SimParams` (``scope``: ``ground`` for the ground law or soil, ``robot`` for
-the robot's physical parameters) and to a bound-enforcing map from an unconstrained raw value
-``u`` to the physical value θ:
+the robot's physical parameters, ``gait`` for the gait's amplitudes, phase step and frequency)
+and to a bound-enforcing map from an unconstrained raw value ``u`` to the physical value θ:
 
 * ``"log"``   (moduli, stiffnesses, damping, lengths): θ = exp(u), θ ∈ (0, ∞);
 * ``"logit"`` (a bounded quantity θ ∈ (lo, hi)): θ = lo + (hi - lo)·sigmoid(u).
@@ -41,10 +41,10 @@ class ParamSpec:
         name: user name (``kphi``).  field: NamedTuple field in its section (``K_phi``).
         transform: ``"log"`` or ``"logit"``.  lo, hi: bounds of the logit map (physical units).
         unit: for reports.  doc: one-line meaning.  scope: the ``SimParams`` section that holds
-        the field (``"ground"`` or ``"robot"``).  section: where in the scope the field must sit
-        when it names different quantities in different models: the NamedTuple fields above it
-        (``("soil",)`` for the SCM soil's Janosi ``k``, ``()`` for a field of the ground law
-        itself, as the rigid law's stiffness ``k``); None: anywhere.
+        the field (``"ground"``, ``"robot"`` or ``"gait"``).  section: where in the scope the
+        field must sit when it names different quantities in different models: the NamedTuple
+        fields above it (``("soil",)`` for the SCM soil's Janosi ``k``, ``()`` for a field of the
+        ground law itself, as the rigid law's stiffness ``k``); None: anywhere.
     """
 
     name: str
@@ -62,8 +62,8 @@ def _log(name, field, unit, doc, scope="ground", section=None):
     return ParamSpec(name, field, "log", 0.0, math.inf, unit, doc, scope, section)
 
 
-def _logit(name, field, lo, hi, unit, doc):
-    return ParamSpec(name, field, "logit", lo, hi, unit, doc)
+def _logit(name, field, lo, hi, unit, doc, scope="ground"):
+    return ParamSpec(name, field, "logit", lo, hi, unit, doc, scope)
 
 
 PARAMS: dict[str, ParamSpec] = {
@@ -102,6 +102,11 @@ PARAMS: dict[str, ParamSpec] = {
         _log("joint_damping", "joint_damping", "N*m*s/rad", "joint viscous damping", "robot"),
         _log("torque_limit", "torque_limit", "N*m", "servo torque saturation", "robot"),
         _log("speed_limit", "speed_limit", "rad/s", "servo set-point rate limit", "robot"),
+        # the gait (cobrax.gait.GaitParams; sweeps also take the *_deg aliases in degrees)
+        _logit("amp_pitch", "amp_pitch", 0.0, math.pi / 2, "rad", "pitch-wave amplitude", "gait"),
+        _logit("amp_yaw", "amp_yaw", 0.0, math.pi / 2, "rad", "yaw-wave amplitude", "gait"),
+        _logit("phase_step", "phase_step", 0.0, math.pi, "rad", "phase lag per joint", "gait"),
+        _log("freq", "freq", "Hz", "gait frequency", "gait"),
     ]
 }
 # Chrono / field spellings accepted as aliases of the user names.
@@ -135,12 +140,16 @@ def _set(tree, path, value):
     return tree._replace(**{path[0]: _set(getattr(tree, path[0]), path[1:], value)})
 
 
+#: the SimParams sections a registry name can address
+SCOPES = ("ground", "robot", "gait")
+
+
 def _scoped_paths(params) -> dict[str, dict[str, list[tuple[str, ...]]]]:
     """scope → field name → paths, for a SimParams (paths from its root) or a ground-params
     pytree alone (scope ``ground`` only)."""
     fields = getattr(params, "_fields", ())
     if "ground" in fields and "robot" in fields:
-        return {s: _field_paths(getattr(params, s), (s,)) for s in ("ground", "robot")}
+        return {s: _field_paths(getattr(params, s), (s,)) for s in SCOPES if s in fields}
     return {"ground": _field_paths(params)}
 
 
@@ -187,7 +196,11 @@ def resolve(names, params, model: str = "this terrain model") -> ParamSet:
         spec = PARAMS[n]
         found = _matching(spec, scoped, params)
         if not found:
-            where = model if spec.scope == "ground" else "these parameters (no robot section)"
+            where = {
+                "ground": model,
+                "robot": "these parameters (no robot section)",
+                "gait": "these parameters (no gait: a command table or no gait section)",
+            }[spec.scope]
             raise ValueError(
                 f"parameter {n!r} (field {spec.field!r}) does not exist in {where}; its "
                 f"calibratable parameters are: {', '.join(available_names(params))}"
@@ -270,7 +283,7 @@ class ParamSet:
         whole SimParams (its paths then start at ``ground``)."""
         fields = getattr(params, "_fields", ())
         if "ground" in fields and "robot" in fields:
-            return tuple(p if p[0] in ("ground", "robot") else ("ground",) + p for p in self.paths)
+            return tuple(p if p[0] in SCOPES else ("ground",) + p for p in self.paths)
         return self.paths
 
     def get(self, params) -> np.ndarray:

@@ -104,6 +104,16 @@ def test_robot_parameters_are_in_the_calibration_registry():
     scm = make_simulation(load_config(SCM, ["output.plot=false"]))
     assert resolve("k", scm.params).paths == (("ground", "soil", "k"),)
     assert "k_rigid" not in available_names(scm.params)
+    # the gait's names, as the gait optimiser's vector uses them
+    from cobrax.gait_opt import GaitBounds
+
+    assert resolve(",".join(GaitBounds.NAMES), s.params).paths == tuple(
+        ("gait", n) for n in ("amp_pitch", "amp_yaw", "phase_step", "freq")
+    )
+    b = GaitBounds()
+    g = b.to_gait(s.params.gait, b.from_gait(s.params.gait))
+    for n in GaitBounds.NAMES:
+        np.testing.assert_allclose(getattr(g, n), getattr(s.params.gait, n), rtol=1e-6)
 
 
 def test_public_api_resolves():
