@@ -5,8 +5,8 @@ Gauss–Newton steps and σ's mean what they say. The compliant law's stick/slip
 discontinuous: its loss along k_t is a jagged valley with plateaus and local minima (a k_t fit
 stalled at 3900–4300 vs 3000 and its branch-local σ excluded the truth), see cobrax.calibrate.
 
-Problem: 6-link robot (0.85 m, 3 kg), Gait 1 at 1 Hz, 1.2 s at dt 2 ms (gait from 0.2 s, ramp 0.2 s), log
-50 Hz, float64, 2 starts (the config's nominal values + one random draw), parameters
+Problem: 6-link robot (0.85 m, 3 kg), Gait 1 at 1 Hz, 1.2 s at dt 2 ms (gait from 0.2 s, ramp
+0.2 s), log 50 Hz, float64, 2 starts (the config's nominal values + one random draw), parameters
 mu_s, mu_d, v_crit. Hidden truth mu_s 0.6, mu_d 0.4 (nominal 0.5, 0.3), v_crit 1 mm/s. In this
 motion almost every contact slides faster than v_crit, so mu_d is strongly identified while
 mu_s acts only through the stiction band μ_s·exp(−(s−v_c)/v_c): the data see one combination of
@@ -131,7 +131,8 @@ def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path, capsys):
 
 def test_noisy_truth_inside_two_sigma(problem):
     sim, recording = problem
-    # A 2σ statement fails 5 % of the time by design. Measured over noise seeds 7-10: mu_d's
+    # A 2σ statement fails 5 % of the time by design. Measured over noise seeds 7-10 (on the
+    # 12-link robot): mu_d's
     # error was 2.5, 1.7, 1.7, 0.6 reported σ, an empirical spread ~1.5x the Laplace σ: the free
     # sloppy (mu_s, v_crit) direction wanders to its bounds, which the linear covariance does
     # not capture. Seed 8 is one of the three inside; fixing the flagged parameters and
