@@ -277,3 +277,245 @@ def estimate(pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_lo
     spread = ms["widened"] & (half_log > 2.0 * max_sigma_log)
     ana["identifiable"] = np.asarray(ana["identifiable"]) & ~spread
     return Estimate(theta, sigma, sl, interval, ana, theta_starts, final, best)
+
+
+#: ``interval=`` choices of :func:`cobrax.calibrate.calibrate`
+INTERVAL_METHODS = ("laplace", "profile")
+#: a parameter is identifiable iff its 2σ interval is finite and at least this many times
+#: narrower than its prior range (:func:`interval_identifiable`)
+IDENT_FACTOR = 10.0
+#: raw-unit reach of a profile search either side of the estimate (log θ: a factor e^8)
+PROFILE_SPAN = 8.0
+
+
+class Profile(NamedTuple):
+    """:func:`profile_intervals`'s result for F fits of P parameters (host NumPy)."""
+
+    bound_u: np.ndarray  # (F, P, 2) raw bound of the 2σ profile interval, lower then upper
+    open: np.ndarray  # (F, P, 2) bool: Δχ² stayed below the threshold out to PROFILE_SPAN
+    converged: np.ndarray  # (F, P, 2) bool: the bound meets the tolerances (or is open)
+    delta_chi2: np.ndarray  # (F, P, 2) Δχ² at the reported bound
+    min_delta_chi2: np.ndarray  # (F,) lowest Δχ² met on any profile (< 0: a lower minimum)
+    evaluations: int  # rows evaluated, padding included (each one residual + Jacobian)
+    iterations: int  # rounds of evaluation (each one or more calls of jac)
+
+
+def profile_intervals(
+    jac, u_hat, r_hat, J_hat, sigma2, *, delta_chi2: float = DELTA_CHI2_2SIGMA,
+    steps: int = 20, tol: float = 0.1, span: float = PROFILE_SPAN, radius: float = 1.0,
+    batch: int | None = None,
+) -> Profile:  # fmt: skip
+    """Profile-likelihood 2σ intervals in the raw coordinates u, for F fits at once.
+
+    For parameter j of fit f, the profile is χ²_j(t) = min over the other coordinates of
+    ‖r(u)‖²/σ² with u_j = t; the interval's bounds are the t either side of û_j where
+    Δχ² = χ²_j(t) − ‖r̂‖²/σ² = ``delta_chi2`` (4: 2σ of one parameter). Unlike the Laplace
+    interval it follows a curved valley, and it is the same in any parameterisation of θ.
+
+    Every (f, j, side) is one root-finding problem, all run as one batch (one call of ``jac``
+    per round for every problem still open). Each round, from r and J at the current point,
+    the Gauss–Newton model ‖r + J δ‖² is minimised over the free coordinates for each offset s
+    of u_j, which gives the model's profile m(s) = c0 + c1 s + c2 s² (c2 the Schur complement
+    of A = JᵀJ at j); the step is the root of m(s) = ‖r̂‖² + δχ²·σ² on that side, with the free
+    coordinates at their conditional optimum for it, in a box trust region of half-width
+    ``radius`` raw units. A step whose actual ‖r‖² departs from the model's by more than
+    0.5 σ² and by a factor outside (1/4, 4) of the predicted change is rejected and the box
+    halved; a good prediction doubles it (to at most 2·``radius``). The first step from the
+    estimate is the Laplace bound (c1 = 0 there). A problem is done when Δχ² is within ``tol``
+    of ``delta_chi2`` and the free coordinates' remaining model reduction is ≤ ``tol`` (χ²
+    units), or when u_j reaches ``span`` raw units from û_j with Δχ² still below the threshold
+    (an open side: θ's bound for a logit parameter, 0 or ∞ for a log one). After ``steps``
+    rounds an unfinished side reports its last accepted point if that is inside the region
+    (Δχ² ≤ ``delta_chi2``: a lower bound on the side's reach), else û_j, and is not
+    ``converged``.
+
+    Args:
+        jac: ``jac(U (B, P), fit (B,) int) -> (r (B, N), J (B, N, P))``, J = ∂r/∂u, for rows of
+            any fits (``fit`` says whose data each row uses). Called with ``batch`` rows each
+            time (None: 2·F·P, every problem), padded by repeating a row, so a compiled ``jac``
+            sees one shape.
+        u_hat: (F, P) the estimates.  r_hat: (F, N) their residuals.  J_hat: (F, N, P) ∂r/∂u
+            there.  sigma2: (F,) or scalar: the residual variance σ² (per residual) that makes
+            ‖r‖²/σ² a χ² (estimated from the residuals or given).
+
+    Returns:
+        :class:`Profile`.
+    """
+    u_hat = np.atleast_2d(np.asarray(u_hat, np.float64))
+    F, P = u_hat.shape
+    r_hat = np.asarray(r_hat, np.float64).reshape(F, -1)
+    J_hat = np.asarray(J_hat, np.float64).reshape(F, r_hat.shape[1], P)
+    s2 = np.broadcast_to(np.asarray(sigma2, np.float64), (F,)).copy()
+    s2 = np.maximum(s2, np.finfo(np.float64).tiny)
+    S_hat = np.sum(r_hat**2, 1)
+    # problems q = (f, j, side): side 0 lower, 1 upper
+    fq, jq, sq = (a.ravel() for a in np.meshgrid(np.arange(F), np.arange(P), [0, 1], indexing="ij"))
+    Q = fq.size
+    sign = np.where(sq == 1, 1.0, -1.0)
+    onej = np.eye(P, dtype=bool)[jq]  # (Q, P) the profiled coordinate
+    u = u_hat[fq].copy()
+    S = S_hat[fq].copy()
+    A = np.einsum("qnp,qnk->qpk", J_hat[fq], J_hat[fq])
+    b = np.einsum("qnp,qn->qp", J_hat[fq], r_hat[fq])
+    sig = s2[fq]
+    T = S_hat[fq] + delta_chi2 * sig
+    uj_hat = u_hat[fq, jq]
+    rad = np.full(Q, float(radius))  # the moves' box
+    rin = np.full(Q, float(radius))  # the inner steps' box
+    done = np.zeros(Q, bool)
+    is_open = np.zeros(Q, bool)
+    conv = np.zeros(Q, bool)
+    dmin = np.zeros(F)
+    n_eval = n_round = 0
+    rows = np.arange(Q)
+    # the bracket of the bound, as distances from û_j on the problem's side: a_in is reached
+    # with Δχ² ≤ threshold (an upper bound of the profile there), a_out above it with the free
+    # coordinates optimised (the profile itself); moves outside it bisect instead
+    a_in = np.zeros(Q)
+    a_out = np.full(Q, np.inf)
+    for _ in range(steps + 1):
+        # the model's profile at each current point: M is A with row/column j replaced by the
+        # identity's, so M⁻¹ (b, A[:, j]) with their j-th entries zeroed solves the free block
+        M = np.where(onej[:, :, None] | onej[:, None, :], 0.0, A)
+        tr = np.trace(M, axis1=1, axis2=2) / max(P - 1, 1)
+        M = (
+            M
+            + (onej[:, :, None] & onej[:, None, :])
+            + (1e-10 * tr + 1e-300)[:, None, None] * (~onej[:, :, None] & np.eye(P, dtype=bool))
+        )
+        bf = np.where(onej, 0.0, b)
+        aj = np.where(onej, 0.0, A[rows, :, jq])
+        x_b = np.linalg.solve(M, bf[..., None])[..., 0]
+        x_a = np.linalg.solve(M, aj[..., None])[..., 0]
+        c0 = S - np.sum(bf * x_b, 1)
+        c1 = 2.0 * (b[rows, jq] - np.sum(aj * x_b, 1))
+        c2 = A[rows, jq, jq] - np.sum(aj * x_a, 1)
+        red = (S - c0) / sig  # what re-optimising the free coordinates would gain (χ² units)
+        # inner steps that shrank their box 1000-fold have found what they can: optimised
+        red = np.where(rin < 1e-3 * radius, 0.0, red)
+        gap = (S - T) / sig
+        dist = sign * (u[rows, jq] - uj_hat)
+        a_in = np.where(gap <= 0, np.maximum(a_in, dist), a_in)
+        a_out = np.where((gap > tol) & (red <= tol), np.minimum(a_out, dist), a_out)
+        at_edge = dist >= span - 1e-9
+        fin = ~done & (red <= tol)
+        hit = fin & (np.abs(gap) <= tol)
+        narrow = ~done & (a_out - a_in <= 1e-6 * (1.0 + a_in))
+        conv |= narrow
+        done |= narrow
+        u[narrow, jq[narrow]] = uj_hat[narrow] + sign[narrow] * a_in[narrow]  # inside: Δχ² ≤ 4
+        S[narrow] = np.minimum(S[narrow], T[narrow])
+        edge = fin & ~hit & at_edge & (gap < 0)
+        conv |= hit | edge
+        is_open |= edge
+        done |= hit | edge | (rad < 1e-6)  # a collapsed trust region ends unconverged
+        live = np.flatnonzero(~done)
+        if live.size == 0 or n_round == steps:
+            break
+        inner = red > tol
+        # move: the root of m(s) = T on this side (the model's minimum if none), in the box
+        curved = c2 > 1e-12 * np.maximum(A[rows, jq, jq], 1e-300)
+        c2s = np.where(curved, c2, 1.0)
+        s_min = -c1 / (2.0 * c2s)
+        gap_m = T - (c0 + c1 * s_min + c2s * s_min**2)
+        s = np.where(gap_m > 0, s_min + sign * np.sqrt(np.maximum(gap_m, 0.0) / c2s), s_min)
+        s = np.where(curved, s, sign * rad)
+        s = np.clip(s, -rad, rad)
+        a_new = dist + sign * s
+        bisect = np.where(np.isfinite(a_out), 0.5 * (a_in + a_out), a_in + rad)
+        a_new = np.where((a_new > a_in) & (a_new < a_out), a_new, bisect)
+        a_new = np.clip(a_new, 0.0, span)
+        s = np.where(inner, 0.0, uj_hat + sign * a_new - u[rows, jq])
+        box = np.where(inner, rin, rad)[:, None]
+        d = np.clip(-(x_b + x_a * s[:, None]), -box, box)
+        d = np.where(onej, s[:, None], d)
+        pred = S + 2.0 * np.sum(b * d, 1) + np.einsum("qp,qpk,qk->q", d, A, d)
+        U = u[live] + d[live]
+        r, J, calls = _batched(jac, U, fq[live], Q if batch is None else int(batch))
+        n_eval += calls
+        n_round += 1
+        Sn = np.sum(r**2, 1)
+        ok = np.isfinite(Sn) & np.isfinite(J).all((1, 2))
+        np.minimum.at(dmin, fq[live[ok]], (Sn[ok] - S_hat[fq[live[ok]]]) / sig[live[ok]])
+        ch_pred, ch_act = pred[live] - S[live], Sn - S[live]
+        close = np.abs(Sn - pred[live]) <= 0.5 * sig[live]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(ch_pred != 0, ch_act / ch_pred, np.inf)
+        good = close | ((ratio > 0.75) & (ratio < 4.0 / 3.0))
+        fair = close | ((ratio > 0.25) & (ratio < 4.0))
+        # an inner step is taken if it lowers ‖r‖²; a move is taken whatever its ‖r‖² (the
+        # next inner steps re-optimise the free coordinates), its box set by the model's fit
+        take = ok & np.where(inner[live], Sn < S[live], True)
+        inn = inner[live]
+        grow = take & good
+        shrink = ~ok | (inn & ~take) | (~inn & ~fair)
+        box = np.where(inn, rin[live], rad[live])
+        box = np.where(grow, np.minimum(2.0 * box, 2.0 * radius), np.where(shrink, 0.5 * box, box))
+        rad[live] = np.where(inn, rad[live], box)
+        rin[live] = np.where(inn, box, np.where(take, float(radius), rin[live]))
+        q = live[take]
+        u[q], S[q] = U[take], Sn[take]
+        A[q] = np.einsum("qnp,qnk->qpk", J[take], J[take])
+        b[q] = np.einsum("qnp,qn->qp", J[take], r[take])
+    # unfinished sides: the last point if inside the 2σ region, else the estimate
+    keep = done | (S <= T)
+    bound = np.where(keep, u[rows, jq], uj_hat)
+    dchi = (np.where(keep, S, S_hat[fq]) - S_hat[fq]) / sig
+    shape = (F, P, 2)
+    return Profile(
+        bound.reshape(shape), is_open.reshape(shape), conv.reshape(shape), dchi.reshape(shape),
+        dmin, n_eval, n_round,
+    )  # fmt: skip
+
+
+def _batched(jac, U, fit, size):
+    """``jac`` on the rows (U, fit) in calls of exactly ``size`` rows (the last padded with
+    copies of its first row): (r, J) as float64 host arrays and the rows evaluated."""
+    rs, Js, calls = [], [], 0
+    for k in range(0, len(U), size):
+        Uk, fk = U[k : k + size], fit[k : k + size]
+        pad = size - len(Uk)
+        if pad:
+            Uk = np.concatenate([Uk, np.repeat(Uk[:1], pad, 0)])
+            fk = np.concatenate([fk, np.repeat(fk[:1], pad, 0)])
+        r, J = jac(Uk, fk)
+        rs.append(np.asarray(r, np.float64)[: size - pad])
+        Js.append(np.asarray(J, np.float64)[: size - pad])
+        calls += size
+    return np.concatenate(rs), np.concatenate(Js), calls
+
+
+def prior_range(pset, nominal, init_ranges=None, init_spread: float = 3.0) -> np.ndarray:
+    """(P, 2) each parameter's prior range: a logit parameter's bounds (lo, hi); a log
+    parameter's initial-guess range (``init_ranges[name]``, else [nominal/``init_spread``,
+    nominal·``init_spread``]), as :meth:`cobrax.reparam.ParamSet.sample` draws the starts."""
+    ranges = dict(init_ranges or {})
+    out = np.empty((len(pset.specs), 2))
+    for j, s in enumerate(pset.specs):
+        if s.transform == "logit":
+            out[j] = s.lo, s.hi
+        elif s.name in ranges:
+            out[j] = ranges[s.name]
+        else:
+            out[j] = nominal[j] / init_spread, nominal[j] * init_spread
+    return out
+
+
+def interval_identifiable(interval, prior, transforms, factor: float = IDENT_FACTOR):
+    """((P,) bools, (P,) width ratios): a parameter is identifiable iff its 2σ interval is
+    finite and ``factor`` times narrower than its prior range, both measured in log θ for a log
+    parameter and in θ for a logit one (ratio = prior width / interval width; inf for a point
+    interval, 0 for an infinite one)."""
+    iv = np.asarray(interval, np.float64)
+    pr = np.asarray(prior, np.float64)
+    ratio = np.zeros(iv.shape[0])
+    for j, tr in enumerate(transforms):
+        lo, hi = iv[j]
+        if not (np.isfinite(lo) and np.isfinite(hi)) or (tr == "log" and not lo > 0):
+            continue
+        if tr == "log":
+            w, wp = np.log(hi / lo), np.log(pr[j, 1] / pr[j, 0])
+        else:
+            w, wp = hi - lo, pr[j, 1] - pr[j, 0]
+        ratio[j] = np.inf if w <= 0 else wp / w
+    return ratio >= factor, ratio
