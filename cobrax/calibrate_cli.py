@@ -132,6 +132,8 @@ def _calibrate(args):
         resume=args.resume,
         checkpoint_every=args.checkpoint_every,
         max_steps_this_run=args.max_steps_this_run,
+        interval=args.interval,
+        ident_factor=args.ident_factor,
     )
     if res is None:
         say(f"stopped early; resume with --resume (checkpoints in {args.out}/checkpoints)")
@@ -276,6 +278,22 @@ def add_parsers(subparsers) -> None:
         "(P+1; the covariance still central); auto: secant on SCM, tangent otherwise",
     )
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
+    c.add_argument(
+        "--interval",
+        choices=["laplace", "profile"],
+        default="laplace",
+        help="2-sigma intervals: laplace (local curvature, no extra rollouts) or profile "
+        "(profile likelihood, delta chi2 = 4 with the other parameters re-optimised; follows a "
+        "curved valley; costs rounds of Jacobian evaluations of the kept starts' batch)",
+    )
+    c.add_argument(
+        "--ident-factor",
+        type=float,
+        default=10.0,
+        metavar="F",
+        help="identifiable iff the 2-sigma interval is finite and F times narrower than the "
+        "prior range (logit: bounds; log: the initial-guess range, in log units)",
+    )
     c.add_argument("--time-offset", type=float, default=0.0, help="recording − sim time [s]")
     c.add_argument(
         "--init-range",

@@ -102,9 +102,14 @@ from cobrax.calibrate.programs import (
 from cobrax.calibrate.report import CalibrationResult
 from cobrax.calibrate.targets import Target, prepare_target, sample_times
 from cobrax.calibrate.uncertainty import (
+    IDENT_FACTOR,
+    INTERVAL_METHODS,
     convergence,
     identifiability,
+    interval_identifiable,
     multistart_interval,
+    prior_range,
+    profile_intervals,
     residual_dof,
 )
 
@@ -122,6 +127,11 @@ __all__ = [
     "convergence",
     "multistart_interval",
     "residual_dof",
+    "profile_intervals",
+    "interval_identifiable",
+    "prior_range",
+    "INTERVAL_METHODS",
+    "IDENT_FACTOR",
     "JACOBIANS",
     "SECANT_STEP",
     "STOP_RULES",

@@ -58,7 +58,14 @@ from cobrax.calibrate.state import (
     to_host,
 )
 from cobrax.calibrate.targets import COMPONENTS, N_ALIGN, as_targets
-from cobrax.calibrate.uncertainty import convergence, estimate, residual_dof
+from cobrax.calibrate.uncertainty import (
+    IDENT_FACTOR,
+    convergence,
+    estimate,
+    interval_method_check,
+    prior_range,
+    residual_dof,
+)
 from cobrax.reparam import resolve
 
 
@@ -88,6 +95,9 @@ def calibrate(
     include_nominal: bool = True,
     rel_threshold: float = 1e-4,
     max_sigma_log: float = 1.0,
+    interval: str = "laplace",
+    ident_factor: float = IDENT_FACTOR,
+    profile_steps: int = 20,
     out_dir: str | None = None,
     resume: bool = False,
     checkpoint_every: int = 10,
@@ -156,7 +166,14 @@ def calibrate(
             at the cost of one more evaluation). ``auto`` (default): ``secant`` on SCM ground,
             ``tangent`` on rigid and compliant ground (the report's ``settings.jacobian``
             says which ran).  secant_step: that step (> 0; 0.05 is 5 % in a log parameter).
-        rel_threshold, max_sigma_log: identifiability thresholds (:func:`identifiability`).
+        rel_threshold, max_sigma_log: the Fisher analysis' thresholds (:func:`identifiability`).
+        interval: the reported 2σ interval, ``"laplace"`` (σ² (JᵀJ)⁻¹ at the best start) or
+            ``"profile"`` (profile likelihood, Δχ² = 4, at most ``profile_steps`` rounds of
+            batched Jacobian evaluations with the LM's compiled program; follows a curved
+            valley), either widened by the starts within Δχ² ≤ 4 (:func:`estimate`).
+        ident_factor: a parameter is identifiable iff its interval is finite and this many
+            times narrower than its prior range (:func:`~cobrax.calibrate.uncertainty.prior_range`:
+            a logit parameter's bounds; a log one's initial-guess range, in log θ).
         out_dir: where checkpoints, ``calibration.json`` and ``fit.png`` go (None: nothing written).
         resume: continue from ``out_dir``'s last checkpoint (must have the same run config).
         checkpoint_every: iterations between checkpoints.
@@ -174,6 +191,11 @@ def calibrate(
     """
     t_wall = time.perf_counter()
     keep = starts if keep is None else keep
+    interval_method_check(interval)
+    if not (isinstance(ident_factor, numbers.Real) and ident_factor > 0):
+        raise ValueError(f"ident_factor must be a number > 0, got {ident_factor!r}")
+    if not (isinstance(profile_steps, (int, np.integer)) and profile_steps >= 1):
+        raise ValueError(f"profile_steps must be an integer >= 1, got {profile_steps!r}")
     opt = _check_arguments(
         starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every,
         prune_to=prune_to, prune_after=prune_after, stop=stop, basin_ratio=basin_ratio,
@@ -352,9 +374,16 @@ def calibrate(
         t0 = time.perf_counter()
         Ju_all = 0.5 * (Ju_all + np.asarray(jac_run(u_fin, data, -h)[1], np.float64))
         t_central = time.perf_counter() - t0
+
+    def jac_host(U):  # the profile's evaluations: the compiled program, its batch shape
+        r, J, _ = jac_run(jnp.asarray(U, dtype), data, h)
+        return np.asarray(r, np.float64), np.asarray(J, np.float64)
+
     est = estimate(
         pset, u_fin, r_all, Ju_all, N_ALIGN[align_mode] * len(targets), rel_threshold,
-        max_sigma_log,
+        max_sigma_log, interval=interval, jac=jac_host, batch=int(np.shape(u_fin)[0]),
+        prior=prior_range(pset, pset.get(targets[0].simulation.params), init_ranges, init_spread),
+        ident_factor=ident_factor, profile_steps=profile_steps,
     )  # fmt: skip
     history = np.asarray(state.history, np.float64)[:n_done]
     wall = time.perf_counter() - t_wall

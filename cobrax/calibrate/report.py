@@ -24,7 +24,9 @@ class CalibrationResult:
     Attributes:
         names: (P,) parameter names.  theta: (P,) best estimate, physical units.
         sigma: (P,) 1σ in physical units (delta method, θ·σ_log).  sigma_log: (P,) 1σ of log θ.
-        interval: (P, 2) 2σ interval θ·exp(∓2σ_log).  identifiable: (P,) bools.
+        interval: (P, 2) the reported 2σ interval (``report['uncertainty']['interval_method']``:
+            Laplace θ·exp(∓2σ_log) or profile likelihood, widened by the starts).
+        identifiable: (P,) bools (``report['identifiability']['rule']``).
         theta_starts: (S, P) final estimate of every start.  final_losses: (S,).
         best_start: index of the best start.  history: (iterations, S) loss per iteration
             run (fewer rows than ``steps`` when LM stopped early).
@@ -98,6 +100,8 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
     params = {}
     lap = np.asarray(ana["laplace_interval"])
     ms = ana["multistart"]
+    prof = ana.get("profile")
+    pro = ana.get("profile_interval")
     for j, s in enumerate(pset.specs):
         params[s.name] = dict(
             value=float(theta[j]),
@@ -106,8 +110,15 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
             sigma_log=fin(sl[j]),
             interval_2sigma=[fin(interval[j, 0]), fin(interval[j, 1])],
             interval_laplace_2sigma=[fin(lap[j, 0]), fin(lap[j, 1])],
+            **(
+                dict(interval_profile_2sigma=[fin(pro[j, 0]), fin(pro[j, 1])])
+                if pro is not None
+                else {}
+            ),
             widened_by_starts=bool(ms["widened"][j]),
             identifiable=bool(ana["identifiable"][j]),
+            prior_range=[fin(v) for v in ana["prior_range"][j]],
+            width_ratio=fin(ana["width_ratio"][j]),
             transform=s.transform,
             bounds=[s.lo, s.hi if math.isfinite(s.hi) else None],
         )
@@ -122,7 +133,15 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
         theta_starts=theta_starts.tolist(),
         loss_history=[[fin(v) for v in row] for row in hist],
         uncertainty=dict(
-            method="Gauss-Newton/Laplace in log(theta): cov = sigma2 (J^T J)^-1",
+            interval_method=ana["interval_method"],
+            method="Gauss-Newton/Laplace in log(theta): cov = sigma2 (J^T J)^-1"
+            + (
+                "; interval_2sigma from the profile likelihood (delta chi2 = 4 with the other "
+                "parameters re-optimised, sigma2 as here)"
+                if prof is not None
+                else "; interval_2sigma from it"
+            ),
+            **(dict(profile=_profile_report(prof)) if prof is not None else {}),
             sigma2_m2=ana["sigma2"],
             dof=ana["dof"],
             cov_log=[[fin(v) for v in row] for row in ana["cov_log"]],
@@ -130,14 +149,21 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
                 delta_chi2_max=DELTA_CHI2_2SIGMA,
                 starts=[int(i) for i in ms["members"]],
                 delta_chi2=[fin(v) for v in ms["delta_chi2"]],
-                note="interval_2sigma is the hull of the Laplace interval at the best start "
-                "(interval_laplace_2sigma) and of every start whose loss is within "
+                note="interval_2sigma is the hull of the interval_method's interval at the best "
+                "start and of every start whose loss is within "
                 "delta_chi2_max (N dL / sigma2) of the best's (starts): each such point lies "
                 "inside that parameter's 2-sigma profile-likelihood interval, which a curved or "
                 "multi-minimum valley puts outside the local curvature's interval",
             ),
         ),
         identifiability=dict(
+            rule=f"identifiable iff interval_2sigma is finite and at least ident_factor "
+            f"({ana['ident_factor']:g}) times narrower than prior_range (width_ratio = prior "
+            f"width / interval width, in log(theta) for log parameters and theta for logit "
+            f"ones; prior_range: a logit parameter's bounds, a log parameter's initial-guess "
+            f"range), and the parameter loads >= 0.2 on no numerically degenerate Fisher "
+            f"direction (relative eigenvalue < rel_threshold)",
+            ident_factor=ana["ident_factor"],
             rel_threshold=ana["rel_threshold"],
             max_sigma_log=ana["max_sigma_log"],
             eigenvalues=[float(v) for v in ana["eigenvalues"]],
@@ -154,6 +180,23 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
         ],
         settings=settings,
         wall_time_s=wall,
+    )
+
+
+def _profile_report(prof: dict) -> dict:
+    """The report's ``uncertainty.profile``: per parameter [lower, upper] side flags."""
+    return dict(
+        converged=np.asarray(prof["converged"])[0].tolist(),
+        open=np.asarray(prof["open"])[0].tolist(),
+        delta_chi2=_jsonable(np.asarray(prof["delta_chi2"])[0]),
+        min_delta_chi2=float(np.asarray(prof["min_delta_chi2"])[0]),
+        evaluations=int(prof["evaluations"]),
+        rounds=int(prof["iterations"]),
+        wall_s=float(prof["wall_s"]),
+        note="per parameter [lower, upper]: converged (Delta chi2 within 0.1 of 4 with the "
+        "others re-optimised, or open); open (Delta chi2 < 4 out to 8 raw units: the bound is "
+        "the parameter's limit); min_delta_chi2 < 0 means a profile found a lower loss than "
+        "the best start's; an unconverged side reports its last point inside the region",
     )
 
 

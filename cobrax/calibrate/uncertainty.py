@@ -3,6 +3,7 @@ eigen-analysis, the multi-start interval and the convergence check."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -105,6 +106,15 @@ def identifiability(
 
 #: Δχ² of one parameter's 2σ (95.4 %) profile-likelihood interval
 DELTA_CHI2_2SIGMA = 4.0
+
+
+#: ``interval=`` choices of :func:`cobrax.calibrate.calibrate`
+INTERVAL_METHODS = ("laplace", "profile")
+#: a parameter is identifiable iff its 2σ interval is finite and at least this many times
+#: narrower than its prior range (:func:`interval_identifiable`)
+IDENT_FACTOR = 10.0
+#: raw-unit reach of a profile search either side of the estimate (log θ: a factor e^8)
+PROFILE_SPAN = 8.0
 
 
 def confirm_band(rel: float, dof: int | None, delta_chi2: float = DELTA_CHI2_2SIGMA) -> float:
@@ -227,19 +237,31 @@ class Estimate(NamedTuple):
     theta: np.ndarray  # (P,) physical
     sigma: np.ndarray  # (P,) 1σ, physical (θ·σ_log)
     sigma_log: np.ndarray  # (P,) 1σ of log θ
-    interval: np.ndarray  # (P, 2) reported 2σ interval (Laplace ∪ multi-start)
-    analysis: dict  # identifiability()'s dict + laplace_interval, multistart
+    interval: np.ndarray  # (P, 2) reported 2σ interval (Laplace or profile, ∪ multi-start)
+    analysis: dict  # identifiability()'s dict + laplace_interval, multistart, profile, rule
     theta_starts: np.ndarray  # (S, P) every start's end point
     final: np.ndarray  # (S,) final loss (inf where not finite)
     best: int
 
 
-def estimate(pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_log) -> Estimate:
+def estimate(
+    pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_log, *,
+    interval: str = "laplace", jac=None, batch: int | None = None, prior=None,
+    ident_factor: float = IDENT_FACTOR, profile_steps: int = 20,
+) -> Estimate:  # fmt: skip
     """The best start of ``u_fin`` (S, P raw) by final loss, and its uncertainty from the
-    residuals ``r_all`` (S, N) and their Jacobian ``Ju_all`` (S, N, P) with respect to u: the
-    Laplace interval from J = ∂r/∂log θ (:func:`identifiability`), widened to every start within
-    Δχ² ≤ 4 (:func:`multistart_interval`), clipped to a bounded parameter's bounds; a parameter
-    whose good fits span more than a 2σ half-width of 2·``max_sigma_log`` is not identified."""
+    residuals ``r_all`` (S, N) and their Jacobian ``Ju_all`` (S, N, P) with respect to u.
+
+    ``interval="laplace"``: the Laplace interval from J = ∂r/∂log θ (:func:`identifiability`),
+    clipped to a bounded parameter's bounds. ``"profile"``: the profile-likelihood interval
+    (:func:`profile_intervals`, ``jac(U (B, P)) -> (r, ∂r/∂u)`` evaluating ``batch`` rows a
+    call, ``profile_steps`` rounds). Either is then widened to every start within Δχ² ≤ 4
+    (:func:`multistart_interval`). Identifiable (:func:`interval_identifiable`): the interval
+    is finite and ``ident_factor`` times narrower than ``prior`` ((P, 2) ranges,
+    :func:`prior_range`), and the parameter loads (|v_j| ≥ 0.2) on no numerically degenerate
+    Fisher direction (relative eigenvalue < ``rel_threshold``: there σ² (JᵀJ)⁻¹ and the
+    profile measure rounding, not information)."""
+    method = interval_method_check(interval)
     final = np.sum(r_all**2, 1) / r_all.shape[1]
     final = np.where(np.isfinite(final), final, np.inf)
     best = int(np.argmin(final))
@@ -265,27 +287,54 @@ def estimate(pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_lo
     with np.errstate(invalid="ignore"):
         sigma = theta * sl
     theta_starts = np.asarray(pset.to_physical(u_fin), np.float64)
-    ms = multistart_interval(
-        interval, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1])
-    )
-    ana = dict(ana, laplace_interval=interval, multistart=ms)
+    ana = dict(ana, laplace_interval=interval, interval_method=method)
+    local = interval
+    if method == "profile":
+        if jac is None:
+            raise ValueError("interval='profile' needs the residual Jacobian function jac")
+        t0 = time.perf_counter()
+        prof = profile_intervals(
+            lambda U, fit: jac(U), u_best[None], r_all[best][None], Ju_all[best][None],
+            ana["sigma2"], batch=batch, steps=profile_steps,
+        )  # fmt: skip
+        local = profile_to_physical(pset, prof.bound_u[0], prof.open[0])
+        ana["profile_interval"] = local
+        ana["profile"] = dict(prof._asdict(), wall_s=time.perf_counter() - t0)
+    ms = multistart_interval(local, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1]))
+    ana["multistart"] = ms
     interval = ms["interval"]
-    # a parameter whose good fits span more than the Laplace bound on an identifiable one (a 2σ
-    # half-width of 2·max_sigma_log in log θ) is not identified either
-    with np.errstate(divide="ignore", invalid="ignore"):
-        half_log = 0.5 * np.log(interval[:, 1] / interval[:, 0])
-    spread = ms["widened"] & (half_log > 2.0 * max_sigma_log)
-    ana["identifiable"] = np.asarray(ana["identifiable"]) & ~spread
+    V, rel = np.asarray(ana["eigenvectors"]), np.asarray(ana["relative_eigenvalues"])
+    degenerate = (np.abs(V[:, rel < rel_threshold]) >= 0.2).any(1)
+    if prior is None:
+        prior = np.stack([np.full(len(pset), np.nan)] * 2, 1)
+    ok, ratio = interval_identifiable(
+        interval, prior, [s.transform for s in pset.specs], ident_factor
+    )
+    ana.update(
+        fisher_identifiable=np.asarray(ana["identifiable"]),
+        identifiable=ok & ~degenerate,
+        degenerate=degenerate,
+        width_ratio=ratio,
+        prior_range=np.asarray(prior, np.float64),
+        ident_factor=float(ident_factor),
+    )
     return Estimate(theta, sigma, sl, interval, ana, theta_starts, final, best)
 
 
-#: ``interval=`` choices of :func:`cobrax.calibrate.calibrate`
-INTERVAL_METHODS = ("laplace", "profile")
-#: a parameter is identifiable iff its 2σ interval is finite and at least this many times
-#: narrower than its prior range (:func:`interval_identifiable`)
-IDENT_FACTOR = 10.0
-#: raw-unit reach of a profile search either side of the estimate (log θ: a factor e^8)
-PROFILE_SPAN = 8.0
+def interval_method_check(method) -> str:
+    """``method`` if it is one of :data:`INTERVAL_METHODS`, else ValueError naming it."""
+    if not isinstance(method, str) or method not in INTERVAL_METHODS:
+        raise ValueError(f"interval must be one of {list(INTERVAL_METHODS)}, got {method!r}")
+    return method
+
+
+def profile_to_physical(pset, bound_u, is_open) -> np.ndarray:
+    """(P, 2) physical interval from raw profile bounds (P, 2); an open side is the parameter's
+    bound (lo, hi; 0 and inf for a log parameter)."""
+    th = np.asarray(pset.to_physical(jnp.asarray(bound_u.T)), np.float64).T
+    lo = np.asarray([s.lo for s in pset.specs], np.float64)
+    hi = np.asarray([s.hi for s in pset.specs], np.float64)
+    return np.where(is_open, np.stack([lo, hi], 1), th)
 
 
 class Profile(NamedTuple):
