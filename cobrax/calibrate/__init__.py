@@ -44,16 +44,15 @@ and one jitted optax update per iteration. Gradients:
 Uncertainty (Laplace / Gauss–Newton). At the best start, J = ∂r/∂log θ (N, P) and
 σ² = ‖r‖² / (N − P − T·n_align) (n_align = 4 for yaw, 6 for se3: the alignment is profiled out,
 and by variable projection the Jacobian of the profiled residual gives θ's marginal covariance).
-Cov(log θ) = σ² (JᵀJ)⁻¹. Identifiability: an eigenvector v_k of JᵀJ is an unidentifiable
-direction when its eigenvalue is below ``rel_threshold · λ_max`` (numerically degenerate: only
-a combination is seen, even without noise) or when the standard deviation along it,
-√(σ²/λ_k), exceeds ``max_sigma_log`` (statistically unconstrained at this noise level). Each is
-reported with its parameter combination (in log θ), and every parameter loading on one
-(|v_j| ≥ 0.2) is flagged ``identifiable: false``; with noise its σ is then large or infinite.
-The Laplace interval is local; the reported 2σ interval is its hull with every start whose loss
-is within Δχ² = N ΔL / σ² ≤ 4 of the best (:func:`multistart_interval`: each such point lies
-inside that parameter's 2σ profile-likelihood interval), and a parameter whose hull spans more
-than a 2σ half-width of 2·``max_sigma_log`` in log θ is flagged too.
+Cov(log θ) = σ² (JᵀJ)⁻¹. The reported 2σ interval is this Laplace one (``interval="laplace"``)
+or the profile-likelihood one (``interval="profile"``, :func:`profile_intervals`: Δχ² = 4 with the
+other parameters re-optimised, following a curved valley), widened to every start whose loss is
+within Δχ² = N ΔL / σ² ≤ 4 of the best (:func:`multistart_interval`). A parameter is identifiable
+iff that interval is finite and ``ident_factor`` (10) times narrower than its prior range (a logit
+parameter's bounds; a log one's initial-guess range, in log θ) and it loads on no numerically
+degenerate Fisher direction (eigenvalue of JᵀJ below ``rel_threshold · λ_max``). The Fisher
+eigen-directions that are degenerate or have √(σ²/λ_k) > ``max_sigma_log`` are reported with
+their parameter combinations (docs/calibration.md §6–7).
 
 Caveat (measured): the tangent is exact on the current branch of every discrete event, and a
 long contact-rich rollout has many. The compliant law's stick/slip switch makes its loss
