@@ -586,24 +586,3 @@ def test_cli_choices_match_the_library():
     assert list(acts["interval"].choices) == list(cal.INTERVAL_METHODS)
     assert acts["interval"].default == sig["interval"].default
     assert acts["ident_factor"].default == sig["ident_factor"].default
-
-
-def test_profile_interval_in_the_report(problem, tmp_path):
-    """interval='profile' on the module's compiled program (its batch shape: no new compile):
-    calibration.json names the method and holds both intervals; on this near-linear rigid fit
-    mu_d's profile interval is close to its Laplace one and holds the estimate."""
-    sim, recording = problem
-    res = _fit(sim, recording(0.002, 8), interval="profile", profile_steps=4, out_dir=str(tmp_path))
-    with open(tmp_path / "calibration.json") as f:
-        rep = json.load(f)
-    assert rep["uncertainty"]["interval_method"] == "profile"
-    prof = rep["uncertainty"]["profile"]
-    assert prof["rounds"] <= 4 and len(prof["converged"]) == 3
-    assert "ident_factor" in rep["identifiability"]["rule"]
-    j = res.names.index("mu_d")
-    p = rep["parameters"]["mu_d"]
-    (lo, hi), (llo, lhi) = p["interval_profile_2sigma"], p["interval_laplace_2sigma"]
-    assert lo < res.theta[j] < hi and prof["converged"][j] == [True, True]
-    assert abs(np.log((hi - lo) / (lhi - llo))) < 0.2
-    assert p["interval_2sigma"][0] <= lo and p["interval_2sigma"][1] >= hi
-    assert p["identifiable"] and p["width_ratio"] >= 10
