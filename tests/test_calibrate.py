@@ -589,3 +589,6 @@ def test_cli_choices_match_the_library():
     sig = inspect.signature(cal.calibrate).parameters
     assert acts["prune_after"].default == sig["prune_after"].default
     assert acts["prune_to"].default == sig["prune_to"].default
+    assert list(acts["interval"].choices) == list(cal.INTERVAL_METHODS)
+    assert acts["interval"].default == sig["interval"].default
+    assert acts["ident_factor"].default == sig["ident_factor"].default
