@@ -1,4 +1,5 @@
-"""CLI subcommands ``cobrax make-recording`` and ``cobrax calibrate`` (docs/model.md §8).
+"""CLI subcommands ``cobrax make-recording``, ``cobrax calibrate`` and ``cobrax design``
+(docs/model.md §8, docs/calibration.md).
 
 Register them from :mod:`cobrax.cli`'s ``build_parser`` with one line after the other
 subcommands::
@@ -288,8 +289,66 @@ def _calibrate(args):
     return 0
 
 
+def _parse_at(spec: str | None) -> dict[str, float]:
+    out = {}
+    for tok in (spec or "").split(","):
+        if not tok.strip():
+            continue
+        key, eq, val = tok.partition("=")
+        try:
+            out[key.strip()] = float(val)
+        except ValueError:
+            eq = ""
+        if not eq:
+            raise ValueError(f"--at: {tok!r} is not NAME=VALUE with a number")
+    return out
+
+
+def _design(args):
+    from cobrax.design import design, load_candidates
+
+    cfg = load_config(args.config, args.set)
+    at = _parse_at(args.at)
+    cands = load_candidates(args.candidates, cfg.robot.n_links) if args.candidates else None
+    out = None
+    if args.out:
+        io.check_out_dir(args.out)
+        out = os.path.join(args.out, "design.json")
+    t0 = time.perf_counter()
+    rep = design(
+        args.config, args.params, cands, sets=args.set or (), at=at, jacobian=args.jacobian,
+        secant_step=args.secant_step, ident_factor=args.ident_factor, seed=args.seed,
+        progress=say,
+    )  # fmt: skip
+    rep["wall_s"] = time.perf_counter() - t0
+    names = rep["parameters"]
+    w = max(len(c["name"]) for c in rep["candidates"]) + 2
+    print("expected 2-sigma width ratio (prior range / interval; identifiable at >= "
+          f"{rep['ident_factor']:g}), each candidate alone:")  # fmt: skip
+    print(" " * w + "".join(f"{n:>10}" for n in names))
+    for c in sorted(rep["candidates"], key=lambda c: rep["ranking"].index(c["name"])):
+        cells = [f"{r:10.3g}" if r is not None else f"{'-':>10}" for r in c["width_ratio"]]
+        print(f"{c['name']:<{w}}" + "".join(cells))
+    print("smallest set, added greedily:")
+    for s in rep["selection"]:
+        ok = [n for n, o in zip(names, s["identifiable"]) if o]
+        print(f"  + {s['add']:<{w}} identifiable: {', '.join(ok) or 'none'}")
+    last = rep["selection"][-1]
+    if rep["complete"]:
+        print(f"all {len(names)} parameters identifiable with {len(rep['selection'])} of "
+              f"{len(rep['candidates'])} candidates")  # fmt: skip
+    else:
+        miss = [n for n, o in zip(names, last["identifiable"]) if not o]
+        print(f"not identifiable even with every candidate: {', '.join(miss)}")
+    if out:
+        io.write_json(out, rep)
+        print(f"wrote {out}")
+    return 0
+
+
 def add_parsers(subparsers) -> None:
-    """Register ``make-recording`` and ``calibrate`` on an argparse subparsers object."""
+    """Register ``make-recording``, ``calibrate`` and ``design`` on an argparse subparsers
+    object."""
     from cobrax.cli import SET_HELP, add_command
 
     m = add_command(
@@ -479,3 +538,48 @@ def add_parsers(subparsers) -> None:
         help="stop after K iterations of this run, leaving a checkpoint for --resume",
     )
     c.set_defaults(fn=_calibrate)
+
+    d = add_command(
+        subparsers,
+        "design",
+        "rank candidate experiments by the parameter uncertainty they would give",
+        "At a prior guess of the parameters, compute each candidate experiment's Fisher "
+        "information (the calibration's own residual and Jacobian: noise-free synthetic "
+        "recordings of the observations it records, weighted by their noise sigma), rank the "
+        "candidates by the expected 2-sigma intervals, and print the smallest set (added "
+        "greedily) that makes every parameter identifiable. Without --candidates: one candidate "
+        "per observation kind (head, links, servo, and scan on SCM) of the config's experiment.",
+    )
+    d.add_argument("config", help="YAML config of the experiment (and the prior guess)")
+    d.add_argument("--params", required=True, help="comma-separated names, e.g. kphi,n,c,phi,k")
+    d.add_argument(
+        "--candidates",
+        metavar="FILE",
+        help="YAML list of candidates: name, set (config overrides), observe (kinds with "
+        "rate_hz, sigma; see docs/calibration.md)",
+    )
+    d.add_argument(
+        "--at", metavar="NAME=V,...", help="prior guess of some parameters (default: the config's)"
+    )
+    d.add_argument(
+        "--jacobian",
+        choices=["auto", "tangent", "secant"],
+        default="auto",
+        help="forward-mode tangents or central differences at --secant-step (auto: secant on "
+        "SCM, tangent otherwise)",
+    )
+    d.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
+    d.add_argument(
+        "--ident-factor",
+        type=float,
+        default=10.0,
+        metavar="F",
+        help="identifiable iff the expected 2-sigma interval is F times narrower than the prior "
+        "range",
+    )
+    d.add_argument("--seed", type=int, default=0, help="seed of the synthetic start frames")
+    d.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="for every candidate: " + SET_HELP
+    )
+    d.add_argument("--out", metavar="DIR", help="also write DIR/design.json")
+    d.set_defaults(fn=_design)
