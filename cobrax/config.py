@@ -216,15 +216,18 @@ class CompliantSection:
 
 @dataclass
 class TerrainSection:
-    model: str = "rigid"  # rigid | compliant | scm
+    model: str = "rigid"  # rigid | compliant | scm | dem
     surface: SurfaceSection = field(default_factory=SurfaceSection)
     rigid: RigidSection = field(default_factory=RigidSection)
     compliant: CompliantSection = field(default_factory=CompliantSection)
     scm: dict | None = None  # validated by cobrax.soil's SCMConfig
+    dem: dict | None = None  # validated by cobrax.dem.ground's DEMSection
 
     def validate(self, path):
-        if self.model not in ("rigid", "compliant", "scm"):
-            raise ConfigError(f"{path}.model: expected rigid, compliant or scm, got {self.model!r}")
+        if self.model not in ("rigid", "compliant", "scm", "dem"):
+            raise ConfigError(
+                f"{path}.model: expected rigid, compliant, scm or dem, got {self.model!r}"
+            )
 
 
 @dataclass
@@ -442,6 +445,10 @@ def load_config(
         from cobrax.soil import SCMConfig
 
         SCMConfig.from_dict(cfg.terrain.scm or {}, path="terrain.scm")
+    if cfg.terrain.model == "dem":
+        from cobrax.dem.ground import parse_dem_config
+
+        parse_dem_config(cfg.terrain.dem, path="terrain.dem", robot_dt=cfg.sim.dt)
     return cfg
 
 

@@ -41,10 +41,24 @@ def _dtype(cfg: Config):
     return jnp.float32
 
 
-def make_ground(t, n_links: int, contact_points: int, dtype, extent: float | None = None):
+def make_ground(
+    t,
+    n_links: int,
+    contact_points: int,
+    dtype,
+    extent: float | None = None,
+    dt: float | None = None,
+    gravity: float = 9.81,
+):
     """(static ground model, traced ground params) for a terrain section (``cfg.terrain``) and
     ``n_links`` capsule bodies with ``contact_points`` spheres each (point-contact laws);
-    extent: a body's largest distance from its centre (m), sizing SCM's ``window: auto``."""
+    extent: a body's largest distance from its centre (m), sizing SCM's ``window: auto``;
+    dt, gravity: the robot's step (s) and gravity (m/s²), for the DEM bed's sub-cycling and
+    grains."""
+    if t.model == "dem":
+        from cobrax.dem.ground import make_dem_ground
+
+        return make_dem_ground(t.dem, n_links, dt, gravity, dtype, progress=True)
     s = t.surface
     hmap = None
     if s.kind == "heightmap":
@@ -98,7 +112,13 @@ def make_simulation(cfg: Config) -> Simulation:
     mj = model_from_urdf(cfg.robot.urdf, rcfg) if cfg.robot.urdf else None
     robot = build_robot(rcfg, mj)
     ground, gparams = make_ground(
-        cfg.terrain, rcfg.n_links, rcfg.contact_points, dtype, extent=link_extent(rcfg)
+        cfg.terrain,
+        rcfg.n_links,
+        rcfg.contact_points,
+        dtype,
+        extent=link_extent(rcfg),
+        dt=cfg.sim.dt,
+        gravity=cfg.sim.gravity,
     )
     g = cfg.gait
     table = gait = None

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -166,11 +166,14 @@ def kahan_add(hi, lo, inc):
 
 class StepAux(NamedTuple):
     """wheel_force (3,): total contact force on the wheel (grains + floor); wheel_grain_force
-    (3,): grains only; wheel_contacts (): number of grain spheres touching the wheel."""
+    (3,): grains only; wheel_contacts (): number of grain spheres touching the wheel; bodies:
+    what the ``bodies`` contact function of :func:`step` returned beside its forces (None
+    without one)."""
 
     wheel_force: jax.Array
     wheel_grain_force: jax.Array
     wheel_contacts: jax.Array
+    bodies: Any = None
 
 
 def init_state(
@@ -329,8 +332,27 @@ def _cross(a, b):
     return jnp.cross(a, b)
 
 
-def step(model: DEMModel, p: DEMParams, s: DEMState):
-    """Advance one time step h = p.dt. Returns (state, StepAux)."""
+class SphereKin(NamedTuple):
+    """Sphere kinematics of one step, component-first, for a ``bodies`` contact function:
+    x (3, Ns) centres, arm (3, Ns) lever arms from the owning clump's centre, v (3, Ns) clump
+    velocities, w (3, Ns) world angular velocities, r (Ns,) radii, m () clump mass."""
+
+    x: jax.Array
+    arm: jax.Array
+    v: jax.Array
+    w: jax.Array
+    r: jax.Array
+    m: jax.Array
+
+
+def step(model: DEMModel, p: DEMParams, s: DEMState, bodies=None):
+    """Advance one time step h = p.dt. Returns (state, StepAux).
+
+    ``bodies``: optional contact function of external bodies moving with the step (the robot's
+    links, :mod:`cobrax.dem.ground`): ``bodies(SphereKin) -> ((r_a, force, force + roll), out)``
+    with (3, Ns, M) slot arrays (lever arm from the clump centre to the contact point, force on
+    the sphere, force plus rolling-resistance force) reduced onto the clumps with the other
+    contact kinds, and ``out`` any pytree, returned as ``StepAux.bodies``."""
     h = p.dt
     dtype = s.pos.dtype
     ns, nc, S = model.n_spheres, model.n_clumps, model.template.n_spheres
@@ -411,6 +433,11 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         pair_age, wall_xi, wall_age = pp.age, jnp.moveaxis(wp.xi, 0, -1), wp.age
     else:
         pair_xi, pair_age, wall_xi, wall_age = s.pair_xi, s.pair_age, s.wall_xi, s.wall_age
+
+    bodies_out = None
+    if bodies is not None and ns > 0:
+        group, bodies_out = bodies(SphereKin(xs.T, arm.T, v_s.T, w_s.T, r_s, m_c))
+        groups.append(group)
 
     # sphere–wheel and wheel–floor
     wh, wpar = s.wheel, p.wheel
@@ -540,7 +567,7 @@ def step(model: DEMModel, p: DEMParams, s: DEMState):
         pos_lo,
         quat_lo,
     )
-    return new, StepAux(f_wheel, f_grain_on_wheel, n_wc)
+    return new, StepAux(f_wheel, f_grain_on_wheel, n_wc, bodies_out)
 
 
 def chunk(model: DEMModel, p: DEMParams, s: DEMState):

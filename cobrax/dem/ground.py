@@ -1,0 +1,519 @@
+"""The DEM granular bed as a ground model (:class:`cobrax.contact.base.GroundModel`): the robot's
+link capsules move through a bed of clumps, with the same Hertz–Mindlin law the grains use among
+themselves (docs/dem.md §1.1, §4).
+
+State: the DEM state (clump poses and velocities, neighbour list, grain–grain and grain–wall
+histories) and a tangential history per (grain sphere, link) pair. One robot step of length dt:
+
+1. The links are prescribed bodies for the step. Their pose is **linearly advanced** with the
+   robot's velocities of t_n over the step: at sub-step k (τ = k h) the capsule centre is
+   c + v_c τ (v_c the velocity of the centre point), the centre of mass com + v τ, and the axis
+   a + τ ω × a (renormalised); v and ω are held. The pose follows the velocities the grains see,
+   so overlaps grow as the relative velocities say.
+2. ``n_sub = dt / h`` DEM sub-steps (``h`` the DEM step, sub-cycling): each computes the
+   sphere–capsule contacts (closest point on the capsule's segment; overlap
+   δ = r_s + R_cap − |x_s − q|, normal from that point q to the sphere centre, contact point at
+   mid-overlap), the law of :func:`cobrax.dem.contact.hertz_mindlin_soa` with the
+   ``terrain``–``wheel`` pair coefficients (the ``wheel`` material is the moving body's, here
+   the robot's links), R* = r_sphere (the analytic-body convention of DEM-Engine, as for the
+   wheel) and m* = m_clump m_link/(m_clump + m_link), and reduces the reaction onto the clumps
+   with the grain–grain and grain–wall contacts (:func:`cobrax.dem.simulate.step`'s ``bodies``).
+   Every (sphere, link) pair is evaluated (no neighbour search: Ns × n_links work per sub-step,
+   no capacity to overflow) and keeps its tangential history ξ and age, zeroed out of contact as
+   the law does. The grain neighbour list is rebuilt every ``n_sub / n_chunks`` sub-steps.
+3. The output is the per-link wrench about the link's centre of mass **averaged over the
+   sub-steps** (the force held over the robot step: the robot's impulse is then exactly minus
+   the impulse given to the grains), the upward component of that force (``normal_force``, up
+   being −gravity), whether any sphere touched the link during the step, and the largest
+   sphere–capsule overlap δ (``penetration``).
+
+Capacities are fixed (docs/code-style.md §5): neighbour or cell overflow, a grain moving more
+than skin/2 between rebuilds and a grain above ``v_err`` set the DEM flags, which stay set for
+the rollout; :meth:`DEMGround.diagnostics` reports them and ``cobrax simulate`` marks the run
+diverged. Raise ``terrain.dem.K``/``W``/``skin`` (or lower ``rebuild_every``) and rerun.
+
+Config (``terrain: {model: dem, dem: {...}}``, :class:`DEMSection`) and build
+(:func:`make_dem_ground`): the bed is prepared (HCP fill to ``depth``, settling) and cached by
+:func:`cobrax.dem.tumble.load_or_prepare_bed`, the same bed cache as the tumbling case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax.config import ConfigError, from_dict
+from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
+from cobrax.contact.ground import Surface, SurfaceParams
+from cobrax.dem import simulate as sim
+from cobrax.dem.clumps import TEMPLATES, get_template, quat_to_mat
+from cobrax.dem.contact import ContactOut, hertz_mindlin_soa
+from cobrax.dem.materials import MATERIAL_KEYS, MATERIAL_NAMES, TERRAIN, WHEEL, pair_coeffs
+from cobrax.dem.neighbors import Grid
+from cobrax.mathx import safe_norm
+
+FLAG_NAMES = ("nbr_overflow", "cell_overflow", "skin_violation", "vel_error")
+
+
+# ----------------------------------------------------------------------------- contact kernel
+
+
+class Capsules(NamedTuple):
+    """Link capsules at one instant, component-first: center (3, L), axis (3, L) unit,
+    com (3, L), vel (3, L) centre-of-mass velocity, omega (3, L), radius (L,), half (L,) half
+    segment length, mass (L,)."""
+
+    center: jax.Array
+    axis: jax.Array
+    com: jax.Array
+    vel: jax.Array
+    omega: jax.Array
+    radius: jax.Array
+    half: jax.Array
+    mass: jax.Array
+
+
+class CapsuleContacts(NamedTuple):
+    """Sphere–capsule contacts, (3, Ns, L) or (Ns, L): law output ``law`` (force on the sphere,
+    rolling force, new history; :class:`cobrax.dem.contact.ContactOut`, component-first),
+    r_a lever arm from the clump centre to the contact point, r_b from the link's centre of mass
+    to it, delta overlap."""
+
+    law: ContactOut
+    r_a: jax.Array
+    r_b: jax.Array
+    delta: jax.Array
+
+
+def _cross0(a, b):
+    return jnp.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def capsule_contacts(sk: sim.SphereKin, caps: Capsules, xi, age, coeffs, h) -> CapsuleContacts:
+    """The Hertz–Mindlin contacts of every sphere (A) with every capsule (B).
+
+    Capsule: the segment c + t a, |t| ≤ half, with radius R. Closest point
+    q = c + clip((x − c)·a, −half, half) a; d = x − q, n = d/|d| (B → A), δ = r + R − |d|;
+    contact point p = x − (r − δ/2) n; v_rel = v_A(p) − v_B(p) with v_B(p) = v + ω × (p − com).
+    sk: the spheres (:class:`cobrax.dem.simulate.SphereKin`); xi (3, Ns, L), age (Ns, L): the
+    pairs' tangential history; coeffs: :class:`cobrax.dem.materials.PairCoeffs`; h: time step.
+    """
+    e = lambda v: v[:, None, :]  # noqa: E731  (3, L) -> (3, 1, L)
+    x = sk.x[:, :, None]
+    rel = x - e(caps.center)
+    t = jnp.clip(jnp.sum(rel * e(caps.axis), axis=0), -caps.half, caps.half)
+    d = rel - t * e(caps.axis)
+    dist = safe_norm(d, axis=0)
+    nrm = d / jnp.where(dist > 0, dist, 1.0)
+    r = sk.r[:, None]
+    delta = r + caps.radius - dist
+    lever = (r - 0.5 * delta) * nrm
+    r_a = sk.arm[:, :, None] - lever
+    r_b = x - lever - e(caps.com)
+    rot_a = _cross0(sk.w[:, :, None], r_a)
+    rot_b = _cross0(e(caps.omega), r_b)
+    v_rel = sk.v[:, :, None] + rot_a - e(caps.vel) - rot_b
+    m_eff = sk.m * caps.mass / (sk.m + caps.mass)
+    law = hertz_mindlin_soa(
+        delta, nrm, v_rel, rot_a, rot_b, xi, age, r, m_eff,
+        coeffs.E, coeffs.G, coeffs.beta, coeffs.mu, coeffs.crr, h,
+    )  # fmt: skip
+    return CapsuleContacts(law, r_a, r_b, delta)
+
+
+def link_sums(cc: CapsuleContacts):
+    """Per-link reaction of the spheres' contacts: force (L, 3) = −Σ f and torque (L, 3) about
+    the link's centre of mass = Σ r_b × −(f + f_roll) (the rolling-resistance force acts on
+    both bodies, as between two grains)."""
+    f = -jnp.sum(cc.law.force, axis=1)
+    tq = -jnp.sum(_cross0(cc.r_b, cc.law.force + cc.law.roll), axis=1)
+    return f.T, tq.T
+
+
+# ----------------------------------------------------------------------------- ground model
+
+
+class DEMGroundParams(NamedTuple):
+    """dem: the bed's :class:`cobrax.dem.simulate.DEMParams` (its ``dt`` is replaced by
+    dt / n_sub each step); pos0 (Nc, 3), quat0 (Nc, 4): the settled bed at t = 0; surface: a
+    plane at the highest sphere top of the settled bed (where a body placed on the bed starts out
+    of contact; used to place the robot)."""
+
+    dem: sim.DEMParams
+    pos0: jax.Array
+    quat0: jax.Array
+    surface: SurfaceParams
+
+
+class DEMGroundState(NamedTuple):
+    """dem: :class:`cobrax.dem.simulate.DEMState`; xi (Ns, L, 3), age (Ns, L): the tangential
+    history of each (sphere, link) pair."""
+
+    dem: sim.DEMState
+    xi: jax.Array
+    age: jax.Array
+
+
+class _Acc(NamedTuple):
+    force: jax.Array  # (L, 3) summed over sub-steps
+    torque: jax.Array  # (L, 3)
+    up: jax.Array  # (L,)
+    delta: jax.Array  # (L,) max
+    touch: jax.Array  # (L,) bool
+
+
+@dataclass(frozen=True, eq=False)
+class DEMGround:
+    """Static: the bed's :class:`cobrax.dem.simulate.DEMModel` (its ``rebuild_every`` is the
+    sub-steps between neighbour rebuilds), n_links, n_sub (DEM sub-steps per robot step),
+    n_chunks (neighbour rebuilds per robot step; n_sub is a multiple of it), surface (the
+    placement plane's kind). Equal by value (the DEM model by
+    :func:`cobrax.dem.simulate.model_key`), so grounds built from equal configs share compiled
+    programs."""
+
+    dem: sim.DEMModel
+    n_links: int
+    n_sub: int
+    n_chunks: int
+    surface: Surface = Surface("plane")
+
+    def _key(self):
+        return (sim.model_key(self.dem), self.n_links, self.n_sub, self.n_chunks, self.surface)
+
+    def __eq__(self, other):
+        return isinstance(other, DEMGround) and self._key() == other._key()
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def init(self, params: DEMGroundParams) -> DEMGroundState:
+        dtype = params.pos0.dtype
+        s = sim.init_state(self.dem, params.pos0, params.quat0, dtype=dtype)
+        ns, L = self.dem.n_spheres, self.n_links
+        return DEMGroundState(s, jnp.zeros((ns, L, 3), dtype), jnp.zeros((ns, L), dtype))
+
+    def step(self, params: DEMGroundParams, state: DEMGroundState, kin: Kinematics,
+             shape: LinkShape, dt):  # fmt: skip
+        dem = self.dem
+        dtype = params.pos0.dtype
+        h = jnp.asarray(dt, dtype) / self.n_sub
+        p = params.dem._replace(dt=h)
+        coeffs = pair_coeffs(p.mat, TERRAIN, WHEEL)
+        g = p.gravity
+        gn = safe_norm(g)
+        up = jnp.where(gn > 0, -g / jnp.where(gn > 0, gn, 1.0), jnp.asarray([0.0, 0.0, 1.0], dtype))
+        a = lambda v: jnp.asarray(v, dtype).T  # noqa: E731  (L, 3) -> (3, L)
+        center, com, vel, omega = a(kin.center), a(kin.com), a(kin.vel), a(kin.omega)
+        axis = a(kin.axis)
+        v_center = vel + _cross0(omega, center - com)
+        w_axis = _cross0(omega, axis)
+        radius, half, mass = (jnp.asarray(x, dtype) for x in shape)
+        L = self.n_links
+        per_chunk = self.n_sub // self.n_chunks
+
+        def caps_at(tau):
+            ax = axis + tau * w_axis
+            ax = ax / safe_norm(ax, axis=0, keepdims=True)
+            return Capsules(center + tau * v_center, ax, com + tau * vel, vel, omega, radius,
+                            half, mass)  # fmt: skip
+
+        def sub(carry, k):
+            s, xi, age, acc = carry
+            caps = caps_at(k.astype(dtype) * h)
+
+            def bodies(sk):
+                cc = capsule_contacts(sk, caps, xi, age, coeffs, h)
+                f, tq = link_sums(cc)
+                touch = jnp.any(cc.delta > 0.0, axis=0)
+                dmax = jnp.max(jnp.maximum(cc.delta, 0.0), axis=0)
+                out = (cc.law.xi, cc.law.age, f, tq, touch, dmax)
+                return (cc.r_a, cc.law.force, cc.law.force + cc.law.roll), out
+
+            s, aux = sim.step(dem, p, s, bodies)
+            xi, age, f, tq, touch, dmax = aux.bodies
+            acc = _Acc(acc.force + f, acc.torque + tq, acc.up + f @ up,
+                       jnp.maximum(acc.delta, dmax), acc.touch | touch)  # fmt: skip
+            return (s, xi, age, acc), None
+
+        def chunk(carry, c):
+            s, xi, age, acc = carry
+            s = sim.rebuild(dem, p, s)
+            ks = c * per_chunk + jnp.arange(per_chunk)
+            (s, xi, age, acc), _ = jax.lax.scan(sub, (s, xi, age, acc), ks)
+            xs, *_ = sim.sphere_kinematics(dem, p, s)
+            moved = jnp.max(safe_norm(xs - s.ref_x))
+            f = s.flags
+            s = s._replace(
+                flags=f._replace(skin_violation=f.skin_violation | (moved > 0.5 * dem.skin))
+            )
+            return (s, xi, age, acc), None
+
+        z3 = jnp.zeros((L, 3), dtype)
+        z1 = jnp.zeros((L,), dtype)
+        acc0 = _Acc(z3, z3, z1, z1, jnp.zeros((L,), bool))
+        xi0 = jnp.moveaxis(state.xi, -1, 0)
+        carry = (state.dem, xi0, state.age, acc0)
+        (s, xi, age, acc), _ = jax.lax.scan(chunk, carry, jnp.arange(self.n_chunks))
+        n = jnp.asarray(self.n_sub, dtype)
+        out = TerrainOutput(
+            wrench=jnp.concatenate([acc.force, acc.torque], axis=-1) / n,
+            normal_force=acc.up / n,
+            in_contact=acc.touch.astype(dtype),
+            penetration=acc.delta,
+        )
+        return out, DEMGroundState(s, jnp.moveaxis(xi, 0, -1), age)
+
+    def diagnostics(self, state: DEMGroundState) -> dict:
+        """The DEM's error flags over the rollout so far (True: the run is not to be trusted)."""
+        f = jax.device_get(state.dem.flags)
+        return {k: bool(np.any(getattr(f, k))) for k in FLAG_NAMES}
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def _positive(obj, path, names):
+    for n in names:
+        v = getattr(obj, n)
+        if v is not None and not v > 0:
+            raise ConfigError(f"{path}.{n}: must be > 0, got {v}")
+
+
+@dataclass
+class GrainsSection:
+    template: str = "triangular_flat"  # cobrax.dem.clumps.TEMPLATES
+    scale: float = 0.02  # template scale (triangular_flat: sphere radius 0.8 × scale)
+    density: float = 2600.0  # kg/m³
+
+    def validate(self, path):
+        if self.template not in TEMPLATES:
+            raise ConfigError(
+                f"{path}.template: unknown template {self.template!r} (have {sorted(TEMPLATES)})"
+            )
+        _positive(self, path, ("scale", "density"))
+
+
+@dataclass
+class BedSection:
+    """Bed preparation (docs/dem.md §1.2; :func:`cobrax.dem.bed.prepare_bed`)."""
+
+    spacing_factor: float = 2.7  # HCP pitch = spacing_factor × grains.scale
+    settle_time: float = 2.0  # s, upper bound of settling
+    settle_dt: float = 5e-6  # s
+    settle_v_tol: float | None = 0.01  # m/s: settled once every clump is slower (null: settle_time)
+    settle_min_time: float = 0.3  # s
+    settle_rebuild_every: int = 40
+    settle_skin: float | None = None  # m; null: 0.1 r_sphere
+    settle_mu: float | None = None  # grain friction while settling (null: the terrain's)
+    seed: int = 0  # orientation RNG seed
+    cache: str | None = "beds/sidewinding_dem_bed.npz"  # null: no cache
+
+    def validate(self, path):
+        _positive(self, path, ("spacing_factor", "settle_time", "settle_dt", "settle_v_tol",
+                               "settle_rebuild_every", "settle_skin"))  # fmt: skip
+        if self.settle_min_time < 0:
+            raise ConfigError(f"{path}.settle_min_time: must be >= 0, got {self.settle_min_time}")
+        if self.settle_mu is not None and self.settle_mu < 0:
+            raise ConfigError(f"{path}.settle_mu: must be null or >= 0, got {self.settle_mu}")
+
+
+def _default_materials():
+    return {
+        "terrain": {"E": 1.0e8, "nu": 0.3, "cor": 0.1, "mu": 0.67, "crr": 0.05},
+        "wheel": {"E": 1.0e9, "nu": 0.3, "cor": 0.4, "mu": 0.6, "crr": 0.02},
+        "boundary": {"E": 1.0e9, "nu": 0.3, "cor": 0.4, "mu": 0.6, "crr": 0.02},
+    }
+
+
+@dataclass
+class DEMSection:
+    """``terrain.dem``: a bed of ``size`` (x, y) m centred at ``center``, filled to ``depth`` m
+    before settling; materials as :func:`cobrax.dem.materials.make_materials` (``wheel`` is the
+    robot links' material; a material given in part keeps the defaults' other keys); the DEM step
+    ``dt`` must divide the robot's ``sim.dt``. K: neighbour slots per sphere ("auto": fitted to
+    the settled bed, :func:`cobrax.dem.simulate.fit_capacity`); skin: null = max(0.1 r_sphere,
+    2 · 3 m/s · rebuild_every · dt)."""
+
+    size: list[float] = field(default_factory=lambda: [3.0, 2.0])
+    center: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    depth: float = 0.15
+    grains: GrainsSection = field(default_factory=GrainsSection)
+    materials: dict = field(default_factory=dict)
+    pairs: dict | None = None  # null: {wheel-terrain: {cor: 0.2, mu: 0.67}}
+    bed: BedSection = field(default_factory=BedSection)
+    walls: bool = True  # side walls around the bed (the floor is always there)
+    dt: float = 5e-6
+    rebuild_every: int = 40
+    K: int | str = "auto"
+    W: int = 12
+    skin: float | None = None
+    v_cap: float = 20.0
+    v_err: float = 35.0
+
+    def validate(self, path):
+        for n, v in (("size", self.size), ("center", self.center)):
+            if len(v) != 2:
+                raise ConfigError(f"{path}.{n}: expected [x, y], got {v}")
+        if not min(self.size) > 0:
+            raise ConfigError(f"{path}.size: must be > 0, got {self.size}")
+        _positive(self, path, ("depth", "dt", "rebuild_every", "W", "skin", "v_cap", "v_err"))
+        if isinstance(self.K, str) and self.K != "auto":
+            raise ConfigError(f"{path}.K: expected 'auto' or an integer > 0, got {self.K!r}")
+        if isinstance(self.K, int) and self.K <= 0:
+            raise ConfigError(f"{path}.K: must be > 0, got {self.K}")
+        if self.v_err < self.v_cap:
+            raise ConfigError(f"{path}.v_err: must be >= v_cap ({self.v_cap}), got {self.v_err}")
+        for name, m in self.materials.items():
+            if name not in MATERIAL_NAMES:
+                raise ConfigError(
+                    f"{path}.materials.{name}: unknown material (have {list(MATERIAL_NAMES)})"
+                )
+            if not isinstance(m, dict):
+                raise ConfigError(f"{path}.materials.{name}: expected a mapping")
+            for k, v in m.items():
+                if k not in MATERIAL_KEYS:
+                    raise ConfigError(f"{path}.materials.{name}.{k}: unknown key "
+                                      f"(have {list(MATERIAL_KEYS)})")  # fmt: skip
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise ConfigError(f"{path}.materials.{name}.{k}: expected a number, got {v!r}")
+        for pname, pv in (self.pairs or {}).items():
+            if not isinstance(pv, dict):
+                raise ConfigError(f"{path}.pairs.{pname}: expected a mapping")
+            for k, v in pv.items():
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise ConfigError(f"{path}.pairs.{pname}.{k}: expected a number, got {v!r}")
+        try:
+            self.material_params()
+        except ValueError as e:  # make_materials names the field from "materials." / "pairs."
+            raise ConfigError(f"{path}.{e}") from None
+        d_eq = _template(self).equivalent_diameter
+        if self.depth < 2 * d_eq:
+            raise ConfigError(f"{path}.depth: {self.depth} m holds no two grain layers "
+                              f"(grain size {d_eq:.3g} m)")  # fmt: skip
+
+    def merged_materials(self) -> dict:
+        out = _default_materials()
+        for name, m in self.materials.items():
+            out[name].update(m)
+        return out
+
+    def merged_pairs(self) -> dict:
+        return {"wheel-terrain": {"cor": 0.2, "mu": 0.67}} if self.pairs is None else self.pairs
+
+    def material_params(self, dtype=jnp.float32):
+        from cobrax.dem.materials import make_materials
+
+        return make_materials(self.merged_materials(), self.merged_pairs(), dtype)
+
+
+def _template(sec: DEMSection):
+    return get_template(sec.grains.template, sec.grains.scale)
+
+
+def parse_dem_config(
+    d: dict | DEMSection | None, path: str = "terrain.dem", robot_dt: float | None = None
+) -> DEMSection:
+    """Validate a ``terrain.dem`` mapping (with ``robot_dt``, also its sub-cycling of the robot
+    step, :func:`substeps`); errors (:class:`cobrax.config.ConfigError`) name the dotted field."""
+    if not isinstance(d, DEMSection):
+        if d is None:
+            d = {}
+        if not isinstance(d, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {type(d).__name__}")
+        d = from_dict(DEMSection, d, path)
+    if robot_dt is not None:
+        substeps(d, robot_dt, path)
+    return d
+
+
+def substeps(sec: DEMSection, robot_dt: float, path: str = "terrain.dem") -> tuple[int, int]:
+    """(n_sub, n_chunks): DEM sub-steps per robot step and neighbour rebuilds per robot step
+    (n_sub / n_chunks ≤ ``rebuild_every`` sub-steps each)."""
+    n_sub = int(round(robot_dt / sec.dt))
+    if n_sub < 1 or abs(n_sub * sec.dt - robot_dt) > 1e-9 * robot_dt:
+        raise ConfigError(f"{path}.dt: {sec.dt:g} s must divide the robot step sim.dt = "
+                          f"{robot_dt:g} s")  # fmt: skip
+    n_chunks = math.ceil(n_sub / sec.rebuild_every)
+    if n_sub % n_chunks:
+        raise ConfigError(
+            f"{path}.rebuild_every: {sec.rebuild_every} does not split the {n_sub} sub-steps of a "
+            f"robot step into equal chunks (use a divisor of {n_sub})"
+        )
+    return n_sub, n_chunks
+
+
+def _tumble_like(sec: DEMSection, K, W) -> dict:
+    """The bed part of a tumbling config for :func:`cobrax.dem.tumble.load_or_prepare_bed`."""
+    b = dataclasses.asdict(sec.bed)
+    b["fill_height"] = sec.depth
+    return {
+        "grains": dataclasses.asdict(sec.grains),
+        "materials": sec.merged_materials(),
+        "pairs": sec.merged_pairs(),
+        "domain": {"length": sec.size[0], "width": sec.size[1], "height": 2.0 * sec.depth},
+        "bed": b,
+        "simulation": {"K": K, "W": W},
+    }
+
+
+def make_dem_ground(
+    cfg: dict | DEMSection | None,
+    n_links: int,
+    robot_dt: float,
+    gravity: float = 9.81,
+    dtype=jnp.float32,
+    path: str = "terrain.dem",
+    progress: bool = False,
+    bed=None,
+) -> tuple[DEMGround, DEMGroundParams]:
+    """Build ``(DEMGround, DEMGroundParams)`` on the host: validate, load the settled bed from the
+    cache or prepare it (``bed``: a :class:`cobrax.dem.bed.Bed` to use instead), place it with its
+    centre at ``center``, size the sub-cycling and the neighbour capacity."""
+    from cobrax.dem import tumble
+    from cobrax.dem.wheel import wheel_params
+
+    sec = parse_dem_config(cfg, path)
+    n_sub, n_chunks = substeps(sec, robot_dt, path)
+    per_chunk = n_sub // n_chunks
+    tmpl = _template(sec)
+    K0 = 16 if sec.K == "auto" else int(sec.K)
+    if bed is None:
+        bed, _ = tumble.load_or_prepare_bed(_tumble_like(sec, sec.K, sec.W), progress)
+    if bed.n_clumps == 0:
+        raise ConfigError(f"{path}.depth: the bed holds no grains")
+    L, Wd = sec.size
+    off = np.array([sec.center[0] - 0.5 * L, sec.center[1] - 0.5 * Wd, 0.0])
+    pos = np.asarray(bed.pos, np.float64) + off
+    r_max = float(np.max(tmpl.radius))
+    rot = np.asarray(quat_to_mat(np.asarray(bed.quat, np.float64)))
+    xs = pos[:, None, :] + np.einsum("cij,sj->csi", rot, tmpl.local)
+    z_top = float(np.max(xs[..., 2] + tmpl.radius[None, :]))
+    skin = sec.skin if sec.skin is not None else max(0.1 * r_max, 2 * 3.0 * per_chunk * sec.dt)
+    grid = Grid.covering(off, off + np.array([L, Wd, z_top + 0.2]), 2.0 * r_max + skin)
+    model = sim.DEMModel(bed.n_clumps, tmpl, grid, K=K0, W=sec.W, skin=skin,
+                         rebuild_every=per_chunk, n_planes=5 if sec.walls else 1)  # fmt: skip
+    pts, nrm = sim.box_planes(L, Wd, sec.walls, dtype=jnp.float64)
+    planes = (np.asarray(pts) + off, np.asarray(nrm))
+    mat = sec.material_params(dtype)
+    params = sim.make_params(tmpl, mat, sec.grains.density, sec.dt, [0.0, 0.0, -gravity], planes,
+                             wheel_params(dtype=dtype), sec.v_cap, sec.v_err, dtype)  # fmt: skip
+    if sec.K == "auto":
+        s0 = sim.init_state(model, pos, bed.quat, dtype=dtype)
+        model, _ = sim.fit_capacity(model, params, s0)
+    surface = SurfaceParams(
+        normal=jnp.asarray([0.0, 0.0, 1.0], dtype),
+        z0=jnp.asarray(z_top, dtype),
+        hmap=jnp.zeros((2, 2), dtype),
+        origin=jnp.zeros((2,), dtype),
+        spacing=jnp.asarray(1.0, dtype),
+    )
+    gp = DEMGroundParams(params, jnp.asarray(pos, dtype), jnp.asarray(bed.quat, dtype), surface)
+    return DEMGround(model, int(n_links), n_sub, n_chunks), gp
