@@ -291,8 +291,8 @@ def build_parser():
         sub,
         "simulate",
         "run one rollout from a YAML config",
-        "Run one rollout of the robot on the config's terrain (rigid, compliant or SCM) and write "
-        "rollout.npz, head.csv, config.json, summary.png (and sinkage.png on SCM) and, last, "
+        "Run one rollout of the robot on the config's terrain (rigid, compliant, SCM or DEM) and "
+        "write rollout.npz, head.csv, config.json, summary.png (and sinkage.png on SCM) and, last, "
         "summary.json to the output folder; an old summary.json there is removed first. The "
         "summary's main numbers are printed on stdout as JSON; progress goes to stderr. Exit "
         "status 1 if the rollout diverged.",

@@ -1,17 +1,18 @@
 # Gait 1 at 0.4 Hz on a DEM granular bed (cobrax/dem/ground.py, docs/dem.md §4): the links are
 # capsules pressing on 3-sphere clumps with the grains' own Hertz-Mindlin law, 200 DEM sub-steps
 # of 5 us per 1 ms robot step. Sized for a GPU: a 2.4 m x 2.0 m bed of the tumbling case's grains
-# (triangular_flat, scale 0.02: 4 cm clumps), filled to 0.15 m (about 6.5k clumps); the bed is
-# settled once (about 2 s of DEM time) and cached in terrain.dem.bed.cache.
+# (triangular_flat, scale 0.02: 4 cm clumps), filled to 0.15 m (5,544 clumps in the HCP fill);
+# the bed is settled once (at most 2 s of DEM time) and cached in terrain.dem.bed.cache.
 #
-# On a CPU, a coarse, soft bed (about 250 clumps; one robot step ~0.1 s on 2 cores):
-#   cobrax simulate configs/sidewinding_dem.yaml --duration 3 --out runs/sidewinding_dem_cpu \
+# On a CPU, a coarse, soft bed (about 270 clumps of 8 cm, E 1e7 Pa, 10 sub-steps of 0.1 ms per
+# robot step; about 0.25 s of wall time per robot step on 2 shared cores):
+#   cobrax simulate configs/sidewinding_dem.yaml --duration 2 --out runs/sidewinding_dem_cpu \
 #     --set terrain.dem.grains.scale=0.04 --set terrain.dem.size=[2.2,0.7] \
 #     --set terrain.dem.depth=0.2 --set terrain.dem.materials.terrain.E=1.0e7 \
-#     --set terrain.dem.dt=2.5e-5 --set terrain.dem.bed.settle_dt=2.5e-5 \
+#     --set terrain.dem.dt=1.0e-4 --set terrain.dem.bed.settle_dt=1.0e-4 \
 #     --set terrain.dem.bed.cache=beds/sidewinding_dem_cpu_bed.npz \
 #     --set gait.t_settle=0.5 --set gait.t_ramp=0.5
-# (experiments/sidewinding_dem.py runs that case and plots it).
+# (experiments/sidewinding_dem.py --cpu runs that case and plots it).
 name: sidewinding_dem_gait1_0.4Hz
 gait: {preset: gait1, freq: 0.4, phase_step_deg: 30, signs: alternate_pairs, t_settle: 2.0, t_ramp: 1.0}
 terrain:

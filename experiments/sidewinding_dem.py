@@ -6,7 +6,7 @@ that config's header, and writes the run's outputs (rollout.npz, head.csv, summa
 head's path and the robot's last pose, the ground's summed normal force against the robot's
 weight, and the centre of mass's lateral position and height.
 
-    python experiments/sidewinding_dem.py --cpu --duration 1 --out runs/sidewinding_dem_cpu
+    python experiments/sidewinding_dem.py --cpu --duration 2 --out runs/sidewinding_dem_cpu
     python experiments/sidewinding_dem.py --duration 4 --out runs/sidewinding_dem
 """
 
@@ -30,8 +30,8 @@ CPU = [
     "terrain.dem.size=[2.2,0.7]",
     "terrain.dem.depth=0.2",
     "terrain.dem.materials.terrain.E=1.0e7",
-    "terrain.dem.dt=2.5e-5",
-    "terrain.dem.bed.settle_dt=2.5e-5",
+    "terrain.dem.dt=1.0e-4",
+    "terrain.dem.bed.settle_dt=1.0e-4",
     "terrain.dem.bed.cache=beds/sidewinding_dem_cpu_bed.npz",
     "gait.t_settle=0.5",
     "gait.t_ramp=0.5",
