@@ -500,7 +500,7 @@ def make_dem_ground(
     grid = Grid.covering(off, off + np.array([L, Wd, z_top + 0.2]), 2.0 * r_max + skin)
     model = sim.DEMModel(bed.n_clumps, tmpl, grid, K=K0, W=sec.W, skin=skin,
                          rebuild_every=per_chunk, n_planes=5 if sec.walls else 1)  # fmt: skip
-    pts, nrm = sim.box_planes(L, Wd, sec.walls, dtype=jnp.float64)
+    pts, nrm = sim.box_planes(L, Wd, sec.walls, dtype=dtype)
     planes = (np.asarray(pts) + off, np.asarray(nrm))
     mat = sec.material_params(dtype)
     params = sim.make_params(tmpl, mat, sec.grains.density, sec.dt, [0.0, 0.0, -gravity], planes,
