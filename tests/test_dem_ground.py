@@ -162,7 +162,7 @@ def test_capsule_contact_matches_numpy_reference():
     h, mc = 1e-5, 0.05
     sk = sim.SphereKin(*(jnp.asarray(a.T) for a in (x, arm, v, w)), jnp.asarray(r), jnp.asarray(mc))
     caps = Capsules(*(jnp.asarray(a.T) for a in cap[:5]), *(jnp.asarray(a) for a in cap[5:]))
-    cc = capsule_contacts(sk, caps, jnp.asarray(np.moveaxis(xi, -1, 0)),
+    cc = jax.jit(capsule_contacts)(sk, caps, jnp.asarray(np.moveaxis(xi, -1, 0)),
                                    jnp.asarray(age), c, h)  # fmt: skip
     fl, tl = link_sums(cc)
     f_ref, t_ref = np.zeros((L, 3)), np.zeros((L, 3))
