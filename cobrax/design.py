@@ -232,12 +232,13 @@ def _jacobian(targets, pset, u0, jacobian: str, step: float, align_mode: str) ->
 def _intervals(pset, u0, F):
     """(P, 2) Laplace 2σ intervals in physical units of the information ``F`` around ``u0``
     (an unidentified direction: infinite)."""
-    P = len(u0)
     w, V = np.linalg.eigh(0.5 * (F + F.T))
     tiny = max(float(w.max(initial=0.0)), 1e-300) * 1e-12
     with np.errstate(divide="ignore"):
         inv = np.where(w > tiny, 1.0 / np.where(w > tiny, w, 1.0), np.inf)
-    var = np.array([np.sum(V[j] ** 2 * inv, where=V[j] ** 2 > 1e-24) for j in range(P)])
+    seen = V**2 > 1e-24  # (parameter, eigenvector): the parameter loads on that direction
+    with np.errstate(invalid="ignore"):
+        var = np.where(seen, V**2 * inv[None, :], 0.0).sum(axis=1)
     sd = np.sqrt(var)
     lo = np.where(np.isfinite(sd), u0 - 2 * sd, -np.inf)
     hi = np.where(np.isfinite(sd), u0 + 2 * sd, np.inf)
