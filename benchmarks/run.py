@@ -20,8 +20,10 @@ Suites (``--list`` prints each case's command):
 * ``throughput``: env-steps/s of rigid, compliant and SCM sidewinding beside MJX's own contact
   on the same robot, in one process per batch size (the baseline is in the same run); SCM at
   batches 4096 and 1024 (16384 SCM worlds of the 9 × 8 m grid need ~94 GB: the ``scm`` suite).
-* ``scm``: the SCM step on the 9 × 8 m grid at 2 cm with bulldozing, batches 4096 and 16384,
-  and a kernel-level profile (``benchmarks/profile_scm.py``).
+* ``scm``: the SCM step on the 9 × 8 m grid at 2 cm with bulldozing, batches 4096 and 16384;
+  at 4096 also with every link ray-tested in every window (``ray_candidates=0``, the cost before
+  culling); the per-stage profile and the culled-vs-all rollouts at batches 1 and 1024
+  (``benchmarks/profile_scm_stages.py``); a kernel-level profile (``benchmarks/profile_scm.py``).
 * ``gradient``: value-and-gradient / forward over 1 and 5 s of rigid rollout, and gradient
   memory against the horizon per checkpoint schedule.
 * ``calibration``: the headline calibration (Gait 1 on SCM seed sand, 5 s, 256 starts screened
@@ -145,6 +147,41 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             os.path.join(tmp, "profile", "profile_scm.json"),
             540,
         )
+    ]
+    # before the kernel profile: batch 4096 with every link ray-tested in every window (the cost
+    # without culling), and the per-stage profile with culled-vs-all rollouts
+    scm[2:2] = [
+        case(
+            "scm4096_all",
+            _bench(
+                j("scm4096_all"),
+                "--terrains",
+                "scm",
+                "--batches",
+                "4096",
+                "--steps",
+                "200",
+                "--set",
+                "terrain.scm.ray_candidates=0",
+            ),
+            j("scm4096_all"),
+            540,
+        ),
+        case(
+            "stages",
+            [
+                PY,
+                "benchmarks/profile_scm_stages.py",
+                "--batches",
+                "1,1024",
+                "--dtypes",
+                "float32",
+                "--out",
+                os.path.join(tmp, "stages"),
+            ],
+            os.path.join(tmp, "stages", "profile_scm_stages.json"),
+            540,
+        ),
     ]
     grad = [
         case(

@@ -10,7 +10,7 @@ Example dict (every key optional)::
                     "iterations": 2, "rings": 3, "touch_ramp": 0.0},
      "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
      "contact_ramp": 0.0, "damping_ramp": 0.0, "owner_ramp": 0.0,
-     "window_transfer": "auto", "node_law": "chrono",
+     "window_transfer": "auto", "node_law": "chrono", "ray_candidates": "auto",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
 
@@ -42,6 +42,11 @@ and the tumbling ring are), else takes 16; see :func:`~cobrax.soil.scm.fit_windo
 ``window_transfer`` picks how the per-body windows move between the grid and the node law:
 "slice" (one start index per window), "index" (per-node indices) or "auto" (default: index on
 accelerators, slices on CPU, the faster of the two on each as measured; same results).
+``ray_candidates`` is how many bodies each window's nodes are ray-tested against: the first K
+(by body index) of those whose bounding box reaches the window, so a window holding more is
+counted in ``SCMState.crowded`` (raise K; the results are those of testing every body while
+it stays 0). 0 tests every body in every window; "auto" (default) is
+:data:`~cobrax.soil.scm.AUTO_CANDIDATES` (``docs/scm.md`` §2.2).
 ``node_law``: "chrono" (default, Chrono's per-node law) or "passive" (its plastic branch capped
 at the elastic trial so plastic sinkage never decreases). They differ only where
 K s < K_phi s^n (n < 1): below (K_phi/K)^(1/(1-n)) of sinkage Chrono's law is an energy source
@@ -239,6 +244,7 @@ class SCMConfig:
     test_height: float = 0.1
     window_transfer: str = "auto"
     node_law: str = "chrono"
+    ray_candidates: int | str = "auto"
     regions: tuple[SoilRegion, ...] = ()
     fields: tuple[tuple[str, str], ...] = ()
 
@@ -287,6 +293,12 @@ class SCMConfig:
                 raise ValueError(f"{path}.node_law: expected one of "
                                  f"{', '.join(NODE_LAWS)}, got {v!r}")  # fmt: skip
             kw["node_law"] = v
+        if "ray_candidates" in d:
+            v = d["ray_candidates"]
+            if isinstance(v, str) and v != "auto":
+                raise ValueError(f"{path}.ray_candidates: expected an integer >= 0 or 'auto', "
+                                 f"got {v!r}")  # fmt: skip
+            kw["ray_candidates"] = v if v == "auto" else _int(v, f"{path}.ray_candidates", 0)
         if "regions" in d:
             if not isinstance(d["regions"], list | tuple):
                 raise ValueError(f"{path}.regions: expected a list")

@@ -116,14 +116,17 @@ def ray_body(kind: str, xy, center, rot, radius, half_length, half_extents):
     raise ValueError(f"unknown body shape kind {kind!r}; expected one of {KINDS}")
 
 
-def footprint_aabb(kind: str, center, rot, radius, half_length, half_extents):
-    """(xmin, xmax, ymin, ymax, zmin) of the body's world AABB (exact for boxes and capsules,
+def body_extent(kind: str, rot, radius, half_length, half_extents):
+    """(3,) half sizes of the body's world AABB about its centre (exact for boxes and capsules,
     conservative by at most the radius for cylinders)."""
     if kind == "box":
-        ext = jnp.abs(rot) @ half_extents
-    else:
-        a = rot[:, 2]
-        ext = jnp.abs(a) * half_length + radius
+        return jnp.abs(rot) @ half_extents
+    return jnp.abs(rot[:, 2]) * half_length + radius
+
+
+def footprint_aabb(kind: str, center, rot, radius, half_length, half_extents):
+    """(xmin, xmax, ymin, ymax, zmin) of the body's world AABB (:func:`body_extent`)."""
+    ext = body_extent(kind, rot, radius, half_length, half_extents)
     return (
         center[0] - ext[0],
         center[0] + ext[0],

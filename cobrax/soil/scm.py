@@ -13,8 +13,10 @@ Per step (explicit coupling: forces from the state at t_n, docs/scm.md §1):
    (``lax``-style gathers with traced offsets). All per-step work happens in the windows, so the
    cost is ``n_bodies * W^2`` nodes whatever the grid size. For every window node the vertical ray
    (§2.2, window [h - 0.4, h + test_height], exact analytic geometry from
-   :mod:`cobrax.soil.raycast`) is tested against *all* bodies; the node belongs to the body with the
-   lowest hit, and only that body's window processes it. Updates are scattered back as
+   :mod:`cobrax.soil.raycast`) is tested against every body that can reach the window (its
+   bounding box overlaps the window's box of nodes and levels; at most ``candidates`` bodies,
+   more are counted in ``state.crowded``; 0 tests all bodies); the node belongs to the body with
+   the lowest hit, and only that body's window processes it. Updates are scattered back as
    **deltas with scatter-add**, so overlapping windows of neighbouring links are well defined and
    every hit node is updated exactly once. A body whose footprint (world AABB) is not inside its
    window while it is within test height of the soil increments ``state.overflow``; one whose
@@ -103,9 +105,10 @@ from cobrax.soil.params import (
     get_preset,
     nonpassive_message,
 )
-from cobrax.soil.raycast import KINDS, MISS, footprint_aabb, in_window, ray_body
+from cobrax.soil.raycast import KINDS, MISS, body_extent, footprint_aabb, in_window, ray_body
 
 TEST_DOWN = 0.4  # Chrono: test_offset_down 0.5 m minus test_offset_up 0.1 m below the surface
+CULL_MARGIN = 0.25  # grid spacings added to each body's AABB before the window-reach test
 
 
 class SCMParams(NamedTuple):
@@ -119,7 +122,9 @@ class SCMParams(NamedTuple):
 class SCMState(NamedTuple):
     """Per-world grid state. Grid arrays (ny, nx); ``origin`` (nbody, 2) int32 window origins of
     the last step (ix, iy), to reset its pressure; ``overflow`` / ``off_grid`` () int32 counts of
-    body-steps whose footprint left its window / the grid (must stay 0 for valid results)."""
+    body-steps whose footprint left its window / the grid; ``crowded`` () int32 count of
+    window-steps where more bodies could reach a window than ``SCMModel.candidates`` (all three
+    must stay 0 for valid results)."""
 
     level: jax.Array
     level0: jax.Array
@@ -131,6 +136,7 @@ class SCMState(NamedTuple):
     origin: jax.Array
     overflow: jax.Array
     off_grid: jax.Array
+    crowded: jax.Array
 
 
 class Patch(NamedTuple):
@@ -260,7 +266,8 @@ class SCMModel:
     docstring); transfer: how windows move
     between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`);
     node_law: "chrono" (Chrono's per-node law) or "passive" (its plastic branch capped at the
-    elastic trial, :func:`node_law`).
+    elastic trial, :func:`node_law`); candidates: the most bodies each window's nodes are
+    ray-tested against, 0 for all (:meth:`_rays`; config ``ray_candidates``).
     """
 
     nx: int
@@ -284,6 +291,7 @@ class SCMModel:
     owner_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
+    candidates: int = 0
 
     @property
     def n_bodies(self) -> int:
@@ -305,6 +313,7 @@ class SCMModel:
             level=h0, level0=h0, sp=z, sy=z, j=z, sigma=z, tau=z,
             origin=jnp.zeros((self.n_bodies, 2), jnp.int32),
             overflow=jnp.zeros((), jnp.int32), off_grid=jnp.zeros((), jnp.int32),
+            crowded=jnp.zeros((), jnp.int32),
         )  # fmt: skip
 
     def state_bytes(self, dtype=jnp.float32) -> int:
@@ -322,31 +331,85 @@ class SCMModel:
         return jnp.stack([ox, oy], axis=-1)
 
     def _rays(self, xy, kin, shape, half_extents, level):
-        """Lowest hit z of every body for every window node: (nbody_hit, nwin, W, W), windowed."""
-        z = []
-        for b, kind in enumerate(self.kinds):
-            z.append(ray_body(kind, xy, kin.center[b], kin.rot[b], shape.radius[b],
-                              shape.half_length[b], half_extents[b]))  # fmt: skip
-        z = jnp.stack(z)
-        ok = in_window(z, level[None], TEST_DOWN, self.test_height)
-        return jnp.where(ok, z, MISS)
+        """Windowed lowest hit z of the bodies that may reach each window, for every window node:
+        ``(z, cand, crowded)`` with z (nwin, ncand, W, W) (MISS where not hit in [h - 0.4,
+        h + test_height]), cand (nwin, ncand) int32 the body of each slot (ascending, so the
+        first lowest slot is the lowest-index body, as over all bodies), crowded () int32
+        windows that more than ``candidates`` bodies could reach.
 
-    def _shared_forces(self, z_all, z_hit, hit_any, soil, lev, lev0, sp_w, sy_w, j_w, N, vn, vt,
-                       patch, dt):  # fmt: skip
+        candidates = 0: every body in every window (ncand = nbody, cand[w] = 0..nbody-1).
+        candidates = K: the bodies whose world AABB (:func:`body_extent`), grown by
+        ``CULL_MARGIN`` d, overlaps the window's box of nodes in x and y and the band
+        [min h - 0.4, max h + test_height] of its node levels in z; a body outside that box has
+        no point above or below any window node inside the ray window, so it has no hit there.
+        The first K such bodies fill the slots, padded by empty (MISS) slots; beyond K the
+        window is counted in ``crowded`` and its further bodies are not tested. Bodies of
+        mixed shape kinds are all tested."""
+        nb, d = self.n_bodies, self.spacing
+        K = self.candidates
+        if K == 0 or K >= nb or len(set(self.kinds)) > 1:
+            z = []
+            for b, kind in enumerate(self.kinds):
+                z.append(ray_body(kind, xy, kin.center[b], kin.rot[b], shape.radius[b],
+                                  shape.half_length[b], half_extents[b]))  # fmt: skip
+            z = jnp.swapaxes(jnp.stack(z), 0, 1)
+            ok = in_window(z, level[:, None], TEST_DOWN, self.test_height)
+            cand = jnp.broadcast_to(jnp.arange(nb, dtype=jnp.int32), (nb, nb))
+            return jnp.where(ok, z, MISS), cand, jnp.zeros((), jnp.int32)
+        kind = self.kinds[0]
+        ext = jnp.stack([body_extent(kind, kin.rot[b], shape.radius[b], shape.half_length[b],
+                                     half_extents[b]) for b in range(nb)])  # fmt: skip
+        m = CULL_MARGIN * d
+        lo, hi = kin.center - ext - m, kin.center + ext + m  # (nb, 3)
+        w_lo = xy[:, 0, 0, :]  # (nwin, 2): the window's lowest x and y
+        w_hi = xy[:, -1, -1, :]
+        z_lo = jnp.min(level, axis=(1, 2)) - TEST_DOWN
+        z_hi = jnp.max(level, axis=(1, 2)) + self.test_height
+        reach = jnp.all(
+            (lo[None, :, :2] <= w_hi[:, None]) & (hi[None, :, :2] >= w_lo[:, None]), axis=-1
+        )
+        reach = reach & (lo[None, :, 2] <= z_hi[:, None]) & (hi[None, :, 2] >= z_lo[:, None])
+        # slot k of window w holds the reaching body of rank k (ascending index): a one-hot
+        # (nwin, K, nb) selection, exact (one term of each sum is non-zero) and without a sort
+        rank = jnp.cumsum(reach, axis=-1) - 1
+        pick = reach[:, None, :] & (rank[:, None, :] == jnp.arange(K)[None, :, None])
+        filled = jnp.any(pick, axis=-1)
+        crowded = jnp.sum(rank[:, -1] >= K).astype(jnp.int32)
+
+        def select(a):  # (nb, ...) -> (nwin, K, ...)
+            p = pick.reshape(pick.shape + (1,) * (a.ndim - 1))
+            return jnp.sum(jnp.where(p, a[None, None], jnp.zeros((), a.dtype)), axis=2)
+
+        cand = select(jnp.arange(nb, dtype=jnp.int32))
+
+        def one(xy_w, c, rot, r, hl, he):
+            return ray_body(kind, xy_w, c, rot, r, hl, he)
+
+        z = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0)))(
+            xy, select(kin.center), select(kin.rot), select(shape.radius),
+            select(shape.half_length), select(half_extents),
+        )  # fmt: skip
+        ok = filled[..., None, None] & in_window(z, level[:, None], TEST_DOWN, self.test_height)
+        return jnp.where(ok, z, MISS), cand, crowded
+
+    def _shared_forces(self, z_c, cand, z_hit, hit_any, soil, lev, lev0, sp_w, sy_w, j_w, N,
+                       vn, vt, patch, dt):  # fmt: skip
         """Node pressure and shear (nbody, W, W) that each body's window applies to its body when
         a node hit by several bodies is shared among them (``owner_ramp`` w > 0): body b gets
         the share exp(-(z_b - z_min)/w) / sum_b' exp(-(z_b' - z_min)/w) of the node force
         computed with the lowest hit z_min (the state update stays with the lowest body). Tends
         to the exact owner (the lowest body takes all) as w -> 0; continuous where the lowest
-        body changes."""
+        body changes. z_c, cand: :meth:`_rays`."""
         nb = self.n_bodies
-        ok = z_all < 0.5 * MISS
-        ex = jnp.where(ok, jnp.exp(-jnp.where(ok, z_all - z_hit[None], 0.0) / self.owner_ramp), 0.0)
-        tot = jnp.sum(ex, axis=0)
+        ok = z_c < 0.5 * MISS
+        dz = jnp.where(ok, z_c - z_hit[:, None], 0.0)
+        ex = jnp.where(ok, jnp.exp(-dz / self.owner_ramp), 0.0)
+        tot = jnp.sum(ex, axis=1)
+        own = (cand == jnp.arange(nb)[:, None])[..., None, None] & ok
         share = jnp.where(
-            tot > 0, ex[jnp.arange(nb), jnp.arange(nb)] / jnp.where(tot > 0, tot, 1.0), 0.0
+            tot > 0, jnp.sum(jnp.where(own, ex, 0.0), axis=1) / jnp.where(tot > 0, tot, 1.0), 0.0
         )
-        hit_b = hit_any & ok[jnp.arange(nb), jnp.arange(nb)]
+        hit_b = hit_any & jnp.any(own, axis=1)
         rf = node_law(soil, hit_b, jnp.where(hit_b, z_hit, lev), lev, lev0, sp_w, sy_w, j_w,
                       N[..., 2], vn, vt, patch.oob[:, None, None], dt, self.sharpness,
                       self.node_law == "passive", self.contact_ramp,
@@ -375,10 +438,11 @@ class SCMModel:
         Y = self.y0 + d * (origin[:, 1, None, None].astype(dtype) + ar[None, :, None])
         xy = jnp.stack(jnp.broadcast_arrays(X, Y), axis=-1)
 
-        z_all = self._rays(xy, kin, shape, half_extents, lev)
-        z_hit = jnp.min(z_all, axis=0)
+        z_c, cand, crowded = self._rays(xy, kin, shape, half_extents, lev)
+        z_hit = jnp.min(z_c, axis=1)
         hit_any = z_hit < 0.5 * MISS
-        owner = jnp.argmin(z_all, axis=0)
+        slot = jnp.argmin(z_c, axis=1)
+        owner = jnp.take_along_axis(cand[:, :, None, None], slot[:, None], axis=1)[:, 0]
         hit = hit_any & (owner == jnp.arange(nb)[:, None, None])
         patch = span_patch(hit, d)
 
@@ -406,7 +470,7 @@ class SCMModel:
         Ac = d * d
         sig_f, tau_f = res.sigma, res.tau
         if self.owner_ramp > 0.0:  # soft ownership of shared nodes (config owner_ramp, m)
-            sig_f, tau_f = self._shared_forces(z_all, z_hit, hit_any, soil, lev, lev0, sp_w,
+            sig_f, tau_f = self._shared_forces(z_c, cand, z_hit, hit_any, soil, lev, lev0, sp_w,
                                                sy_w, j_w, N, vn, vt, patch, dt)  # fmt: skip
         F = Ac * (sig_f[..., None] * N + tau_f[..., None] * T)
         force = jnp.sum(F, axis=(1, 2))
@@ -468,7 +532,7 @@ class SCMModel:
             penetration=jnp.max(res.s, axis=(1, 2)),
         )
         new = SCMState(level, level0, sp, sy, j, sigma, tau, origin, state.overflow + over,
-                       state.off_grid + off)  # fmt: skip
+                       state.off_grid + off, state.crowded + crowded)  # fmt: skip
         return out, new
 
     # ----------------------------------------------------------------------------- host side
@@ -493,11 +557,14 @@ class SCMModel:
     def counters(self, state: SCMState) -> dict:
         """The :meth:`diagnostics` counts as arrays, traceable (``jax.jit``/``vmap``: a batched
         state gives one count per world); sweeps use it to flag worlds that left the grid."""
-        return {"scm_overflow": state.overflow, "scm_off_grid": state.off_grid}
+        return {"scm_overflow": state.overflow, "scm_off_grid": state.off_grid,
+                "scm_crowded": state.crowded}  # fmt: skip
 
     def diagnostics(self, state: SCMState) -> dict:
         """Counts that must be 0 for a valid run: body-steps whose footprint left its window
-        (``overflow``: raise ``terrain.scm.window``) or the grid (``off_grid``)."""
+        (``overflow``: raise ``terrain.scm.window``) or the grid (``off_grid``), window-steps
+        with more reaching bodies than ray candidates (``crowded``: raise
+        ``terrain.scm.ray_candidates``)."""
         return {k: int(v) for k, v in self.counters(state).items()}
 
     def extent(self):
@@ -548,6 +615,7 @@ def _soil_arrays(cfg: SCMConfig, xy: np.ndarray, path: str):
     return {f: (full[f] if f in spatial else base[f]) for f in FIELDS}, spatial
 
 
+AUTO_CANDIDATES = 3  # ray_candidates: auto (a link and its two neighbours in a chain)
 WINDOW_UNSIZED = 16  # window: auto for bodies of unknown size (0.32 m at 2 cm)
 
 
@@ -627,6 +695,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
         touch_ramp=cfg.bulldozing.touch_ramp, owner_ramp=cfg.owner_ramp,
         transfer=cfg.window_transfer, node_law=cfg.node_law,
+        candidates=AUTO_CANDIDATES if cfg.ray_candidates == "auto" else cfg.ray_candidates,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
     if msg and cfg.node_law == "chrono":
