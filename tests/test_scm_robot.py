@@ -36,7 +36,7 @@ def test_robot_rests_on_soil(resting):
     fn = a["normal_force"][-20:].sum(axis=1)
     np.testing.assert_allclose(fn, 6.0 * 9.81, rtol=0.01)
     assert np.all(a["in_contact"][-20:] == 1)
-    assert summary["ground_diagnostics"] == {"scm_overflow": 0, "scm_off_grid": 0}
+    assert summary["ground_diagnostics"] == {"scm_overflow": 0, "scm_off_grid": 0, "scm_crowded": 0}
     assert not summary["diverged"]
     s = a["final_max_sinkage"]
     assert 1e-3 < s.max() < 0.04

@@ -100,7 +100,9 @@ def test_fitted_window_gives_the_same_steps_as_16(x64):
     n = 12
     out = {}
     for w in (16, "auto"):
-        model, params = make_scm({**CFG, "window": w}, n, dtype=jnp.float64, extent=HL + R)
+        # 12 unchained bodies within 0.6 m crowd the windows: every body is ray-tested
+        cfg = {**CFG, "window": w, "ray_candidates": 0}
+        model, params = make_scm(cfg, n, dtype=jnp.float64, extent=HL + R)
         state = model.init(params)
         r2 = np.random.default_rng(3)
         wrenches = []
