@@ -19,7 +19,8 @@ Suites (``--list`` prints each case's command):
 
 * ``throughput``: env-steps/s of rigid, compliant and SCM sidewinding beside MJX's own contact
   on the same robot, in one process per batch size (the baseline is in the same run); SCM at
-  batches 4096 and 1024 (16384 SCM worlds of the 9 × 8 m grid need ~94 GB: the ``scm`` suite).
+  batches 4096 and 1024 (16384 SCM worlds of the 9 × 8 m grid need ~94 GB: the ``scm`` suite);
+  the robot step alone and on rigid ground with ``robot.dynamics`` mjx and chain.
 * ``scm``: the SCM step on the 9 × 8 m grid at 2 cm with bulldozing, batches 4096 and 16384,
   and a kernel-level profile (``benchmarks/profile_scm.py``).
 * ``gradient``: value-and-gradient / forward over 1 and 5 s of rigid rollout, and gradient
@@ -122,6 +123,26 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             (16384, "native,rigid,compliant"),
             (1024, "native,rigid,compliant,scm"),
         )
+    ] + [
+        # the robot step alone (terrain none) and on rigid ground, with MJX's tree passes and
+        # with cobrax.chain's serial-chain passes (robot.dynamics), batches 4096 and 16384
+        case(
+            f"dynamics_{dyn}",
+            _bench(
+                j(f"dynamics_{dyn}"),
+                "--terrains",
+                "none,rigid",
+                "--batches",
+                "4096,16384",
+                "--steps",
+                "500",
+                "--set",
+                f"robot.dynamics={dyn}",
+            ),
+            j(f"dynamics_{dyn}"),
+            540,
+        )
+        for dyn in ("mjx", "chain")
     ]
     scm = [
         case(

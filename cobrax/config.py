@@ -70,9 +70,13 @@ class RobotSection:
     # servo torque constant (N·m/A): present current → joint torque for servo telemetry
     # (cobrax.observations.XH540_TORQUE_CONSTANT: XH540-W270 stall torque / current at 12 V)
     torque_constant: float = 10.6 / 4.4
+    # multibody dynamics: MJX's tree passes, or the serial-chain passes of cobrax.chain
+    dynamics: str = "mjx"
 
     def validate(self, path):
         self.to_robot_config(1e-3, 9.81).validate(path)
+        if self.dynamics not in ("mjx", "chain"):
+            raise ConfigError(f"{path}.dynamics: expected mjx or chain, got {self.dynamics!r}")
         tc = self.torque_constant
         if isinstance(tc, bool) or not isinstance(tc, (int, float)) or not 0 < tc < math.inf:
             raise ConfigError(f"{path}.torque_constant: must be a number > 0 (N·m/A), got {tc!r}")
@@ -82,7 +86,7 @@ class RobotSection:
     def to_robot_config(self, dt, gravity):
         from cobrax.robot import RobotConfig
 
-        skip = ("urdf", "torque_constant")  # not part of the MJX model
+        skip = ("urdf", "torque_constant", "dynamics")  # not part of the MJX model
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
         return RobotConfig(dt=dt, gravity=gravity, **kw)
 

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from cobrax import chain
 from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
 from cobrax.gait import CommandTable, GaitParams, joint_targets, table_targets
 from cobrax.robot import Robot
@@ -119,6 +120,8 @@ class Model:
     link_body, link_geom, root_body: MuJoCo body / geom ids of the links and their root bodies
     radius, half_length: link capsule dimensions (m); dt: integrator step (s)
     log_every:  integrator steps per log sample; n_log: log samples per rollout
+    dynamics:   ``"mjx"`` (MJX's tree passes) or ``"chain"`` (:mod:`cobrax.chain`, the same
+                dynamics as prefix sums over a serial chain)
     """
 
     mjx: mjx.Model
@@ -133,6 +136,7 @@ class Model:
     dt: float = _static()
     log_every: int = _static()
     n_log: int = _static()
+    dynamics: str = _static(default="mjx")
 
     @property
     def n_steps(self) -> int:
@@ -150,9 +154,17 @@ class Model:
         return dataclasses.replace(self, **changes)
 
 
-def make_model(robot: Robot, ground, log_every: int, n_log: int, dtype=None) -> Model:
+def make_model(
+    robot: Robot, ground, log_every: int, n_log: int, dtype=None, dynamics: str = "mjx"
+) -> Model:
     """The :class:`Model` of a built robot (:func:`cobrax.robot.build_robot`) on ``ground``;
-    ``dtype`` (default: the MJX model's float type) for the reference values."""
+    ``dtype`` (default: the MJX model's float type) for the reference values; ``dynamics``:
+    ``"mjx"`` or ``"chain"`` (refused with ``ValueError`` for a model that is not a serial
+    chain, :func:`cobrax.chain.check_chain`)."""
+    if dynamics not in ("mjx", "chain"):
+        raise ValueError(f"robot.dynamics: expected mjx or chain, got {dynamics!r}")
+    if dynamics == "chain":
+        chain.check_chain(robot.mjx_model)
     # uncommitted copies of the MJX model's arrays (mjx.put_model commits them to a device): a
     # committed argument makes jit's cache tell apart calls whose other arguments are committed
     # or not (a fresh array vs an output), so the same program would compile twice
@@ -182,6 +194,7 @@ def make_model(robot: Robot, ground, log_every: int, n_log: int, dtype=None) -> 
         dt=float(cfg.dt),
         log_every=int(log_every),
         n_log=int(n_log),
+        dynamics=dynamics,
     )
 
 
@@ -280,7 +293,11 @@ def _ground_step(ground, params, state, kin: Kinematics, shape: LinkShape, dt: f
 def advance(m: mjx.Model, model: Model, params: SimParams, state: SimState):
     """:func:`step` with the robot parameters already applied to the MJX model ``m`` (a rollout
     applies them once, outside its loop)."""
-    d = _kinematics(m, state.data)
+    if model.dynamics == "chain":
+        kinematics_fn, dynamics_fn = chain.kinematics_jit, chain.dynamics_jit
+    else:
+        kinematics_fn, dynamics_fn = _kinematics, _dynamics
+    d = kinematics_fn(m, state.data)
     kin = kinematics(model, d)
     shape = link_shape(model, params.robot, d.qpos.dtype)
     out, ground = _ground_step(model.ground, params.ground, state.ground, kin, shape, model.dt)
@@ -289,7 +306,7 @@ def advance(m: mjx.Model, model: Model, params: SimParams, state: SimState):
     cmd = command(params, d.time).astype(d.qpos.dtype)
     dmax = params.robot.speed_limit.astype(d.qpos.dtype) * model.dt
     target = state.target + jnp.clip(cmd - state.target, -dmax, dmax)
-    d = _dynamics(m, d.replace(xfrc_applied=xfrc, ctrl=target))
+    d = dynamics_fn(m, d.replace(xfrc_applied=xfrc, ctrl=target))
     d_now = d
     d = mjx.euler(m, d)
     return SimState(data=d, ground=ground, target=target), StepOutput(ground=out, data=d_now)

@@ -121,7 +121,7 @@ def make_simulation(cfg: Config) -> Simulation:
         )
     log_every = int(round(1.0 / (cfg.sim.dt * cfg.sim.log_rate)))
     n_log = max(1, int(round(cfg.sim.duration / (cfg.sim.dt * log_every))))
-    model = ro.make_model(robot, ground, log_every, n_log, dtype)
+    model = ro.make_model(robot, ground, log_every, n_log, dtype, dynamics=cfg.robot.dynamics)
     init = cfg.sim.init
     z = init.height
     if z is None:
