@@ -19,7 +19,8 @@ Suites (``--list`` prints each case's command):
 
 * ``throughput``: env-steps/s of rigid, compliant and SCM sidewinding beside MJX's own contact
   on the same robot, in one process per batch size (the baseline is in the same run); SCM at
-  batches 4096 and 1024 (16384 SCM worlds of the 9 × 8 m grid need ~94 GB: the ``scm`` suite).
+  batches 4096 and 1024 (16384 SCM worlds of the 9 × 8 m grid need ~94 GB: the ``scm`` suite);
+  the robot step alone and on rigid ground with ``robot.dynamics`` mjx and chain.
 * ``scm``: the SCM step on the 9 × 8 m grid at 2 cm with bulldozing, batches 4096 and 16384;
   at 4096 also with every link ray-tested in every window (``ray_candidates=0``, the cost before
   culling); the per-stage profile and the culled-vs-all rollouts at batches 1 and 1024
@@ -124,6 +125,26 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             (16384, "native,rigid,compliant"),
             (1024, "native,rigid,compliant,scm"),
         )
+    ] + [
+        # the robot step alone (terrain none) and on rigid ground, with MJX's tree passes and
+        # with cobrax.chain's serial-chain passes (robot.dynamics), batches 4096 and 16384
+        case(
+            f"dynamics_{dyn}",
+            _bench(
+                j(f"dynamics_{dyn}"),
+                "--terrains",
+                "none,rigid",
+                "--batches",
+                "4096,16384",
+                "--steps",
+                "500",
+                "--set",
+                f"robot.dynamics={dyn}",
+            ),
+            j(f"dynamics_{dyn}"),
+            540,
+        )
+        for dyn in ("mjx", "chain")
     ]
     scm = [
         case(
@@ -369,6 +390,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="CPU-sized smoke cases")
     ap.add_argument("--force", action="store_true", help="rerun cases already recorded")
     ap.add_argument(
+        "--cases", default="", help="comma-separated case names: run only these (default: all)"
+    )
+    ap.add_argument(
         "--budget",
         type=float,
         default=None,
@@ -400,6 +424,12 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 2
+    only = [c for c in a.cases.split(",") if c]
+    known = {c["name"] for s in names for c in table[s]}
+    if set(only) - known:
+        print(f"run.py: --cases: {sorted(set(only) - known)} not in {', '.join(names)}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     os.makedirs(a.tmp, exist_ok=True)
     dev = device_name() + ("-quick" if a.quick else "")
     t0 = time.perf_counter()
@@ -407,7 +437,10 @@ def main(argv=None) -> int:
         left = None if a.budget is None else a.budget - (time.perf_counter() - t0)
         path = os.path.join(a.results, s, f"{dev}.json")
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        run_suite(s, table[s], path, force=a.force, budget=left, log=lambda m: print(m, flush=True))
+        cases = [c for c in table[s] if not only or c["name"] in only]
+        if not cases:
+            continue
+        run_suite(s, cases, path, force=a.force, budget=left, log=lambda m: print(m, flush=True))
         print(f"[{s}] -> {path}", flush=True)
     return 0
 
