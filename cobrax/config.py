@@ -70,13 +70,16 @@ class RobotSection:
     # servo torque constant (N·m/A): present current → joint torque for servo telemetry
     # (cobrax.observations.XH540_TORQUE_CONSTANT: XH540-W270 stall torque / current at 12 V)
     torque_constant: float = 10.6 / 4.4
-    # multibody dynamics: MJX's tree passes, or the serial-chain passes of cobrax.chain
-    dynamics: str = "mjx"
+    # multibody dynamics: MJX's tree passes, the serial-chain passes of cobrax.chain, or auto
+    # (chain on the CPU, MJX on a GPU: cobrax.rollout.auto_dynamics)
+    dynamics: str = "auto"
 
     def validate(self, path):
         self.to_robot_config(1e-3, 9.81).validate(path)
-        if self.dynamics not in ("mjx", "chain"):
-            raise ConfigError(f"{path}.dynamics: expected mjx or chain, got {self.dynamics!r}")
+        if self.dynamics not in ("auto", "mjx", "chain"):
+            raise ConfigError(
+                f"{path}.dynamics: expected auto, mjx or chain, got {self.dynamics!r}"
+            )
         tc = self.torque_constant
         if isinstance(tc, bool) or not isinstance(tc, (int, float)) or not 0 < tc < math.inf:
             raise ConfigError(f"{path}.torque_constant: must be a number > 0 (N·m/A), got {tc!r}")

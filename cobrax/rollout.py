@@ -154,15 +154,35 @@ class Model:
         return dataclasses.replace(self, **changes)
 
 
+DYNAMICS = ("auto", "mjx", "chain")
+
+
+def auto_dynamics(mjx_model, backend: str | None = None) -> str:
+    """``"chain"`` on the CPU for a serial-chain model, ``"mjx"`` otherwise. Measured on CPU
+    (BENCHMARKS.md, "Robot dynamics"): the chain's rollout traces 3-5x and compiles 3-5x faster
+    than MJX's at 12 links and runs no slower per step; on a GPU MJX stays the choice until the
+    chain is measured there."""
+    backend = backend or jax.default_backend()
+    if backend != "cpu":
+        return "mjx"
+    try:
+        chain.check_chain(mjx_model)
+    except ValueError:
+        return "mjx"
+    return "chain"
+
+
 def make_model(
-    robot: Robot, ground, log_every: int, n_log: int, dtype=None, dynamics: str = "mjx"
+    robot: Robot, ground, log_every: int, n_log: int, dtype=None, dynamics: str = "auto"
 ) -> Model:
     """The :class:`Model` of a built robot (:func:`cobrax.robot.build_robot`) on ``ground``;
     ``dtype`` (default: the MJX model's float type) for the reference values; ``dynamics``:
     ``"mjx"`` or ``"chain"`` (refused with ``ValueError`` for a model that is not a serial
-    chain, :func:`cobrax.chain.check_chain`)."""
-    if dynamics not in ("mjx", "chain"):
-        raise ValueError(f"robot.dynamics: expected mjx or chain, got {dynamics!r}")
+    chain, :func:`cobrax.chain.check_chain`), or ``"auto"``: :func:`auto_dynamics`."""
+    if dynamics not in DYNAMICS:
+        raise ValueError(f"robot.dynamics: expected one of {DYNAMICS}, got {dynamics!r}")
+    if dynamics == "auto":
+        dynamics = auto_dynamics(robot.mjx_model)
     if dynamics == "chain":
         chain.check_chain(robot.mjx_model)
     # uncommitted copies of the MJX model's arrays (mjx.put_model commits them to a device): a

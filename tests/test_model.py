@@ -46,7 +46,9 @@ def test_rollout_keeps_the_numbers_of_the_closed_over_model():
     fuses differently, so the match is to rounding (measured: 2e-15 m in positions after 300
     steps), not bit for bit."""
     ref = np.load(REFERENCE, allow_pickle=False)
-    log = _run(_sim())
+    # MJX's dynamics (the GPU default; on the CPU auto picks the chain's, which test_chain.py
+    # checks against the same reference)
+    log = _run(_sim(extra=["robot.dynamics=mjx"]))
     for k in ("xpos", "xquat", "q", "torque", "normal_force"):
         got, want = np.asarray(getattr(log, k)), ref[f"rigid_{k}"]
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9, err_msg=k)
