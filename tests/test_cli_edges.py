@@ -96,7 +96,7 @@ def test_help_is_complete():
             if a.option_strings and a.default not in (None, False):
                 assert "default" in shown.lower(), f"{where} {name}: default not shown"
         assert "%(" not in text
-    assert len(seen) == 10  # cobrax and its 9 commands
+    assert len(seen) == 11  # cobrax and its 10 commands
 
 
 def test_help_exits_0_with_the_commands(capsys):
@@ -122,6 +122,7 @@ CFG = "configs/sidewinding_rigid.yaml"
 def no_work(monkeypatch):
     """Every command's first piece of work fails the test: the checks must come before it."""
     import cobrax.calibrate
+    import cobrax.calibrate.targets
     import cobrax.simulate
     import cobrax.tumbling
 
@@ -302,13 +303,14 @@ def test_simulate_cli_streams(tmp_path, capsys, monkeypatch):
 
 def test_ctrl_c_in_calibrate_names_resume(tmp_path, capsys, monkeypatch):
     import cobrax.calibrate
+    import cobrax.calibrate.targets
     import cobrax.simulate
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cobrax.simulate, "make_simulation", lambda cfg: None)
-    monkeypatch.setattr(cobrax.calibrate, "prepare_target", lambda *a, **k: None)
+    monkeypatch.setattr(cobrax.calibrate.targets, "prepare", lambda *a, **k: None)
     monkeypatch.setattr(cobrax.calibrate, "calibrate", interrupted)
     out = tmp_path / "fit"
     argv = ["calibrate", CFG, "--recorded", "r.tum", "r2.tum", "--params", "mu_d"]
@@ -335,14 +337,14 @@ def test_ctrl_c_as_a_program_exits_130_at_once(tmp_path):
 
     script = f"""
 import atexit, sys
-import cobrax.calibrate, cobrax.simulate
+import cobrax.calibrate, cobrax.calibrate.targets, cobrax.simulate
 from cobrax import cli
 
 def interrupted(*a, **k):
     raise KeyboardInterrupt
 
 cobrax.simulate.make_simulation = lambda cfg: None
-cobrax.calibrate.prepare_target = lambda *a, **k: None
+cobrax.calibrate.targets.prepare = lambda *a, **k: None
 cobrax.calibrate.calibrate = interrupted
 atexit.register(lambda: print("shutdown ran", file=sys.stderr))
 sys.argv = ["cobrax", "calibrate", {CFG!r}, "--recorded", "r.tum", "--params", "mu_d",
@@ -361,6 +363,7 @@ def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
     import types
 
     import cobrax.calibrate
+    import cobrax.calibrate.targets
     import cobrax.simulate
     import cobrax.tumbling
 
@@ -376,7 +379,7 @@ def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
     report.update(stop_reason="converged", identifiability={"unidentifiable_parameters": ["k"]})
     fake = types.SimpleNamespace(report=report)
     monkeypatch.setattr(cobrax.simulate, "make_simulation", lambda cfg: None)
-    monkeypatch.setattr(cobrax.calibrate, "prepare_target", lambda *a, **k: None)
+    monkeypatch.setattr(cobrax.calibrate.targets, "prepare", lambda *a, **k: None)
     monkeypatch.setattr(cobrax.calibrate, "calibrate", lambda *a, **k: fake)
     fit = tmp_path / "fit"
     argv = ["calibrate", CFG, "--recorded", "r.tum", "--params", "mu_d", "--out", str(fit)]
