@@ -142,8 +142,7 @@ def _write_extra_outputs(args, cfg, extra, simulation, log, final) -> dict:
         g = simulation.model.ground
         noise = args.scan_noise or 0.0
         scan = ob.synthesize_scan(
-            g.x0 + g.spacing * np.arange(g.nx), g.y0 + g.spacing * np.arange(g.ny),
-            np.asarray(final.ground.level, np.float64),
+            *g.node_axes(), np.asarray(final.ground.level, np.float64),
             noise_sigma=noise, seed=seed + 2, source=extra["scan"],
         )  # fmt: skip
         ob.write_scan(extra["scan"], scan)

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax.config import ConfigError, load_config, safe_load
+from cobrax.observations import XH540_CURRENT_LSB, XH540_POSITION_LSB
 
 __all__ = ["Observe", "Candidate", "DEFAULT_NOISE", "load_candidates", "default_candidates",
            "design"]  # fmt: skip
@@ -46,8 +47,8 @@ KINDS = ("head", "links", "servo", "scan")
 DEFAULT_NOISE = {
     "head": 2e-3,
     "links": 1e-3,
-    "servo_q": 2 * math.pi / 4096 / math.sqrt(6),
-    "servo_current": 2.69e-3 / math.sqrt(6),
+    "servo_q": XH540_POSITION_LSB / math.sqrt(6),
+    "servo_current": XH540_CURRENT_LSB / math.sqrt(6),
     "scan": 2e-3,
 }
 DEFAULT_RATE = {"head": 30.0, "links": 30.0, "servo": 50.0}
@@ -190,11 +191,8 @@ def _recordings(sim, log, final, cand: Candidate, seed: int):
                     f"candidate {cand.name!r}: a terrain scan needs SCM ground (terrain.model: "
                     f"scm), the config is on {sim.cfg.terrain.model!r} ground"
                 )
-            g = sim.model.ground
-            xs = g.x0 + g.spacing * np.arange(g.nx)
-            ys = g.y0 + g.spacing * np.arange(g.ny)
             level = np.asarray(final.ground.level, np.float64)
-            scan = ob.TerrainScan(xs, ys, level, source=src)
+            scan = ob.synthesize_scan(*sim.model.ground.node_axes(), level, source=src)
             out.append(prepare("scan", sim, scan, sigma=o.sigma or DEFAULT_NOISE["scan"]))
     return out
 

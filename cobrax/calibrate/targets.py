@@ -365,9 +365,7 @@ def prepare_scan_target(
     rec = _read("scan", recording, TerrainScan, simulation.cfg.robot.n_links)
     sigma = rec.sigma if sigma is None else sigma
     _check_weight_sigma(weight, sigma)
-    g = simulation.model.ground
-    xs = g.x0 + g.spacing * np.arange(g.nx)
-    ys = g.y0 + g.spacing * np.arange(g.ny)
+    xs, ys = simulation.model.ground.node_axes()
     zi, ok = scan_on_grid(rec, xs, ys)
     nodes = np.flatnonzero(ok.ravel())
     if nodes.size < min_nodes:

@@ -298,6 +298,12 @@ class SCMModel:
         return len(self.kinds)
 
     # ----------------------------------------------------------------------------- host side
+    def node_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(xs (nx,), ys (ny,)): the nodes' world x and y coordinates, float64 on the host."""
+        xs = self.x0 + self.spacing * np.arange(self.nx, dtype=np.float64)
+        ys = self.y0 + self.spacing * np.arange(self.ny, dtype=np.float64)
+        return xs, ys
+
     def node_xy(self, dtype=jnp.float32):
         """(ny, nx, 2) world xy of every node."""
         xs = self.x0 + self.spacing * jnp.arange(self.nx, dtype=dtype)
