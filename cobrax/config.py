@@ -2,9 +2,14 @@
 
 Every section is a dataclass; :func:`from_dict` checks each key against the dataclass fields
 (unknown key → error listing the valid ones), each value against the field's type, then calls the
-section's ``validate(path)`` for ranges. Errors are :class:`ConfigError` (a ``ValueError``) whose
-message starts with the dotted field name. ``--set a.b=value`` overrides are applied to the raw
-mapping first (values parsed as YAML scalars/lists), so they are validated the same way.
+section's ``validate(path)`` for ranges. A section class with its own ``from_dict(d, path)``
+parser (``terrain.scm``: :class:`cobrax.soil.config.SCMConfig`) is parsed by it instead; the SCM and
+DEM sections (``terrain.dem``: :class:`cobrax.dem.ground.DEMSection`) are typed fields of
+:class:`TerrainSection` like the others, parsed once here and passed on as objects. Errors are
+:class:`ConfigError` (a ``ValueError``) whose message starts with the dotted field name.
+``--set a.b=value`` overrides are applied to the raw mapping first (values parsed as YAML
+scalars/lists), so they are validated the same way. :func:`to_dict` gives the mapping that loads
+back to an equal config.
 """
 
 from __future__ import annotations
@@ -16,12 +21,16 @@ import re
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
 
 from cobrax.gait import PRESETS
+
+if TYPE_CHECKING:
+    from cobrax.dem.ground import DEMSection
+    from cobrax.soil.config import SCMConfig
 
 
 class ConfigError(ValueError):
@@ -231,12 +240,26 @@ class CompliantSection:
 
 @dataclass
 class TerrainSection:
+    """``surface`` is the undeformed ground of every model (SCM's initial soil level too);
+    ``scm`` and ``dem`` are None unless given, or unless ``model`` selects them (then their
+    defaults)."""
+
     model: str = "rigid"  # rigid | compliant | scm | dem
     surface: SurfaceSection = field(default_factory=SurfaceSection)
     rigid: RigidSection = field(default_factory=RigidSection)
     compliant: CompliantSection = field(default_factory=CompliantSection)
-    scm: dict | None = None  # validated by cobrax.soil's SCMConfig
-    dem: dict | None = None  # validated by cobrax.dem.ground's DEMSection
+    scm: SCMConfig | None = None  # cobrax.soil.config: parsed by SCMConfig.from_dict
+    dem: DEMSection | None = None  # cobrax.dem.ground
+
+    def __post_init__(self):
+        if self.model == "scm" and self.scm is None:
+            from cobrax.soil.config import SCMConfig
+
+            self.scm = SCMConfig()
+        if self.model == "dem" and self.dem is None:
+            from cobrax.dem.ground import DEMSection
+
+            self.dem = DEMSection()
 
     def validate(self, path):
         if self.model not in ("rigid", "compliant", "scm", "dem"):
@@ -329,6 +352,13 @@ def _check_type(value, tp, path):
             if len(errors) == 1
             else f"{path}: expected {_tname(tp)}, got {type(value).__name__} {value!r}"
         )
+    if dataclasses.is_dataclass(tp) and hasattr(tp, "from_dict"):  # a section with its own parser
+        try:
+            return tp.from_dict(value, path)
+        except ConfigError:
+            raise
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a mapping, got {type(value).__name__}")
@@ -367,8 +397,17 @@ def _tname(tp):
     return getattr(tp, "__name__", str(tp))
 
 
+def _hints(cls) -> dict:
+    """Field types of a section class. The SCM and DEM section classes live with their models,
+    whose modules import this one, so their names are resolved here, when a config is read."""
+    from cobrax.dem.ground import DEMSection
+    from cobrax.soil.config import SCMConfig
+
+    return typing.get_type_hints(cls, localns={"SCMConfig": SCMConfig, "DEMSection": DEMSection})
+
+
 def from_dict(cls, d: dict, path: str = ""):
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     for k in d:
         if k not in names:
@@ -456,14 +495,10 @@ def load_config(
         _resolve_paths(raw, os.path.dirname(os.path.abspath(path)))
     raw = apply_overrides(raw, overrides or [])
     cfg = from_dict(Config, raw, "")
-    if cfg.terrain.model == "scm":
-        from cobrax.soil import SCMConfig
+    if cfg.terrain.model == "dem":  # the DEM step must sub-cycle the robot's
+        from cobrax.dem.ground import substeps
 
-        SCMConfig.from_dict(cfg.terrain.scm or {}, path="terrain.scm")
-    if cfg.terrain.model == "dem":
-        from cobrax.dem.ground import parse_dem_config
-
-        parse_dem_config(cfg.terrain.dem, path="terrain.dem", robot_dt=cfg.sim.dt)
+        substeps(cfg.terrain.dem, cfg.sim.dt, "terrain.dem")
     return cfg
 
 
@@ -497,4 +532,14 @@ def config_warnings(cfg: Config, metrics: bool = True) -> list[str]:
 
 
 def to_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)
+    """A config (or section) as the plain mapping that loads back to an equal one: sections as
+    mappings, a section with its own parser by its ``to_dict()`` (:class:`SCMConfig`)."""
+    if dataclasses.is_dataclass(cfg) and hasattr(cfg, "to_dict"):
+        return cfg.to_dict()
+    if dataclasses.is_dataclass(cfg):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, list | tuple):
+        return [to_dict(v) for v in cfg]
+    if isinstance(cfg, dict):
+        return {k: to_dict(v) for k, v in cfg.items()}
+    return cfg

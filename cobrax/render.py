@@ -173,7 +173,7 @@ def terrain_from_run(cfg, arrays: dict) -> Terrain:
         from cobrax.soil import make_scm
 
         rcfg = cfg.robot.to_robot_config(cfg.sim.dt, cfg.sim.gravity)
-        model, _ = make_scm(t.scm or {}, cfg.robot.n_links, extent=link_extent(rcfg))
+        model, _ = make_scm(t.scm, cfg.robot.n_links, extent=link_extent(rcfg))
         x0, _, y0, _ = model.extent()
         if "snap_level" in arrays:
             snap = np.asarray(arrays["snap_level"])

@@ -50,11 +50,12 @@ def make_ground(
     dt: float | None = None,
     gravity: float = 9.81,
 ):
-    """(static ground model, traced ground params) for a terrain section (``cfg.terrain``) and
-    ``n_links`` capsule bodies with ``contact_points`` spheres each (point-contact laws);
-    extent: a body's largest distance from its centre (m), sizing SCM's ``window: auto``;
-    dt, gravity: the robot's step (s) and gravity (m/s²), for the DEM bed's sub-cycling and
-    grains."""
+    """(static ground model, traced ground params) for a terrain section (``cfg.terrain``, its
+    ``scm``/``dem`` sections parsed) and ``n_links`` capsule bodies with ``contact_points``
+    spheres each (point-contact laws); ``terrain.surface`` is the surface of the rigid and
+    compliant laws and SCM's undeformed soil; extent: a body's largest distance from its centre
+    (m), sizing SCM's ``window: auto``; dt, gravity: the robot's step (s) and gravity (m/s²),
+    for the DEM bed's sub-cycling and grains."""
     if t.model == "dem":
         from cobrax.dem.ground import make_dem_ground
 
@@ -100,10 +101,9 @@ def make_ground(
             surface=sp,
         )
         return CompliantGround(surf, npt, n_links, c.implicit), params
-    from cobrax.soil import SCMConfig, make_scm
+    from cobrax.soil import make_scm
 
-    scm_cfg = SCMConfig.from_dict(t.scm or {}, path="terrain.scm")
-    return make_scm(scm_cfg, n_links, dtype=dtype, extent=extent)
+    return make_scm(t.scm, n_links, dtype=dtype, extent=extent, surface=(surf, sp))
 
 
 def make_simulation(cfg: Config) -> Simulation:

@@ -445,7 +445,7 @@ def _nonpassive(simulation, resolved: dict[str, np.ndarray], n: int):
     (:func:`cobrax.soil.params.nonpassive_sinkage`, the largest over the grid for spatial soil),
     or None when the terrain is not SCM with ``node_law: chrono``."""
     t = simulation.cfg.terrain
-    if t.model != "scm" or (t.scm or {}).get("node_law", "chrono") != "chrono":
+    if t.model != "scm" or t.scm.node_law != "chrono":
         return None
     p = simulation.params
 

@@ -232,10 +232,6 @@ def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32):
     tcfg.surface = dataclasses.replace(
         s, kind="incline", incline_deg=cfg.slope_deg, incline_dir_deg=0.0
     )
-    if tcfg.model == "scm":
-        scm = dict(tcfg.scm or {})
-        scm["surface"] = {"kind": "incline", "incline_deg": cfg.slope_deg}
-        tcfg.scm = scm
     ground, gparams = make_ground(tcfg, n, 3, dtype, extent=side / 2)
     log_every = int(round(1 / (cfg.sim.dt * cfg.sim.log_rate)))
     n_log = max(1, int(round(cfg.sim.duration / (cfg.sim.dt * log_every))))
@@ -277,10 +273,6 @@ def run_rigid_tumble(raw: dict, out_dir: str, duration=None, progress=True) -> d
         raw = dict(raw)
         raw["sim"] = dict(raw.get("sim") or {}, duration=float(duration))
     cfg = from_dict(TumbleConfig, raw, "")
-    if cfg.terrain.model == "scm":
-        from cobrax.soil import SCMConfig
-
-        SCMConfig.from_dict(cfg.terrain.scm or {}, path="terrain.scm")
     from cobrax.console import compile_jit, quiet, say
 
     say = say if progress else quiet

@@ -147,9 +147,9 @@ def compare(s, gaits: dict, heading_deg: float, t_start: float, train_cycles: in
 
     pos, cyc, p, ok, lo, hi = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))
     sc = s.cfg.terrain.scm
-    margin = 0.5 * sc["window"] * sc["spacing"]  # a link's window must stay on the grid
-    g_lo = np.asarray(sc["center"]) - 0.5 * np.asarray(sc["size"]) + margin
-    g_hi = np.asarray(sc["center"]) + 0.5 * np.asarray(sc["size"]) - margin
+    margin = 0.5 * s.model.ground.window * sc.spacing  # a link's window must stay on the grid
+    g_lo = np.asarray(sc.center) - 0.5 * np.asarray(sc.size) + margin
+    g_hi = np.asarray(sc.center) + 0.5 * np.asarray(sc.size) - margin
     out = {}
     for i, name in enumerate(names):
         f = float(stacked.freq[i])

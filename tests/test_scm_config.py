@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import cobrax  # noqa: F401
+from cobrax.contact.ground import make_surface
 from cobrax.soil import SCMConfig, get_preset, make_scm, memory_report, preset_names, soil_params
 
 
@@ -27,8 +28,8 @@ from cobrax.soil import SCMConfig, get_preset, make_scm, memory_report, preset_n
             {"regions": [{"box": [0, 1, 0, 1], "overrides": {"flow_factor": 0.5}}]},
             "terrain.scm.regions[0].overrides.flow_factor",
         ),
-        ({"surface": {"kind": "heightmap"}}, "terrain.scm.surface.file"),
-        ({"surface": {"kind": "wavy"}}, "terrain.scm.surface.kind"),
+        # the surface is terrain.surface, shared by every ground model
+        ({"surface": {"kind": "heightmap"}}, "terrain.scm.surface: moved to terrain.surface"),
         ({"regions": [{"box": [1, 0, 0, 1]}]}, "terrain.scm.regions[0].box"),
         ({"fields": {"R2": "x.npy"}}, "terrain.scm.fields.R2"),
         ({"node_law": "bekker"}, "terrain.scm.node_law"),
@@ -66,8 +67,8 @@ def test_spatial_soil_incline_and_memory(tmp_path):
     f = tmp_path / "kphi.npy"
     np.save(f, np.full((20, 30), 7e4))
     model, params = make_scm({"size": [0.6, 0.4], "fields": {"K_phi": str(f)},
-                              "regions": [{"box": [0.0, 0.3, -0.2, 0.2], "overrides": {"c": 60}}],
-                              "surface": {"kind": "incline", "incline_deg": 10.0}}, 2)  # fmt: skip
+                              "regions": [{"box": [0.0, 0.3, -0.2, 0.2], "overrides": {"c": 60}}]},
+                             2, surface=make_surface("incline", incline_deg=10.0))  # fmt: skip
     assert set(model.spatial_fields) >= {"K_phi", "c"}
     assert params.soil.K_phi.shape == (20, 30) and np.ndim(params.soil.n) == 0
     c = np.asarray(params.soil.c)

@@ -62,7 +62,7 @@ def nonpassive_at(targets, pset, theta) -> str | None:
     law, its soil set to the estimate θ; None if passive or not SCM."""
     for t in targets:
         tc = t.simulation.cfg.terrain
-        if tc.model != "scm" or (tc.scm or {}).get("node_law", "chrono") != "chrono":
+        if tc.model != "scm" or tc.scm.node_law != "chrono":
             continue
         soil = pset.apply(t.simulation.params, jnp.asarray(theta)).ground.soil
         return nonpassive_message(np.asarray(soil.K_phi), np.asarray(soil.K), np.asarray(soil.n),

@@ -8,12 +8,12 @@ Public API::
     out, state = model.step(params, state, kin, shape, dt)                 # TerrainOutput
 """
 
-from cobrax.soil.config import BulldozingConfig, SCMConfig, SurfaceConfig
+from cobrax.soil.config import BulldozingConfig, SCMConfig, SoilRegion
 from cobrax.soil.params import SoilParams, get_preset, preset_names, soil_params, stack_soil
 from cobrax.soil.scm import SCMModel, SCMParams, SCMState, make_scm, memory_report, node_law
 
 __all__ = [
-    "BulldozingConfig", "SCMConfig", "SurfaceConfig", "SoilParams", "get_preset", "preset_names",
+    "BulldozingConfig", "SCMConfig", "SoilRegion", "SoilParams", "get_preset", "preset_names",
     "soil_params", "stack_soil", "SCMModel", "SCMParams", "SCMState", "make_scm", "memory_report",
     "node_law",
 ]  # fmt: skip

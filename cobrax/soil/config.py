@@ -5,7 +5,6 @@ Example dict (every key optional)::
 
     {"soil": "seed_sand", "overrides": {"c": 100.0},
      "size": [9.0, 8.0], "spacing": 0.02, "center": [0.0, 0.0],
-     "surface": {"kind": "flat", "z0": 0.0},          # or incline / heightmap (file: x.npy)
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
                     "iterations": 2, "rings": 3, "touch_ramp": 0.0},
      "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
@@ -14,6 +13,11 @@ Example dict (every key optional)::
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
 
+The undeformed surface is the run config's ``terrain.surface`` (flat, incline or height map),
+shared by every ground model; :func:`~cobrax.soil.scm.make_scm` takes it built
+(``surface=``), flat at z = 0 without it. In a run config this section is
+``cfg.terrain.scm``, parsed once by the loader (:func:`cobrax.config.load_config`);
+:meth:`SCMConfig.to_dict` gives the mapping that parses back to an equal config.
 ``regions`` and ``fields`` make the soil spatially varying (per-node arrays for the fields they
 touch; see ``SCMModel.spatial_fields``). ``sharpness`` (1/m) switches the contact-onset and
 yield gates of the per-node law to sigmoids of that sharpness; ``None`` (default) is Chrono's
@@ -64,7 +68,6 @@ import numpy as np
 from cobrax.soil.params import FIELDS, get_preset
 from cobrax.soil.windows import TRANSFERS
 
-_SURFACE_KINDS = ("flat", "incline", "heightmap")
 NODE_LAWS = ("chrono", "passive")
 
 
@@ -136,42 +139,6 @@ def _preset(name, path):
 
 
 @dataclass(frozen=True)
-class SurfaceConfig:
-    kind: str = "flat"
-    z0: float = 0.0
-    incline_deg: float = 0.0
-    incline_dir_deg: float = 0.0
-    file: str | None = None  # heightmap .npy, (ny, nx) heights, loaded with allow_pickle=False
-    file_spacing: float | None = None  # default: the grid spacing
-    file_origin: tuple[float, float] | None = None  # xy of the map's node (0, 0); default: grid's
-
-    @classmethod
-    def from_dict(cls, d, path):
-        _check_keys(d, cls, path)
-        kw = {}
-        if "kind" in d:
-            if d["kind"] not in _SURFACE_KINDS:
-                raise ValueError(f"{path}.kind: unknown surface kind {d['kind']!r}; expected one "
-                                 f"of {', '.join(_SURFACE_KINDS)}")  # fmt: skip
-            kw["kind"] = d["kind"]
-        for k in ("z0", "incline_deg", "incline_dir_deg"):
-            if k in d:
-                kw[k] = _num(d[k], f"{path}.{k}")
-        if "file" in d:
-            if not isinstance(d["file"], str) or not d["file"].endswith(".npy"):
-                raise ValueError(f"{path}.file: expected a path to a .npy file, got {d['file']!r}")
-            kw["file"] = d["file"]
-        if "file_spacing" in d:
-            kw["file_spacing"] = _num(d["file_spacing"], f"{path}.file_spacing", positive=True)
-        if "file_origin" in d:
-            kw["file_origin"] = _pair(d["file_origin"], f"{path}.file_origin")
-        out = cls(**kw)
-        if out.kind == "heightmap" and out.file is None:
-            raise ValueError(f"{path}.file: surface kind 'heightmap' needs a .npy file")
-        return out
-
-
-@dataclass(frozen=True)
 class BulldozingConfig:
     enabled: bool = False
     erosion_angle: float = 25.0
@@ -225,6 +192,11 @@ class SoilRegion:
         ov = tuple(sorted(_overrides(d.get("overrides", {}), f"{path}.overrides").items()))
         return cls(box=box, soil=soil, overrides=ov)
 
+    def to_dict(self) -> dict:
+        """The mapping :meth:`from_dict` reads back to an equal region."""
+        out = {"box": list(self.box), "overrides": dict(self.overrides)}
+        return out | ({} if self.soil is None else {"soil": self.soil})
+
 
 @dataclass(frozen=True)
 class SCMConfig:
@@ -233,7 +205,6 @@ class SCMConfig:
     size: tuple[float, float] = (9.0, 8.0)
     spacing: float = 0.02
     center: tuple[float, float] = (0.0, 0.0)
-    surface: SurfaceConfig = field(default_factory=SurfaceConfig)
     bulldozing: BulldozingConfig = field(default_factory=BulldozingConfig)
     window: int | str = "auto"
     sharpness: float | None = None
@@ -251,6 +222,12 @@ class SCMConfig:
     @classmethod
     def from_dict(cls, d: dict, path: str = "terrain.scm") -> SCMConfig:
         """Validate a plain dict (from YAML/JSON); errors name the full dotted field."""
+        if isinstance(d, dict) and "surface" in d:
+            raise ValueError(
+                f"{path}.surface: moved to terrain.surface, shared by every ground model (kind, "
+                "z0, incline_deg, incline_dir_deg; a height map's file, file_origin and "
+                "file_spacing are terrain.surface.heightmap, origin and spacing)"
+            )
         _check_keys(d, cls, path)
         kw = {}
         if "soil" in d:
@@ -263,8 +240,6 @@ class SCMConfig:
             kw["spacing"] = _num(d["spacing"], f"{path}.spacing", positive=True)
         if "center" in d:
             kw["center"] = _pair(d["center"], f"{path}.center")
-        if "surface" in d:
-            kw["surface"] = SurfaceConfig.from_dict(d["surface"], f"{path}.surface")
         if "bulldozing" in d:
             kw["bulldozing"] = BulldozingConfig.from_dict(d["bulldozing"], f"{path}.bulldozing")
         if "window" in d:
@@ -321,6 +296,23 @@ class SCMConfig:
         if cfg.window != "auto" and min(n) < cfg.window:
             raise ValueError(f"{path}.window: {cfg.window} nodes exceeds the grid {n}")
         return cfg
+
+    def to_dict(self) -> dict:
+        """Every field as the YAML/JSON mapping :meth:`from_dict` reads back to an equal config
+        (lists for tuples, mappings for the overrides and fields)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("overrides", "fields"):
+                v = dict(v)
+            elif f.name == "regions":
+                v = [r.to_dict() for r in v]
+            elif f.name == "bulldozing":
+                v = dataclasses.asdict(v)
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[f.name] = v
+        return out
 
     @property
     def grid_shape(self) -> tuple[int, int]:

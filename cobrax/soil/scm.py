@@ -643,11 +643,14 @@ def fit_window(extent: float, spacing: float) -> int:
 
 
 def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
-             path: str = "terrain.scm", extent: float | None = None):  # fmt: skip
+             path: str = "terrain.scm", extent: float | None = None,
+             surface: tuple[Surface, SurfaceParams] | None = None):  # fmt: skip
     """Build ``(SCMModel, SCMParams)`` on the host from a config (or a dict, validated by
     :meth:`SCMConfig.from_dict`). kinds: per-body shape kinds (default all "capsule");
     extent: the largest distance (m) of any body point from its centre, which sizes
-    ``window: auto`` (:func:`fit_window`; without it, ``WINDOW_UNSIZED``)."""
+    ``window: auto`` (:func:`fit_window`; without it, ``WINDOW_UNSIZED``); surface: the
+    undeformed terrain as :func:`cobrax.contact.ground.make_surface` builds it (a run config's
+    ``terrain.surface``; default flat at z = 0), in ``dtype``."""
     if isinstance(cfg, dict):
         cfg = SCMConfig.from_dict(cfg, path)
     if cfg.window == "auto":
@@ -669,22 +672,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
     y0 = cfg.center[1] - (ny // 2) * d
     if cfg.bulldozing.enabled and min(nx, ny) < cfg.window + 2 * (cfg.bulldozing.rings + 2):
         raise ValueError(f"{path}.window: window plus bulldozing margin exceeds the grid")
-    sc = cfg.surface
-    if sc.kind == "heightmap":
-        hmap = np.load(sc.file, allow_pickle=False)
-        try:
-            surf, sp = make_surface("heightmap", heightmap=hmap, spacing=sc.file_spacing or d,
-                                    origin=sc.file_origin or (x0, y0), dtype=dtype)  # fmt: skip
-        except ValueError as e:
-            raise ValueError(f"{path}.surface: {e}") from None
-    else:
-        surf, sp = make_surface(
-            sc.kind,
-            incline_deg=sc.incline_deg,
-            incline_dir_deg=sc.incline_dir_deg,
-            z0=sc.z0,
-            dtype=dtype,
-        )
+    surf, sp = surface if surface is not None else make_surface("flat", dtype=dtype)
     xs = x0 + d * np.arange(nx)
     ys = y0 + d * np.arange(ny)
     xy = np.stack(np.meshgrid(xs, ys), axis=-1)
