@@ -2,10 +2,11 @@
 
 Every section is a dataclass; :func:`from_dict` checks each key against the dataclass fields
 (unknown key → error listing the valid ones), each value against the field's type, then calls the
-section's ``validate(path)`` for ranges. A section class with its own ``from_dict(d, path)``
-parser (``terrain.scm``: :class:`cobrax.soil.config.SCMConfig`) is parsed by it instead; the SCM and
-DEM sections (``terrain.dem``: :class:`cobrax.dem.ground.DEMSection`) are typed fields of
-:class:`TerrainSection` like the others, parsed once here and passed on as objects. Errors are
+section's ``validate(path)`` for ranges; a section class with its own ``from_dict(d, path)``
+parser is parsed by it instead. The SCM and DEM sections are typed fields of
+:class:`TerrainSection` like the others (``terrain.scm``: :class:`cobrax.soil.config.SCMConfig`,
+with its own parser; ``terrain.dem``: :class:`cobrax.dem.ground.DEMSection`), parsed once here
+and passed on as objects. Errors are
 :class:`ConfigError` (a ``ValueError``) whose message starts with the dotted field name.
 ``--set a.b=value`` overrides are applied to the raw mapping first (values parsed as YAML
 scalars/lists), so they are validated the same way. :func:`to_dict` gives the mapping that loads
