@@ -79,15 +79,16 @@ def test_export_mjcf_roundtrip(tmp_path):
 
 
 def test_mjx_matches_mujoco_c(x64):
-    """MJX (float64) vs mj_step, field by field after 100 steps with applied wrenches.
+    """MJX (float64) vs mj_step on the model the simulator runs (:func:`fold_damping`'s), field by
+    field after 100 steps with applied wrenches.
 
     Tolerance 1e-9: both run the same algorithms in float64; differences are summation order in
     the mass-matrix factorisation and RNE (≈1e-14 per step), grown by the dynamics over 100 steps.
+    (MJX's path on the unfolded model is pinned by tests/test_model.py's reference rollout.)
     """
     import jax
 
-    cfg = RobotConfig()
-    m = model_from_config(cfg)
+    m = fold_damping(model_from_config(RobotConfig()))
     mx = mjx.put_model(m)
     d = _random_state(m, np.random.default_rng(1))
     dx = mjx.put_data(m, d)
@@ -95,19 +96,19 @@ def test_mjx_matches_mujoco_c(x64):
     for _ in range(100):
         mujoco.mj_step(m, d)
         dx = step(mx, dx)
+    assert np.abs(d.qvel).max() > 0.1
     for f in ("qpos", "qvel", "qacc", "xpos", "xquat", "actuator_force", "qfrc_bias"):
         np.testing.assert_allclose(
             np.asarray(getattr(dx, f)), getattr(d, f), rtol=1e-9, atol=1e-9, err_msg=f
         )
 
 
-def test_fold_damping_same_dynamics(x64):
+def test_fold_damping_same_dynamics():
     """The simulator's MJX model folds h·D into the armature (one mass-matrix factorisation per
-    step instead of two): MJX on the folded model (float64) follows MuJoCo C on the physical model,
-    with its implicit Euler damping, to 1e-9 over 100 steps with applied wrenches and moving
-    joints; the physical model is left unchanged."""
-    import jax
-
+    step instead of two): MuJoCo C on the folded model follows MuJoCo C on the physical model, with
+    its implicit Euler damping, to 1e-9 over 100 steps with applied wrenches and moving joints
+    (MJX on the folded model follows MuJoCo C on it: test_mjx_matches_mujoco_c); the physical
+    model is left unchanged."""
     m = model_from_config(RobotConfig())
     f = fold_damping(m)
     assert m.dof_damping[6:].min() > 0  # the hinges are damped: the fold changes something
@@ -115,15 +116,14 @@ def test_fold_damping_same_dynamics(x64):
     assert not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     assert f.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
     d = _random_state(m, np.random.default_rng(2))
-    dx = mjx.put_data(f, _random_state(f, np.random.default_rng(2)))
-    mx, step = mjx.put_model(f), jax.jit(mjx.step)
+    df = _random_state(f, np.random.default_rng(2))
     for _ in range(100):
         mujoco.mj_step(m, d)
-        dx = step(mx, dx)
+        mujoco.mj_step(f, df)
     assert np.abs(d.qvel).max() > 0.1
     for name in ("qpos", "qvel", "xpos", "xquat"):
         np.testing.assert_allclose(
-            np.asarray(getattr(dx, name)), getattr(d, name), rtol=1e-9, atol=1e-9, err_msg=name
+            getattr(df, name), getattr(d, name), rtol=1e-9, atol=1e-9, err_msg=name
         )
     c = copy.copy(m)
     c.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)

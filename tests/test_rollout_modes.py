@@ -91,7 +91,7 @@ def test_sqrt_schedule_gradient_matches_finite_differences():
     every checkpoint level this module has) equals central finite differences of the plain
     forward rollout, float64, for a loss on the log and the final state. (The flat schedule's
     gradient is checked against finite differences in ``test_gradients.py``; ``True`` is the
-    √ schedule's inner level. One gradient compile keeps this test cheap.)"""
+    √ schedule's inner level.)"""
     s = make_simulation(
         load_config(
             "configs/sidewinding_rigid.yaml",
@@ -121,8 +121,12 @@ def test_sqrt_schedule_gradient_matches_finite_differences():
 
     h = 1e-5 * scale
     pts = np.concatenate([np.diag(h), -np.diag(h)]) + np.asarray(theta0)  # (4, 2): ±h per param
-    vals = np.asarray(jax.jit(jax.vmap(lambda th: loss(th, False)))(jnp.asarray(pts)))
+    # the difference points run on the gradient's own compiled program (its value is the √
+    # schedule's forward rollout, equal to the flat one: test_flat_equals_checkpointed), so the
+    # test compiles one program
+    value_and_grad = jax.jit(jax.value_and_grad(lambda th: loss(th, "sqrt")))
+    vals = np.array([float(value_and_grad(jnp.asarray(x))[0]) for x in pts])
     fd = (vals[:2] - vals[2:]) / (2 * h)
     assert np.all(np.isfinite(fd)) and np.all(fd != 0)
-    g = jax.jit(jax.grad(lambda th: loss(th, "sqrt")))(theta0)
+    g = value_and_grad(theta0)[1]
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5)
