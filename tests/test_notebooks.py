@@ -1,5 +1,6 @@
-"""Notebooks run top to bottom (QUICK mode) in a fresh kernel; they are committed with the
-outputs of such a run (experiments/execute_notebooks.py), so a reader sees the plots."""
+"""Notebooks run top to bottom in a fresh kernel, smaller than the QUICK size they are committed
+at (TEST_SIZE); they are committed with the outputs of a QUICK run
+(experiments/execute_notebooks.py), so a reader sees the plots."""
 
 import os
 
@@ -8,6 +9,23 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted(f for f in os.listdir("notebooks") if f.endswith(".ipynb"))
+
+# Edits (old text -> new) of each notebook's first code cell, its size switch: shorter runs and
+# fewer worlds than QUICK, at which every cell, plot and assert still applies. Each old text
+# must occur exactly once, so a notebook whose knobs change fails here instead of silently
+# running at its QUICK size.
+TEST_SIZE = {
+    # 2 s: 1 s of gait after the 0.5 s settle and 0.5 s ramp (summarize and the batch from 1 s)
+    "01_quickstart.ipynb": [("DURATION = 4.0 if QUICK", "DURATION = 2.0 if QUICK")],
+    # 2 x 2 soils (the extremes of K_phi) over one 2 s gait cycle after the 0.5 s start
+    "02_soil_study.ipynb": [
+        ("KPHI = [1e4, 5e4, 3e5]", "KPHI = [1e4, 3e5]"),
+        ('SETS = ["sim.duration=3.5"', 'SETS = ["sim.duration=2.5"'),
+    ],
+    # 0.4 s of full gait after the 0.2 s settle and 0.2 s ramp; 2 LM steps
+    "03_calibration.ipynb": [("[33.0], 1.0, 2, 3", "[33.0], 0.8, 2, 2")],
+    "04_tumbling.ipynb": [("DURATION = 3.0 if QUICK", "DURATION = 2.0 if QUICK")],
+}
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -19,6 +37,10 @@ def test_notebook_executes(name):
         "commit notebooks executed (python experiments/execute_notebooks.py)"
     )
     assert any(o.get("output_type") == "display_data" for c in code for o in c.get("outputs", []))
+    assert "QUICK = True" in code[0].source, "commit notebooks in QUICK mode"
+    for old, new in TEST_SIZE[name]:
+        assert code[0].source.count(old) == 1, (name, old)
+        code[0].source = code[0].source.replace(old, new)
     for c in code:  # run afresh
         c.outputs, c.execution_count = [], None
     NotebookClient(
