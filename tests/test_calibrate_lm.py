@@ -25,11 +25,20 @@ def _x64():
     jax.config.update("jax_enable_x64", old)
 
 
+# history rows of every state here, whatever the step budget: lm_update compiles per shape, so
+# problems of one size share one compiled update (the rows past the last iteration stay NaN)
+ROWS = 64
+
+
+def _state(u):
+    return TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((ROWS, len(u)), jnp.nan))
+
+
 def _run_rule(res_jac, u0, steps, tol=1e-8, rule="all", basin_ratio=2.0):
     """Drive lm_update as calibrate does: evaluate at state.u, update, stop when the run-level
     rule says so (run_should_stop). Returns (state, iterations run, stop reason or None)."""
-    u = jnp.asarray(u0, jnp.float64)
-    state = TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((steps, len(u)), jnp.nan))
+    assert steps <= ROWS
+    state = _state(jnp.asarray(u0, jnp.float64))
     for it in range(steps + 1):
         lm = state.opt_state
         why = run_should_stop(lm.conv, lm.L, rule, basin_ratio)
@@ -153,8 +162,7 @@ def test_float32_linear_problem_stops_at_default_tol():
 def test_rejection_returns_halves_the_box_and_raises_damping():
     """A worse trial is rejected: the start goes back to its accepted point, the next step is
     bounded by half the box (a step pinned at the box would not shrink with λ alone), λ·ν."""
-    u = jnp.zeros((1, 1))
-    state = TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+    state = _state(jnp.zeros((1, 1)))
     J = jnp.asarray([[[-1.0]]])
     state = lm_update(state, jnp.asarray([[1.0]]), J, 1e-4)  # accepted; GN step 1 → box 0.5
     assert float(state.u[0, 0]) == pytest.approx(0.5)
@@ -190,8 +198,7 @@ def test_poorly_predicted_acceptance_shrinks_the_box():
     J = jnp.asarray([[[-1.0]]])
 
     def after(L_new):
-        u = jnp.zeros((1, 1))
-        st = TrainState(u, lm_init(u), jnp.asarray(0, jnp.int32), jnp.full((3, 1), jnp.nan))
+        st = _state(jnp.zeros((1, 1)))
         st = lm_update(st, jnp.asarray([[1.0]]), J, 1e-4)  # first: L = 1, box 0.5
         st = st._replace(opt_state=st.opt_state._replace(radius=jnp.asarray([0.25])))
         pred = float(st.opt_state.pred[0])
