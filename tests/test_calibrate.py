@@ -85,7 +85,9 @@ def problem():
 
 def _fit(sim, rec, **kw):
     kw.setdefault("optimizer", "lm")
-    kw.setdefault("steps", 6)
+    # 7: the budget of the other fits here, so they share one compiled LM update (its history is
+    # (steps, starts))
+    kw.setdefault("steps", 7)
     kw.setdefault("starts", 2)
     kw.setdefault("progress", False)
     return calibrate([prepare_target(sim, rec)], NAMES, seed=0, **kw)
@@ -144,7 +146,7 @@ def test_noisy_truth_inside_two_sigma(problem):
         j = res.names.index(k)
         lo, hi = res.interval[j]
         assert lo < TRUTH[j] < hi, (k, lo, TRUTH[j], hi)
-        assert hi / lo < 2.0  # an informative interval, not a vacuous one (measured: 1.64)
+        assert hi / lo < 2.0  # an informative interval, not a vacuous one (measured: 1.28)
         assert res.identifiable[j]
     for k in WEAK:
         j = res.names.index(k)
@@ -226,9 +228,10 @@ def test_resume_equals_uninterrupted(problem, tmp_path, capsys):
     sim, recording = problem
     rec = recording(0.0, 3)
     # keep=2 of 3: the initial guesses are screened by their loss and the 2 best are optimised
-    # (2 starts, as the other fits here, so the compiled 2-start programs are reused)
+    # (2 starts, as the other fits here, so the compiled 2-start programs are reused; 2 steps,
+    # as the pruning test's, so the LM update of that history shape compiles once)
     # LM, so the checkpoint carries its whole per-start state (damping, ν, proposed step, flags)
-    kw = dict(steps=3, checkpoint_every=1, plot=False, starts=3, keep=2)
+    kw = dict(steps=2, checkpoint_every=1, plot=False, starts=3, keep=2)
     full = _fit(sim, rec, out_dir=str(tmp_path / "a"), progress=True, **kw)
     err = capsys.readouterr().err
     assert "cobrax: compiling the loss and screening 3 starts for the 2 best..." in err
@@ -236,10 +239,10 @@ def test_resume_equals_uninterrupted(problem, tmp_path, capsys):
     sc = full.report["screening"]
     assert sc["candidates"] == 3
     assert sc["kept"] == [int(i) for i in np.argsort(sc["candidate_losses"])[:2]]
-    assert full.theta_starts.shape == (2, 3) and full.history.shape == (3, 2)
+    assert full.theta_starts.shape == (2, 3) and full.history.shape == (2, 2)
     for j, i in enumerate(sc["kept"]):
         np.testing.assert_allclose(full.theta0[j], full.report["settings"]["theta0"][i])
-    assert _fit(sim, rec, out_dir=str(tmp_path / "b"), max_steps_this_run=2, **kw) is None
+    assert _fit(sim, rec, out_dir=str(tmp_path / "b"), max_steps_this_run=1, **kw) is None
     assert not os.path.exists(tmp_path / "b" / "calibration.json")
     with pytest.raises(ValueError, match="resume"):
         _fit(sim, rec, out_dir=str(tmp_path / "b"), **kw)
@@ -515,15 +518,18 @@ def test_stop_settled_ends_at_the_noise_level(problem):
 
 
 def test_target_fits_each_recorded_sample_at_its_own_time(problem):
-    """A 30 Hz recording against the 50 Hz log: every recorded sample inside the window is kept
+    """A 60 Hz recording against the 50 Hz log: every recorded sample inside the window is kept
     as recorded (no resampling of the noisy data) and placed on the log by (index, frac) with
     t = (index + frac)·Δ; the residual interpolates the simulated log there, so a recording of
-    the log's own linear interpolant fits the truth to rounding."""
+    the log's own linear interpolant fits the truth to rounding. The recording has as many
+    samples in the window as the fits' 50 Hz ones, so the fits' compiled Jacobian program
+    evaluates the residual (no new compile)."""
     sim, recording = problem
     t_log = sample_times(sim)
     pset = resolve(NAMES, sim.params)
     head = recording.head
-    tr = np.arange(0.013, t_log[-1], 1.0 / 30.0)
+    n_fit = prepare_target(sim, recording(0.0, 1)).index.size  # the fits' sample count
+    tr = 0.213 + np.arange(n_fit) / 60.0
     pos = np.stack([np.interp(tr, t_log, head[:, k]) for k in range(3)], 1)
     quat = np.tile([1.0, 0.0, 0.0, 0.0], (tr.size, 1))
     rec = Trajectory(tr, pos, quat)
@@ -533,12 +539,15 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     np.testing.assert_allclose(tg.t, tr[keep] - 0.01, atol=1e-12)
     np.testing.assert_allclose((tg.index + tg.frac) * (t_log[1] - t_log[0]), tg.t, atol=1e-12)
     assert np.all((tg.frac >= 0) & (tg.frac <= 1)) and tg.index.max() <= t_log.size - 2
+    # the samples fall between log samples (frac spread over [0, 1)), not on them
+    assert np.ptp(tg.frac) > 0.5 and np.mean((tg.frac > 0.05) & (tg.frac < 0.95)) > 0.7
     # the residual at the truth (no offset): rounding only
     tg = prepare_target(sim, rec, quality=False)
-    statics = (pset, "yaw", ctarg.COMPONENTS["xyz"], None)
-    data = cprog.target_data([tg], jnp.float64)
-    r = np.asarray(cprog.residual_vector(jnp.asarray(pset.to_raw(TRUTH)), data, statics))
-    assert r.shape == (3 * tg.index.size,) and np.max(np.abs(r)) < 1e-9, np.max(np.abs(r))
+    assert tg.index.size == n_fit
+    _, jac, _ = cprog.compiled_programs((tg,), pset, "yaw", ctarg.COMPONENTS["xyz"], "forward")
+    u = jnp.asarray(np.stack([pset.to_raw(TRUTH)] * 2))  # 2 starts, as the fits
+    r = np.asarray(jac(u, cprog.target_data([tg], jnp.float64), jnp.asarray(0.05, jnp.float64))[0])
+    assert r.shape == (2, 3 * n_fit) and np.max(np.abs(r)) < 1e-9, np.max(np.abs(r))
     # too few recorded samples inside the window: a clear error naming the count
     with pytest.raises(RecordingError, match="only 2 recorded samples"):
         prepare_target(sim, Trajectory(tr[-2:], pos[-2:], quat[-2:]), quality=False)
@@ -572,8 +581,12 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     pset = resolve(NAMES, sim.params)
     _, _, loss_only = orig((target,), pset, "yaw", ctarg.COMPONENTS["xyz"], "forward")
     u = jnp.asarray(pset.to_raw(res.theta_starts))
-    fresh = np.asarray(loss_only(u, cprog.target_data([target], jnp.float64)))
-    np.testing.assert_allclose(res.final_losses, fresh, rtol=1e-9)
+    # 3 rows (the 2 estimates and the first again): the 3-start program the screening compiled
+    fresh = np.asarray(
+        loss_only(jnp.concatenate([u, u[:1]]), cprog.target_data([target], jnp.float64))
+    )
+    np.testing.assert_allclose(res.final_losses, fresh[:2], rtol=1e-9)
+    assert fresh[2] == fresh[0]
 
 
 def test_cli_choices_match_the_library():
