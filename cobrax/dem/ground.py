@@ -473,10 +473,13 @@ def make_dem_ground(
     path: str = "terrain.dem",
     progress: bool = False,
     bed=None,
+    slope_deg: float = 0.0,
 ) -> tuple[DEMGround, DEMGroundParams]:
     """Build ``(DEMGround, DEMGroundParams)`` on the host: validate, load the settled bed from the
     cache or prepare it (``bed``: a :class:`cobrax.dem.bed.Bed` to use instead), place it with its
-    centre at ``center``, size the sub-cycling and the neighbour capacity."""
+    centre at ``center``, size the sub-cycling and the neighbour capacity. ``slope_deg``: gravity
+    on the grains tilted by this angle about y, (g sin θ, 0, −g cos θ), so that the flat bed is a
+    slope descending along +x (docs/dem.md §3.1); 0: gravity −z."""
     from cobrax.dem import tumble
     from cobrax.dem.wheel import wheel_params
 
@@ -503,7 +506,10 @@ def make_dem_ground(
     pts, nrm = sim.box_planes(L, Wd, sec.walls, dtype=dtype)
     planes = (np.asarray(pts) + off, np.asarray(nrm))
     mat = sec.material_params(dtype)
-    params = sim.make_params(tmpl, mat, sec.grains.density, sec.dt, [0.0, 0.0, -gravity], planes,
+    th = np.deg2rad(slope_deg)  # as sim.tilted_gravity, in float64 before the cast to dtype
+    g_vec = [0.0, 0.0, -gravity] if slope_deg == 0 else [gravity * np.sin(th), 0.0,
+                                                          -gravity * np.cos(th)]  # fmt: skip
+    params = sim.make_params(tmpl, mat, sec.grains.density, sec.dt, g_vec, planes,
                              wheel_params(dtype=dtype), sec.v_cap, sec.v_err, dtype)  # fmt: skip
     if sec.K == "auto":
         s0 = sim.init_state(model, pos, bed.quat, dtype=dtype)
