@@ -98,14 +98,16 @@ def _tumble(args):
                 f"drive (simulation.stop_before_end); the run ends there"
             )
     else:
-        if args.max_wall is not None:
-            raise ConfigError("--max-wall: only for the DEM case (model: dem)")
-        from cobrax.tumbling import run_rigid_tumble
+        from cobrax.tumbling import run_tumble
 
         out = args.out or raw.get("output", {}).get("dir", "runs/tumble_rigid")
-        io.check_out_dir(out, clear=("summary.json",))
+        io.check_out_dir(out, clear=("summary.json",))  # a DEM run's checkpoint stays
         t0 = time.perf_counter()
-        summary = run_rigid_tumble(raw, out, duration=args.duration, progress=not args.quiet)
+        summary = run_tumble(
+            raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
+        )
+        if not summary.get("complete", True):
+            say("stopped early with a checkpoint; rerun the same command to resume")
         if not args.quiet:
             say(f"done in {time.perf_counter() - t0:.1f} s")
     # stdout: the summary as JSON, whole (the config it echoes is in OUT/summary.json)
@@ -341,9 +343,10 @@ def build_parser():
     t = add_command(
         sub,
         "tumble",
-        "tumbling wheel on a DEM bed or the rigid-incline ring",
-        "The tumbling case: a wheel on a DEM particle bed (model: dem; checkpointed, a rerun "
-        "resumes) or a ring rolling down a rigid, compliant or SCM incline (model: rigid). "
+        "tumbling ring or wheel on rigid, compliant, SCM or DEM ground",
+        "The tumbling case: COBRA's closed ring or the equivalent wheel rolling down a slope "
+        "(model: rigid_incline) on terrain.model rigid, compliant, SCM or dem (the DEM bed: "
+        "checkpointed, a rerun resumes), or the analytic wheel of the DEM driver (model: dem). "
         "Writes CSV, plots and summary.json (last) to the output folder.",
     )
     t.add_argument("config", help="YAML config (see configs/tumble_*.yaml)")
@@ -357,8 +360,8 @@ def build_parser():
         "--max-wall",
         type=float,
         metavar="S",
-        help="DEM: stop after the frame that ends S seconds in, leaving a checkpoint; rerun the "
-        "same command to resume",
+        help="DEM bed: stop after the frame that ends S seconds in, leaving a checkpoint; rerun "
+        "the same command to resume",
     )
     t.set_defaults(fn=_tumble)
     w = add_command(

@@ -189,6 +189,7 @@ class Tumbler:
     n_log: int
     gravity: float
     g_vec: tuple | None = None  # (3,) gravity; None: (0, 0, −gravity)
+    gravity_from_ground: bool = False  # DEM bed: the grains' gravity (params.dem.gravity)
 
     def kinematics(self, st: TumbleState) -> Kinematics:
         phi = 2 * jnp.pi * jnp.arange(self.n) / self.n + st.theta
@@ -226,8 +227,12 @@ class Tumbler:
         out, g = self.ground.step(params, st.ground, kin, self.shape(st.p.dtype), self.dt)
         F = jnp.sum(out.wrench[:, :3], 0)
         tau = jnp.sum(out.wrench[:, 3:] + jnp.cross(kin.com - st.p, out.wrench[:, :3]), 0)
-        grav = (0.0, 0.0, -self.gravity) if self.g_vec is None else self.g_vec
-        acc = F / self.mass + jnp.array(grav, F.dtype)
+        if self.gravity_from_ground:  # one gravity for the body and the grains, traced
+            grav = params.dem.gravity.astype(F.dtype)
+        else:
+            grav = jnp.array((0.0, 0.0, -self.gravity) if self.g_vec is None else self.g_vec,
+                             F.dtype)  # fmt: skip
+        acc = F / self.mass + grav
         if self.lock_lateral:
             acc = acc.at[1].set(0.0)
         v = st.v + self.dt * acc
@@ -340,6 +345,7 @@ def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32, bed=None, progress=False)
         n_log=n_log,
         gravity=cfg.sim.gravity,
         g_vec=g_vec,
+        gravity_from_ground=tcfg.model == "dem",
     )
     # resting on the ground: link 0 lies flat on it (its centre direction is −n̂), the ring
     # centre at R_c cos(π/N) + r_c along the normal
@@ -480,8 +486,8 @@ def _run_frames(cfg, out_dir, progress, max_wall_s, stop_after, resume, bed):
 
     say = say if progress else quiet
     t_wall = time.time()
-    os.makedirs(out_dir, exist_ok=True)
     tum, params, st, frame = make_tumbler(cfg, bed=bed, progress=progress)
+    os.makedirs(out_dir, exist_ok=True)
     dtype = st.p.dtype
     fdt = tum.log_every * tum.dt
     n_drop = int(round(cfg.motion.drop_time / fdt))
@@ -513,6 +519,8 @@ def _run_frames(cfg, out_dir, progress, max_wall_s, stop_after, resume, bed):
                 say(f"resuming from frame {n} of {total} ({ckpt})")
             else:
                 say(f"{ckpt} was written by another config or bed: starting afresh")
+    if ended == "duration" and start < total:  # a longer duration continues a finished run
+        ended = None
     if ended is not None:
         total = start
     stop_at = total if stop_after is None else min(total, start + int(stop_after))
