@@ -32,7 +32,9 @@ Suites (``--list`` prints each case's command):
 * ``dem``: DEM throughput (``benchmarks/bench_dem.py``) at three bed sizes and the seed bed.
 * ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``).
 * ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
-  full mode; resumes from its own checkpoint in ``runs/tumble_full``, so several calls finish it).
+  full mode; resumes from its own checkpoint in ``runs/tumble_full``, so several calls finish it),
+  and COBRA's ring on the seed's DEM bed beside the rigid ring (``ring_dem_seed``,
+  ``configs/tumble_ring_dem.yaml``; resumes from ``runs/tumble_ring_full``).
 """
 
 from __future__ import annotations
@@ -284,7 +286,22 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             ],
             "runs/tumble_full/tumbling_runs/dem/summary.json",
             560,
-        )
+        ),
+        case(
+            "ring_dem_seed",
+            [
+                PY,
+                "experiments/tumbling_terrains.py",
+                "--terrains",
+                "ring_rigid,ring_dem",
+                "--out",
+                "runs/tumble_ring_full",
+                "--max-wall",
+                "480",
+            ],
+            "runs/tumble_ring_full/tumbling_runs/ring_dem/summary.json",
+            560,
+        ),
     ]
     return {
         "throughput": thr,

@@ -1,10 +1,14 @@
 """Tumbling (docs/model.md §6, findings R6/R7): the seed's equivalent wheel (r 0.20 m, 6 kg,
 prescribed ω = π/4 rad/s) down a 24° slope on (a) rigid ground with the seed's law (μ = 0.6 > tan
-24°), (b) an over-damped compliant ground and (c) the DEM granular bed.
+24°), (b) an over-damped compliant ground and (c) the DEM granular bed; and COBRA's closed 12-link
+ring, the body the seed tumbled, on (d) the same rigid ground (``ring_rigid``) and (e) the DEM bed
+(``ring_dem``: the tumbler of cobrax/tumbling.py on ``terrain.model: dem``; quick: the 38-clump
+CPU bed of configs/tumble_ring_dem_cpu.yaml, full: the seed's bed, configs/tumble_ring_dem.yaml).
 
     python experiments/tumbling_terrains.py --quick   # CPU, ~1 min: 4 s rigid/compliant, tiny bed
     python experiments/tumbling_terrains.py           # full (GPU for the DEM): 14 s, seed bed
     python experiments/tumbling_terrains.py --terrains dem --max-wall 500   # resumable pieces
+    python experiments/tumbling_terrains.py --terrains ring_rigid,ring_dem --max-wall 480
 
 Writes ``OUT/tumbling.json`` (per terrain: distance descended, mean down-slope speed, mean and
 peak normal force, mean friction force, CoM-height oscillation amplitude, fraction of time with
@@ -44,7 +48,8 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 SLOPE_DEG = 24.0
 MASS = 6.0
 WINDOW = 0.005  # s, common averaging window (the DEM frame)
-TERRAINS = ("rigid", "compliant", "dem")
+TERRAINS = ("rigid", "compliant", "dem", "ring_rigid", "ring_dem")
+RING = {"kind": "ring", "n_links": 12, "link_radius": 0.04, "length": 1.7, "mass": MASS}
 LOST_FRACTION = 0.01  # lost support: window-mean normal force < 1 % of m g cos(slope)
 
 COMPLIANT_OVERDAMPED = {"k_n": 300.0, "d_n": 150.0, "k_t": 3.0e3, "d_t": 300.0, "mu": 0.6,
@@ -92,6 +97,21 @@ def compliant_raw(duration: float) -> dict:
     raw["name"] = "tumble_compliant_overdamped"
     raw["terrain"] = {"model": "compliant", "compliant": dict(COMPLIANT_OVERDAMPED)}
     raw["sim"] = {"duration": duration, "dt": COMPLIANT_DT, "log_rate": 1000}
+    return raw
+
+
+def ring_rigid_raw(duration: float) -> dict:
+    raw = rigid_raw(duration)
+    raw.update(name="tumble_ring_rigid", body=dict(RING), motion={"lock_lateral": False})
+    return raw
+
+
+def ring_dem_raw(quick: bool, duration: float, out: str) -> dict:
+    raw = _load("configs/tumble_ring_dem_cpu.yaml" if quick else "configs/tumble_ring_dem.yaml")
+    bed = "ring_dem_quick_bed.npz" if quick else "dem_bed.npz"  # full: the wheel's seed bed
+    raw["terrain"]["dem"]["bed"]["cache"] = os.path.join(out, "tumbling_runs", bed)
+    raw["sim"] = dict(raw["sim"], duration=duration)
+    raw["output"] = {"plot": False}
     return raw
 
 
@@ -237,6 +257,39 @@ def run_dem(cfg: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
     return m, series
 
 
+def run_ring_dem(raw: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
+    """The ring on the DEM bed through cobrax.tumbling (flat bed, tilted gravity: down-slope +x,
+    normal +z); its forces are already means over a log interval."""
+    from cobrax.tumbling import run_tumble
+
+    summary = run_tumble(raw, out_dir, progress=False, max_wall_s=max_wall_s)
+    if not summary["complete"]:
+        raise Unfinished(
+            f"ring DEM run stopped after {summary['frames']} frames "
+            f"({summary['wall_time_total_s']:.0f} s of wall so far) by --max-wall; its checkpoint "
+            f"is in {out_dir}: rerun the same command to resume"
+        )
+    rec = io.load_npz(os.path.join(out_dir, "tumble.npz"))
+    drive = rec["t"] >= -1e-9
+    t, p, F = rec["t"][drive], rec["p"][drive], rec["force"][drive]
+    dt_log = float(t[1] - t[0]) if len(t) > 1 else 0.0
+    m = metrics(t, p[:, 0] - p[0, 0], p[:, 2] - p[0, 2], F[:, 2], F[:, 0], t_skip, dt_log)
+    m.update(
+        distance_descended=summary["descent_distance"],
+        mean_downslope_speed=summary["descent_distance"] / summary["duration"],
+        duration=summary["duration"],
+        no_slip_distance=summary["no_slip_distance"],
+        lateral_drift=summary["lateral_drift"],
+        diverged=summary["diverged"],
+        ended=summary["ended"],
+        n_clumps=summary["dem"]["n_clumps"],
+        run={k: summary[k] for k in ("frames", "wall_time_total_s", "jax_backend")},
+    )
+    series = {"t": t, "distance": p[:, 0] - p[0, 0], "height": p[:, 2] - p[0, 2], "tb": t,
+              "fn": F[:, 2], "ft": F[:, 0]}  # fmt: skip
+    return m, series
+
+
 def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None):
     s = settings(quick)
     runs = os.path.join(out, "tumbling_runs")
@@ -264,9 +317,26 @@ def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None):
         m["parameters"] = {"bed": "small CPU bed (tests/test_dem_physics.py)" if quick
                            else "configs/tumble_dem.yaml", "config": cfg}  # fmt: skip
         results["dem"] = m
+    if "ring_rigid" in terrains:
+        raw = ring_rigid_raw(s["duration"])
+        m, series["ring_rigid"] = run_ground(raw, os.path.join(runs, "ring_rigid"), s["t_skip"])
+        m["parameters"] = {"law": "rigid (seed Simscape)", **raw["terrain"]["rigid"],
+                           "body": RING}  # fmt: skip
+        results["ring_rigid"] = m
+    if "ring_dem" in terrains:
+        raw = ring_dem_raw(quick, s["dem_duration"], out)
+        m, series["ring_dem"] = run_ring_dem(
+            raw, os.path.join(runs, "ring_dem"), s["t_skip"], max_wall_s
+        )
+        m["parameters"] = {"config": raw}
+        results["ring_dem"] = m
     for name in TERRAINS:
         if name in results:
-            results[name]["slip_vs_omega_r"] = 1 - results[name]["mean_downslope_speed"] / omega_r
+            r = results[name]
+            if name.startswith("ring"):  # against the ring's own no-slip roll ω r_roll t
+                r["slip_vs_omega_r"] = 1 - r["distance_descended"] / r["no_slip_distance"]
+            else:
+                r["slip_vs_omega_r"] = 1 - r["mean_downslope_speed"] / omega_r
     results["orderings"] = orderings(results)
     return results, series
 
@@ -291,6 +361,13 @@ def orderings(r: dict) -> dict:
             r["dem"]["com_height_oscillation"] > r["rigid"]["com_height_oscillation"]
         )
         o["R7_dem_loses_support"] = bool(r["dem"]["support_lost_fraction"] > 0)
+    if {"ring_rigid", "ring_dem"} <= set(r):
+        o["ring_rigid_faster_than_ring_dem"] = bool(
+            r["ring_rigid"]["mean_downslope_speed"] > r["ring_dem"]["mean_downslope_speed"]
+        )
+        o["ring_dem_peak_normal_lower_than_ring_rigid"] = bool(
+            r["ring_dem"]["peak_normal_force"] < r["ring_rigid"]["peak_normal_force"]
+        )
     return o
 
 
@@ -308,7 +385,7 @@ def plot(out: str, series: dict, results: dict):
         ax.plot(s["t"], s["distance"], label=name)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("down-slope distance (m)")
-    ax.set_title(f"wheel on a {SLOPE_DEG:g}° slope, ω = π/4 rad/s")
+    ax.set_title(f"wheel and ring on a {SLOPE_DEG:g}° slope, ω = π/4 rad/s")
     ax.legend()
     fig.tight_layout()
     io.save_figure(fig, os.path.join(out, "tumbling_distance.png"))

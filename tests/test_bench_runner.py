@@ -76,5 +76,5 @@ def test_every_suite_is_listed_and_a_bad_name_exits_2(capsys):
 def test_suites_write_inside_the_tmp_folder(quick, tmp_path):
     for cases in run.suites(quick, str(tmp_path)).values():
         for c in cases:
-            if c["name"] != "seed_case":  # the tumbling case keeps its resumable run folder
+            if c["name"] not in ("seed_case", "ring_dem_seed"):  # tumbling: resumable run folders
                 assert c["json"].startswith(str(tmp_path))
