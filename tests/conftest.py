@@ -1,3 +1,5 @@
+import hashlib
+import json
 import os
 import shutil
 import tempfile
@@ -10,6 +12,12 @@ _OWN_CACHE = None
 if not os.environ.get("COBRAX_COMPILE_CACHE"):
     _OWN_CACHE = tempfile.mkdtemp(prefix="cobrax-test-jax-cache-")
     os.environ["COBRAX_COMPILE_CACHE"] = _OWN_CACHE
+# One folder per test run for data that several test files prepare the same way (the settled DEM
+# bed), made and removed the same way and inherited by the xdist workers.
+_OWN_SHARED = None
+if not os.environ.get("COBRAX_TEST_SHARED"):
+    _OWN_SHARED = tempfile.mkdtemp(prefix="cobrax-test-shared-")
+    os.environ["COBRAX_TEST_SHARED"] = _OWN_SHARED
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -36,6 +44,34 @@ def x64():
     jax.config.update("jax_enable_x64", True)
     yield
     jax.config.update("jax_enable_x64", old)
+
+
+@pytest.fixture(scope="session")
+def shared_dem_bed():
+    """``prepare(cfg) -> (bed, path)``: the settled bed of a validated tumble config
+    (cobrax.dem.tumble), poured once per test run into the run's shared folder and loaded by every
+    later caller, in any xdist worker. The file is named by a hash of everything the pour reads
+    (bed, grains, domain, materials, the settling capacities), so different beds never share a
+    file; a file lock makes one worker pour while the others wait, and the bed file is written
+    atomically (cobrax.io.write_npz), so no reader sees it half-written."""
+    from filelock import FileLock
+
+    from cobrax.dem import tumble
+
+    def prepare(cfg):
+        sc = cfg["simulation"]
+        inputs = {k: cfg[k] for k in ("grains", "domain", "materials", "pairs")}
+        inputs["bed"] = {k: v for k, v in cfg["bed"].items() if k != "cache"}
+        inputs["capacity"] = [sc["K"], sc["W"]]
+        key = hashlib.sha1(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+        path = os.path.join(os.environ["COBRAX_TEST_SHARED"], f"dem-bed-{key}.npz")
+        with FileLock(path + ".lock"):
+            bed, _ = tumble.load_or_prepare_bed(
+                {**cfg, "bed": {**cfg["bed"], "cache": path}}, progress=False
+            )
+        return bed, path
+
+    return prepare
 
 
 # Seconds per file in a full `pytest -n 2 --dist loadfile` run (2-core CPU machine, measured). With
@@ -79,8 +115,9 @@ FILE_SECONDS = {
 
 
 def pytest_unconfigure(config):
-    if _OWN_CACHE is not None:
-        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
+    for own in (_OWN_CACHE, _OWN_SHARED):
+        if own is not None:
+            shutil.rmtree(own, ignore_errors=True)
 
 
 def pytest_configure(config):
