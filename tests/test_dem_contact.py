@@ -246,18 +246,18 @@ def test_reduce_forms_give_the_same_step():
                         sim.box_planes(0.5, 0.5, dtype=F64), wheel_params(dtype=F64),
                         dtype=F64)  # fmt: skip
     out = {}
-    for how in sim.REDUCES:
+    for how in ("fused", "rows", "flat"):  # "auto" is one of them ("fused" on the CPU)
         model = sim.DEMModel(8, tmpl, grid, K=16, W=4, skin=0.003, rebuild_every=20, reduce=how)
         s = sim.init_state(model, pos, quat, omega=omega, dtype=F64)
         run = sim.advance_jit(model, 3)
-        s1, _ = run(p, s)
 
-        # tangent of the final heights w.r.t. Young's modulus (the DEM sensitivity path)
-        def z_of(E, run=run, s=s):
-            return run(p._replace(mat=p.mat._replace(E=E)), s)[0].pos[:, 2]
+        # the final state and its tangent w.r.t. Young's modulus (the DEM sensitivity path) from
+        # one compiled jvp program: its primal is the plain run
+        def final(E, run=run, s=s):
+            return run(p._replace(mat=p.mat._replace(E=E)), s)[0]
 
-        dz = jax.jvp(z_of, (p.mat.E,), (jnp.ones_like(p.mat.E),))[1]
-        out[how] = s1, dz
+        s1, ds = jax.jvp(final, (p.mat.E,), (jnp.ones_like(p.mat.E),))
+        out[how] = s1, ds.pos[:, 2]
     a, da = out["fused"]
     assert float(jnp.max(jnp.abs(a.pos[:, 2] - pos[:, 2]))) > 1e-4  # it moved
     assert float(jnp.max(jnp.abs(a.omega - omega))) > 1e-3  # torques acted
