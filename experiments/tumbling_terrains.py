@@ -237,8 +237,12 @@ def run_dem(cfg: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
     return m, series
 
 
-def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None):
+def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None, dem_duration=None):
+    """Run ``terrains``; ``dem_duration`` (s of drive) overrides the DEM run's length of
+    :func:`settings`."""
     s = settings(quick)
+    if dem_duration is not None:
+        s["dem_duration"] = float(dem_duration)
     runs = os.path.join(out, "tumbling_runs")
     results, series = {"settings": s}, {}
     omega_r = np.pi / 4 * 0.2

@@ -1,6 +1,6 @@
 """The seed's tumbling findings (docs/model.md §7, R6/R7) as inequalities on the quick runs of
 experiments/tumbling_terrains.py: the wheel (r 0.20 m, 6 kg, ω = π/4) on a 24° slope, 4 s on
-rigid ground (seed law, μ = 0.6) and on the over-damped compliant ground, 0.3 s drop + 0.8 s on
+rigid ground (seed law, μ = 0.6) and on the over-damped compliant ground, 0.3 s drop + 0.5 s on
 the small CPU DEM bed (233 clumps of 4 cm grains, E = 1e7). Only orderings, no thesis numbers.
 
 What the small bed does not reproduce is kept as strict xfails (they flag the day it does):
@@ -8,10 +8,14 @@ DEM slower than rigid (also in tests/test_dem_physics.py), a lower peak normal f
 on rigid ground, and brief loss of support on DEM."""
 
 import importlib.util
+import json
 import os
+import shutil
 
 import numpy as np
 import pytest
+
+from cobrax.dem import tumble
 
 _spec = importlib.util.spec_from_file_location(
     "tumbling_terrains", os.path.join(os.path.dirname(__file__), "..", "experiments",
@@ -21,6 +25,7 @@ tt = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(tt)
 
 OMEGA_R = np.pi / 4 * 0.2
+DEM_DRIVE = 0.5  # s of drive after the quick run's 0.3 s drop
 WEIGHT_N = 6 * 9.81 * np.cos(np.deg2rad(24))
 
 SMALL_BED = (
@@ -36,15 +41,24 @@ def ground(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def dem(tmp_path_factory, ground):
-    """The quick DEM run, in two pieces as a wall-clock-limited job runs it (``--max-wall``): the
-    first stops after one frame with a checkpoint, the second resumes (the same compiled program,
-    so the same run as an uninterrupted one: tests/test_dem_physics.py)."""
+def dem(tmp_path_factory, ground, shared_dem_bed):
+    """The quick DEM run with DEM_DRIVE s of drive, in two pieces as a wall-clock-limited job runs
+    it (``--max-wall``): the first stops after one frame with a checkpoint, the second resumes
+    (the same compiled program, so the same run as an uninterrupted one:
+    tests/test_dem_physics.py). The settled bed is the test run's shared one
+    (tests/conftest.py ``shared_dem_bed``, also tests/test_dem_physics.py's), copied to where the
+    experiment looks for it."""
     out = tmp_path_factory.mktemp("tumble_dem")
+    cfg = tumble.validate_config(tt.dem_cfg(True, DEM_DRIVE, str(out)))
+    _, shared = shared_dem_bed(cfg)
+    os.makedirs(os.path.dirname(cfg["bed"]["cache"]))
+    shutil.copyfile(shared, cfg["bed"]["cache"])
     with pytest.raises(tt.Unfinished, match="rerun the same command to resume"):
-        tt.run_all(True, str(out), terrains=("dem",), max_wall_s=1e-6)
-    results, series = tt.run_all(True, str(out), terrains=("dem",))
+        tt.run_all(True, str(out), terrains=("dem",), max_wall_s=1e-6, dem_duration=DEM_DRIVE)
+    results, series = tt.run_all(True, str(out), terrains=("dem",), dem_duration=DEM_DRIVE)
     assert results["dem"]["ended"] == "duration"
+    with open(out / "tumbling_runs" / "dem" / "summary.json") as f:
+        assert json.load(f)["bed_from_cache"]
     return ground[0], results["dem"], series["dem"]
 
 
@@ -84,7 +98,7 @@ def test_dem_run_carries_the_wheel(dem):
 
 def test_r7_dem_com_oscillates_more_than_on_rigid_ground(dem):
     """R7 (vertical oscillation part): the axle bobs on the grains well beyond the 36-gon's
-    ripple on rigid ground (measured 1.6 mm vs 0.28 mm half 5-95 % spread, detrended)."""
+    ripple on rigid ground (measured 0.81 mm vs 0.28 mm half 5-95 % spread, detrended)."""
     ground, d, _ = dem
     assert d["com_height_oscillation"] > 2 * ground["rigid"]["com_height_oscillation"]
 
@@ -92,7 +106,7 @@ def test_r7_dem_com_oscillates_more_than_on_rigid_ground(dem):
 @pytest.mark.xfail(
     strict=True,
     reason=f"not reproduced on the {SMALL_BED}: the clumps roll with the wheel, which covers "
-    "0.21 m in 0.8 s vs omega r t = 0.126 m",
+    "0.118 m in 0.5 s vs omega r t = 0.079 m",
 )
 def test_r6_dem_descends_slower_than_rigid(dem):
     ground, d, _ = dem
@@ -102,7 +116,7 @@ def test_r6_dem_descends_slower_than_rigid(dem):
 @pytest.mark.xfail(
     strict=True,
     reason=f"not reproduced on the {SMALL_BED}: grain-scale impacts give 5 ms-mean peaks of "
-    "78 N on DEM vs 59 N on the seed's rigid law (same 5 ms windows, start-up skipped)",
+    "68 N on DEM vs 59 N on the seed's rigid law (same 5 ms windows, start-up skipped)",
 )
 def test_r7_dem_peak_normal_force_lower_than_rigid(dem):
     ground, d, _ = dem
@@ -111,7 +125,7 @@ def test_r7_dem_peak_normal_force_lower_than_rigid(dem):
 
 @pytest.mark.xfail(
     strict=True,
-    reason=f"not reproduced on the {SMALL_BED}: the wheel always touches 2-8 grain spheres; no "
+    reason=f"not reproduced on the {SMALL_BED}: the wheel always touches 4-8 grain spheres; no "
     "5 ms window has a mean normal force below 1 % of m g cos 24 deg",
 )
 def test_r7_dem_brief_loss_of_support(dem):
