@@ -167,20 +167,21 @@ FRAME_CHUNKS = 10  # run_tumble's frame at 20 FPS: 10 chunks x 20 steps x 2.5e-4
 
 
 @pytest.fixture(scope="module")
-def small_bed(tmp_path_factory):
-    d = tmp_path_factory.mktemp("dem")
-    cfg = {**CFG, "bed": {**CFG["bed"], "cache": str(d / "bed.npz")}}
-    cfg = tumble.validate_config(cfg)
-    bed, cached = tumble.load_or_prepare_bed(cfg, progress=False)
-    assert not cached
-    return cfg, bed, d
+def small_bed(shared_dem_bed):
+    """(cfg, bed, path): the bed poured once per test run (tests/conftest.py ``shared_dem_bed``;
+    tests/test_tumbling_findings.py uses the same one), ``cfg`` reading it from ``path``. The
+    fresh pour and save of :func:`tumble.load_or_prepare_bed` are checked by
+    test_settle_mu_pours_a_denser_bed_and_keys_the_cache and test_unsettled_bed_is_flagged."""
+    cfg = tumble.validate_config(CFG)
+    bed, path = shared_dem_bed(cfg)
+    return {**cfg, "bed": {**cfg["bed"], "cache": path}}, bed, path
 
 
 def test_bed_preparation_and_reload(small_bed):
     """HCP fill + settling until every clump is slower than v_tol = 1 cm/s (physical damping only):
     the criterion is met, solid fraction in 0.38–0.6 (a loose pour of flat clumps, 2.5 grains
     deep, 6 grains wide between walls), and the cached npz reloads bit-identically."""
-    cfg, bed, d = small_bed
+    cfg, bed, path = small_bed
     assert 150 < bed.n_clumps < 600
     assert bed.meta["settled"] is True
     assert bed.meta["final_max_speed"] < 0.01
@@ -188,7 +189,8 @@ def test_bed_preparation_and_reload(small_bed):
     again, cached = tumble.load_or_prepare_bed(cfg, progress=False)
     assert cached
     np.testing.assert_array_equal(again.pos, bed.pos)
-    assert bedmod.load_bed(d / "bed.npz").meta["n_clumps"] == bed.n_clumps
+    np.testing.assert_array_equal(again.quat, bed.quat)
+    assert bedmod.load_bed(path).meta["n_clumps"] == bed.n_clumps
 
 
 def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(small_bed, tmp_path):
@@ -368,67 +370,83 @@ def test_wheel_on_dem_bed_descends_less_than_rigid_R6(wheel_run):
     assert summ["distance"] < summ["rigid_distance_omega_r_t"]
 
 
-def _wheel_on_held_grains(cfg, bed, hold_pose, t_drop, t_drive):
-    """The wheel dropped with its spin locked (ω = 0) for ``t_drop`` s, then driven at ω = π/4
-    for ``t_drive`` s, on the small bed at 24° with the grains held: ``hold_pose`` True puts
-    every clump back to its settled pose at rest after each step (a rigid bumpy floor of grains);
-    False only stops the clumps rotating (they translate freely). Returns the wheel x per step."""
+HELD_BLOCK = 0.05  # s: the held-grains runs read the wheel's x after every block of this length
+HELD_DROP, HELD_DRIVE = 0.45, 0.3  # s
+
+
+@pytest.fixture(scope="module")
+def held_grains(small_bed):
+    """``run(hold_pose) -> x``: the wheel dropped with its spin locked (ω = 0) for HELD_DROP s,
+    then driven at ω = π/4 for HELD_DRIVE s, on the small bed at 24° with the grains held:
+    ``hold_pose`` True puts every clump back to its settled pose at rest after each step (a rigid
+    bumpy floor of grains); False only stops the clumps rotating (they translate freely). Returns
+    the wheel x after every HELD_BLOCK s. One compiled program serves both variants and both
+    phases (the hold and the spin are traced)."""
     import jax
     import jax.numpy as jnp
 
+    cfg, bed, _ = small_bed
     model, params, state, _ = tumble.setup(cfg, bed)
     pos0, q0 = state.pos, state.quat
     z = jnp.zeros_like(state.vel)
-    n_drop, n_drive = round(t_drop / DT), round(t_drive / DT)
     N = model.rebuild_every
-    assert n_drop % N == 0 and n_drive % N == 0
+    n_chunks = round(HELD_BLOCK / DT / N)
+    assert n_chunks * N * DT == pytest.approx(HELD_BLOCK)
 
-    def run(p, s, n_chunks):
+    @jax.jit
+    def block(p, s, hold_pose):
         def one(s, _):
             s, _ = sim.step(model, p, s)
             s = s._replace(
                 pos=jnp.where(hold_pose, pos0, s.pos), vel=jnp.where(hold_pose, z, s.vel),
                 quat=q0, omega=z,
             )  # fmt: skip
-            return s, s.wheel.pos[0]
+            return s, None
 
         def chunk(s, _):
-            return jax.lax.scan(one, sim.rebuild(model, p, s), None, length=N)
+            return jax.lax.scan(one, sim.rebuild(model, p, s), None, length=N)[0], None
 
-        s, x = jax.lax.scan(chunk, s, None, length=n_chunks)
-        return s, x.reshape(-1)
+        return jax.lax.scan(chunk, s, None, length=n_chunks)[0]
 
-    run = jax.jit(run, static_argnums=2)
     drop = params._replace(wheel=params.wheel._replace(omega=jnp.zeros_like(params.wheel.omega)))
-    s, x1 = run(drop, state, n_drop // N)
-    s, x2 = run(params, s, n_drive // N)
-    f = jax.device_get(s.flags)
-    assert not (f.nbr_overflow or f.cell_overflow or f.vel_error)
-    return np.concatenate([np.asarray(x1), np.asarray(x2)]), n_drop
+    n_drop, n_drive = round(HELD_DROP / HELD_BLOCK), round(HELD_DRIVE / HELD_BLOCK)
+
+    def run(hold_pose):
+        s, x = state, []
+        for k in range(n_drop + n_drive):
+            s = block(drop if k < n_drop else params, s, jnp.asarray(hold_pose))
+            x.append(float(s.wheel.pos[0]))
+        f = jax.device_get(s.flags)
+        assert not (f.nbr_overflow or f.cell_overflow or f.vel_error)
+        return np.asarray(x), n_drop
+
+    return run
 
 
 @pytest.mark.parametrize("hold_pose", [True, False], ids=["grains_pinned", "grain_spin_locked"])
-def test_wheel_on_held_grains_sticks_and_rolls_omega_r_t(small_bed, wheel_run, hold_pose):
+def test_wheel_on_held_grains_sticks_and_rolls_omega_r_t(
+    small_bed, wheel_run, held_grains, hold_pose
+):
     """R6 diagnosis: the wheel–grain contact is right and the excess descent on the small bed comes
     from the grains rolling under the wheel. On the same settled bed at 24° (wheel-terrain μ =
     0.67 > tan 24°), with the grains pinned, or only kept from rotating, the wheel with its spin
-    locked settles into the grains and stops (measured: it slides 1.5 cm pinned, 0.5 cm
-    spin-locked, then < 0.5 mm/s), and driven at ω = π/4 it descends ωRt within 3 % (measured
-    −1.5 % pinned, +1.5 % spin-locked over 0.5 s). With the grains free (the
-    run_tumble drop phase of ``wheel_run``) the same wheel with its spin locked slides > 2 cm in
-    0.3 s (measured 7.9 cm; 0.20–0.50 m/s late in the drop in 6 runs of
+    locked settles into the grains and stops (measured: it slides 1.7 cm pinned, 1.25 cm
+    spin-locked, by 0.3 s and 0.35 s, then < 0.3 mm in 0.1 s), and driven at ω = π/4 it
+    descends ωRt within 3 % (measured −1.1 % pinned, +0.2 % spin-locked over 0.3 s). With the
+    grains free (the run_tumble drop phase of ``wheel_run``) the same wheel with its spin locked
+    slides > 2 cm in 0.3 s (measured 7.9 cm; 0.20–0.50 m/s late in the drop in 6 runs of
     experiments/r6_dem_diagnosis.py from other x0, with and without a pre-tilt): the clumps under
     it stick to the rim and roll down-slope (ω_y mostly 2–10 rad/s) like bearings, and rolling
     resistance (C_rr|F_n| per contact) is far below the m g sin 24° the wheel needs held back
     (docs/results/r6_dem_diagnosis.md)."""
-    cfg, bed, _ = small_bed
-    x, n_drop = _wheel_on_held_grains(cfg, bed, hold_pose, 0.5, 0.5)
+    cfg = small_bed[0]
+    x, n_drop = held_grains(hold_pose)
     x0 = cfg["wheel"]["x0"]
-    last = round(0.1 / DT)
+    last = round(0.1 / HELD_BLOCK)
     assert x[n_drop - 1] - x0 < 0.025  # settles into the grains
     assert abs(x[n_drop - 1] - x[n_drop - 1 - last]) < 1e-3  # and stops (< 1 cm/s)
     d = x[-1] - x[n_drop - 1]
-    assert d == pytest.approx(math.pi / 4 * 0.2 * 0.5, rel=0.03)
+    assert d == pytest.approx(math.pi / 4 * 0.2 * HELD_DRIVE, rel=0.03)
     log = np.load(wheel_run[2] / "log.npz", allow_pickle=False)["log"]
     drop = log[log[:, 0] <= 0]
     assert drop[-1, 1] - x0 > 0.02  # free grains: the spin-locked wheel slides
