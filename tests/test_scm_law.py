@@ -170,9 +170,13 @@ def test_shear_displacement_accumulates_and_saturates_at_mohr_coulomb():
     s = 0.01
     sp = s - float(soil.K_phi) * s ** float(soil.n) / float(soil.K)
     sy = float(soil.K_phi) * s ** float(soil.n)
-    for _ in range(3000):  # 0.6 m of slip = 15 Janosi lengths
-        r = _one(soil, s, sp, sy, j=j, vt=vt, dt=dt)
-        j = float(r.j)
+
+    def slide(j):  # 3000 steps (0.6 m of slip = 15 Janosi lengths), each feeding back j
+        one = lambda j: _one(soil, s, sp, sy, j=j, vt=vt, dt=dt)  # noqa: E731
+        return one(jax.lax.fori_loop(0, 2999, lambda _, j: one(j).j, j))
+
+    r = jax.jit(slide)(jnp.asarray(j, F64))
+    j = float(r.j)
     assert j == pytest.approx(3000 * vt * dt, rel=1e-12)
     p = float(r.sigma)
     tmax = float(soil.c) + p * math.tan(math.radians(float(soil.phi_deg)))
