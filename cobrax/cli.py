@@ -345,7 +345,7 @@ def build_parser():
         "tumble",
         "tumbling ring or wheel on rigid, compliant, SCM or DEM ground",
         "The tumbling case: COBRA's closed ring or the equivalent wheel rolling down a slope "
-        "(model: rigid_incline) on terrain.model rigid, compliant, SCM or dem (the DEM bed: "
+        "(model: body) on terrain.model rigid, compliant, SCM or dem (the DEM bed: "
         "checkpointed, a rerun resumes), or the analytic wheel of the DEM driver (model: dem). "
         "Writes CSV, plots and summary.json (last) to the output folder.",
     )

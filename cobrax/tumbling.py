@@ -127,7 +127,7 @@ class TumbleSimSection:
 @dataclass
 class TumbleConfig:
     name: str = "tumble_rigid"
-    model: str = "rigid_incline"
+    model: str = "body"  # a rigid ring or wheel on terrain.model ("dem": cobrax.dem.tumble)
     slope_deg: float = 24.0
     frame: str = "auto"  # auto | incline | tilted_gravity
     body: BodySection = field(default_factory=BodySection)
@@ -137,9 +137,10 @@ class TumbleConfig:
     output: OutputSection = field(default_factory=lambda: OutputSection(dir="runs/tumble"))
 
     def validate(self, path):
-        if self.model != "rigid_incline":
+        if self.model != "body":
             raise ConfigError(
-                f"model: expected rigid_incline (or dem for the DEM driver), got {self.model!r}"
+                f"model: expected body (a ring or wheel on terrain.model) or dem (the "
+                f"DEM-integrated wheel of cobrax.dem.tumble), got {self.model!r}"
             )
         if not 0 <= self.slope_deg < 80:
             raise ConfigError(f"slope_deg: must be within [0, 80), got {self.slope_deg}")

@@ -3,7 +3,7 @@
 # travels ω r t = 2.20 m in 14 s. Set body.kind: ring for COBRA's closed 12-link ring, and
 # motion.prescribed: false for free rolling. terrain.model may be rigid, compliant or scm.
 name: tumble_rigid_wheel
-model: rigid_incline
+model: body
 slope_deg: 24.0
 body: {kind: wheel, radius: 0.20, width: 0.12, mass: 6.0, n_links: 36, link_radius: 0.015}
 motion: {omega: 0.7853981633974483, prescribed: true, lock_lateral: true}

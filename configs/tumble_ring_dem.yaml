@@ -7,7 +7,7 @@
 #   cobrax tumble configs/tumble_ring_dem.yaml --max-wall 480   # rerun until "complete": true
 # The tiny CPU variant is configs/tumble_ring_dem_cpu.yaml.
 name: tumble_ring_dem
-model: rigid_incline           # the rigid-body tumbler; the ground is terrain.model
+model: body                    # the rigid-body tumbler; the ground is terrain.model
 slope_deg: 24.0
 frame: tilted_gravity          # flat bed, gravity g (sin 24°, 0, -cos 24°); down-slope is +x
 body: {kind: ring, n_links: 12, link_radius: 0.04, length: 1.7, mass: 6.0}

@@ -4,7 +4,7 @@
 # Rayleigh time of a 32 mm sphere; docs/dem.md §3.3), 2 sub-steps per 1 ms ring step.
 #   cobrax tumble configs/tumble_ring_dem_cpu.yaml     (about a minute on a CPU)
 name: tumble_ring_dem_cpu
-model: rigid_incline
+model: body
 slope_deg: 24.0
 frame: tilted_gravity
 body: {kind: ring, n_links: 12, link_radius: 0.04, length: 1.7, mass: 6.0}
