@@ -1,27 +1,35 @@
 """Coverage of the calibration's 2σ intervals over noise seeds (issue #30): how often the
 reported interval holds the hidden truth, per parameter and interval method.
 
-    python experiments/interval_coverage.py [--seeds 20] [--noise 0.002] [--grid 11]
-        [--duration 2.0] [--out runs/interval_coverage] [--quick]
+    python experiments/interval_coverage.py [--seeds 20] [--noise 0.002] [--duration 2.0]
+        [--starts 1] [--steps 10] [--profile-steps 5] [--out runs/interval_coverage]
+        [--emulator [--grid 11]] [--quick]
 
 Problem: SCM seed sand on the small CPU grid of ``experiments/lm_convergence.py`` (2.4 × 1.0 m
 at 4 cm, window 8, no bulldozing), Gait 1 at 1 Hz over ``--duration`` s at dt 2 ms, float32,
 a 30 Hz recording of the bench's hidden truth K_φ 65k, n 0.70 (c, φ, k held at the truth) with
-``--noise`` white noise per seed and a random start frame; the fitted parameters are the two of
-the curved K_φ–n valley.
+``--noise`` white noise per seed and a random start frame (:func:`cobrax.recording.synthesize`,
+seed 1000 + k); the fitted parameters are the two of the curved K_φ–n valley.
 
-Cost: the simulation does not depend on the noise seed, so the rollouts are made once, as one
-vmapped batch, on a ``--grid`` × ``--grid`` lattice in the raw coordinates (log K_φ, logit n)
-around the truth (the truth is a node), and each seed's residual uses the head trajectory
-interpolated on that lattice (Catmull–Rom in each coordinate, exact at the nodes, C1 between).
-Every seed is then fitted by the library's own pieces, all seeds in one batch: the LM
-(:func:`cobrax.calibrate.lm.lm_update`, secant Jacobian as ``jacobian="auto"`` on SCM,
-:func:`cobrax.calibrate.secant_jacobian`), the estimate and Laplace interval
-(:func:`cobrax.calibrate.uncertainty.estimate`) and the profile interval
-(:func:`cobrax.calibrate.profile_intervals`, the same call as ``calibrate(interval="profile")``).
-A fit or profile that leaves the lattice is counted and reported (the interpolant extrapolates
-there). The interpolation error at the lattice's cell centres is measured and reported against
-the noise.
+Direct (default): each seed's residual is the real rollout's head trajectory against that
+seed's recording, built by the library's own pieces: one :class:`~cobrax.calibrate.Target` per
+seed (:func:`~cobrax.calibrate.prepare_target`), its device data
+(:func:`cobrax.calibrate.programs.target_data`) and the secant-Jacobian program that
+``calibrate(jacobian="auto")`` runs on SCM (:func:`cobrax.calibrate.programs.compiled_programs`,
+central differences at 0.05 raw units), vmapped over the seeds' recordings: one batch of
+seeds × starts × (2P + 1) rollouts per LM iteration (:func:`cobrax.calibrate.lm.lm_update`).
+The truth's rollout, the same for every seed, is run once to make the recordings. The estimate
+and the Laplace interval come from :func:`cobrax.calibrate.uncertainty.estimate`, the profile
+interval from :func:`cobrax.calibrate.profile_intervals` on the same program (the call of
+``calibrate(interval="profile")``, every seed's problems in one batch, ``--profile-steps``
+rounds). Starts are drawn uniform within ±log(``--init-spread``) raw units of the truth (log
+K_φ, logit n), so the fits
+measure the interval at the minimum the LM reaches from nearby, not the multi-start search.
+
+Emulator (``--emulator``): the rollouts are made once on a ``--grid`` × ``--grid`` lattice in
+(log K_φ, logit n) around the truth and each seed's residual uses the Catmull–Rom
+interpolation of the head trajectory on it. The interpolation error at cell centres is measured
+first; above 0.25 × the noise the script reports no coverage (the JSON says why) and exits 2.
 
 Writes ``OUT/interval_coverage.json`` (atomically) and ``OUT/interval_coverage.png``; prints
 the coverage table.
@@ -30,6 +38,7 @@ the coverage table.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -42,19 +51,35 @@ import numpy as np  # noqa: E402
 
 import cobrax  # noqa: E402, F401
 from cobrax import io  # noqa: E402
+from cobrax import rollout as ro  # noqa: E402
 from cobrax.align import align_jax  # noqa: E402
-from cobrax.calibrate import prepare_target, secant_jacobian, synthetic_recording  # noqa: E402
-from cobrax.calibrate.lm import TrainState, lm_init, lm_update  # noqa: E402
-from cobrax.calibrate.programs import model_head_positions  # noqa: E402
+from cobrax.calibrate import prepare_target, secant_jacobian  # noqa: E402
+from cobrax.calibrate.lm import (  # noqa: E402
+    LM_REASONS,
+    TrainState,
+    is_settled,
+    lm_init,
+    lm_update,
+)
+from cobrax.calibrate.programs import (  # noqa: E402
+    SECANT_STEP,
+    block_residual,
+    compiled_programs,
+    model_head_positions,
+    target_data,
+)
+from cobrax.calibrate.state import take_rows  # noqa: E402
+from cobrax.calibrate.targets import COMPONENTS, N_ALIGN  # noqa: E402
 from cobrax.calibrate.uncertainty import (  # noqa: E402
     estimate,
     interval_identifiable,
     prior_range,
     profile_intervals,
     profile_to_physical,
+    residual_dof,
 )
 from cobrax.config import load_config  # noqa: E402
-from cobrax.recording import random_start_frame  # noqa: E402
+from cobrax.recording import synthesize  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
@@ -75,7 +100,10 @@ BASE = [
     "terrain.scm.bulldozing.enabled=false",
     "terrain.scm.slip_eps=0.01",
 ]
-HALF = np.array([0.7, 0.5])  # lattice half-widths in raw units (log K_φ; logit n)
+RATE_HZ = 30.0
+ALIGN = "yaw"
+HALF = np.array([0.7, 0.5])  # emulator lattice half-widths in raw units (log K_φ; logit n)
+MAX_INTERP_ERR = 0.25  # the emulator's largest accepted interpolation error, × the noise
 
 
 def catmull_rom(x):
@@ -102,40 +130,82 @@ def make_surrogate(grid_s, lo, step):
     return s
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--noise", type=float, default=0.002, help="position noise σ [m]")
-    ap.add_argument("--duration", type=float, default=2.0)
-    ap.add_argument("--grid", type=int, default=11, help="lattice nodes per coordinate (odd)")
-    ap.add_argument("--starts", type=int, default=2, help="LM starts per seed")
-    ap.add_argument("--steps", type=int, default=20, help="LM iterations")
-    ap.add_argument("--out", default="runs/interval_coverage")
-    ap.add_argument("--quick", action="store_true", help="1 s, 5×5 lattice, 4 seeds")
-    a = ap.parse_args(argv)
-    if a.quick:
-        a.duration, a.grid, a.seeds = 1.0, 7, 4
-    if a.grid < 5 or a.grid % 2 == 0:
-        raise ValueError(f"--grid must be odd and >= 5, got {a.grid}")
-    if a.seeds < 1 or a.starts < 1 or a.steps < 1 or a.noise <= 0:
-        raise ValueError("--seeds, --starts, --steps must be >= 1 and --noise > 0")
-    os.makedirs(a.out, exist_ok=True)
-    jax.config.update("jax_enable_x64", True)  # the fits in float64; the rollouts float32
-    t_all = time.perf_counter()
+def build_problem(a):
+    """(simulation with c, φ, k at the truth, pset, nominal θ, u_true, targets (one per seed),
+    the truth's logged head positions (n_log, 1, 3))."""
     cfg = load_config("configs/sidewinding_scm.yaml", BASE + [f"sim.duration={a.duration}"])
     sim = make_simulation(cfg)
-    nominal = resolve(PARAMS, sim.params).get(sim.params)  # seed sand: the starts' centre
+    nominal = resolve(PARAMS, sim.params).get(sim.params)  # seed sand: the prior's centre
     held = resolve(",".join(HELD), sim.params)
-    base = held.apply(sim.params, np.asarray(list(HELD.values())))
-    pset = resolve(PARAMS, base)
+    sim = sim._replace(params=held.apply(sim.params, np.asarray(list(HELD.values()))))
+    pset = resolve(PARAMS, sim.params)
     u_true = pset.to_raw(TRUTH)
-    dtype = sim.model.link_mass.dtype
-    # the recorded sample times, from one recording (every seed has the same times)
-    rec0 = synthetic_recording(sim, PARAMS, TRUTH, rate_hz=30.0, noise_sigma=0.0, seed=0)
-    tg = prepare_target(sim, rec0)
-    idx, frac = jnp.asarray(tg.index), jnp.asarray(tg.frac, dtype)
+    # the truth's rollout (deterministic, the same for every seed), then one recording per seed
+    params = pset.apply(sim.params, TRUTH)
+    _, log = ro.rollout_jit(sim.model, params, ro.init(sim.model, params, sim.qpos0))
+    t, pos = np.asarray(log.t, np.float64), np.asarray(log.xpos[:, 0], np.float64)
+    quat = np.asarray(log.xquat[:, 0], np.float64)
+    targets = [
+        prepare_target(
+            sim,
+            synthesize(t, pos, quat, rate_hz=RATE_HZ, noise_sigma=a.noise, seed=1000 + k,
+                       source=f"seed {1000 + k}"),
+        )
+        for k in range(a.seeds)
+    ]  # fmt: skip
+    for tg in targets[1:]:
+        if not (
+            np.array_equal(tg.index, targets[0].index) and np.allclose(tg.frac, targets[0].frac)
+        ):
+            raise RuntimeError("the seeds' recordings have different sample times")
+    return sim, pset, nominal, u_true, targets, log.xpos[:, :1]
 
-    # ---- the lattice of rollouts, one vmapped batch
+
+def truth_residuals(sim, targets, xs_true):
+    """(F, N) each seed's residual at the truth (:func:`cobrax.calibrate.programs.block_residual`
+    on the truth's one rollout ``xs_true`` (n_log, 1, 3): the simulation is the same for every
+    seed)."""
+    (group,) = target_data(targets, sim.model.link_mass.dtype)  # one simulation: one group
+    return np.stack([
+        np.asarray(block_residual(b, xs_true, None, None, None, ALIGN, COMPONENTS["xyz"]),
+                   np.float64)
+        for b in group.blocks
+    ])  # fmt: skip
+
+
+def direct_jacobian(sim, pset, targets):
+    """(jac_rows, describe): ``jac_rows(U (B, P), Y (B, M, 3)) -> (r, J, flags)`` host float64,
+    the calibrate program's secant (r, ∂r/∂u) of each row against recording Y[b]."""
+    dtype = sim.model.link_mass.dtype
+    data = target_data(targets[:1], dtype)
+    _, jac, _ = compiled_programs(targets[:1], pset, ALIGN, COMPONENTS["xyz"], "forward", "secant")
+    h = jnp.asarray(SECANT_STEP, dtype)
+
+    def with_y(data, y):  # the same group with another recording's positions
+        g = data[0]
+        return [dataclasses.replace(g, blocks=(dataclasses.replace(g.blocks[0], y=y),))]
+
+    @jax.jit
+    def rows(U, Y, data, h):
+        def one(u, y):
+            r, J, fl = jac(u[None], with_y(data, y), h)
+            return r[0], J[0], fl[0]
+
+        return jax.vmap(one)(U, Y)
+
+    def jac_rows(U, Y):
+        r, J, fl = rows(jnp.asarray(U, dtype), jnp.asarray(Y, dtype), data, h)
+        return np.asarray(r, np.float64), np.asarray(J, np.float64), np.asarray(fl)
+
+    return jac_rows
+
+
+def emulator_jacobian(a, sim, pset, u_true, targets):
+    """(jac_rows, lattice report) on the Catmull–Rom emulator; the report's ``valid`` is False
+    when the interpolation error at cell centres exceeds MAX_INTERP_ERR × the noise."""
+    dtype = sim.model.link_mass.dtype
+    tg = targets[0]
+    idx, frac = jnp.asarray(tg.index), jnp.asarray(tg.frac, dtype)
     G = a.grid
     step = 2.0 * HALF / (G - 1)
     lo = u_true - HALF
@@ -149,88 +219,185 @@ def main(argv=None):
     mids = mids[:: max(1, len(mids) // 6)][:6] + 0.5 * step  # a few cell centres: the check
 
     def heads(u):
-        params = pset.apply(base, pset.to_physical(u))
+        params = pset.apply(sim.params, pset.to_physical(u))
         xs = model_head_positions(sim.model, params, sim.qpos0)
         f = frac[:, None]
         return xs[idx] * (1.0 - f) + xs[idx + 1] * f
 
-    batch_heads = jax.jit(jax.vmap(heads))
     t0 = time.perf_counter()
     pts = jnp.asarray(np.concatenate([nodes, mids]), dtype)
-    out = np.asarray(batch_heads(pts), np.float64)
+    out = np.asarray(jax.jit(jax.vmap(heads))(pts), np.float64)
     t_grid = time.perf_counter() - t0
     grid_s = jnp.asarray(out[: G * G].reshape(G, G, -1, 3))
     sur = make_surrogate(grid_s, jnp.asarray(lo), jnp.asarray(step))
-    interp_err = float(np.max(np.abs(np.asarray(jax.vmap(sur)(jnp.asarray(mids))) - out[G * G :])))
+    err = float(np.max(np.abs(np.asarray(jax.vmap(sur)(jnp.asarray(mids))) - out[G * G :])))
+    valid = err <= MAX_INTERP_ERR * a.noise
     print(
         f"lattice: {G}x{G} + {len(mids)} check rollouts of {a.duration} s in {t_grid:.0f} s; "
-        f"interpolation error at cell centres {interp_err * 1e3:.3f} mm "
-        f"(noise {a.noise * 1e3:g} mm)"
+        f"interpolation error at cell centres {err * 1e3:.3f} mm (noise {a.noise * 1e3:g} mm, "
+        f"limit {MAX_INTERP_ERR:g} x noise)"
     )
 
-    # ---- the recordings: truth (a node) + noise, random start frame, per seed
-    s_true = np.asarray(sur(jnp.asarray(u_true)), np.float64)
-    Y = []
-    for seed in range(a.seeds):  # as cobrax.recording.synthesize: noise, then the frame
-        rng = np.random.default_rng(1000 + seed)
-        noisy = s_true + a.noise * rng.normal(size=s_true.shape)
-        R, t = random_start_frame(rng)
-        Y.append(noisy @ R.T + t)
-    Y = jnp.asarray(np.stack(Y))
-
     def residual(u, y):
-        s = sur(u)
-        _, _, aligned, _ = align_jax(s, y, None, "yaw")
+        _, _, aligned, _ = align_jax(sur(u), y, None, ALIGN)
         return (aligned - y).ravel()
 
-    h = 0.05  # the secant step of calibrate's SCM default
-
     @jax.jit
-    def jac_rows(U, Yr):
+    def rows(U, Y):
         def one(u, y):
-            r, J, _ = secant_jacobian(
-                lambda v: (residual(v, y), jnp.zeros(1, jnp.int32)), u[None], h
-            )
-            return r[0], J[0]
+            aux = lambda v: (residual(v, y), jnp.zeros(1, jnp.int32))  # noqa: E731
+            r, J, fl = secant_jacobian(aux, u[None], SECANT_STEP)
+            return r[0], J[0], fl[0]
 
-        return jax.vmap(one)(U, Yr)
+        return jax.vmap(one)(U, Y)
+
+    def jac_rows(U, Y):
+        r, J, fl = rows(jnp.asarray(U, jnp.float32), jnp.asarray(Y, jnp.float32))
+        return np.asarray(r, np.float64), np.asarray(J, np.float64), np.asarray(fl)
+
+    report = dict(
+        lattice=G, lattice_half_raw=HALF.tolist(), interpolation_error_m=err,
+        limit_m=MAX_INTERP_ERR * a.noise, valid=bool(valid), lattice_s=t_grid,
+        lo=lo.tolist(), step=step.tolist(),
+    )  # fmt: skip
+    return jac_rows, report
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--noise", type=float, default=0.002, help="position noise σ [m]")
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--starts", type=int, default=1, help="LM starts per seed")
+    ap.add_argument(
+        "--init-spread",
+        type=float,
+        default=1.5,
+        help="starts drawn uniform within ±log(s) raw units of the truth",
+    )
+    ap.add_argument("--steps", type=int, default=10, help="LM iterations")
+    ap.add_argument("--profile-steps", type=int, default=5, help="profile rounds")
+    ap.add_argument("--emulator", action="store_true", help="fit the lattice emulator instead")
+    ap.add_argument("--grid", type=int, default=11, help="emulator nodes per coordinate (odd)")
+    ap.add_argument("--out", default="runs/interval_coverage")
+    ap.add_argument("--quick", action="store_true", help="1 s, 3 seeds, 3 LM steps, 2 rounds")
+    a = ap.parse_args(argv)
+    if a.quick:
+        a.duration, a.seeds, a.steps, a.profile_steps, a.grid = 1.0, 3, 3, 2, 7
+    if a.grid < 5 or a.grid % 2 == 0:
+        raise ValueError(f"--grid must be odd and >= 5, got {a.grid}")
+    for nm in ("seeds", "starts", "steps", "profile_steps"):
+        if getattr(a, nm) < 1:
+            raise ValueError(f"--{nm.replace('_', '-')} must be >= 1, got {getattr(a, nm)}")
+    if not (a.noise > 0 and a.init_spread > 1):
+        raise ValueError("--noise must be > 0 and --init-spread > 1")
+    os.makedirs(a.out, exist_ok=True)
+    out_json = os.path.join(a.out, "interval_coverage.json")
+    command = "python experiments/interval_coverage.py " + " ".join(
+        sys.argv[1:] if argv is None else argv
+    )
+    t_all = time.perf_counter()
+    sim, pset, nominal, u_true, targets, xs_true = build_problem(a)
+    Y_seed = np.stack([t.rec_xyz for t in targets])  # (F, M, 3)
+    problem = dict(
+        params=PARAMS, truth=TRUTH.tolist(), held=HELD, base=BASE, duration=a.duration,
+        noise=a.noise, rate_hz=RATE_HZ, samples=int(Y_seed.shape[1]), seeds=a.seeds,
+        starts=a.starts, init_spread=a.init_spread, lm_steps=a.steps,
+        profile_steps=a.profile_steps, secant_step=SECANT_STEP, align=ALIGN,
+        mode="emulator" if a.emulator else "direct",
+    )  # fmt: skip
+    lattice = None
+    if a.emulator:
+        jac_rows, lattice = emulator_jacobian(a, sim, pset, u_true, targets)
+        if not lattice["valid"]:
+            msg = (
+                f"emulator rejected: interpolation error {lattice['interpolation_error_m']:.4g} m "
+                f"> {MAX_INTERP_ERR:g} x noise ({lattice['limit_m']:.4g} m); no coverage "
+                f"reported (run without --emulator, or a finer --grid)"
+            )
+            print("ERROR: " + msg)
+            io.write_json(out_json, dict(problem=problem, lattice=lattice, coverage=None,
+                                         refused=msg, command=command))  # fmt: skip
+            sys.exit(2)
+    else:
+        jac_rows = direct_jacobian(sim, pset, targets)
 
     # ---- LM for every seed and start, one batch
+    F, S = a.seeds, a.starts
     rng = np.random.default_rng(7)
-    S = a.starts
-    theta0 = pset.sample(rng, a.seeds * S, nominal, spread=3.0)
-    u0 = np.clip(pset.to_raw(theta0), lo + step, lo + 2 * HALF - step)
-    seed_of = np.repeat(np.arange(a.seeds), S)
-    U = jnp.asarray(u0, jnp.float64)
-    st = TrainState(U, lm_init(U), jnp.asarray(0, jnp.int32), jnp.full((a.steps, len(U)), jnp.nan))
+    w = np.log(a.init_spread)
+    u0 = u_true + rng.uniform(-w, w, (F * S, len(pset)))
+    theta0 = np.asarray(pset.to_physical(u0), np.float64)
+    if lattice is not None:  # inside the lattice, one cell from its edge
+        lo, step = np.asarray(lattice["lo"]), np.asarray(lattice["step"])
+        u0 = np.clip(u0, lo + step, lo + 2 * HALF - step)
+    seed_of = np.repeat(np.arange(F), S)
+    Y = Y_seed[seed_of]
+    U = jnp.asarray(u0, jnp.float32)
+    st = TrainState(U, lm_init(U), jnp.asarray(0, jnp.int32), jnp.full((a.steps, F * S), jnp.nan))
+    dof = residual_dof(Y.shape[1] * 3, len(pset), N_ALIGN[ALIGN])
     t0 = time.perf_counter()
-    for _ in range(a.steps):
-        r, J = jac_rows(st.u, Y[seed_of])
-        st = lm_update(st, r, J, 1e-4)
-        if bool(np.all(np.asarray(st.opt_state.conv) != 0)):
+    t_iter, flag_sum, acc, settled = [], 0, None, np.zeros(F * S, bool)
+    for it in range(a.steps):
+        ti = time.perf_counter()
+        u_eval = np.asarray(st.u)
+        r, J, fl = jac_rows(u_eval, Y)
+        flag_sum += int(np.sum(fl))
+        st = lm_update(st, jnp.asarray(r, jnp.float32), jnp.asarray(J, jnp.float32), 1e-4)
+        # (r, J) at each start's accepted point: no second evaluation at the end
+        took = np.all(np.asarray(st.opt_state.u) == u_eval, axis=1)
+        acc = (
+            (r, J)
+            if acc is None
+            else tuple(np.asarray(x, np.float64) for x in take_rows(took, (r, J), acc))
+        )
+        t_iter.append(time.perf_counter() - ti)
+        conv = np.asarray(st.opt_state.conv) != 0
+        hist, pred = np.asarray(st.history, np.float64), np.asarray(st.opt_state.pred)
+        settled = np.array(
+            [is_settled(hist[:, [k]], it + 1, dof, pred[k]) is not None for k in range(F * S)]
+        )
+        best = np.nanmin(np.asarray(st.opt_state.L, np.float64))
+        print(f"LM {it + 1}/{a.steps}: {t_iter[-1]:.0f} s, converged {conv.sum()}, settled "
+              f"{(settled & ~conv).sum()} of {conv.size}, lowest loss {best:.4g}",
+              flush=True)  # fmt: skip
+        if (conv | settled).all():
             break
-    u_fin = np.asarray(st.opt_state.u)
-    r_fin, J_fin = (np.asarray(x, np.float64) for x in jac_rows(jnp.asarray(u_fin), Y[seed_of]))
+    # every start at its accepted point (the pending proposals are not evaluated)
+    u_fin = np.asarray(st.opt_state.u, np.float64)
+    r_fin, J_fin = acc
     t_lm = time.perf_counter() - t0
+    lm = st.opt_state
+    conv_rows = np.asarray(lm.conv) != 0
+    reasons = [LM_REASONS[int(k)] for k in np.asarray(lm.reason)]
 
     # ---- intervals per seed: Laplace via estimate(); profile batched over every seed
     prior = prior_range(pset, nominal, init_spread=3.0)
     tr = [s.transform for s in pset.specs]
     est = []
-    for k in range(a.seeds):
+    for k in range(F):
         rows = slice(k * S, (k + 1) * S)
-        est.append(estimate(pset, u_fin[rows], r_fin[rows], J_fin[rows], 4, 1e-4, 1.0, prior=prior))
+        est.append(
+            estimate(pset, u_fin[rows], r_fin[rows], J_fin[rows], N_ALIGN[ALIGN], 1e-4, 1.0,
+                     prior=prior)
+        )  # fmt: skip
     best_rows = np.array([k * S + e.best for k, e in enumerate(est)])
+    sigma2 = np.array([e.analysis["sigma2"] for e in est])
     t0 = time.perf_counter()
     prof = profile_intervals(
-        lambda Ub, fit: jac_rows(jnp.asarray(Ub), Y[np.asarray(fit)]),
-        u_fin[best_rows], r_fin[best_rows], J_fin[best_rows],
-        np.array([e.analysis["sigma2"] for e in est]),
+        lambda Ub, fit: jac_rows(Ub, Y_seed[np.asarray(fit)])[:2],
+        u_fin[best_rows], r_fin[best_rows], J_fin[best_rows], sigma2,
+        steps=a.profile_steps, batch=F * S,
     )  # fmt: skip
     t_prof = time.perf_counter() - t0
 
+    # ---- the truth's own χ² against each recording (a diagnostic: Δχ² of the truth)
+    r_true = truth_residuals(sim, targets, xs_true)
+    n_resid = r_fin.shape[1]
+    loss_fit = np.sum(r_fin[best_rows] ** 2, 1)
+    dchi2_truth = (np.sum(r_true**2, 1) - loss_fit) / sigma2
+
     methods = {"laplace": [], "laplace+starts": [], "profile": []}
-    off_lattice = 0
     rows_out = []
     for k, e in enumerate(est):
         lap = e.analysis["laplace_interval"]
@@ -238,16 +405,18 @@ def main(argv=None):
         methods["laplace"].append(lap)
         methods["laplace+starts"].append(e.interval)
         methods["profile"].append(pro)
-        reach = np.concatenate(
-            [
-                prof.bound_u[k].ravel() - np.repeat(lo, 2),
-                np.repeat(lo + 2 * HALF, 2) - prof.bound_u[k].ravel(),
-            ]
-        )
-        off_lattice += int(np.any(reach < step.min()))
+        b = best_rows[k]
         rows_out.append(dict(
-            seed=1000 + k, theta=e.theta.tolist(), laplace=lap.tolist(), profile=pro.tolist(),
-            profile_converged=prof.converged[k].tolist(), sigma2=e.analysis["sigma2"],
+            seed=1000 + k, theta=e.theta.tolist(), theta0=theta0[b].tolist(),
+            laplace=lap.tolist(), profile=pro.tolist(),
+            sigma_log=np.asarray(e.sigma_log).tolist(),
+            lm_converged=bool(conv_rows[b]), lm_reason=reasons[b], lm_iters=int(lm.iters[b]),
+            profile_converged=prof.converged[k].tolist(),
+            profile_open=prof.open[k].tolist(),
+            profile_delta_chi2=prof.delta_chi2[k].tolist(),
+            profile_min_delta_chi2=float(prof.min_delta_chi2[k]),
+            sigma2=float(sigma2[k]), rmse_m=float(np.sqrt(loss_fit[k] / n_resid)),
+            delta_chi2_truth=float(dchi2_truth[k]),
             identifiable_laplace=interval_identifiable(lap, prior, tr)[0].tolist(),
             identifiable_profile=interval_identifiable(pro, prior, tr)[0].tolist(),
         ))  # fmt: skip
@@ -256,30 +425,60 @@ def main(argv=None):
         ivs = np.stack(ivs)
         inside = (ivs[:, :, 0] <= TRUTH) & (ivs[:, :, 1] >= TRUTH)
         cov[m] = dict(zip(pset.names, inside.mean(0).tolist()))
+    # the fitted values' spread over seeds against the intervals' widths (log θ for K_φ, θ for n)
+    th = np.stack([e.theta for e in est])
+    spread = {}
+    for j, nm in enumerate(pset.names):
+        f = np.log if tr[j] == "log" else (lambda x: x)
+        lap_w = np.array([f(iv[j, 1]) - f(iv[j, 0]) for iv in methods["laplace"]])
+        pro_w = np.array([f(iv[j, 1]) - f(iv[j, 0]) for iv in methods["profile"]])
+        spread[nm] = dict(
+            scale="log" if tr[j] == "log" else "linear",
+            fit_mean=float(np.mean(f(th[:, j]))), truth=float(f(TRUTH[j])),
+            fit_sd=float(np.std(f(th[:, j]), ddof=1)) if F > 1 else None,
+            laplace_half_width_median=float(np.median(lap_w) / 2),
+            profile_half_width_median=float(np.median(pro_w[np.isfinite(pro_w)]) / 2)
+            if np.isfinite(pro_w).any() else None,
+        )  # fmt: skip
     wall = time.perf_counter() - t_all
     print(
-        f"\ncoverage of the truth by the 2σ interval over {a.seeds} seeds "
-        f"(nominal 95.4 %; {a.duration} s, noise {a.noise * 1e3:g} mm):"
+        f"\ncoverage of the truth by the 2σ interval over {F} seeds "
+        f"(nominal 95.4 %; {a.duration} s, noise {a.noise * 1e3:g} mm, {problem['mode']}):"
     )
     print(f"{'method':16s}" + "".join(f"{n:>10s}" for n in pset.names))
     for m, c in cov.items():
         print(f"{m:16s}" + "".join(f"{100 * c[n]:9.0f}%" for n in pset.names))
+    for nm, s in spread.items():
+        print(
+            f"{nm} ({s['scale']}): fits {s['fit_mean']:.4g} ± {s['fit_sd'] or 0:.3g} (sd over "
+            f"seeds), truth {s['truth']:.4g}; median 2σ half-width Laplace "
+            f"{s['laplace_half_width_median']:.3g}, profile {s['profile_half_width_median']}"
+        )
     print(
-        f"wall {wall:.0f} s (lattice {t_grid:.0f} s, LM {t_lm:.0f} s, profile {t_prof:.0f} s, "
-        f"{prof.iterations} rounds); profiles leaving the lattice: {off_lattice}; "
-        f"profile sides converged: {prof.converged.mean():.0%}"
+        f"LM converged {conv_rows[best_rows].sum()}/{F} (best starts); ground flags {flag_sum}; "
+        f"Δχ² of the truth: median {np.median(dchi2_truth):.2f}, "
+        f"> 4 in {int(np.sum(dchi2_truth > 4))}/{F}; profile sides converged "
+        f"{prof.converged.mean():.0%}, lower minimum found in "
+        f"{int(np.sum(prof.min_delta_chi2 < -0.5))}/{F}"
+    )
+    print(
+        f"wall {wall:.0f} s (LM {t_lm:.0f} s, {len(t_iter)} iterations of {F * S * 5} rollouts, "
+        f"profile {t_prof:.0f} s, {prof.iterations} rounds, {prof.evaluations} rows)"
     )
     result = dict(
-        problem=dict(params=PARAMS, truth=TRUTH.tolist(), held=HELD, base=BASE,
-                     duration=a.duration, noise=a.noise, rate_hz=30.0, seeds=a.seeds,
-                     starts=a.starts, lm_steps=a.steps, lattice=G, lattice_half_raw=HALF.tolist()),
-        coverage=cov, fits=rows_out, interpolation_error_m=interp_err,
-        profiles_off_lattice=off_lattice, profile_converged=float(prof.converged.mean()),
-        timing=dict(wall_s=wall, lattice_s=t_grid, lm_s=t_lm, profile_s=t_prof,
-                    profile_rounds=prof.iterations, device=str(jax.devices()[0])),
-        command="python experiments/interval_coverage.py " + " ".join(argv or sys.argv[1:]),
+        problem=problem, coverage=cov, spread=spread, fits=rows_out, lattice=lattice,
+        lm=dict(converged=int(conv_rows[best_rows].sum()), iterations=len(t_iter),
+                ground_flags=flag_sum),
+        truth_delta_chi2=dict(median=float(np.median(dchi2_truth)),
+                              above_4=int(np.sum(dchi2_truth > 4))),
+        profile=dict(converged=float(prof.converged.mean()), rounds=prof.iterations,
+                     rows=prof.evaluations,
+                     lower_minimum=int(np.sum(prof.min_delta_chi2 < -0.5))),
+        timing=dict(wall_s=wall, lm_s=t_lm, lm_iter_s=t_iter, profile_s=t_prof,
+                    device=str(jax.devices()[0])),
+        command=command,
     )  # fmt: skip
-    io.write_json(os.path.join(a.out, "interval_coverage.json"), result)
+    io.write_json(out_json, result)
     plot(os.path.join(a.out, "interval_coverage.png"), pset.names, methods, TRUTH, cov)
     return result
 
