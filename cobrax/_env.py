@@ -4,6 +4,14 @@
   CPU fusion emitters generate code
   that makes a vmapped ``mjx.step`` about 1000x slower per world on CPU (see the design notes,
   docs/mjx.md). The flag is appended to any existing ``XLA_FLAGS`` unless the user set it already.
+* ``--xla_cpu_experimental_ynn_fusion_type=`` (jaxlib 0.10 only; other versions may not know the
+  flag): no YNNPACK library fusions on the CPU. jaxlib 0.10 hands small reductions and dot
+  products (the contact laws' norms, the DEM's per-slot sums, batched 3×3 rotations) to YNNPACK, one
+  library call each, whose fixed cost per call dominated those steps: on a 2-core CPU the small
+  DEM test bed ran 14.8 → 7.2 ms per step and a 1 s SCM sidewinding rollout (3 × 2.4 m at 2 cm,
+  float32) compiled in 17 s instead of 25 s and ran in 1.8 s instead of 2.9 s (process CPU time).
+  XLA's own loops compute the same sums in another order (float rounding differences only). GPUs
+  are unaffected. Appended to ``XLA_FLAGS`` unless the user set it already.
 * matmul precision ``highest``: with the default (TF32 on Ampere/Hopper GPUs) MJX snake rollouts
   went NaN within 200 steps. Users can override with ``JAX_DEFAULT_MATMUL_PRECISION``.
 
@@ -35,6 +43,7 @@ import os
 import sys
 
 _FLAG = "--xla_cpu_use_fusion_emitters"
+_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 
 
 def _jaxlib_version() -> tuple[int, ...]:
@@ -49,8 +58,12 @@ def _jaxlib_version() -> tuple[int, ...]:
 def configure() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     # jaxlib 0.11 no longer knows the flag and aborts at start-up on an unknown XLA flag.
-    if _FLAG not in flags and (0, 7) <= _jaxlib_version() < (0, 11):
-        os.environ["XLA_FLAGS"] = (flags + f" {_FLAG}=false").strip()
+    v = _jaxlib_version()
+    if _FLAG not in flags and (0, 7) <= v < (0, 11):
+        flags = (flags + f" {_FLAG}=false").strip()
+    if _YNN_FLAG not in flags and (0, 10) <= v < (0, 11):
+        flags = (flags + f" {_YNN_FLAG}=").strip()
+    os.environ["XLA_FLAGS"] = flags
     os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
     import jax
 
