@@ -18,6 +18,13 @@ _OWN_SHARED = None
 if not os.environ.get("COBRAX_TEST_SHARED"):
     _OWN_SHARED = tempfile.mkdtemp(prefix="cobrax-test-shared-")
     os.environ["COBRAX_TEST_SHARED"] = _OWN_SHARED
+# Tests compile with XLA's CPU backend at optimisation level 0 and without LLVM's expensive passes:
+# the suite is compile-bound, and this takes a third of its CPU time (half on the DEM files) while
+# every check passes unchanged. Inherited by the workers and subprocesses. COBRAX_TEST_XLA_OPT=1
+# keeps XLA's optimised code generation (as users run it).
+if os.environ.get("COBRAX_TEST_XLA_OPT") != "1":
+    _QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_QUICK_CODEGEN}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

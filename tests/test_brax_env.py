@@ -117,6 +117,7 @@ def analytic_opt(small_sim):
     return init, jax.jit(train_step), to_gait
 
 
+@pytest.mark.slow
 def test_gait_optimizer_reduces_loss(small_sim, analytic_opt):
     """A few adam steps on bounded gait parameters (gradients through a 0.4 s rollout of a
     6-link robot, to keep compile time small) reduce −displacement per cycle by a clear margin

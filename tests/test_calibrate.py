@@ -93,6 +93,7 @@ def _fit(sim, rec, **kw):
     return calibrate([prepare_target(sim, rec)], NAMES, seed=0, **kw)
 
 
+@pytest.mark.slow
 def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path, capsys):
     sim, recording = problem
     res = _fit(sim, recording(0.0, 1), out_dir=str(tmp_path), steps=STEPS_MAX, progress=True)
@@ -255,6 +256,7 @@ def test_resume_equals_uninterrupted(problem, tmp_path, capsys):
         _fit(sim, rec, keep=3)  # 2 starts
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
 def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
     """3 starts screened to 2, pruned to 1 after 1 iteration: the start of lowest accepted loss

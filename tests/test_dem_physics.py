@@ -177,6 +177,7 @@ def small_bed(shared_dem_bed):
     return {**cfg, "bed": {**cfg["bed"], "cache": path}}, bed, path
 
 
+@pytest.mark.slow
 def test_bed_preparation_and_reload(small_bed):
     """HCP fill + settling until every clump is slower than v_tol = 1 cm/s (physical damping only):
     the criterion is met, solid fraction in 0.38–0.6 (a loose pour of flat clumps, 2.5 grains
@@ -193,6 +194,7 @@ def test_bed_preparation_and_reload(small_bed):
     assert bedmod.load_bed(path).meta["n_clumps"] == bed.n_clumps
 
 
+@pytest.mark.slow
 def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(small_bed, tmp_path):
     """bed.settle_mu = 0: the same lattice settled with frictionless grains and walls packs
     denser than the loose pour at the terrain's mu (measured solid fraction 0.51 vs 0.44); only
@@ -224,6 +226,7 @@ def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(small_bed, tmp_path):
     assert mu[t, w] == np.asarray(mat.mu)[t, w] > 0  # the wheel's pair is not a settling pair
 
 
+@pytest.mark.slow
 def test_unsettled_bed_is_flagged(small_bed, tmp_path):
     """A bed whose settling stops at its time bound before every clump is slower than
     settle_v_tol warns, naming the field, and says so in its metadata (fresh or cached)."""
@@ -236,6 +239,7 @@ def test_unsettled_bed_is_flagged(small_bed, tmp_path):
         assert was_cached is cached and bed.meta["settled"] is False
 
 
+@pytest.mark.slow
 def test_fit_capacity_sizes_K_to_the_bed(small_bed):
     """K = max(8, ceil(1.5 c_max) + 2) with c_max the most candidates of any sphere (brute force,
     at the run's skin), the slots come back empty, and a state with history is refused."""
@@ -273,6 +277,7 @@ def _tilt(cfg, bed, slope, n_frames):
     return np.asarray(out), np.asarray(st.vel)
 
 
+@pytest.mark.slow
 def test_tilted_bed_stays_put_at_24_deg_and_flows_at_50_deg(small_bed):
     """Angle-of-repose bracket (docs/dem.md §3.7 steps 3–4; μ = 0.67, C_rr = 0.05 must give a repose
     angle > 24°). Gravity is tilted suddenly over the flat settled bed (as DEME WheelSlopeSlip
@@ -308,6 +313,7 @@ def wheel_run(small_bed, tmp_path_factory):
     return cfg, summ, out
 
 
+@pytest.mark.slow
 def test_wheel_on_dem_bed_runs_and_balances_forces(wheel_run):
     """run_tumble on the small bed: drop phase (spin 0) for 0.3 s, then 0.3 s driven. Outputs
     (CSV, NPZ, summary, plots, snapshots) are written, the lateral position stays locked, and the
@@ -328,6 +334,7 @@ def test_wheel_on_dem_bed_runs_and_balances_forces(wheel_run):
     assert summ["distance"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
     reason="R6 is not reproduced at this CPU scale (wheel R / grain d = 5, bed 2.4 grains deep, "
@@ -396,6 +403,7 @@ def held_grains(small_bed):
     return run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hold_pose", [True, False], ids=["grains_pinned", "grain_spin_locked"])
 def test_wheel_on_held_grains_sticks_and_rolls_omega_r_t(
     small_bed, wheel_run, held_grains, hold_pose
@@ -427,6 +435,7 @@ def test_wheel_on_held_grains_sticks_and_rolls_omega_r_t(
     assert drop[-1, 1] - x0 > 0.02  # free grains: the spin-locked wheel slides
 
 
+@pytest.mark.slow
 def test_run_tumble_checkpoint_resume_matches_uninterrupted(small_bed, tmp_path):
     """Stop run_tumble after 2 of 3 frames (drop 1, drive 2), resume from the checkpoint: the log
     and final wheel state equal those of an uninterrupted run (same compiled program, restored

@@ -55,6 +55,7 @@ def _check(config, duration, names, rel_step, rtol, fd_on_grad_program=False):
     return s
 
 
+@pytest.mark.slow
 def test_grad_rigid_2000_steps(x64):
     """d(final head x + y)/dθ for contact (μ_s, k, b), gait (A_yaw, f) and robot (mass, servo
     gain, joint damping) parameters over 2000

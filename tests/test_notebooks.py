@@ -28,7 +28,13 @@ TEST_SIZE = {
 }
 
 
-@pytest.mark.parametrize("name", NOTEBOOKS)
+# the two heaviest run with the slow checks (`pytest -m slow`)
+SLOW = {"02_soil_study.ipynb", "03_calibration.ipynb"}
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in NOTEBOOKS]
+)
 def test_notebook_executes(name):
     path = os.path.join("notebooks", name)
     nb = nbformat.read(path, as_version=4)

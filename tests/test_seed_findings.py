@@ -38,6 +38,9 @@ RIGID_GAITS = {  # Gait 1, Gait 2, and Gait 1's frequency at zero amplitude (the
     "gait.freq": np.array([0.4, 0.3, 0.4]),
 }
 
+# the seed's findings at their test size: `pytest -m slow` (README, "Tests")
+pytestmark = pytest.mark.slow
+
 
 def _run(config, extra, gaits=GAITS):
     s = make_simulation(load_config(config, COMMON + extra))

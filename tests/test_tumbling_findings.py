@@ -24,6 +24,9 @@ _spec = importlib.util.spec_from_file_location(
 tt = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(tt)
 
+# the seed's findings at their test size: `pytest -m slow` (README, "Tests")
+pytestmark = pytest.mark.slow
+
 OMEGA_R = np.pi / 4 * 0.2
 DEM_DRIVE = 0.5  # s of drive after the quick run's 0.3 s drop
 WEIGHT_N = 6 * 9.81 * np.cos(np.deg2rad(24))
