@@ -124,7 +124,9 @@ def test_culled_rays_equal_all_links(setup):
                     assert b in cand[p, w], (p, w, b)
         np.testing.assert_array_equal(np.asarray(zh < 0.5 * MISS)[ok], hit_any[ok])
         m = hit_any[ok]
-        np.testing.assert_allclose(np.asarray(zh)[ok][m], np.asarray(zh_all)[ok][m], rtol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(zh)[ok][m], np.asarray(zh_all)[ok][m], rtol=1e-9
+        )  # float64 rounding: two programs (1.2e-10 seen at XLA's optimisation level 0)
         np.testing.assert_array_equal(np.asarray(own)[ok][m], np.asarray(own_all)[ok][m])
 
 
