@@ -81,54 +81,63 @@ def shared_dem_bed():
     return prepare
 
 
-# Seconds per file in a full `pytest -n 2 --dist loadfile` run (2-core CPU machine, measured). With
+# Seconds per file in a full `pytest -n 2 --dist loadfile` run (2-core CPU machine, measured), of
+# the default run (FILE_SECONDS) and of the slow checks (SLOW_FILE_SECONDS, `-m slow`). With
 # --dist loadfile, xdist hands out whole files in collection order; heaviest first (longest
 # processing time first) lets the two workers finish together instead of one idling while the
 # other runs a heavy file last. Files not listed are light and go last, in name order.
 FILE_SECONDS = {
-    "test_dem_physics.py": 898,
-    "test_calibrate.py": 339,
-    "test_notebooks.py": 274,
-    "test_brax_env.py": 160,
-    "test_tumbling_findings.py": 127,
-    "test_gradients.py": 125,
-    "test_scm_plate.py": 104,
-    "test_seed_findings.py": 94,
-    "test_rollout_modes.py": 79,
-    "test_sweep.py": 79,
-    "test_dem_contact.py": 75,
-    "test_model.py": 75,
-    "test_scm_smoothing.py": 63,
-    "test_observations.py": 55,
-    "test_soil_sweep.py": 54,
-    "test_dem_sensitivity.py": 50,
-    "test_scm_tangents.py": 49,
-    "test_scm_bulldozing.py": 46,
-    "test_design.py": 45,
-    "test_scm_window_fit.py": 44,
-    "test_calibrate_lm.py": 38,
-    "test_dem_ground.py": 37,
-    "test_robot.py": 36,
-    "test_rollout.py": 35,
-    "test_gradient_usefulness.py": 33,
-    "test_tumbling_dem.py": 33,
-    "test_scm_robot.py": 33,
-    "test_scm_raycast.py": 32,
-    "test_config_cli.py": 30,
-    "test_render.py": 29,
-    "test_recording.py": 24,
-    "test_scm_law.py": 21,
-    "test_dem_neighbors.py": 18,
-    "test_chain.py": 18,
-    "test_scm_single_body.py": 18,
-    "test_scm_candidates.py": 16,
-    "test_scm_patch.py": 15,
-    "test_scm_windows.py": 13,
-    "test_bench.py": 12,
-    "test_tumbling.py": 12,
-    "test_contact_laws.py": 12,
-    "test_gait.py": 12,
-    "test_cli_edges.py": 11,
+    "test_calibrate.py": 129,
+    "test_scm_plate.py": 115,
+    "test_rollout_modes.py": 70,
+    "test_sweep.py": 69,
+    "test_scm_tangents.py": 65,
+    "test_gradients.py": 65,
+    "test_tumbling_dem.py": 59,
+    "test_model.py": 52,
+    "test_notebooks.py": 48,
+    "test_dem_contact.py": 47,
+    "test_scm_smoothing.py": 46,
+    "test_scm_bulldozing.py": 43,
+    "test_scm_robot.py": 41,
+    "test_observations.py": 39,
+    "test_dem_ground.py": 38,
+    "test_scm_window_fit.py": 35,
+    "test_robot.py": 35,
+    "test_gradient_usefulness.py": 34,
+    "test_brax_env.py": 34,
+    "test_calibrate_lm.py": 32,
+    "test_design.py": 31,
+    "test_rollout.py": 30,
+    "test_scm_raycast.py": 29,
+    "test_dem_sensitivity.py": 27,
+    "test_config_cli.py": 25,
+    "test_recording.py": 23,
+    "test_dem_neighbors.py": 20,
+    "test_render.py": 18,
+    "test_soil_sweep.py": 17,
+    "test_scm_law.py": 16,
+    "test_cli_edges.py": 15,
+    "test_surface.py": 13,
+    "test_scm_patch.py": 13,
+    "test_gait.py": 13,
+    "test_scm_single_body.py": 12,
+    "test_scm_candidates.py": 11,
+    "test_contact_laws.py": 11,
+    "test_tumbling.py": 10,
+    "test_intervals.py": 10,
+    "test_chain.py": 10,
+    "test_bench.py": 10,
+}
+SLOW_FILE_SECONDS = {
+    "test_dem_physics.py": 298,
+    "test_brax_env.py": 174,
+    "test_calibrate.py": 112,
+    "test_notebooks.py": 108,
+    "test_seed_findings.py": 105,
+    "test_gradients.py": 88,
+    "test_tumbling_findings.py": 45,
+    "test_soil_sweep.py": 39,
 }
 
 
@@ -145,4 +154,6 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable within a file
+    markexpr = (config.option.markexpr or "").replace(" ", "")
+    seconds = SLOW_FILE_SECONDS if markexpr == "slow" else FILE_SECONDS
+    items.sort(key=lambda item: -seconds.get(item.path.name, 0))  # stable within a file

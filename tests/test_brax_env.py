@@ -144,6 +144,7 @@ def test_gait_optimizer_reduces_loss(small_sim, analytic_opt):
     np.testing.assert_allclose(float(d), (com[25, 1] - com[10, 1]) / (t[25] - t[10]), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_smoothed_gradient_matches_analytic_on_smooth_ground(small_sim, analytic_opt):
     """On rigid ground the loss is smooth, so at a small smoothing scale the antithetic estimator
     of the smoothed gradient agrees with reverse mode (cosine and norm, 128 pairs; its error

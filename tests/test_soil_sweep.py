@@ -11,6 +11,7 @@ import json
 import os
 
 import numpy as np
+import pytest
 
 from cobrax.sweep import read_csv
 
@@ -25,6 +26,7 @@ def _module():
     return mod
 
 
+@pytest.mark.slow
 def test_quick_soil_sweep_writes_one_row_per_variant(tmp_path):
     ss = _module()
     grid = {ss.AMP: [15.0, 30.0], ss.KPHI: [5e4], ss.PHI: [22.0, 34.0]}
