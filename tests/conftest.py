@@ -2,6 +2,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 
 # One persistent compilation cache per test run, fresh at its start (so a run's time is that of a
@@ -18,13 +19,20 @@ _OWN_SHARED = None
 if not os.environ.get("COBRAX_TEST_SHARED"):
     _OWN_SHARED = tempfile.mkdtemp(prefix="cobrax-test-shared-")
     os.environ["COBRAX_TEST_SHARED"] = _OWN_SHARED
-# Tests compile with XLA's CPU backend at optimisation level 0 and without LLVM's expensive passes:
-# the suite is compile-bound, and this takes a third of its CPU time (half on the DEM files) while
-# every check passes unchanged. Inherited by the workers and subprocesses. COBRAX_TEST_XLA_OPT=1
-# keeps XLA's optimised code generation (as users run it).
-if os.environ.get("COBRAX_TEST_XLA_OPT") != "1":
+# The default run compiles with XLA's CPU backend at optimisation level 0 and without LLVM's
+# expensive passes: it is compile-bound, and this takes about a fifth of its CPU time (half on
+# the small DEM files) while every check passes unchanged. The slow checks (`-m slow`) are
+# run-bound (bed-scale DEM: 4x slower unoptimised), so they keep XLA's optimised code generation.
+# The controller decides and its workers and subprocesses inherit the decision;
+# COBRAX_TEST_XLA_OPT=1 / 0 forces it either way.
+if "COBRAX_TEST_XLA_OPT" not in os.environ:
+    _args = sys.argv[1:]
+    _slow = any(a == "-m" and b.replace(" ", "") == "slow" for a, b in zip(_args, _args[1:]))
+    os.environ["COBRAX_TEST_XLA_OPT"] = "1" if _slow or "-mslow" in _args else "0"
+if os.environ["COBRAX_TEST_XLA_OPT"] != "1":
     _QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_QUICK_CODEGEN}".strip()
+    if _QUICK_CODEGEN not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_QUICK_CODEGEN}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
