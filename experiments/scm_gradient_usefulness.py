@@ -84,6 +84,23 @@ VARIANTS = {
     "smooth_owner_no_b": (SMOOTH_OWNER, {"K_c": 0.0}, "smooth, owner_ramp 2 mm, K_c = 0"),
     "smooth_no_bz": ({**SMOOTH, "bulldozing": False}, {}, "smooth, bulldozing off"),
     "smooth_no_b_bz": ({**SMOOTH, "bulldozing": False}, {"K_c": 0.0}, "smooth, no b, no bz"),
+    **{
+        f"ramp{mm.replace('.', 'p')}mm_{tag}": (
+            {"extra": f", contact_ramp: {w:.1e}", "bulldozing": bz},
+            {},
+            f"node force ramps in over {mm} mm, bulldozing {'on' if bz else 'off'}",
+        )
+        for mm, w in (("0.5", 5.0e-4), ("1", 1.0e-3), ("3", 3.0e-3), ("10", 1.0e-2))
+        for tag, bz in (("no_bz", False), ("bz", True))
+    },
+    **{
+        f"ramp3mm_damp3mm_{tag}": (
+            {"extra": ", contact_ramp: 3.0e-3, damping_ramp: 3.0e-3", "bulldozing": bz},
+            {},
+            f"contact_ramp and damping_ramp 3 mm, bulldozing {'on' if bz else 'off'}",
+        )
+        for tag, bz in (("no_bz", False), ("bz", True))
+    },
 }
 
 
