@@ -86,11 +86,11 @@ VARIANTS = {
     "smooth_no_b_bz": ({**SMOOTH, "bulldozing": False}, {"K_c": 0.0}, "smooth, no b, no bz"),
     **{
         f"ramp{mm.replace('.', 'p')}mm_{tag}": (
-            {"extra": f", contact_ramp: {w:.1e}", "bulldozing": bz},
+            {"extra": f", contact_ramp: {float(mm) * 1e-3:.1e}", "bulldozing": bz},
             {},
             f"node force ramps in over {mm} mm, bulldozing {'on' if bz else 'off'}",
         )
-        for mm, w in (("0.5", 5.0e-4), ("1", 1.0e-3), ("3", 3.0e-3), ("10", 1.0e-2))
+        for mm in ("0.3", "0.5", "1", "3", "10")
         for tag, bz in (("no_bz", False), ("bz", True))
     },
     **{
