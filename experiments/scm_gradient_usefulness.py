@@ -24,6 +24,10 @@ Writes ``<out>.json`` and ``<out>.png`` atomically (:mod:`cobrax.io`).
         --dirs 1 --variants exact,no_damping,no_patch_b,no_cohesion,linear_n,contact_ramp,\
 no_bulldozing,damping_ramp,owner_ramp,smooth,smooth_no_b,smooth_no_bz,smooth_no_b_bz \
         --out runs/gu/attrib
+    # wider contact ramps (README "Gradients through SCM"; docs/results/scm_ramps/), 1 and 2 s
+    PYTHONPATH=. python experiments/scm_gradient_usefulness.py --quick --horizons 1.0 2.0 \
+        --dirs 1 --variants exact,smooth_no_bz,ramp0p3mm_no_bz,ramp0p5mm_no_bz,ramp1mm_no_bz,\
+ramp3mm_no_bz,ramp0p5mm_bz,ramp1mm_bz,ramp3mm_bz,ramp3mm_damp3mm_no_bz --out runs/gu/ramps
 
 Variants that change only soil values (R, K_c, c, n) share the compiled programs of their SCM
 set-up; each other set-up compiles two (head track; jvp), minutes each on CPU.
