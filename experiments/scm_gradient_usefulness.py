@@ -24,6 +24,10 @@ Writes ``<out>.json`` and ``<out>.png`` atomically (:mod:`cobrax.io`).
         --dirs 1 --variants exact,no_damping,no_patch_b,no_cohesion,linear_n,contact_ramp,\
 no_bulldozing,damping_ramp,owner_ramp,smooth,smooth_no_b,smooth_no_bz,smooth_no_b_bz \
         --out runs/gu/attrib
+    # wider contact ramps (README "Gradients through SCM"; docs/results/scm_ramps/), 1 and 2 s
+    PYTHONPATH=. python experiments/scm_gradient_usefulness.py --quick --horizons 1.0 2.0 \
+        --dirs 1 --variants exact,smooth_no_bz,ramp0p3mm_no_bz,ramp0p5mm_no_bz,ramp1mm_no_bz,\
+ramp3mm_no_bz,ramp0p5mm_bz,ramp1mm_bz,ramp3mm_bz,ramp3mm_damp3mm_no_bz --out runs/gu/ramps
 
 Variants that change only soil values (R, K_c, c, n) share the compiled programs of their SCM
 set-up; each other set-up compiles two (head track; jvp), minutes each on CPU.
@@ -84,6 +88,23 @@ VARIANTS = {
     "smooth_owner_no_b": (SMOOTH_OWNER, {"K_c": 0.0}, "smooth, owner_ramp 2 mm, K_c = 0"),
     "smooth_no_bz": ({**SMOOTH, "bulldozing": False}, {}, "smooth, bulldozing off"),
     "smooth_no_b_bz": ({**SMOOTH, "bulldozing": False}, {"K_c": 0.0}, "smooth, no b, no bz"),
+    **{
+        f"ramp{mm.replace('.', 'p')}mm_{tag}": (
+            {"extra": f", contact_ramp: {float(mm) * 1e-3:.1e}", "bulldozing": bz},
+            {},
+            f"node force ramps in over {mm} mm, bulldozing {'on' if bz else 'off'}",
+        )
+        for mm in ("0.3", "0.5", "1", "3", "10")
+        for tag, bz in (("no_bz", False), ("bz", True))
+    },
+    **{
+        f"ramp3mm_damp3mm_{tag}": (
+            {"extra": ", contact_ramp: 3.0e-3, damping_ramp: 3.0e-3", "bulldozing": bz},
+            {},
+            f"contact_ramp and damping_ramp 3 mm, bulldozing {'on' if bz else 'off'}",
+        )
+        for tag, bz in (("no_bz", False), ("bz", True))
+    },
 }
 
 
