@@ -136,14 +136,14 @@ FILE_SECONDS = {
     "test_gait.py": 8,
 }
 SLOW_FILE_SECONDS = {
-    "test_dem_physics.py": 298,
-    "test_brax_env.py": 174,
-    "test_calibrate.py": 112,
+    "test_dem_physics.py": 235,
     "test_notebooks.py": 108,
-    "test_seed_findings.py": 105,
-    "test_gradients.py": 88,
-    "test_tumbling_findings.py": 45,
-    "test_soil_sweep.py": 39,
+    "test_calibrate.py": 101,
+    "test_seed_findings.py": 75,
+    "test_brax_env.py": 68,
+    "test_gradients.py": 58,
+    "test_tumbling_findings.py": 51,
+    "test_soil_sweep.py": 21,
 }
 
 
