@@ -19,15 +19,22 @@ _OWN_SHARED = None
 if not os.environ.get("COBRAX_TEST_SHARED"):
     _OWN_SHARED = tempfile.mkdtemp(prefix="cobrax-test-shared-")
     os.environ["COBRAX_TEST_SHARED"] = _OWN_SHARED
+
+
 # The default run compiles with XLA's CPU backend at optimisation level 0 and without LLVM's
 # expensive passes: it is compile-bound, and this takes about a fifth of its CPU time (half on
 # the small DEM files) while every check passes unchanged. The slow checks (`-m slow`) are
 # run-bound (bed-scale DEM: 4x slower unoptimised), so they keep XLA's optimised code generation.
 # The controller decides and its workers and subprocesses inherit the decision;
 # COBRAX_TEST_XLA_OPT=1 / 0 forces it either way.
+def _is_slow_run(markexpr) -> bool:
+    """Whether a marker expression selects the slow checks (``-m slow``)."""
+    return (markexpr or "").replace(" ", "") == "slow"
+
+
 if "COBRAX_TEST_XLA_OPT" not in os.environ:
     _args = sys.argv[1:]
-    _slow = any(a == "-m" and b.replace(" ", "") == "slow" for a, b in zip(_args, _args[1:]))
+    _slow = any(a == "-m" and _is_slow_run(b) for a, b in zip(_args, _args[1:]))
     os.environ["COBRAX_TEST_XLA_OPT"] = "1" if _slow or "-mslow" in _args else "0"
 if os.environ["COBRAX_TEST_XLA_OPT"] != "1":
     _QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
@@ -160,6 +167,5 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    markexpr = (config.option.markexpr or "").replace(" ", "")
-    seconds = SLOW_FILE_SECONDS if markexpr == "slow" else FILE_SECONDS
+    seconds = SLOW_FILE_SECONDS if _is_slow_run(config.option.markexpr) else FILE_SECONDS
     items.sort(key=lambda item: -seconds.get(item.path.name, 0))  # stable within a file
