@@ -270,6 +270,7 @@ def _calibrate(args):
         checkpoint_every=args.checkpoint_every,
         max_steps_this_run=args.max_steps_this_run,
         interval=args.interval,
+        bootstrap=args.bootstrap,
         ident_factor=args.ident_factor,
     )
     if res is None:
@@ -497,11 +498,20 @@ def add_parsers(subparsers) -> None:
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
     c.add_argument(
         "--interval",
-        choices=["laplace", "profile"],
+        choices=["laplace", "profile", "bootstrap"],
         default="laplace",
-        help="2-sigma intervals: laplace (local curvature, no extra rollouts) or profile "
+        help="2-sigma intervals: laplace (local curvature, no extra rollouts), profile "
         "(profile likelihood, delta chi2 = 4 with the other parameters re-optimised; follows a "
-        "curved valley; costs rounds of Jacobian evaluations of the kept starts' batch)",
+        "curved valley; costs rounds of Jacobian evaluations of the kept starts' batch) or "
+        "bootstrap (the fit repeated on --bootstrap recordings synthesised at the estimate; "
+        "covers on a rough loss such as SCM's; costs about --bootstrap more starts' fits)",
+    )
+    c.add_argument(
+        "--bootstrap",
+        type=int,
+        default=32,
+        metavar="B",
+        help="replicates of --interval bootstrap (>= 3)",
     )
     c.add_argument(
         "--ident-factor",

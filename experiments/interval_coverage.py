@@ -54,6 +54,12 @@ from cobrax import io  # noqa: E402
 from cobrax import rollout as ro  # noqa: E402
 from cobrax.align import align_jax  # noqa: E402
 from cobrax.calibrate import prepare_target, secant_jacobian  # noqa: E402
+from cobrax.calibrate.bootstrap import (  # noqa: E402
+    bootstrap_interval,
+    refit,
+    replicate_ys,
+    with_ys,
+)
 from cobrax.calibrate.lm import (  # noqa: E402
     LM_REASONS,
     TrainState,
@@ -133,7 +139,8 @@ def make_surrogate(grid_s, lo, step):
 def build_problem(a):
     """(simulation with c, φ, k at the truth, pset, nominal θ, u_true, targets (one per seed),
     the truth's logged head positions (n_log, 1, 3))."""
-    cfg = load_config("configs/sidewinding_scm.yaml", BASE + [f"sim.duration={a.duration}"])
+    sets = list(getattr(a, "set", None) or [])
+    cfg = load_config("configs/sidewinding_scm.yaml", BASE + [f"sim.duration={a.duration}"] + sets)
     sim = make_simulation(cfg)
     nominal = resolve(PARAMS, sim.params).get(sim.params)  # seed sand: the prior's centre
     held = resolve(",".join(HELD), sim.params)
@@ -276,19 +283,44 @@ def main(argv=None):
         help="starts drawn uniform within ±log(s) raw units of the truth",
     )
     ap.add_argument("--steps", type=int, default=10, help="LM iterations")
-    ap.add_argument("--profile-steps", type=int, default=5, help="profile rounds")
+    ap.add_argument(
+        "--profile-steps", type=int, default=5, help="profile rounds (0: no profile intervals)"
+    )
+    ap.add_argument(
+        "--bootstrap",
+        type=int,
+        default=0,
+        metavar="B",
+        help="parametric-bootstrap replicates per seed (0: none; cobrax.calibrate.bootstrap)",
+    )
+    ap.add_argument(
+        "--bootstrap-steps", type=int, default=None, help="LM iterations per replicate (--steps)"
+    )
     ap.add_argument("--emulator", action="store_true", help="fit the lattice emulator instead")
     ap.add_argument("--grid", type=int, default=11, help="emulator nodes per coordinate (odd)")
     ap.add_argument("--out", default="runs/interval_coverage")
     ap.add_argument("--quick", action="store_true", help="1 s, 3 seeds, 3 LM steps, 2 rounds")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="config override after the problem's own (repeatable), e.g. "
+        "terrain.scm.contact_ramp=2e-4 or sim.dtype=float64",
+    )
     a = ap.parse_args(argv)
     if a.quick:
         a.duration, a.seeds, a.steps, a.profile_steps, a.grid = 1.0, 3, 3, 2, 7
     if a.grid < 5 or a.grid % 2 == 0:
         raise ValueError(f"--grid must be odd and >= 5, got {a.grid}")
-    for nm in ("seeds", "starts", "steps", "profile_steps"):
+    for nm in ("seeds", "starts", "steps"):
         if getattr(a, nm) < 1:
             raise ValueError(f"--{nm.replace('_', '-')} must be >= 1, got {getattr(a, nm)}")
+    if a.profile_steps < 0 or a.bootstrap < 0 or 0 < a.bootstrap < 3:
+        raise ValueError("--profile-steps must be >= 0 and --bootstrap 0 or >= 3")
+    a.bootstrap_steps = a.steps if a.bootstrap_steps is None else a.bootstrap_steps
+    if a.bootstrap_steps < 1:
+        raise ValueError(f"--bootstrap-steps must be >= 1, got {a.bootstrap_steps}")
     if not (a.noise > 0 and a.init_spread > 1):
         raise ValueError("--noise must be > 0 and --init-spread > 1")
     os.makedirs(a.out, exist_ok=True)
@@ -300,10 +332,11 @@ def main(argv=None):
     sim, pset, nominal, u_true, targets, xs_true = build_problem(a)
     Y_seed = np.stack([t.rec_xyz for t in targets])  # (F, M, 3)
     problem = dict(
-        params=PARAMS, truth=TRUTH.tolist(), held=HELD, base=BASE, duration=a.duration,
+        params=PARAMS, truth=TRUTH.tolist(), held=HELD, base=BASE + a.set, duration=a.duration,
         noise=a.noise, rate_hz=RATE_HZ, samples=int(Y_seed.shape[1]), seeds=a.seeds,
         starts=a.starts, init_spread=a.init_spread, lm_steps=a.steps,
-        profile_steps=a.profile_steps, secant_step=SECANT_STEP, align=ALIGN,
+        profile_steps=a.profile_steps, bootstrap=a.bootstrap,
+        bootstrap_steps=a.bootstrap_steps, secant_step=SECANT_STEP, align=ALIGN,
         mode="emulator" if a.emulator else "direct",
     )  # fmt: skip
     lattice = None
@@ -384,12 +417,23 @@ def main(argv=None):
     best_rows = np.array([k * S + e.best for k, e in enumerate(est)])
     sigma2 = np.array([e.analysis["sigma2"] for e in est])
     t0 = time.perf_counter()
-    prof = profile_intervals(
-        lambda Ub, fit: jac_rows(Ub, Y_seed[np.asarray(fit)])[:2],
-        u_fin[best_rows], r_fin[best_rows], J_fin[best_rows], sigma2,
-        steps=a.profile_steps, batch=F * S,
-    )  # fmt: skip
+    prof = None
+    if a.profile_steps:
+        prof = profile_intervals(
+            lambda Ub, fit: jac_rows(Ub, Y_seed[np.asarray(fit)])[:2],
+            u_fin[best_rows], r_fin[best_rows], J_fin[best_rows], sigma2,
+            steps=a.profile_steps, batch=F * S,
+        )  # fmt: skip
     t_prof = time.perf_counter() - t0
+
+    # ---- the parametric bootstrap (cobrax.calibrate.bootstrap), every seed's replicates in
+    # one batch, each from that seed's own start
+    t0 = time.perf_counter()
+    boot = None
+    if a.bootstrap:
+        boot = bootstrap_coverage(a, sim, pset, targets, jac_rows, Y_seed, u_fin, r_fin,
+                                  best_rows, sigma2, u0, dof)  # fmt: skip
+    t_boot = time.perf_counter() - t0
 
     # ---- the truth's own χ² against each recording (a diagnostic: Δχ² of the truth)
     r_true = truth_residuals(sim, targets, xs_true)
@@ -397,24 +441,36 @@ def main(argv=None):
     loss_fit = np.sum(r_fin[best_rows] ** 2, 1)
     dchi2_truth = (np.sum(r_true**2, 1) - loss_fit) / sigma2
 
-    methods = {"laplace": [], "laplace+starts": [], "profile": []}
+    methods = {"laplace": [], "laplace+starts": []}
+    if prof is not None:
+        methods["profile"] = []
+    if boot is not None:
+        methods["bootstrap"] = []
     rows_out = []
+    nan2 = np.full((len(pset), 2), np.nan)
     for k, e in enumerate(est):
         lap = e.analysis["laplace_interval"]
-        pro = profile_to_physical(pset, prof.bound_u[k], prof.open[k])
+        pro = nan2 if prof is None else profile_to_physical(pset, prof.bound_u[k], prof.open[k])
         methods["laplace"].append(lap)
         methods["laplace+starts"].append(e.interval)
-        methods["profile"].append(pro)
+        if prof is not None:
+            methods["profile"].append(pro)
+        if boot is not None:
+            methods["bootstrap"].append(boot[k]["interval"])
         b = best_rows[k]
         rows_out.append(dict(
             seed=1000 + k, theta=e.theta.tolist(), theta0=theta0[b].tolist(),
             laplace=lap.tolist(), profile=pro.tolist(),
             sigma_log=np.asarray(e.sigma_log).tolist(),
             lm_converged=bool(conv_rows[b]), lm_reason=reasons[b], lm_iters=int(lm.iters[b]),
-            profile_converged=prof.converged[k].tolist(),
-            profile_open=prof.open[k].tolist(),
-            profile_delta_chi2=prof.delta_chi2[k].tolist(),
-            profile_min_delta_chi2=float(prof.min_delta_chi2[k]),
+            **(dict(
+                profile_converged=prof.converged[k].tolist(),
+                profile_open=prof.open[k].tolist(),
+                profile_delta_chi2=prof.delta_chi2[k].tolist(),
+                profile_min_delta_chi2=float(prof.min_delta_chi2[k]),
+            ) if prof is not None else {}),
+            **(dict(bootstrap={kk: (v.tolist() if isinstance(v, np.ndarray) else v)
+                               for kk, v in boot[k].items()}) if boot is not None else {}),
             sigma2=float(sigma2[k]), rmse_m=float(np.sqrt(loss_fit[k] / n_resid)),
             delta_chi2_truth=float(dchi2_truth[k]),
             identifiable_laplace=interval_identifiable(lap, prior, tr)[0].tolist(),
@@ -431,7 +487,8 @@ def main(argv=None):
     for j, nm in enumerate(pset.names):
         f = np.log if tr[j] == "log" else (lambda x: x)
         lap_w = np.array([f(iv[j, 1]) - f(iv[j, 0]) for iv in methods["laplace"]])
-        pro_w = np.array([f(iv[j, 1]) - f(iv[j, 0]) for iv in methods["profile"]])
+        pro_w = np.array([f(iv[j, 1]) - f(iv[j, 0]) for iv in methods.get("profile", [nan2])])
+        bst_w = np.array([f(iv[j, 1]) - f(iv[j, 0]) for iv in methods.get("bootstrap", [nan2])])
         spread[nm] = dict(
             scale="log" if tr[j] == "log" else "linear",
             fit_mean=float(np.mean(f(th[:, j]))), truth=float(f(TRUTH[j])),
@@ -439,6 +496,8 @@ def main(argv=None):
             laplace_half_width_median=float(np.median(lap_w) / 2),
             profile_half_width_median=float(np.median(pro_w[np.isfinite(pro_w)]) / 2)
             if np.isfinite(pro_w).any() else None,
+            bootstrap_half_width_median=float(np.median(bst_w[np.isfinite(bst_w)]) / 2)
+            if np.isfinite(bst_w).any() else None,
         )  # fmt: skip
     wall = time.perf_counter() - t_all
     print(
@@ -452,18 +511,28 @@ def main(argv=None):
         print(
             f"{nm} ({s['scale']}): fits {s['fit_mean']:.4g} ± {s['fit_sd'] or 0:.3g} (sd over "
             f"seeds), truth {s['truth']:.4g}; median 2σ half-width Laplace "
-            f"{s['laplace_half_width_median']:.3g}, profile {s['profile_half_width_median']}"
+            f"{s['laplace_half_width_median']:.3g}, profile {s['profile_half_width_median']}, "
+            f"bootstrap {s['bootstrap_half_width_median']}"
         )
     print(
         f"LM converged {conv_rows[best_rows].sum()}/{F} (best starts); ground flags {flag_sum}; "
         f"Δχ² of the truth: median {np.median(dchi2_truth):.2f}, "
-        f"> 4 in {int(np.sum(dchi2_truth > 4))}/{F}; profile sides converged "
-        f"{prof.converged.mean():.0%}, lower minimum found in "
-        f"{int(np.sum(prof.min_delta_chi2 < -0.5))}/{F}"
+        f"> 4 in {int(np.sum(dchi2_truth > 4))}/{F}"
+        + (
+            f"; profile sides converged {prof.converged.mean():.0%}, lower minimum found in "
+            f"{int(np.sum(prof.min_delta_chi2 < -0.5))}/{F}"
+            if prof is not None
+            else ""
+        )
     )
     print(
         f"wall {wall:.0f} s (LM {t_lm:.0f} s, {len(t_iter)} iterations of {F * S * 5} rollouts, "
-        f"profile {t_prof:.0f} s, {prof.iterations} rounds, {prof.evaluations} rows)"
+        + (
+            f"profile {t_prof:.0f} s, {prof.iterations} rounds, {prof.evaluations} rows, "
+            if prof is not None
+            else ""
+        )
+        + f"bootstrap {t_boot:.0f} s)"
     )
     result = dict(
         problem=problem, coverage=cov, spread=spread, fits=rows_out, lattice=lattice,
@@ -473,14 +542,59 @@ def main(argv=None):
                               above_4=int(np.sum(dchi2_truth > 4))),
         profile=dict(converged=float(prof.converged.mean()), rounds=prof.iterations,
                      rows=prof.evaluations,
-                     lower_minimum=int(np.sum(prof.min_delta_chi2 < -0.5))),
+                     lower_minimum=int(np.sum(prof.min_delta_chi2 < -0.5)))
+        if prof is not None else None,
         timing=dict(wall_s=wall, lm_s=t_lm, lm_iter_s=t_iter, profile_s=t_prof,
+                    bootstrap_s=t_boot,
                     device=str(jax.devices()[0])),
         command=command,
     )  # fmt: skip
     io.write_json(out_json, result)
     plot(os.path.join(a.out, "interval_coverage.png"), pset.names, methods, TRUTH, cov)
     return result
+
+
+def bootstrap_coverage(a, sim, pset, targets, jac_rows, Y_seed, u_fin, r_fin, best_rows,
+                       sigma2, u0, dof):  # fmt: skip
+    """Per seed, the parametric bootstrap's interval (:mod:`cobrax.calibrate.bootstrap`): its
+    ``--bootstrap`` replicate recordings (:func:`replicate_ys` on that seed's data, residual and
+    σ̂², drawn from seed 5000 + k) refitted by the same LM and secant program from the seed's
+    best start's initial guess, all seeds' replicates in one batch (:func:`refit`), then
+    :func:`bootstrap_interval`. Returns one dict per seed."""
+    F, B = len(targets), a.bootstrap
+    dtype = sim.model.link_mass.dtype
+    data = target_data(targets[:1], dtype)
+    ys, starts = [], []
+    for k in range(F):
+        d_k = with_ys(data, [jnp.asarray(Y_seed[k], dtype)])
+        (yk,) = replicate_ys(d_k, r_fin[best_rows[k]], float(sigma2[k]), COMPONENTS["xyz"], B,
+                             5000 + k)  # fmt: skip
+        ys.append(yk)
+        starts.append(np.repeat(u0[best_rows[k]][None], B, 0))
+    Y = np.concatenate(ys)  # (F·B, M, 3)
+
+    def tick(it, n_conv, n_settled, n):
+        print(f"bootstrap LM {it}/{a.bootstrap_steps}: converged {n_conv}, settled {n_settled} "
+              f"of {n}", flush=True)  # fmt: skip
+
+    u_rep, L_rep, flagged, iters = refit(
+        lambda U: jac_rows(np.asarray(U), Y), jnp.asarray(np.concatenate(starts), jnp.float32),
+        a.bootstrap_steps, 1e-4, dof, tick,
+    )  # fmt: skip
+    out = []
+    for k in range(F):
+        rows = slice(k * B, (k + 1) * B)
+        ok = np.isfinite(L_rep[rows]) & ~flagged[rows]
+        res = bootstrap_interval(pset, u_fin[best_rows[k]], u_rep[rows], ok)
+        out.append(
+            dict(
+                res,
+                replicates=B,
+                iterations=iters,
+                theta_replicates=np.asarray(pset.to_physical(jnp.asarray(u_rep[rows]))),
+            )
+        )
+    return out
 
 
 def plot(path, names, methods, truth, cov):

@@ -39,11 +39,19 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, default=0.002)
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--out", default="runs/interval_coverage")
+    ap.add_argument("--label", default="", help="suffix of the JSON's name")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="config override after the problem's own (repeatable)",
+    )
     a = ap.parse_args(argv)
     if a.seed_index < 0 or a.n < 3 or a.n % 2 == 0 or not a.half > 0:
         raise ValueError("--seed-index must be >= 0, --n odd and >= 3, --half > 0")
     os.makedirs(a.out, exist_ok=True)
-    p = argparse.Namespace(duration=a.duration, noise=a.noise, seeds=a.seed_index + 1)
+    p = argparse.Namespace(duration=a.duration, noise=a.noise, seeds=a.seed_index + 1, set=a.set)
     sim, pset, _, u_true, targets, xs_true = ic.build_problem(p)
     tg = targets[a.seed_index]
     dtype = sim.model.link_mass.dtype
@@ -61,20 +69,27 @@ def main(argv=None):
     chi = (L * N / s2).reshape(2, a.n)
     chi = chi - chi[:, a.n // 2 : a.n // 2 + 1]
     d2 = chi[:, 2:] - 2 * chi[:, 1:-1] + chi[:, :-2]
+    # roughness: the RMS of Δχ² about its least-squares quadratic along each line
+    quad_rms = [
+        float(np.std(chi[j] - np.polyval(np.polyfit(off, chi[j], 2), off))) for j in range(2)
+    ]
     out = dict(
         seed=1000 + a.seed_index, offsets_raw=off.tolist(), sigma2=s2, n_resid=int(N),
         delta_chi2={nm: chi[j].tolist() for j, nm in enumerate(pset.names)},
         second_difference_abs_max={
             nm: float(np.abs(d2[j]).max()) for j, nm in enumerate(pset.names)
         },
-        wall_s=wall, command="python experiments/interval_coverage_scan.py "
+        quadratic_fit_rms={nm: quad_rms[j] for j, nm in enumerate(pset.names)},
+        overrides=a.set, wall_s=wall, command="python experiments/interval_coverage_scan.py "
         + " ".join(sys.argv[1:] if argv is None else argv),
     )  # fmt: skip
-    io.write_json(os.path.join(a.out, "interval_coverage_scan.json"), out)
+    name = f"interval_coverage_scan{'_' + a.label if a.label else ''}.json"
+    io.write_json(os.path.join(a.out, name), out)
     for j, nm in enumerate(pset.names):
         print(f"{nm}: Δχ² vs the truth at raw offsets {off[0]:+g}..{off[-1]:+g}:")
         print("  " + " ".join(f"{x:+.1f}" for x in chi[j]))
         print("  second differences: " + " ".join(f"{x:+.1f}" for x in d2[j]))
+        print(f"  RMS about the best quadratic: {quad_rms[j]:.2f} χ² units")
     print(f"{2 * a.n} rollouts in {wall:.0f} s")
     return out
 

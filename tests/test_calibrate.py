@@ -608,3 +608,36 @@ def test_cli_choices_match_the_library():
     assert list(acts["interval"].choices) == list(cal.INTERVAL_METHODS)
     assert acts["interval"].default == sig["interval"].default
     assert acts["ident_factor"].default == sig["ident_factor"].default
+    assert acts["bootstrap"].default == sig["bootstrap"].default
+
+
+def test_bootstrap_interval_end_to_end(problem, tmp_path):
+    """interval='bootstrap': the fit repeated on replicate recordings synthesised at the
+    estimate (cobrax.calibrate.bootstrap), reported beside the Laplace interval; a bad
+    replicate count is refused before any work."""
+    sim, recording = problem
+    rec = recording(0.002, 8)
+    with pytest.raises(ValueError, match="bootstrap must be an integer >= 3"):
+        _fit(sim, rec, interval="bootstrap", bootstrap=2, out_dir=str(tmp_path / "bad"))
+    assert not os.path.exists(tmp_path / "bad")
+    res = _fit(sim, rec, interval="bootstrap", bootstrap=4, ident_factor=5.0)
+    unc = res.report["uncertainty"]
+    assert unc["interval_method"] == "bootstrap"
+    bs = unc["bootstrap"]
+    assert bs["replicates"] == 4 and bs["used"] == 4 and bs["left_out_flagged"] == 0
+    reps = np.asarray(bs["theta_replicates"])
+    assert reps.shape == (4, 3) and np.isfinite(reps).all()
+    start = res.theta0[res.best_start]
+    assert np.all(np.abs(reps[:, 0] / start[0] - 1) > 1e-3)  # each replicate was fitted
+    j = res.names.index("mu_d")
+    p = res.report["parameters"]["mu_d"]
+    lo, hi = p["interval_bootstrap_2sigma"]
+    llo, lhi = p["interval_laplace_2sigma"]
+    assert lo < TRUTH[j] < hi, (lo, TRUTH[j], hi)
+    # mu_d is a log parameter: compare widths in log θ; 4 replicates (t = 3.18) measure the
+    # spread to within a factor of a few
+    ratio = np.log(hi / lo) / np.log(lhi / llo)
+    assert 0.3 < ratio < 5.0, ratio
+    # the reported interval is the bootstrap's, widened by the starts within Δχ² ≤ 4
+    rlo, rhi = res.interval[j]
+    assert rlo <= lo and rhi >= hi

@@ -3,6 +3,7 @@ residuals written in jnp (no rollouts): a linear-Gaussian model (profile = Lapla
 two-parameter exponential decay against a brute-force grid profile, and a banana-shaped valley
 over many noise seeds, where the Laplace interval undercovers and the profile one does not."""
 
+import math
 from collections import namedtuple
 
 import jax
@@ -157,3 +158,138 @@ def test_identifiability_rule():
     ok, _ = interval_identifiable([[0.0, 1e5], [0.6, 0.6]], prior, tr)
     assert ok.tolist() == [False, True]  # log interval reaching 0; a point interval
     assert IDENT_FACTOR == 10.0
+
+
+# ---- the parametric bootstrap (cobrax.calibrate.bootstrap)
+
+
+def _block(kind, y, scale):
+    from cobrax.calibrate.programs import BlockData
+
+    z = jnp.zeros((0,), jnp.int32)
+    return BlockData(z, jnp.zeros((0,)), z, jnp.asarray(y), jnp.asarray(scale), z, kind)
+
+
+def test_replicate_ys_adds_the_fitted_residual_and_noise_to_each_block_kind():
+    """y* = y + (r̂ + σ̂ z)/scale on the fitted entries, block by block in the residual's order:
+    a head block's fitted columns (xy here; z kept as recorded), a servo block's angle rows then
+    torque rows, a scan's heights; against a NumPy loop over the entries."""
+    from cobrax.calibrate.bootstrap import block_sizes, replicate_ys, with_ys
+    from cobrax.calibrate.programs import Group
+
+    rng = np.random.default_rng(2)
+    M, Q, B, s2 = 5, 4, 3, 0.25
+    head = _block("head", rng.normal(size=(M, 3)), 2.0)
+    servo = _block("servo", rng.normal(size=(M, 2)), np.array([4.0, 0.5]))
+    scan = _block("scan", rng.normal(size=Q), 10.0)
+    data = [
+        Group(None, None, None, (head, servo), (0,), True),
+        Group(None, None, None, (scan,), (0,), False),
+    ]
+    comps = (0, 1)
+    assert block_sizes(data, comps) == [2 * M, 2 * M, Q]
+    r_hat = rng.normal(size=4 * M + Q)
+    ys = replicate_ys(data, r_hat, s2, comps, B, seed=9)
+    z = np.random.default_rng(9)
+    noise = [z.standard_normal((B, m)) for m in (2 * M, 2 * M, Q)]
+    for b in range(B):
+        want_h = np.array(head.y)
+        for i in range(M):
+            for c in range(2):
+                want_h[i, c] += (r_hat[2 * i + c] + 0.5 * noise[0][b, 2 * i + c]) / 2.0
+        np.testing.assert_allclose(ys[0][b], want_h, rtol=1e-12)
+        want_s = np.array(servo.y)
+        for i in range(M):
+            want_s[i, 0] += (r_hat[2 * M + i] + 0.5 * noise[1][b, i]) / 4.0
+            want_s[i, 1] += (r_hat[3 * M + i] + 0.5 * noise[1][b, M + i]) / 0.5
+        np.testing.assert_allclose(ys[1][b], want_s, rtol=1e-12)
+        want_q = np.array(scan.y) + (r_hat[4 * M :] + 0.5 * noise[2][b]) / 10.0
+        np.testing.assert_allclose(ys[2][b], want_q, rtol=1e-12)
+    swapped = with_ys(data, [y[0] for y in ys])
+    np.testing.assert_array_equal(swapped[1].blocks[0].y, ys[2][0])
+    with pytest.raises(ValueError, match="residual of"):
+        replicate_ys(data, r_hat[:-1], s2, comps, B, seed=9)
+    with pytest.raises(ValueError, match="variance"):
+        replicate_ys(data, r_hat, float("nan"), comps, B, seed=9)
+
+
+def test_t_factor_is_the_two_sigma_student_quantile():
+    from cobrax.calibrate.bootstrap import t_factor
+
+    assert t_factor(10_000) == pytest.approx(2.0, abs=2e-3)
+    for n in (3, 8, 20):  # the Student-t CDF at the factor, by quadrature of its density
+        nu, f = n - 1, t_factor(n)
+        x = np.linspace(-400.0, f, 400_001)
+        c = math.exp(math.lgamma((nu + 1) / 2) - math.lgamma(nu / 2)) / math.sqrt(nu * math.pi)
+        cdf = np.trapezoid(c * (1 + x * x / nu) ** (-(nu + 1) / 2), x)
+        assert cdf == pytest.approx(0.9772499, abs=2e-5), (n, f, cdf)
+    assert t_factor(3) > t_factor(8) > t_factor(32) > 2.0
+
+
+def _bootstrap_toy(res, u_hat, y_fit, scale, B, seed, u0):
+    """The bootstrap of a fit of ``res(u, y)`` (residual in σ units, σ² = 1) by refit: B
+    replicates y_fit + z/scale per fit, all fits' replicates in one batch from ``u0``."""
+    from cobrax.calibrate.bootstrap import refit
+
+    F, P = u_hat.shape
+    z = np.random.default_rng(seed).standard_normal((F, B, y_fit.shape[1]))
+    Y = (y_fit[:, None] + z / scale).reshape(F * B, -1)
+    f = jax.jit(jax.vmap(lambda u, y: (res(u, y), jax.jacfwd(res)(u, y))))
+
+    def jac_rows(U):
+        r, J = f(jnp.asarray(U), jnp.asarray(Y))
+        return r, J, np.zeros((U.shape[0], 1), bool)
+
+    U0 = jnp.asarray(np.repeat(np.asarray(u0, np.float64)[None], F * B, 0))
+    u, L, flagged, _ = refit(jac_rows, U0, 60, 1e-10, dof=None)
+    assert np.isfinite(L).all() and not flagged.any()
+    return u.reshape(F, B, P)
+
+
+def test_bootstrap_equals_laplace_on_a_linear_gaussian_model():
+    """r = X u − y (σ = 1): the replicates' estimates are Gaussian around û with the Laplace
+    covariance, so the bootstrap interval û ± t·s tends to û ± 2√((XᵀX)⁻¹_jj)."""
+    from cobrax.calibrate.bootstrap import bootstrap_interval
+
+    Soil = namedtuple("Soil", ["K_phi", "n"])
+    pset = resolve("kphi,n", Soil(np.float64(8e5), np.float64(1.0)))  # raw: log K_φ, logit n
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(30, 2))
+    u_true = np.asarray(pset.to_raw(np.array([8e5, 1.0])), np.float64)
+    y = X @ u_true + rng.normal(size=30)
+    u_hat = np.linalg.lstsq(X, y, rcond=None)[0]
+    res = lambda u, yy: jnp.asarray(X) @ u - yy  # noqa: E731
+    u_star = _bootstrap_toy(res, u_hat[None], (X @ u_hat)[None], 1.0, 2000, 1, u_hat + 0.3)[0]
+    bs = bootstrap_interval(pset, u_hat, u_star, np.ones(len(u_star), bool))
+    half = 2.0 * np.sqrt(np.diag(np.linalg.inv(X.T @ X)))
+    np.testing.assert_allclose(bs["sd_raw"] * bs["factor"], half, rtol=0.05)
+    np.testing.assert_allclose(bs["bias_raw"], 0.0, atol=0.05 * half.max())
+    want = np.asarray(pset.to_physical(jnp.asarray(np.stack([u_hat - half, u_hat + half]))))
+    np.testing.assert_allclose(bs["interval"], np.sort(want.T, 1), rtol=0.02)
+    few = bootstrap_interval(pset, u_hat, u_star[:5], np.array([1, 1, 0, 0, 0], bool))
+    assert few["used"] == 2 and few["bias_raw"] is None
+    np.testing.assert_array_equal(few["interval"][0], [0.0, np.inf])  # a log parameter's bounds
+
+
+def test_bootstrap_interval_corrects_the_bias_of_a_procedure_that_stops_short():
+    """Replicates that land on average 0.1 raw units from û on one side (a fit that stops
+    short toward its start does so in the bootstrap world too): the interval is centred at
+    û − bias = 2û − mean(u*), half-width t·sd(u*), in raw units, then mapped to θ."""
+    from cobrax.calibrate.bootstrap import bootstrap_interval, t_factor
+
+    Soil = namedtuple("Soil", ["K_phi", "n"])
+    pset = resolve("kphi,n", Soil(np.float64(8e5), np.float64(1.0)))
+    u_hat = np.asarray(pset.to_raw(np.array([6e4, 0.7])), np.float64)
+    rng = np.random.default_rng(8)
+    u_star = u_hat + np.array([0.1, -0.05]) + rng.normal(size=(12, 2)) * np.array([0.03, 0.02])
+    bs = bootstrap_interval(pset, u_hat, u_star, np.ones(12, bool))
+    c = 2 * u_hat - u_star.mean(0)
+    s = u_star.std(0, ddof=1)
+    np.testing.assert_allclose(bs["center_raw"], c, rtol=1e-12)
+    assert bs["factor"] == t_factor(12)
+    ends = np.asarray(
+        pset.to_physical(jnp.asarray(np.stack([c - bs["factor"] * s, c + bs["factor"] * s])))
+    )
+    np.testing.assert_allclose(bs["interval"], ends.T, rtol=1e-12)
+    # the bias-corrected interval lies on the far side of û from the replicates' mean
+    assert bs["interval"][0, 1] < np.exp(u_star[:, 0].mean())

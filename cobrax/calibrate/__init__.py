@@ -46,7 +46,10 @@ Uncertainty (Laplace / Gauss–Newton). At the best start, J = ∂r/∂log θ (N
 and by variable projection the Jacobian of the profiled residual gives θ's marginal covariance).
 Cov(log θ) = σ² (JᵀJ)⁻¹. The reported 2σ interval is this Laplace one (``interval="laplace"``)
 or the profile-likelihood one (``interval="profile"``, :func:`profile_intervals`: Δχ² = 4 with the
-other parameters re-optimised, following a curved valley), widened to every start whose loss is
+other parameters re-optimised, following a curved valley) or the parametric bootstrap's
+(``interval="bootstrap"``, :mod:`cobrax.calibrate.bootstrap`: the fit repeated on recordings
+synthesised at the estimate, for losses too rough at the interval's scale for either), widened to
+every start whose loss is
 within Δχ² = N ΔL / σ² ≤ 4 of the best (:func:`multistart_interval`). A parameter is identifiable
 iff that interval is finite and ``ident_factor`` (10) times narrower than its prior range (a logit
 parameter's bounds; a log one's initial-guess range, in log θ) and it loads on no numerically
@@ -91,6 +94,7 @@ head's (:func:`cobrax.calibrate.programs.block_residual`); the targets of one si
 one rollout, and with a noise σ per source every block is whitened (√w/σ).
 """
 
+from cobrax.calibrate.bootstrap import bootstrap_interval, refit, replicate_ys
 from cobrax.calibrate.fit import calibrate
 from cobrax.calibrate.lm import LM_REASONS, STOP_RULES, TrainState
 from cobrax.calibrate.programs import (
@@ -147,6 +151,9 @@ __all__ = [
     "multistart_interval",
     "residual_dof",
     "profile_intervals",
+    "bootstrap_interval",
+    "refit",
+    "replicate_ys",
     "interval_identifiable",
     "prior_range",
     "INTERVAL_METHODS",

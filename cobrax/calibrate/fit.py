@@ -14,6 +14,12 @@ import numpy as np
 import optax
 
 from cobrax import io
+from cobrax.calibrate.bootstrap import (
+    bootstrap_interval,
+    refit,
+    replicate_program,
+    replicate_ys,
+)
 from cobrax.calibrate.lm import (
     STOP_RULES,
     TrainState,
@@ -99,6 +105,7 @@ def calibrate(
     interval: str = "laplace",
     ident_factor: float = IDENT_FACTOR,
     profile_steps: int = 20,
+    bootstrap: int = 32,
     out_dir: str | None = None,
     resume: bool = False,
     checkpoint_every: int = 10,
@@ -175,7 +182,14 @@ def calibrate(
         interval: the reported 2σ interval, ``"laplace"`` (σ² (JᵀJ)⁻¹ at the best start) or
             ``"profile"`` (profile likelihood, Δχ² = 4, at most ``profile_steps`` rounds of
             batched Jacobian evaluations with the LM's compiled program; follows a curved
-            valley), either widened by the starts within Δχ² ≤ 4 (:func:`estimate`).
+            valley), or ``"bootstrap"`` (the parametric bootstrap, :mod:`cobrax.calibrate.
+            bootstrap`: the fit repeated by the same LM and Jacobian on ``bootstrap``
+            recordings synthesised at the estimate with noise of the fitted size, from the best
+            start's initial guess, at most ``steps`` iterations, all in one batch; covers where
+            a rough loss makes the other two undercover, docs/calibration.md §6), each widened
+            by the starts within Δχ² ≤ 4 (:func:`estimate`).
+        bootstrap: replicates of ``interval="bootstrap"`` (an integer >= 3; drawn from
+            ``seed``).
         ident_factor: a parameter is identifiable iff its interval is finite and this many
             times narrower than its prior range (:func:`~cobrax.calibrate.uncertainty.prior_range`:
             a logit parameter's bounds; a log one's initial-guess range, in log θ).
@@ -201,6 +215,10 @@ def calibrate(
         raise ValueError(f"ident_factor must be a number > 0, got {ident_factor!r}")
     if not (isinstance(profile_steps, (int, np.integer)) and profile_steps >= 1):
         raise ValueError(f"profile_steps must be an integer >= 1, got {profile_steps!r}")
+    if not (isinstance(bootstrap, (int, np.integer)) and bootstrap >= 3):
+        raise ValueError(f"bootstrap must be an integer >= 3, got {bootstrap!r}")
+    if interval == "bootstrap" and optimizer != "lm":
+        raise ValueError("interval='bootstrap' refits by Levenberg–Marquardt: use optimizer='lm'")
     opt = _check_arguments(
         starts=starts, keep=keep, steps=steps, checkpoint_every=checkpoint_every,
         prune_to=prune_to, prune_after=prune_after, stop=stop, basin_ratio=basin_ratio,
@@ -386,11 +404,44 @@ def calibrate(
         r, J, _ = jac_run(jnp.asarray(U, dtype), data, h)
         return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
+    def boot(u_best, r_best, sigma2, best):  # the parametric bootstrap's replicate fits
+        ys = replicate_ys(data, r_best, sigma2, COMPONENTS[components], bootstrap, seed + 1)
+        ys = [jnp.asarray(y, dtype) for y in ys]
+        run = replicate_program(jac)
+        u_start = np.repeat(
+            np.asarray(pset.to_raw(theta0[best : best + 1]), np.float64), bootstrap, 0
+        )
+        rbar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            rbar = tqdm(total=steps, desc="bootstrap", unit="it", dynamic_ncols=True)
+            rbar.set_postfix_str(f"compiling {bootstrap} replicate fits...", refresh=True)
+
+        def tick(it, n_conv, n_settled, n):
+            if rbar is not None:
+                rbar.update(1)
+                rbar.set_postfix_str(f"{n_conv + n_settled}/{n} done", refresh=True)
+
+        u_rep, L_rep, flagged, iters = refit(
+            lambda U: run(U, ys, data, h), jnp.asarray(u_start, dtype), steps, tol, dof, tick
+        )
+        if rbar is not None:
+            rbar.close()
+        finite = np.isfinite(L_rep) & np.isfinite(u_rep).all(1)
+        ok = finite & ~flagged
+        res = bootstrap_interval(pset, u_best, u_rep, ok)
+        return dict(
+            res, replicates=bootstrap, not_finite=int((~finite).sum()),
+            flagged=int((finite & flagged).sum()), iterations=iters, seed=seed + 1,
+            theta_replicates=np.asarray(pset.to_physical(jnp.asarray(u_rep)), np.float64),
+        )  # fmt: skip
+
     est = estimate(
         pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold,
         max_sigma_log, interval=interval, jac=jac_host, batch=int(np.shape(u_fin)[0]),
         prior=prior_range(pset, pset.get(targets[0].simulation.params), init_ranges, init_spread),
-        ident_factor=ident_factor, profile_steps=profile_steps,
+        ident_factor=ident_factor, profile_steps=profile_steps, boot=boot,
     )  # fmt: skip
     history = np.asarray(state.history, np.float64)[:n_done]
     wall = time.perf_counter() - t_wall

@@ -132,6 +132,29 @@ def _jsonable(x):
     )  # fmt: skip
 
 
+def _bootstrap_report(b: dict) -> dict:
+    def lst(x):
+        return None if x is None else _jsonable(np.asarray(x, np.float64))
+
+    return dict(
+        replicates=int(b["replicates"]),
+        used=int(b["used"]),
+        left_out_not_finite=int(b["not_finite"]),
+        left_out_flagged=int(b["flagged"]),
+        iterations=int(b["iterations"]),
+        seed=int(b["seed"]),
+        t_factor=b["factor"],
+        bias_raw=lst(b["bias_raw"]),
+        sd_raw=lst(b["sd_raw"]),
+        theta_replicates=_jsonable(np.asarray(b["theta_replicates"], np.float64)),
+        wall_s=float(b["wall_s"]),
+        note="each replicate: the fitted model's observations plus white noise of variance "
+        "sigma2, fitted by the same LM and Jacobian from the best start's initial guess; "
+        "interval = u_hat - (mean(u*) - u_hat) +- t sd(u*) in raw (log/logit) units, t the "
+        "Student-t quantile at Phi(2) with used - 1 degrees of freedom",
+    )
+
+
 def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, final, best, history, targets, settings, wall, loss):  # noqa: E501  # fmt: skip
     def fin(v):
         v = float(v)
@@ -142,6 +165,8 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
     ms = ana["multistart"]
     prof = ana.get("profile")
     pro = ana.get("profile_interval")
+    boot = ana.get("bootstrap")
+    bst = ana.get("bootstrap_interval")
     for j, s in enumerate(pset.specs):
         params[s.name] = dict(
             value=float(theta[j]),
@@ -153,6 +178,11 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
             **(
                 dict(interval_profile_2sigma=[fin(pro[j, 0]), fin(pro[j, 1])])
                 if pro is not None
+                else {}
+            ),
+            **(
+                dict(interval_bootstrap_2sigma=[fin(bst[j, 0]), fin(bst[j, 1])])
+                if bst is not None
                 else {}
             ),
             widened_by_starts=bool(ms["widened"][j]),
@@ -179,9 +209,14 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
                 "; interval_2sigma from the profile likelihood (delta chi2 = 4 with the other "
                 "parameters re-optimised, sigma2 as here)"
                 if prof is not None
+                else "; interval_2sigma from the parametric bootstrap (the fit repeated on "
+                "recordings synthesised at the estimate with noise of variance sigma2: "
+                "u_hat - bias +- t s in raw units)"
+                if boot is not None
                 else "; interval_2sigma from it"
             ),
             **(dict(profile=_profile_report(prof)) if prof is not None else {}),
+            **(dict(bootstrap=_bootstrap_report(boot)) if boot is not None else {}),
             sigma2_m2=ana["sigma2"],
             dof=ana["dof"],
             cov_log=[[fin(v) for v in row] for row in ana["cov_log"]],

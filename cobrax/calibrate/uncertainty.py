@@ -109,7 +109,7 @@ DELTA_CHI2_2SIGMA = 4.0
 
 
 #: ``interval=`` choices of :func:`cobrax.calibrate.calibrate`
-INTERVAL_METHODS = ("laplace", "profile")
+INTERVAL_METHODS = ("laplace", "profile", "bootstrap")
 #: a parameter is identifiable iff its 2σ interval is finite and at least this many times
 #: narrower than its prior range (:func:`interval_identifiable`)
 IDENT_FACTOR = 10.0
@@ -247,7 +247,7 @@ class Estimate(NamedTuple):
 def estimate(
     pset, u_fin, r_all, Ju_all, n_nuisance, rel_threshold, max_sigma_log, *,
     interval: str = "laplace", jac=None, batch: int | None = None, prior=None,
-    ident_factor: float = IDENT_FACTOR, profile_steps: int = 20,
+    ident_factor: float = IDENT_FACTOR, profile_steps: int = 20, boot=None,
 ) -> Estimate:  # fmt: skip
     """The best start of ``u_fin`` (S, P raw) by final loss, and its uncertainty from the
     residuals ``r_all`` (S, N) and their Jacobian ``Ju_all`` (S, N, P) with respect to u.
@@ -255,7 +255,10 @@ def estimate(
     ``interval="laplace"``: the Laplace interval from J = ∂r/∂log θ (:func:`identifiability`),
     clipped to a bounded parameter's bounds. ``"profile"``: the profile-likelihood interval
     (:func:`profile_intervals`, ``jac(U (B, P)) -> (r, ∂r/∂u)`` evaluating ``batch`` rows a
-    call, ``profile_steps`` rounds). Either is then widened to every start within Δχ² ≤ 4
+    call, ``profile_steps`` rounds). ``"bootstrap"``: the parametric bootstrap
+    (:mod:`cobrax.calibrate.bootstrap`; ``boot(u_best, r_best, sigma2, best) -> dict`` with the
+    interval (P, 2) under ``"interval"``, run by the caller's programs). Each is then widened
+    to every start within Δχ² ≤ 4
     (:func:`multistart_interval`). Identifiable (:func:`interval_identifiable`): the interval
     is finite and ``ident_factor`` times narrower than ``prior`` ((P, 2) ranges,
     :func:`prior_range`), and the parameter loads (|v_j| ≥ 0.2) on no numerically degenerate
@@ -300,6 +303,14 @@ def estimate(
         local = profile_to_physical(pset, prof.bound_u[0], prof.open[0])
         ana["profile_interval"] = local
         ana["profile"] = dict(prof._asdict(), wall_s=time.perf_counter() - t0)
+    elif method == "bootstrap":
+        if boot is None:
+            raise ValueError("interval='bootstrap' needs the replicate fit function boot")
+        t0 = time.perf_counter()
+        bs = boot(u_best, r_all[best], float(ana["sigma2"]), best)
+        local = np.asarray(bs["interval"], np.float64)
+        ana["bootstrap_interval"] = local
+        ana["bootstrap"] = dict(bs, wall_s=time.perf_counter() - t0)
     ms = multistart_interval(local, theta_starts, final, best, ana["sigma2"], int(r_all.shape[1]))
     ana["multistart"] = ms
     interval = ms["interval"]

@@ -1,0 +1,177 @@
+"""Parametric-bootstrap intervals (docs/calibration.md §6): the fit repeated on recordings
+synthesised at the estimate.
+
+On a rough loss (SCM over seconds: nodes enter and leave footprints at discrete steps) the
+curvature of χ² at the estimate does not describe how far the estimate moves with the noise:
+the minimum the LM reaches jumps between small dents, and the Laplace and profile intervals,
+which read the local shape of one realisation's loss, undercover. The bootstrap measures that
+scatter directly. With the estimate û, its residual r̂ and the residual variance σ̂²
+(:func:`cobrax.calibrate.uncertainty.identifiability`), each replicate b gets data
+
+    y*_b = y + (r̂ + σ̂ z_b) / scale,   z_b ~ N(0, 1) per residual entry,
+
+i.e. the fitted model's observations (the aligned simulated positions, joint angles and
+torques, final heights) plus fresh white noise of the fitted size, in every block of every
+target (:func:`replicate_ys`); unfitted coordinates keep their recorded values. Each replicate
+is fitted by the same Levenberg–Marquardt and Jacobian program as the fit, from the best
+start's own initial guess (so a replicate repeats the path that found û, where it stops on a
+rough loss included), all replicates in one vmapped batch (:func:`refit`). In raw (log /
+logit) coordinates u, with the finite replicates' estimates u*_b,
+
+    bias = mean(u*) − û,   s = sd(u*),   interval = û − bias ± t·s,
+    t = the Student-t quantile of Φ(2) = 0.9772 with B − 1 degrees of freedom
+
+(:func:`bootstrap_interval`; t → 2 as B grows, 2.43 at B = 8), mapped to θ. The bias term
+corrects a procedure that stops short toward its start: the replicates stop short in the same
+way. Replicates whose loss is not finite or whose ground flagged are left out and counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cobrax.calibrate.lm import TrainState, is_settled, lm_init, lm_update
+
+#: Φ(2): the one-sided level of a ±2σ interval (nominal coverage 95.45 %)
+LEVEL_2SIGMA = 0.9772498680518208
+
+
+def block_sizes(data, comps) -> list[int]:
+    """Residual entries of each block of ``data`` (a list of :class:`~cobrax.calibrate.programs.
+    Group`), in the residual's order."""
+    out = []
+    for g in data:
+        for b in g.blocks:
+            if b.kind in ("head", "links"):
+                out.append(int(b.y.shape[0]) * len(comps))
+            else:
+                out.append(int(np.prod(b.y.shape)))
+    return out
+
+
+def replicate_ys(data, r_hat, sigma2: float, comps, n_rep: int, seed: int) -> list[np.ndarray]:
+    """(per block, in order) the replicates' recorded values (n_rep, *y.shape): y + (r̂ + σ̂ z)/scale
+    on the fitted entries (a head or link block's ``comps`` columns; a servo block's angle then
+    torque columns, as the residual stacks them; a scan's heights), z standard normal drawn
+    from ``seed``. ``r_hat`` (N,): the estimate's residual; ``sigma2``: its variance σ̂² in
+    residual units (whitened: the factor on the stated σ's)."""
+    r_hat = np.asarray(r_hat, np.float64)
+    sizes = block_sizes(data, comps)
+    if sum(sizes) != r_hat.size:
+        raise ValueError(f"residual of {r_hat.size} entries, the data's blocks have {sum(sizes)}")
+    if not (np.isfinite(sigma2) and sigma2 > 0):
+        raise ValueError(f"the bootstrap needs a finite residual variance > 0, got {sigma2!r}")
+    rng = np.random.default_rng(seed)
+    out, k = [], 0
+    blocks = [b for g in data for b in g.blocks]
+    for b, m in zip(blocks, sizes):
+        y = np.asarray(b.y, np.float64)
+        scale = np.asarray(b.scale, np.float64)
+        e = r_hat[k : k + m][None] + np.sqrt(sigma2) * rng.standard_normal((n_rep, m))
+        k += m
+        ys = np.repeat(y[None], n_rep, 0)
+        if b.kind in ("head", "links"):
+            ys[:, :, list(comps)] += e.reshape(n_rep, y.shape[0], len(comps)) / scale
+        elif b.kind == "servo":  # the residual stacks every angle row, then every torque row
+            ys += np.swapaxes(e.reshape(n_rep, 2, y.shape[0]), 1, 2) / scale
+        else:
+            ys += e / scale
+        out.append(ys)
+    return out
+
+
+def with_ys(data, ys):
+    """``data`` with each block's recorded values replaced by ``ys`` (per block, in order)."""
+    it = iter(ys)
+    return [
+        dataclasses.replace(g, blocks=tuple(dataclasses.replace(b, y=next(it)) for b in g.blocks))
+        for g in data
+    ]
+
+
+def replicate_program(jac):
+    """``run(U (B, P), ys (per block, leading B), data, h) -> (r, J, flags)`` per row: the fit's
+    Jacobian program ``jac(U, data, h)`` with each row against its own recorded values."""
+
+    @jax.jit
+    def run(U, ys, data, h):
+        def one(u, y):
+            r, J, fl = jac(u[None], with_ys(data, y), h)
+            return r[0], J[0], fl[0]
+
+        return jax.vmap(one)(U, ys)
+
+    return run
+
+
+def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):
+    """Levenberg–Marquardt from ``u0`` (B, P) raw for every row at once, ``jac_rows(U) ->
+    (r, J, flags)`` (host or device arrays, row b against replicate b), at most ``steps``
+    iterations; a row stops when it converges (:func:`~cobrax.calibrate.lm.lm_update`'s tests)
+    or settles (:func:`~cobrax.calibrate.lm.is_settled` with ``dof`` residual degrees of
+    freedom; None: no settle test). Returns (u (B, P) each row's accepted
+    point, L (B,) its loss, flagged (B,) bool: a ground flag at the accepted point, iterations).
+    """
+    U = jnp.asarray(u0)
+    B = U.shape[0]
+    st = TrainState(
+        U, lm_init(U), jnp.asarray(0, jnp.int32), jnp.full((steps, B), jnp.nan, U.dtype)
+    )
+    flagged = np.zeros(B, bool)
+    it = 0
+    for it in range(1, steps + 1):
+        u_eval = np.asarray(st.u)
+        r, J, fl = jac_rows(st.u)
+        st = lm_update(st, jnp.asarray(r, U.dtype), jnp.asarray(J, U.dtype), tol)
+        took = np.all(np.asarray(st.opt_state.u) == u_eval, axis=1)
+        flagged = np.where(took, np.asarray(fl).any(-1), flagged)
+        conv = np.asarray(st.opt_state.conv) != 0
+        hist, pred = np.asarray(st.history, np.float64), np.asarray(st.opt_state.pred)
+        settled = np.array(
+            [
+                dof is not None and is_settled(hist[:, [k]], it, dof, pred[k]) is not None
+                for k in range(B)
+            ]
+        )
+        if progress is not None:
+            progress(it, int(conv.sum()), int((settled & ~conv).sum()), B)
+        if (conv | settled).all():
+            break
+    u = np.asarray(st.opt_state.u, np.float64)
+    L = np.asarray(st.opt_state.L, np.float64)
+    return u, L, flagged, it
+
+
+def t_factor(n: int) -> float:
+    """The ±2σ-equivalent multiplier of a sample sd from ``n`` values: the Student-t quantile at
+    Φ(2) with n − 1 degrees of freedom."""
+    from scipy.stats import t as student_t
+
+    return float(student_t.ppf(LEVEL_2SIGMA, n - 1))
+
+
+def bootstrap_interval(pset, u_hat, u_star, ok) -> dict:
+    """The bootstrap's 2σ interval (P, 2) in θ from the estimate ``u_hat`` (P,) raw and the
+    replicates' estimates ``u_star`` (B, P) (rows with ``ok`` False left out): û − bias ± t·s
+    in raw units (module docstring); NaN-free only with at least 3 usable replicates (else the
+    interval is (−inf, inf) clipped to the parameter's bounds, and not identifiable)."""
+    u_hat = np.asarray(u_hat, np.float64)
+    us = np.asarray(u_star, np.float64)[np.asarray(ok, bool)]
+    n = us.shape[0]
+    lo_b = np.asarray([s.lo for s in pset.specs], np.float64)
+    hi_b = np.asarray([s.hi for s in pset.specs], np.float64)
+    if n < 3:
+        return dict(interval=np.stack([lo_b, hi_b], 1), used=n, bias_raw=None, sd_raw=None,
+                    factor=None, center_raw=None)  # fmt: skip
+    bias = us.mean(0) - u_hat
+    sd = us.std(0, ddof=1)
+    f = t_factor(n)
+    center = u_hat - bias
+    ends = np.stack([center - f * sd, center + f * sd])  # (2, P) raw
+    th = np.asarray(pset.to_physical(jnp.asarray(ends)), np.float64).T  # (P, 2)
+    return dict(interval=np.clip(np.sort(th, 1), lo_b[:, None], hi_b[:, None]), used=n,
+                bias_raw=bias, sd_raw=sd, factor=f, center_raw=center)  # fmt: skip
