@@ -97,6 +97,8 @@ def main(argv=None):
     )
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override on top of the headline problem (repeatable)")  # fmt: skip
+    ap.add_argument("--interval", choices=list(cal.INTERVAL_METHODS), default="laplace")
+    ap.add_argument("--bootstrap", type=int, default=32, help="replicates of --interval bootstrap")
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
@@ -121,6 +123,7 @@ def main(argv=None):
         prune_to=a.prune_to, prune_after=a.prune_after,
         tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
+        interval=a.interval, bootstrap=a.bootstrap,
     )  # fmt: skip
     wall = time.perf_counter() - t0
     # the loss at the hidden truth, by the screening program (same shapes: no new compile):
@@ -168,6 +171,11 @@ def main(argv=None):
         "best_rmse_m": res.report.get("best_rmse_m"),
         "loss_at_truth": loss_truth,
         "delta_chi2_truth_minus_fit": (loss_truth - best_loss) * dof / best_loss,
+        "interval_method": a.interval,
+        "bootstrap": res.report["uncertainty"].get("bootstrap"),
+        "interval_2sigma": {
+            n: [float(lo), float(hi)] for n, (lo, hi) in zip(pset.names, res.interval)
+        },
         "truth_inside_2sigma": {
             n: bool(lo <= tv <= hi) for n, tv, (lo, hi) in zip(pset.names, truth, res.interval)
         },

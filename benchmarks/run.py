@@ -28,7 +28,9 @@ Suites (``--list`` prints each case's command):
 * ``gradient``: value-and-gradient / forward over 1 and 5 s of rigid rollout, and gradient
   memory against the horizon per checkpoint schedule.
 * ``calibration``: the headline calibration (Gait 1 on SCM seed sand, 5 s, 256 starts screened
-  to 32, head pose at 30 Hz with 2 mm noise) with the secant and the tangent Jacobian.
+  to 32, head pose at 30 Hz with 2 mm noise) with the secant and the tangent Jacobian, and with
+  bootstrap intervals (32 replicates) for noise seeds 1–8 (``headline_bootstrap_seedK``: the
+  coverage of the 2σ intervals over seeds).
 * ``dem``: DEM throughput (``benchmarks/bench_dem.py``) at three bed sizes and the seed bed.
 * ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``).
 * ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
@@ -261,6 +263,41 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             540,
         )
         for jac in ("secant", "tangent")
+    ]
+    # the headline with bootstrap intervals, one case per noise seed (coverage over seeds)
+    cal += [
+        case(
+            f"headline_bootstrap_seed{seed}",
+            [
+                PY,
+                "benchmarks/bench_calibrate.py",
+                "--starts",
+                "256",
+                "--keep",
+                "32",
+                "--duration",
+                "5",
+                "--steps",
+                "12",
+                "--tol",
+                "1e-4",
+                "--stop",
+                "settled",
+                "--jacobian",
+                "secant",
+                "--interval",
+                "bootstrap",
+                "--bootstrap",
+                "32",
+                "--noise-seed",
+                str(seed),
+                "--out",
+                os.path.join(tmp, f"cal_boot{seed}"),
+            ],
+            os.path.join(tmp, f"cal_boot{seed}", "bench_calibrate.json"),
+            540,
+        )  # fmt: skip
+        for seed in range(1, 9)
     ]
     dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]
     sweep = [
