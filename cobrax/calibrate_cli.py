@@ -271,6 +271,7 @@ def _calibrate(args):
         max_steps_this_run=args.max_steps_this_run,
         interval=args.interval,
         bootstrap=args.bootstrap,
+        bootstrap_starts=args.bootstrap_starts,
         ident_factor=args.ident_factor,
     )
     if res is None:
@@ -512,6 +513,14 @@ def add_parsers(subparsers) -> None:
         default=32,
         metavar="B",
         help="replicates of --interval bootstrap (>= 3)",
+    )
+    c.add_argument(
+        "--bootstrap-starts",
+        choices=["fit", "best"],
+        default="fit",
+        help="each bootstrap replicate's start: the fit's optimised starts in turn (the "
+        "procedure repeated) or the best start's initial guess (cheaper; undercovers on a rough "
+        "loss)",
     )
     c.add_argument(
         "--ident-factor",

@@ -294,6 +294,13 @@ def main(argv=None):
         help="parametric-bootstrap replicates per seed (0: none; cobrax.calibrate.bootstrap)",
     )
     ap.add_argument(
+        "--bootstrap-starts",
+        choices=["drawn", "fit"],
+        default="drawn",
+        help="each replicate's start: drawn as the seeds' starts are, within ±log(--init-spread) "
+        "of the bootstrap's truth (the estimate), or the seed's own start",
+    )
+    ap.add_argument(
         "--bootstrap-steps", type=int, default=None, help="LM iterations per replicate (--steps)"
     )
     ap.add_argument("--emulator", action="store_true", help="fit the lattice emulator instead")
@@ -336,7 +343,8 @@ def main(argv=None):
         noise=a.noise, rate_hz=RATE_HZ, samples=int(Y_seed.shape[1]), seeds=a.seeds,
         starts=a.starts, init_spread=a.init_spread, lm_steps=a.steps,
         profile_steps=a.profile_steps, bootstrap=a.bootstrap,
-        bootstrap_steps=a.bootstrap_steps, secant_step=SECANT_STEP, align=ALIGN,
+        bootstrap_steps=a.bootstrap_steps, bootstrap_starts=a.bootstrap_starts,
+        secant_step=SECANT_STEP, align=ALIGN,
         mode="emulator" if a.emulator else "direct",
     )  # fmt: skip
     lattice = None
@@ -558,8 +566,10 @@ def bootstrap_coverage(a, sim, pset, targets, jac_rows, Y_seed, u_fin, r_fin, be
                        sigma2, u0, dof):  # fmt: skip
     """Per seed, the parametric bootstrap's interval (:mod:`cobrax.calibrate.bootstrap`): its
     ``--bootstrap`` replicate recordings (:func:`replicate_ys` on that seed's data, residual and
-    σ̂², drawn from seed 5000 + k) refitted by the same LM and secant program from the seed's
-    best start's initial guess, all seeds' replicates in one batch (:func:`refit`), then
+    σ̂², drawn from seed 5000 + k) refitted by the same LM and secant program, all seeds'
+    replicates in one batch (:func:`refit`), each from a start drawn as the seeds' starts are
+    but around the bootstrap world's truth û (``--bootstrap-starts drawn``: the procedure
+    repeated) or from the seed's own start (``fit``), then
     :func:`bootstrap_interval`. Returns one dict per seed."""
     F, B = len(targets), a.bootstrap
     dtype = sim.model.link_mass.dtype
@@ -570,7 +580,14 @@ def bootstrap_coverage(a, sim, pset, targets, jac_rows, Y_seed, u_fin, r_fin, be
         (yk,) = replicate_ys(d_k, r_fin[best_rows[k]], float(sigma2[k]), COMPONENTS["xyz"], B,
                              5000 + k)  # fmt: skip
         ys.append(yk)
-        starts.append(np.repeat(u0[best_rows[k]][None], B, 0))
+        if (
+            a.bootstrap_starts == "drawn"
+        ):  # as the fit drew its starts, around the bootstrap's truth û
+            w = np.log(a.init_spread)
+            rng = np.random.default_rng(6000 + k)
+            starts.append(u_fin[best_rows[k]] + rng.uniform(-w, w, (B, u_fin.shape[1])))
+        else:  # the seed's own start
+            starts.append(np.repeat(u0[best_rows[k]][None], B, 0))
     Y = np.concatenate(ys)  # (F·B, M, 3)
 
     def tick(it, n_conv, n_settled, n):

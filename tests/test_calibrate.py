@@ -609,6 +609,7 @@ def test_cli_choices_match_the_library():
     assert acts["interval"].default == sig["interval"].default
     assert acts["ident_factor"].default == sig["ident_factor"].default
     assert acts["bootstrap"].default == sig["bootstrap"].default
+    assert acts["bootstrap_starts"].default == sig["bootstrap_starts"].default
 
 
 def test_bootstrap_interval_end_to_end(problem, tmp_path):
@@ -627,8 +628,9 @@ def test_bootstrap_interval_end_to_end(problem, tmp_path):
     assert bs["replicates"] == 4 and bs["used"] == 4 and bs["left_out_flagged"] == 0
     reps = np.asarray(bs["theta_replicates"])
     assert reps.shape == (4, 3) and np.isfinite(reps).all()
-    start = res.theta0[res.best_start]
-    assert np.all(np.abs(reps[:, 0] / start[0] - 1) > 1e-3)  # each replicate was fitted
+    assert bs["starts"] == "fit"  # replicate b from the fit's start b mod 2
+    start = res.theta0[np.arange(4) % 2]
+    assert np.all(np.abs(reps[:, 0] / start[:, 0] - 1) > 1e-3)  # each replicate was fitted
     j = res.names.index("mu_d")
     p = res.report["parameters"]["mu_d"]
     lo, hi = p["interval_bootstrap_2sigma"]

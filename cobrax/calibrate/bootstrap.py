@@ -13,9 +13,9 @@ scatter directly. With the estimate û, its residual r̂ and the residual varian
 i.e. the fitted model's observations (the aligned simulated positions, joint angles and
 torques, final heights) plus fresh white noise of the fitted size, in every block of every
 target (:func:`replicate_ys`); unfitted coordinates keep their recorded values. Each replicate
-is fitted by the same Levenberg–Marquardt and Jacobian program as the fit, from the best
-start's own initial guess (so a replicate repeats the path that found û, where it stops on a
-rough loss included), all replicates in one vmapped batch (:func:`refit`). In raw (log /
+is fitted by the same Levenberg–Marquardt and Jacobian program as the fit, from one of the
+fit's own initial guesses (so a replicate repeats the procedure that found û, where it stops
+on a rough loss included), all replicates in one vmapped batch (:func:`refit`). In raw (log /
 logit) coordinates u, with the finite replicates' estimates u*_b,
 
     bias = mean(u*) − û,   s = sd(u*),   interval = û − bias ± t·s,

@@ -106,6 +106,7 @@ def calibrate(
     ident_factor: float = IDENT_FACTOR,
     profile_steps: int = 20,
     bootstrap: int = 32,
+    bootstrap_starts: str = "fit",
     out_dir: str | None = None,
     resume: bool = False,
     checkpoint_every: int = 10,
@@ -184,12 +185,17 @@ def calibrate(
             batched Jacobian evaluations with the LM's compiled program; follows a curved
             valley), or ``"bootstrap"`` (the parametric bootstrap, :mod:`cobrax.calibrate.
             bootstrap`: the fit repeated by the same LM and Jacobian on ``bootstrap``
-            recordings synthesised at the estimate with noise of the fitted size, from the best
-            start's initial guess, at most ``steps`` iterations, all in one batch; covers where
-            a rough loss makes the other two undercover, docs/calibration.md §6), each widened
+            recordings synthesised at the estimate with noise of the fitted size, from
+            ``bootstrap_starts``, at most ``steps`` iterations, all in one batch; for a loss too
+            rough at the interval's scale for the other two, docs/calibration.md §6), each widened
             by the starts within Δχ² ≤ 4 (:func:`estimate`).
         bootstrap: replicates of ``interval="bootstrap"`` (an integer >= 3; drawn from
             ``seed``).
+        bootstrap_starts: each replicate's initial guess: ``"fit"`` (replicate b from the fit's
+            optimised start b mod their number: the procedure's own start distribution, one
+            start per replicate) or ``"best"`` (every replicate from the best start's guess:
+            cheaper to converge, but on a rough loss the replicates then stop in the same dents
+            and undercover, docs/calibration.md "Coverage of the intervals").
         ident_factor: a parameter is identifiable iff its interval is finite and this many
             times narrower than its prior range (:func:`~cobrax.calibrate.uncertainty.prior_range`:
             a logit parameter's bounds; a log one's initial-guess range, in log θ).
@@ -217,6 +223,8 @@ def calibrate(
         raise ValueError(f"profile_steps must be an integer >= 1, got {profile_steps!r}")
     if not (isinstance(bootstrap, (int, np.integer)) and bootstrap >= 3):
         raise ValueError(f"bootstrap must be an integer >= 3, got {bootstrap!r}")
+    if bootstrap_starts not in ("fit", "best"):
+        raise ValueError(f"bootstrap_starts must be 'fit' or 'best', got {bootstrap_starts!r}")
     if interval == "bootstrap" and optimizer != "lm":
         raise ValueError("interval='bootstrap' refits by Levenberg–Marquardt: use optimizer='lm'")
     opt = _check_arguments(
@@ -408,9 +416,12 @@ def calibrate(
         ys = replicate_ys(data, r_best, sigma2, COMPONENTS[components], bootstrap, seed + 1)
         ys = [jnp.asarray(y, dtype) for y in ys]
         run = replicate_program(jac)
-        u_start = np.repeat(
-            np.asarray(pset.to_raw(theta0[best : best + 1]), np.float64), bootstrap, 0
+        pick = (
+            np.arange(bootstrap) % theta0.shape[0]
+            if bootstrap_starts == "fit"
+            else np.full(bootstrap, best)
         )
+        u_start = np.asarray(pset.to_raw(theta0[pick]), np.float64)
         rbar = None
         if progress:
             from tqdm.auto import tqdm
@@ -434,6 +445,7 @@ def calibrate(
         return dict(
             res, replicates=bootstrap, not_finite=int((~finite).sum()),
             flagged=int((finite & flagged).sum()), iterations=iters, seed=seed + 1,
+            starts=bootstrap_starts,
             theta_replicates=np.asarray(pset.to_physical(jnp.asarray(u_rep)), np.float64),
         )  # fmt: skip
 

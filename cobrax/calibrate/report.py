@@ -143,13 +143,15 @@ def _bootstrap_report(b: dict) -> dict:
         left_out_flagged=int(b["flagged"]),
         iterations=int(b["iterations"]),
         seed=int(b["seed"]),
+        starts=b["starts"],
         t_factor=b["factor"],
         bias_raw=lst(b["bias_raw"]),
         sd_raw=lst(b["sd_raw"]),
         theta_replicates=_jsonable(np.asarray(b["theta_replicates"], np.float64)),
         wall_s=float(b["wall_s"]),
         note="each replicate: the fitted model's observations plus white noise of variance "
-        "sigma2, fitted by the same LM and Jacobian from the best start's initial guess; "
+        "sigma2, fitted by the same LM and Jacobian from one start (starts: 'fit', the fit's "
+        "optimised starts in turn; 'best', the best start's initial guess); "
         "interval = u_hat - (mean(u*) - u_hat) +- t sd(u*) in raw (log/logit) units, t the "
         "Student-t quantile at Phi(2) with used - 1 degrees of freedom",
     )
