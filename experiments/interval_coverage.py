@@ -483,6 +483,10 @@ def main(argv=None):
             delta_chi2_truth=float(dchi2_truth[k]),
             identifiable_laplace=interval_identifiable(lap, prior, tr)[0].tolist(),
             identifiable_profile=interval_identifiable(pro, prior, tr)[0].tolist(),
+            identifiable_bootstrap=(
+                interval_identifiable(boot[k]["interval"], prior, tr)[0].tolist()
+                if boot is not None else None
+            ),
         ))  # fmt: skip
     cov = {}
     for m, ivs in methods.items():
