@@ -286,6 +286,9 @@ def _calibrate(args):
     say(f"stopped after {rep['iterations']} iterations: {rep['stop_reason']}")
     if bad:
         say(f"unidentifiable from these data: {', '.join(bad)}")
+    note = rep["uncertainty"].get("coverage_note")
+    if note:
+        say(f"note: {note}")
     say(f"report in {args.out}/calibration.json, plot in {args.out}/fit.png")
     return 0
 

@@ -643,3 +643,20 @@ def test_bootstrap_interval_end_to_end(problem, tmp_path):
     # the reported interval is the bootstrap's, widened by the starts within Δχ² ≤ 4
     rlo, rhi = res.interval[j]
     assert rlo <= lo and rhi >= hi
+
+
+def test_scm_report_notes_that_the_laplace_interval_undercovers(problem, monkeypatch):
+    """On SCM ground a Laplace or profile fit's report carries the coverage note (its loss is
+    rough at the interval's scale); other grounds do not. The ground is relabelled here (the
+    rigid problem, its compiled programs), since the note depends only on the model."""
+    import cobrax.calibrate.fit as cfit
+
+    sim, recording = problem
+    rec = recording(0.002, 8)
+    res = _fit(sim, rec, jacobian="tangent")
+    assert "coverage_note" not in res.report["uncertainty"]
+    real = cfit._parameters
+    monkeypatch.setattr(cfit, "_parameters", lambda *a: ("scm", real(*a)[1]))
+    res = _fit(sim, rec, jacobian="tangent")
+    assert res.report["uncertainty"]["coverage_note"] == cfit.ROUGH_LOSS_NOTE
+    assert "--interval bootstrap" in cfit.ROUGH_LOSS_NOTE

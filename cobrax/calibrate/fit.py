@@ -75,6 +75,15 @@ from cobrax.calibrate.uncertainty import (
 )
 from cobrax.reparam import resolve
 
+#: the report's note on SCM ground when the interval is not the bootstrap's
+ROUGH_LOSS_NOTE = (
+    "SCM ground: the loss over seconds of contact is rough at the scale of the 2-sigma "
+    "interval, and the Laplace and profile intervals undercover there (measured: 30-40 % "
+    "instead of 95 % on the CPU coverage problem, docs/calibration.md 'Coverage of the "
+    "intervals'), so 'identifiable' may be wrong; --interval bootstrap (interval='bootstrap') "
+    "repeats the fit on synthesised replicates and held the truth at its nominal rate"
+)
+
 
 def calibrate(
     targets,
@@ -478,6 +487,8 @@ def calibrate(
     report["convergence"] = conv = convergence(
         history, est.final, est.best, best_converged=best_conv, dof=int(est.analysis["dof"])
     )
+    if model == "scm" and interval != "bootstrap":
+        report["uncertainty"]["coverage_note"] = ROUGH_LOSS_NOTE
     report["iterations"] = n_done
     report["stop_reason"] = stop_reason or "max_steps"
     report["stop"] = stop_report(report["stop_reason"], n_done, steps, tol, stop, basin_ratio, lm)
