@@ -102,7 +102,7 @@ def shared_dem_bed():
 # processing time first) lets the two workers finish together instead of one idling while the
 # other runs a heavy file last. Files not listed are light and go last, in name order.
 FILE_SECONDS = {
-    "test_calibrate.py": 120,
+    "test_calibrate.py": 190,
     "test_scm_plate.py": 88,
     "test_sweep.py": 54,
     "test_rollout_modes.py": 45,
