@@ -508,7 +508,8 @@ def add_parsers(subparsers) -> None:
         "(profile likelihood, delta chi2 = 4 with the other parameters re-optimised; follows a "
         "curved valley; costs rounds of Jacobian evaluations of the kept starts' batch) or "
         "bootstrap (the fit repeated on --bootstrap recordings synthesised at the estimate; "
-        "covers on a rough loss such as SCM's; costs about --bootstrap more starts' fits)",
+        "held the truth at its nominal rate on SCM, where the other two undercover; costs "
+        "--bootstrap more one-start fits)",
     )
     c.add_argument(
         "--bootstrap",
