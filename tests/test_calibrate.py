@@ -157,6 +157,7 @@ def test_noisy_truth_inside_two_sigma(problem):
     assert res.report["best_rmse_m"] == pytest.approx(sigma, rel=0.3)
     assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(sigma**2, rel=0.4)
     assert res.report["settings"]["jacobian"] == "tangent"  # jacobian='auto' on rigid ground
+    assert "coverage_note" not in res.report["uncertainty"]  # only on SCM ground
     # the reported interval holds the Laplace one and every start within Δχ² 4 of the best
     ms = res.report["uncertainty"]["multi_start"]
     assert res.best_start in ms["starts"]
@@ -647,14 +648,13 @@ def test_bootstrap_interval_end_to_end(problem, tmp_path):
 
 def test_scm_report_notes_that_the_laplace_interval_undercovers(problem, monkeypatch):
     """On SCM ground a Laplace or profile fit's report carries the coverage note (its loss is
-    rough at the interval's scale); other grounds do not. The ground is relabelled here (the
-    rigid problem, its compiled programs), since the note depends only on the model."""
+    rough at the interval's scale; test_noisy_truth_inside_two_sigma: rigid ground has none).
+    The ground is relabelled here (the rigid problem, its compiled programs), since the note
+    depends only on the model."""
     import cobrax.calibrate.fit as cfit
 
     sim, recording = problem
     rec = recording(0.002, 8)
-    res = _fit(sim, rec, jacobian="tangent")
-    assert "coverage_note" not in res.report["uncertainty"]
     real = cfit._parameters
     monkeypatch.setattr(cfit, "_parameters", lambda *a: ("scm", real(*a)[1]))
     res = _fit(sim, rec, jacobian="tangent")

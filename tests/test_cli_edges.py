@@ -377,6 +377,7 @@ def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
 
     report = dict(parameters={"mu_d": {"value": 0.3}}, best_loss=1e-9, iterations=4)
     report.update(stop_reason="converged", identifiability={"unidentifiable_parameters": ["k"]})
+    report.update(uncertainty={"coverage_note": "SCM ground: use --interval bootstrap"})
     fake = types.SimpleNamespace(report=report)
     monkeypatch.setattr(cobrax.simulate, "make_simulation", lambda cfg: None)
     monkeypatch.setattr(cobrax.calibrate.targets, "prepare", lambda *a, **k: None)
@@ -392,8 +393,9 @@ def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
         "stop_reason": "converged",
         "unidentifiable_parameters": ["k"],
     }
-    assert err.splitlines()[-3:] == [
+    assert err.splitlines()[-4:] == [
         "cobrax: stopped after 4 iterations: converged",
         "cobrax: unidentifiable from these data: k",
+        "cobrax: note: SCM ground: use --interval bootstrap",
         f"cobrax: report in {fit}/calibration.json, plot in {fit}/fit.png",
     ]
