@@ -29,6 +29,7 @@ way. Replicates whose loss is not finite or whose ground flagged are left out an
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -93,19 +94,17 @@ def with_ys(data, ys):
     ]
 
 
-def replicate_program(jac):
-    """``run(U (B, P), ys (per block, leading B), data, h) -> (r, J, flags)`` per row: the fit's
-    Jacobian program ``jac(U, data, h)`` with each row against its own recorded values."""
+@functools.partial(jax.jit, static_argnums=0)
+def replicate_rows(jac, U, ys, data, h):
+    """(r, J, flags) of every row b of U (B, P) against its own recorded values ``ys`` (per
+    block, leading axis B): the fit's Jacobian program ``jac(U, data, h)`` (a static argument:
+    one compile per program and shape) vmapped over the rows."""
 
-    @jax.jit
-    def run(U, ys, data, h):
-        def one(u, y):
-            r, J, fl = jac(u[None], with_ys(data, y), h)
-            return r[0], J[0], fl[0]
+    def one(u, y):
+        r, J, fl = jac(u[None], with_ys(data, y), h)
+        return r[0], J[0], fl[0]
 
-        return jax.vmap(one)(U, ys)
-
-    return run
+    return jax.vmap(one)(U, ys)
 
 
 def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):

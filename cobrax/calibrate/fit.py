@@ -17,7 +17,7 @@ from cobrax import io
 from cobrax.calibrate.bootstrap import (
     bootstrap_interval,
     refit,
-    replicate_program,
+    replicate_rows,
     replicate_ys,
 )
 from cobrax.calibrate.lm import (
@@ -424,7 +424,6 @@ def calibrate(
     def boot(u_best, r_best, sigma2, best):  # the parametric bootstrap's replicate fits
         ys = replicate_ys(data, r_best, sigma2, COMPONENTS[components], bootstrap, seed + 1)
         ys = [jnp.asarray(y, dtype) for y in ys]
-        run = replicate_program(jac)
         pick = (
             np.arange(bootstrap) % theta0.shape[0]
             if bootstrap_starts == "fit"
@@ -444,7 +443,12 @@ def calibrate(
                 rbar.set_postfix_str(f"{n_conv + n_settled}/{n} done", refresh=True)
 
         u_rep, L_rep, flagged, iters = refit(
-            lambda U: run(U, ys, data, h), jnp.asarray(u_start, dtype), steps, tol, dof, tick
+            lambda U: replicate_rows(jac, U, ys, data, h),
+            jnp.asarray(u_start, dtype),
+            steps,
+            tol,
+            dof,
+            tick,
         )
         if rbar is not None:
             rbar.close()
