@@ -236,29 +236,14 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             540,
         )
     ]
+    # the headline calibration (README "Current results"), with each case's own options
+    headline = [PY, "benchmarks/bench_calibrate.py", "--starts", "256", "--keep", "32",
+                "--duration", "5", "--steps", "12", "--tol", "1e-4",
+                "--stop", "settled"]  # fmt: skip
     cal = [
         case(
             f"headline_{jac}",
-            [
-                PY,
-                "benchmarks/bench_calibrate.py",
-                "--starts",
-                "256",
-                "--keep",
-                "32",
-                "--duration",
-                "5",
-                "--steps",
-                "12",
-                "--tol",
-                "1e-4",
-                "--stop",
-                "settled",
-                "--jacobian",
-                jac,
-                "--out",
-                os.path.join(tmp, f"cal_{jac}"),
-            ],
+            [*headline, "--jacobian", jac, "--out", os.path.join(tmp, f"cal_{jac}")],
             os.path.join(tmp, f"cal_{jac}", "bench_calibrate.json"),
             540,
         )
@@ -269,20 +254,7 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         case(
             f"headline_bootstrap_seed{seed}",
             [
-                PY,
-                "benchmarks/bench_calibrate.py",
-                "--starts",
-                "256",
-                "--keep",
-                "32",
-                "--duration",
-                "5",
-                "--steps",
-                "12",
-                "--tol",
-                "1e-4",
-                "--stop",
-                "settled",
+                *headline,
                 "--jacobian",
                 "secant",
                 "--interval",
