@@ -1,6 +1,7 @@
 """DEM throughput benchmark: clump-steps/s of the full step (3-sphere triangular_flat clumps,
 sphere–sphere + walls, neighbour rebuild every 40 steps, float32) at several bed sizes, and the
-step rate of the seed tumbling case (configs/tumble_dem.yaml: default bed with the wheel).
+step rate of the seed tumbling case (configs/tumble_ring_dem.yaml: COBRA's ring on the seed bed,
+through the tumbler of cobrax/tumbling.py).
 
     python benchmarks/bench_dem.py --quick                       # CPU smoke run (~1 min)
     python benchmarks/bench_dem.py --sizes 25000,200000,1000000  # GPU, each size well < 2 min
@@ -14,10 +15,11 @@ sphere whether filled or not, so its cost per step is set by K, not by the occup
 the K a settled bed needs (``--K``) measures the production step without settling 1M grains.
 Timing: one frame to compile and reallocate capacities, then ``--steps`` steps timed.
 
-The seed case builds the default config's domain (5 × 1 m) filled to the settled bed height
-(``--seed-depth``, 0.3 m) on the same lattice, puts the wheel on it and times the driven step
-(wheel contacts included); from the rate it estimates the wall time of the 14 s seed run
-(drop + drive, and an upper bound for settling at ``bed.settle_time``).
+The seed case builds the seed config's bed (5 × 1 m) filled to the settled bed height
+(``--seed-depth``, 0.3 m) on the same lattice, puts the ring on it and times the tumbler's
+compiled frame (DEM sub-steps with the ring's capsule contacts included); from the rate it
+estimates the wall time of the 14 s seed run (drop + drive, and an upper bound for settling at
+``bed.settle_time``).
 
 Writes benchmarks/results/dem_<device>.json or --out (device, jax version, dtype, clump-steps/s
 per size and K, sphere count, neighbour capacity K, cell window W, and the seed-case estimate).
@@ -32,17 +34,17 @@ import time
 
 import jax
 import numpy as np
-import yaml
 
 import cobrax  # noqa: F401
+from cobrax.config import from_dict, safe_load
 from cobrax.dem import bed as bedmod
-from cobrax.dem import clumps, materials, tumble
+from cobrax.dem import clumps, materials
 from cobrax.dem import simulate as sim
-from cobrax.dem.tumble import DEFAULTS
-from cobrax.dem.wheel import wheel_params
+from cobrax.dem.ground import DEMSection
+from cobrax.tumbling import TumbleConfig, _frame, make_tumbler
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SEED_CFG = os.path.join(HERE, "..", "configs", "tumble_dem.yaml")
+SEED_CFG = os.path.join(HERE, "..", "configs", "tumble_ring_dem.yaml")
 
 
 def make_case(n_target: int, scale=0.02, spacing_factor=2.45, K=32, W=12):
@@ -55,7 +57,8 @@ def make_case(n_target: int, scale=0.02, spacing_factor=2.45, K=32, W=12):
     lx = 5.0 * ly
     pos, quat = bedmod.fill_hcp(tmpl, (lx, ly, 1.0), depth, s, 0)
     model = bedmod.bed_model(tmpl, len(pos), (lx, ly), depth + 0.1, K=K, W=W, rebuild_every=40)
-    mat = materials.make_materials(DEFAULTS["materials"], DEFAULTS["pairs"])
+    sec = DEMSection()
+    mat = materials.make_materials(sec.merged_materials(), sec.merged_pairs())
     params = sim.make_params(
         tmpl,
         mat,
@@ -63,7 +66,6 @@ def make_case(n_target: int, scale=0.02, spacing_factor=2.45, K=32, W=12):
         5e-6,
         sim.tilted_gravity(9.8, 24.0),
         sim.box_planes(lx, ly),
-        wheel_params(),
     )
     return model, params, sim.init_state(model, pos, quat)
 
@@ -103,37 +105,56 @@ def bench(n: int, steps: int, K: int = 32, reduce: str = "auto") -> dict:
     return _time(model.replace(reduce=reduce), params, state, steps)[1]
 
 
-def bench_seed(
-    steps: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13, reduce="auto"
-) -> dict:
-    """Step rate of the seed case (default config, neighbour capacity ``K``) on a lattice bed
-    filled to ``depth``."""
+def bench_seed(frames: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45, K=13) -> dict:
+    """Step rate of the seed case (``cfg_path``, neighbour capacity ``K``) on a lattice bed
+    filled to ``depth``: the tumbler's compiled frame, one call to compile, then ``frames``
+    timed."""
     with open(cfg_path) as fh:
-        raw = yaml.safe_load(fh)
-    raw["simulation"]["K"] = int(K)  # a lattice has no contacts: K=auto would size K to none
-    cfg = tumble.validate_config(raw)
-    g, d = cfg["grains"], cfg["domain"]
-    tmpl = clumps.get_template(g["template"], g["scale"])
-    pos, quat = bedmod.fill_hcp(
-        tmpl, (d["length"], d["width"], d["height"]), depth, spacing_factor * g["scale"], 0
-    )
+        raw = safe_load(fh)
+    raw["terrain"]["dem"]["K"] = int(K)  # a lattice has no contacts: K=auto would size K to none
+    cfg = from_dict(TumbleConfig, raw, "")
+    sec = cfg.terrain.dem
+    tmpl = clumps.get_template(sec.grains.template, sec.grains.scale)
+    L, W = sec.size
+    pitch = spacing_factor * sec.grains.scale
+    pos, quat = bedmod.fill_hcp(tmpl, (L, W, 2 * depth), depth, pitch, 0)
     bed = bedmod.Bed(pos, quat, {"lattice_only": True})
-    model, params, state, z_s = tumble.setup(cfg, bed)
-    model, row = _time(model.replace(reduce=reduce), params, state, steps)
-    sc, b = cfg["simulation"], cfg["bed"]
-    run_steps = (sc["drop_time"] + sc["duration"]) / sc["dt"]
-    settle_steps = b["settle_time"] / b["settle_dt"]
-    row.update(
-        {
-            "config": os.path.relpath(cfg_path, os.path.join(HERE, "..")),
-            "lattice_depth": depth,
-            "dt": sc["dt"],
-            "drop_plus_duration_s": sc["drop_time"] + sc["duration"],
-            "est_run_wall_s": run_steps / row["steps_per_s"],
-            "est_settle_wall_s_upper": settle_steps / row["steps_per_s"],
-        }
-    )
-    return row
+    tum, params, st, _ = make_tumbler(cfg, bed=bed)
+    t0 = time.perf_counter()
+    st1, rec = _frame(tum, params, st)
+    jax.block_until_ready(st1.p)
+    t_first = time.perf_counter() - t0
+    t = time.perf_counter()
+    for _ in range(frames):
+        st1, rec = _frame(tum, params, st1)
+    jax.block_until_ready(st1.p)
+    dt = time.perf_counter() - t
+    g = tum.ground
+    sub_steps = frames * tum.log_every * g.n_sub
+    diag = g.diagnostics(st1.ground)
+    run_steps = (cfg.motion.drop_time + cfg.sim.duration) / sec.dt
+    settle_steps = sec.bed.settle_time / sec.bed.settle_dt
+    rate = sub_steps / dt
+    return {
+        "config": os.path.relpath(cfg_path, os.path.join(HERE, "..")),
+        "body": cfg.body.kind,
+        "clumps": g.dem.n_clumps,
+        "spheres": g.dem.n_spheres,
+        "K": g.dem.K,
+        "W": g.dem.W,
+        "lattice_depth": depth,
+        "frames": frames,
+        "steps": sub_steps,
+        "seconds": dt,
+        "first_frame_seconds": t_first,
+        "steps_per_s": rate,
+        "clump_steps_per_s": g.dem.n_clumps * rate,
+        "dt": sec.dt,
+        "drop_plus_duration_s": cfg.motion.drop_time + cfg.sim.duration,
+        "est_run_wall_s": run_steps / rate,
+        "est_settle_wall_s_upper": settle_steps / rate,
+        "flags": diag,
+    }
 
 
 def _sizes(s: str) -> list[int]:
@@ -144,7 +165,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--sizes", type=_sizes, default=[25_000, 200_000, 1_000_000])
     ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--seed-steps", type=int, default=400)
+    ap.add_argument("--seed-frames", type=int, default=2, help="timed frames of the seed case")
     ap.add_argument("--seed-depth", type=float, default=0.3)
     ap.add_argument("--no-seed", action="store_true", help="skip the seed-case timing")
     ap.add_argument("--quick", action="store_true", help="tiny CPU run (2k clumps, 80 steps)")
@@ -160,7 +181,7 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="JSON path (default results/dem_<device>.json)")
     args = ap.parse_args(argv)
     if args.quick:
-        args.sizes, args.steps, args.seed_steps = [2000], 80, 40
+        args.sizes, args.steps, args.seed_frames = [2000], 80, 1
     dev = jax.devices()[0]
     name = getattr(dev, "device_kind", dev.platform).replace(" ", "_")
     print(f"device {name}  jax {jax.__version__}  float32  (lattice-only beds, not settled)")
@@ -179,10 +200,10 @@ def main(argv=None):
             )
     seed = None
     if not args.no_seed:
-        seed = bench_seed(args.seed_steps, 0.1 if args.quick else args.seed_depth, K=Ks[0],
-                          reduce=args.reduce)  # fmt: skip
+        seed = bench_seed(args.seed_frames, 0.1 if args.quick else args.seed_depth, K=Ks[0])
         print(
-            f"seed case ({seed['config']}, lattice depth {seed['lattice_depth']} m, wheel on): "
+            f"seed case ({seed['config']}, lattice depth {seed['lattice_depth']} m, "
+            f"{seed['body']} on): "
             f"{seed['clumps']} clumps, K={seed['K']}, {seed['steps_per_s']:.1f} steps/s = "
             f"{seed['clump_steps_per_s']:.3e} clump-steps/s -> est. "
             f"{seed['est_run_wall_s'] / 3600:.2f} h for {seed['drop_plus_duration_s']:.1f} s "

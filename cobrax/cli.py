@@ -81,35 +81,23 @@ def _tumble(args):
     from cobrax.config import apply_overrides
 
     raw = apply_overrides(raw, args.set or [])
-    kind = raw.get("model", "dem")
-    if kind == "dem":
-        from cobrax.dem.tumble import run_tumble
+    from cobrax.tumbling import run_tumble
 
-        out = args.out or raw.get("output", {}).get("dir", "runs/tumble_dem")
-        io.check_out_dir(out)  # not cleared: the folder may hold the checkpoint to resume from
-        summary = run_tumble(
-            raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
+    out = args.out or raw.get("output", {}).get("dir", "runs/tumble_rigid")
+    io.check_out_dir(out, clear=("summary.json",))  # a DEM run's checkpoint stays
+    t0 = time.perf_counter()
+    summary = run_tumble(
+        raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
+    )
+    if not summary.get("complete", True):
+        say("stopped early with a checkpoint; rerun the same command to resume")
+    elif summary.get("ended") == "edge_of_bed":
+        say(
+            f"the body reached the edge of the bed after {summary['duration']:.2f} s of drive; "
+            f"the run ends there"
         )
-        if not summary.get("complete", True):
-            say("stopped early with a checkpoint; rerun the same command to resume")
-        elif summary.get("ended") == "end_of_bed":
-            say(
-                f"the wheel reached the end of the bed after {summary['duration']:.2f} s of "
-                f"drive (simulation.stop_before_end); the run ends there"
-            )
-    else:
-        from cobrax.tumbling import run_tumble
-
-        out = args.out or raw.get("output", {}).get("dir", "runs/tumble_rigid")
-        io.check_out_dir(out, clear=("summary.json",))  # a DEM run's checkpoint stays
-        t0 = time.perf_counter()
-        summary = run_tumble(
-            raw, out, duration=args.duration, progress=not args.quiet, max_wall_s=args.max_wall
-        )
-        if not summary.get("complete", True):
-            say("stopped early with a checkpoint; rerun the same command to resume")
-        if not args.quiet:
-            say(f"done in {time.perf_counter() - t0:.1f} s")
+    if not args.quiet:
+        say(f"done in {time.perf_counter() - t0:.1f} s")
     # stdout: the summary as JSON, whole (the config it echoes is in OUT/summary.json)
     print(json.dumps({k: v for k, v in summary.items() if k != "config"}, indent=2, default=str))
     say(f"outputs in {out}/")

@@ -127,7 +127,7 @@ class TumbleSimSection:
 @dataclass
 class TumbleConfig:
     name: str = "tumble_rigid"
-    model: str = "body"  # a rigid ring or wheel on terrain.model ("dem": cobrax.dem.tumble)
+    model: str = "body"  # the body stepper: a rigid ring or wheel on any terrain.model
     slope_deg: float = 24.0
     frame: str = "auto"  # auto | incline | tilted_gravity
     body: BodySection = field(default_factory=BodySection)
@@ -139,8 +139,9 @@ class TumbleConfig:
     def validate(self, path):
         if self.model != "body":
             raise ConfigError(
-                f"model: expected body (a ring or wheel on terrain.model) or dem (the "
-                f"DEM-integrated wheel of cobrax.dem.tumble), got {self.model!r}"
+                f"model: expected body (a ring or wheel on terrain.model), got {self.model!r}; "
+                f"the wheel on the DEM bed is body.kind: wheel with terrain.model: dem "
+                f"(configs/tumble_dem.yaml)"
             )
         if not 0 <= self.slope_deg < 80:
             raise ConfigError(f"slope_deg: must be within [0, 80), got {self.slope_deg}")

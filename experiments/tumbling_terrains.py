@@ -1,9 +1,12 @@
 """Tumbling (docs/model.md §6, findings R6/R7): the seed's equivalent wheel (r 0.20 m, 6 kg,
 prescribed ω = π/4 rad/s) down a 24° slope on (a) rigid ground with the seed's law (μ = 0.6 > tan
-24°), (b) an over-damped compliant ground and (c) the DEM granular bed; and COBRA's closed 12-link
-ring, the body the seed tumbled, on (d) the same rigid ground (``ring_rigid``) and (e) the DEM bed
-(``ring_dem``: the tumbler of cobrax/tumbling.py on ``terrain.model: dem``; quick: the 38-clump
-CPU bed of configs/tumble_ring_dem_cpu.yaml, full: the seed's bed, configs/tumble_ring_dem.yaml).
+24°), (b) an over-damped compliant ground and (c) the DEM granular bed (``dem``; quick: the
+~230-clump CPU bed of configs/tumble_dem_cpu.yaml, full: the seed's bed, configs/tumble_dem.yaml);
+and COBRA's closed 12-link ring, the body the seed tumbled, on (d) the same rigid ground
+(``ring_rigid``) and (e) the DEM bed (``ring_dem``; quick: the 38-clump CPU bed of
+configs/tumble_ring_dem_cpu.yaml, full: the seed's bed, configs/tumble_ring_dem.yaml). Every run
+is the one tumbler of cobrax/tumbling.py: the same body on every ground, with one config and one
+summary (the wheel is a fine ring of 36 capsules with the wheel's perimeter).
 
     python experiments/tumbling_terrains.py --quick   # CPU, ~1 min: 4 s rigid/compliant, tiny bed
     python experiments/tumbling_terrains.py           # full (GPU for the DEM): 14 s, seed bed
@@ -16,9 +19,9 @@ lost support, parameters) and figures ``OUT/tumbling_distance.png``, ``tumbling_
 ``tumbling_forces.png``. The runs' own outputs (CSV/NPZ logs, summaries) go under
 ``OUT/tumbling_runs/<terrain>/``.
 
-Common footing for the force statistics: DEM forces are means over a frame (5 ms here: the driver
-logs at 200 FPS), so the rigid and compliant forces, logged at 1 kHz, are block-averaged over the
-same 5 ms windows before peaks and loss of support are taken. Statistics skip the start-up
+Common footing for the force statistics: DEM forces are means over a frame (5 ms here: the DEM
+configs log at 200 Hz), so the rigid and compliant forces, logged at 1 kHz, are block-averaged
+over the same 5 ms windows before peaks and loss of support are taken. Statistics skip the start-up
 transient (the first ``t_skip`` s of the drive). Loss of support: a window whose mean normal
 force is below 1 % of m g cos θ.
 
@@ -32,7 +35,6 @@ and reports the damping ratio ζ = D/(2√(K m)) of the wheel's vertical mode (�
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import sys
 
@@ -55,20 +57,6 @@ LOST_FRACTION = 0.01  # lost support: window-mean normal force < 1 % of m g cos(
 COMPLIANT_OVERDAMPED = {"k_n": 300.0, "d_n": 150.0, "k_t": 3.0e3, "d_t": 300.0, "mu": 0.6,
                         "alpha": 20.0, "eps_v": 1.0e-3, "implicit": False}  # fmt: skip
 COMPLIANT_DT = 2.5e-4
-
-# The small CPU bed of tests/test_dem_physics.py (233 clumps of the seed's 4 cm grains, E softened
-# to 1e7 so h = 2.5e-4 s is stable, 0.8 x 0.24 m, ~9 cm deep).
-DEM_QUICK = {
-    "domain": {"length": 0.8, "width": 0.24, "height": 1.0},
-    "materials": {"terrain": {"E": 1.0e7}},
-    "wheel": {"x0": 0.25, "drop_height": 0.0},
-    "bed": {"fill_height": 0.13, "spacing_factor": 2.45, "settle_time": 1.5, "settle_dt": 2.5e-4,
-            "settle_v_tol": 0.01, "settle_min_time": 0.3, "settle_rebuild_every": 20,
-            "settle_skin": 0.012},
-    "simulation": {"dt": 2.5e-4, "duration": 0.8, "drop_time": 0.3, "rebuild_every": 20,
-                   "K": 24, "W": 10, "skin": 0.008},
-    "output": {"fps": 200.0, "snapshot_every": 10.0, "checkpoint_every": 10.0},
-}  # fmt: skip
 
 
 def settings(quick: bool) -> dict:
@@ -106,27 +94,17 @@ def ring_rigid_raw(duration: float) -> dict:
     return raw
 
 
-def ring_dem_raw(quick: bool, duration: float, out: str) -> dict:
-    raw = _load("configs/tumble_ring_dem_cpu.yaml" if quick else "configs/tumble_ring_dem.yaml")
-    bed = "ring_dem_quick_bed.npz" if quick else "dem_bed.npz"  # full: the wheel's seed bed
+def dem_raw(body: str, quick: bool, duration: float, out: str) -> dict:
+    """The DEM config of ``body`` (wheel | ring): quick, its small CPU bed; full, the seed's bed
+    (one settled bed for both bodies, kept beside the runs so that the run directory alone
+    resumes elsewhere)."""
+    name = {"wheel": "tumble_dem", "ring": "tumble_ring_dem"}[body]
+    raw = _load(f"configs/{name}_cpu.yaml" if quick else f"configs/{name}.yaml")
+    bed = f"{body}_dem_quick_bed.npz" if quick else "dem_bed.npz"
     raw["terrain"]["dem"]["bed"]["cache"] = os.path.join(out, "tumbling_runs", bed)
     raw["sim"] = dict(raw["sim"], duration=duration)
     raw["output"] = {"plot": False}
     return raw
-
-
-def dem_cfg(quick: bool, duration: float, out: str) -> dict:
-    if quick:
-        cfg = copy.deepcopy(DEM_QUICK)
-        cfg["bed"]["cache"] = os.path.join(out, "tumbling_runs", "dem_quick_bed.npz")
-    else:
-        cfg = _load("configs/tumble_dem.yaml")
-        cfg["output"] = dict(cfg.get("output") or {}, fps=200.0)
-        # the settled bed lives beside the run, so the run directory alone resumes elsewhere
-        cfg["bed"] = dict(cfg.get("bed") or {}, cache=os.path.join(out, "tumbling_runs",
-                                                                    "dem_bed.npz"))  # fmt: skip
-    cfg["simulation"] = dict(cfg.get("simulation") or {}, duration=duration)
-    return cfg
 
 
 def vertical_damping_ratio(raw: dict) -> dict:
@@ -225,47 +203,15 @@ class Unfinished(Exception):
     """The DEM run stopped at its wall-clock budget; rerunning the same command resumes it."""
 
 
-def run_dem(cfg: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
-    from cobrax.dem.tumble import LOG_COLUMNS, run_tumble
-
-    summary = run_tumble(cfg, out_dir, progress=False, max_wall_s=max_wall_s)
-    if not summary["complete"] and summary["error"] is None:
-        raise Unfinished(
-            f"DEM run stopped at t = {summary['duration']:.3f} s of drive ({summary['frames']} "
-            f"frames, {summary['wall_time_total_s']:.0f} s of wall so far) by --max-wall; its "
-            f"checkpoint is in {out_dir}: rerun the same command to resume"
-        )
-    log = io.load_npz(os.path.join(out_dir, "log.npz"))["log"]
-    c = {k: i for i, k in enumerate(LOG_COLUMNS)}
-    drive = log[log[:, c["t"]] > 0]
-    t = drive[:, c["t"]]
-    z0 = log[log[:, c["t"]] <= 0][-1, c["z"]]  # axle height when the spin starts
-    height = drive[:, c["z"]] - z0
-    m = metrics(
-        t, drive[:, c["distance"]], height, drive[:, c["fz"]], drive[:, c["fx"]], t_skip,
-        summary["frame_dt"], contacts=drive[:, c["contacts"]],
-    )  # fmt: skip
-    m["no_slip_distance"] = summary["rigid_distance_omega_r_t"]
-    m["n_clumps"] = summary["n_clumps"]
-    m["error"] = summary["error"]
-    m["max_sinkage"] = summary["max_sinkage"]
-    m["ended"] = summary["ended"]
-    m["run"] = {k: summary[k] for k in ("frames", "wall_time_total_s", "dt", "K", "jax_backend",
-                                        "bed_settle_time")}  # fmt: skip
-    series = {"t": t, "distance": drive[:, c["distance"]], "height": height, "tb": t,
-              "fn": drive[:, c["fz"]], "ft": drive[:, c["fx"]]}  # fmt: skip
-    return m, series
-
-
-def run_ring_dem(raw: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
-    """The ring on the DEM bed through cobrax.tumbling (flat bed, tilted gravity: down-slope +x,
+def run_dem(raw: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dict:
+    """A body on the DEM bed through cobrax.tumbling (flat bed, tilted gravity: down-slope +x,
     normal +z); its forces are already means over a log interval."""
     from cobrax.tumbling import run_tumble
 
     summary = run_tumble(raw, out_dir, progress=False, max_wall_s=max_wall_s)
     if not summary["complete"]:
         raise Unfinished(
-            f"ring DEM run stopped after {summary['frames']} frames "
+            f"{raw['body']['kind']} DEM run stopped after {summary['frames']} frames "
             f"({summary['wall_time_total_s']:.0f} s of wall so far) by --max-wall; its checkpoint "
             f"is in {out_dir}: rerun the same command to resume"
         )
@@ -280,6 +226,7 @@ def run_ring_dem(raw: dict, out_dir: str, t_skip: float, max_wall_s=None) -> dic
         duration=summary["duration"],
         no_slip_distance=summary["no_slip_distance"],
         lateral_drift=summary["lateral_drift"],
+        max_penetration=summary["max_penetration"],
         diverged=summary["diverged"],
         ended=summary["ended"],
         n_clumps=summary["dem"]["n_clumps"],
@@ -316,10 +263,9 @@ def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None, dem_durat
         }
         results["compliant"] = m
     if "dem" in terrains:
-        cfg = dem_cfg(quick, s["dem_duration"], out)
-        m, series["dem"] = run_dem(cfg, os.path.join(runs, "dem"), s["t_skip"], max_wall_s)
-        m["parameters"] = {"bed": "small CPU bed (tests/test_dem_physics.py)" if quick
-                           else "configs/tumble_dem.yaml", "config": cfg}  # fmt: skip
+        raw = dem_raw("wheel", quick, s["dem_duration"], out)
+        m, series["dem"] = run_dem(raw, os.path.join(runs, "dem"), s["t_skip"], max_wall_s)
+        m["parameters"] = {"config": raw}
         results["dem"] = m
     if "ring_rigid" in terrains:
         raw = ring_rigid_raw(s["duration"])
@@ -328,8 +274,8 @@ def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None, dem_durat
                            "body": RING}  # fmt: skip
         results["ring_rigid"] = m
     if "ring_dem" in terrains:
-        raw = ring_dem_raw(quick, s["dem_duration"], out)
-        m, series["ring_dem"] = run_ring_dem(
+        raw = dem_raw("ring", quick, s["dem_duration"], out)
+        m, series["ring_dem"] = run_dem(
             raw, os.path.join(runs, "ring_dem"), s["t_skip"], max_wall_s
         )
         m["parameters"] = {"config": raw}
@@ -337,7 +283,7 @@ def run_all(quick: bool, out: str, terrains=TERRAINS, max_wall_s=None, dem_durat
     for name in TERRAINS:
         if name in results:
             r = results[name]
-            if name.startswith("ring"):  # against the ring's own no-slip roll ω r_roll t
+            if name.startswith("ring") or name == "dem":  # against the body's no-slip ω r_roll t
                 r["slip_vs_omega_r"] = 1 - r["distance_descended"] / r["no_slip_distance"]
             else:
                 r["slip_vs_omega_r"] = 1 - r["mean_downslope_speed"] / omega_r
@@ -372,6 +318,10 @@ def orderings(r: dict) -> dict:
         o["ring_dem_peak_normal_lower_than_ring_rigid"] = bool(
             r["ring_dem"]["peak_normal_force"] < r["ring_rigid"]["peak_normal_force"]
         )
+        o["ring_dem_com_oscillates_more_than_ring_rigid"] = bool(
+            r["ring_dem"]["com_height_oscillation"] > r["ring_rigid"]["com_height_oscillation"]
+        )
+        o["ring_dem_loses_support"] = bool(r["ring_dem"]["support_lost_fraction"] > 0)
     return o
 
 

@@ -1,3 +1,4 @@
+import dataclasses
 import hashlib
 import json
 import os
@@ -70,26 +71,25 @@ def x64():
 
 @pytest.fixture(scope="session")
 def shared_dem_bed():
-    """``prepare(cfg) -> (bed, path)``: the settled bed of a validated tumble config
-    (cobrax.dem.tumble), poured once per test run into the run's shared folder and loaded by every
-    later caller, in any xdist worker. The file is named by a hash of everything the pour reads
-    (bed, grains, domain, materials, the settling capacities), so different beds never share a
-    file; a file lock makes one worker pour while the others wait, and the bed file is written
-    atomically (cobrax.io.write_npz), so no reader sees it half-written."""
+    """``prepare(sec) -> (bed, path)``: the settled bed of a validated ``terrain.dem`` section
+    (:class:`cobrax.dem.ground.DEMSection`), poured once per test run into the run's shared
+    folder and loaded by every later caller, in any xdist worker. The file is named by a hash of
+    everything the pour reads (:func:`cobrax.dem.ground.bed_request` and the settling
+    capacities), so different beds never share a file; a file lock makes one worker pour while
+    the others wait, and the bed file is written atomically (cobrax.io.write_npz), so no reader
+    sees it half-written."""
     from filelock import FileLock
 
-    from cobrax.dem import tumble
+    from cobrax.dem.ground import bed_request, load_or_prepare_bed
 
-    def prepare(cfg):
-        sc = cfg["simulation"]
-        inputs = {k: cfg[k] for k in ("grains", "domain", "materials", "pairs")}
-        inputs["bed"] = {k: v for k, v in cfg["bed"].items() if k != "cache"}
-        inputs["capacity"] = [sc["K"], sc["W"]]
+    def prepare(sec):
+        inputs = {**bed_request(sec), "capacity": [sec.K, sec.W], "skin": sec.bed.settle_skin,
+                  "rebuild": sec.bed.settle_rebuild_every}  # fmt: skip
         key = hashlib.sha1(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
         path = os.path.join(os.environ["COBRAX_TEST_SHARED"], f"dem-bed-{key}.npz")
         with FileLock(path + ".lock"):
-            bed, _ = tumble.load_or_prepare_bed(
-                {**cfg, "bed": {**cfg["bed"], "cache": path}}, progress=False
+            bed, _ = load_or_prepare_bed(
+                dataclasses.replace(sec, bed=dataclasses.replace(sec.bed, cache=path))
             )
         return bed, path
 

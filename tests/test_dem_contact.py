@@ -11,7 +11,6 @@ import pytest
 import cobrax  # noqa: F401  (sets JAX flags before any computation)
 from cobrax.dem import clumps, contact, materials
 from cobrax.dem import simulate as sim
-from cobrax.dem.wheel import wheel_params
 
 F64 = jnp.float64
 
@@ -182,7 +181,6 @@ def _drop(cor, v0, h, n_steps):
         h,
         [0, 0, 0],
         sim.box_planes(0.1, 0.1, walls=False, dtype=F64),
-        wheel_params(dtype=F64),
         dtype=F64,
     )
     s = sim.init_state(model, [[0.05, 0.05, 0.01]], [[1, 0, 0, 0]], vel=[[0, 0, -v0]], dtype=F64)
@@ -243,8 +241,7 @@ def test_reduce_forms_give_the_same_step():
     grid = sim.Grid.covering([-0.2, -0.2, 0], [0.3, 0.3, 0.2], 0.04)
     p = sim.make_params(tmpl, _mats(E=1e7, crr=0.05), 2600.0, 1e-5,
                         sim.tilted_gravity(9.8, 10.0, dtype=F64),
-                        sim.box_planes(0.5, 0.5, dtype=F64), wheel_params(dtype=F64),
-                        dtype=F64)  # fmt: skip
+                        sim.box_planes(0.5, 0.5, dtype=F64), dtype=F64)  # fmt: skip
     out = {}
     for how in ("fused", "rows", "flat"):  # "auto" is one of them ("fused" on the CPU)
         model = sim.DEMModel(8, tmpl, grid, K=16, W=4, skin=0.003, rebuild_every=20, reduce=how)
@@ -270,104 +267,3 @@ def test_reduce_forms_give_the_same_step():
         np.testing.assert_allclose(np.asarray(db), np.asarray(da), rtol=1e-7, atol=1e-20)
     with pytest.raises(ValueError, match="reduce 'matmul'"):
         sim._clump_sums([(jnp.ones((3, 3, 1)),) * 3], 1, 3, "matmul")  # (3, Ns, M)
-
-
-def _polygon_reference(pts, radius, width, sides, angle):
-    """Brute force: 2D distance to the nearest of the polygon's edges (vertices at circumradius
-    ``radius``, body angles (2k+1)π/N, turned by ``angle`` about +y: world angle = body − angle),
-    inside/outside by winding, combined with the side faces as the SDF's contract says."""
-    from matplotlib.path import Path
-
-    an = math.pi / sides
-    V = np.array([[radius * math.cos((2 * k + 1) * an - angle),
-                   radius * math.sin((2 * k + 1) * an - angle)] for k in range(sides)])  # fmt: skip
-    q = pts[:, [0, 2]]
-    best = np.full(len(q), np.inf)
-    for k in range(sides):
-        a, b = V[k], V[(k + 1) % sides]
-        t = np.clip(((q - a) @ (b - a)) / ((b - a) @ (b - a)), 0.0, 1.0)
-        best = np.minimum(best, np.linalg.norm(q - (a + t[:, None] * (b - a)), axis=1))
-    inside = Path(V).contains_points(q)
-    dr = np.where(inside, -best, best)
-    dy = np.abs(pts[:, 1]) - 0.5 * width
-    edge = (dr > 0) & (dy > 0)
-    return np.where(edge, np.hypot(dr, dy), np.maximum(dr, dy))
-
-
-def test_hoop_sdf_matches_brute_force_geometry():
-    """The hollow hoop of 12 capsule links (COBRA's links closed into a loop): signed distance
-    equal to the distance to densely sampled points of the links' axes minus the link radius
-    (float64), normal equal to the distance's gradient, the outer envelope at a joint at the
-    wheel radius, and the centre of the ring a link-free hole."""
-    from cobrax.dem.wheel import hoop_sdf
-
-    R, rl, n, ang = 0.2, 0.04, 12, 0.3
-    rng = np.random.default_rng(7)
-    pts = rng.uniform(-0.3, 0.3, (400, 3))
-    pts[:, 1] = rng.uniform(-0.1, 0.1, len(pts))
-    th = (2 * np.arange(n + 1) + 1) * np.pi / n - ang
-    verts = (R - rl) * np.stack([np.cos(th), np.zeros_like(th), np.sin(th)], 1)
-    s = np.linspace(0.0, 1.0, 1501)
-    ref = np.full(len(pts), np.inf)
-    for k in range(n):
-        axis = verts[k] + s[:, None] * (verts[k + 1] - verts[k])
-        ref = np.minimum(ref, np.min(np.linalg.norm(pts[:, None] - axis[None], axis=2), 1))
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
-        f = lambda p: hoop_sdf(p, jnp.zeros(3), R, rl, n, ang)  # noqa: E731
-        d, nrm = (np.asarray(a) for a in f(jnp.asarray(pts)))
-        # sampled axes overestimate the distance by at most h²/(8 d_axis) (h = 7e-5 m here)
-        assert np.all(d <= ref - rl + 1e-12)
-        np.testing.assert_allclose(d, ref - rl, atol=1e-6)
-        eps = 1e-7
-        grad = np.stack(
-            [(np.asarray(f(jnp.asarray(pts + eps * np.eye(3)[k]))[0]) - d) / eps for k in range(3)],
-            1,
-        )
-        assert np.percentile(np.linalg.norm(grad - nrm, axis=1), 99) < 1e-5
-        joint = R * np.array([np.cos(th[0]), 0.0, np.sin(th[0])])
-        assert float(f(jnp.asarray(joint[None]))[0][0]) == pytest.approx(0.0, abs=1e-12)
-        hole = float(f(jnp.zeros((1, 3)))[0][0])  # the centre: R cos(π/n) − rl from a link
-        assert hole == pytest.approx((R - rl) * np.cos(np.pi / n) - rl, abs=1e-12)
-    finally:
-        jax.config.update("jax_enable_x64", old)
-
-
-@pytest.mark.parametrize("sides", [0, 5, 12])
-def test_wheel_sdf_matches_brute_force_geometry(sides):
-    """The smooth wheel (sides 0) and the ring of N straight links: signed distance equal to
-    brute-force geometry (float64), normal equal to the distance's gradient, and a ring of
-    many sides tends to the cylinder."""
-    from cobrax.dem.wheel import cylinder_sdf, polygon_ring_sdf
-
-    R, w, ang = 0.2, 0.12, 0.3
-    rng = np.random.default_rng(sides)
-    pts = rng.uniform(-0.3, 0.3, (1500, 3))
-    pts[:, 1] = rng.uniform(-0.1, 0.1, len(pts))
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
-        if sides:
-            f = lambda p: polygon_ring_sdf(p, jnp.zeros(3), R, w, sides, ang)  # noqa: E731
-            ref = _polygon_reference(pts, R, w, sides, ang)
-        else:
-            f = lambda p: cylinder_sdf(p, jnp.zeros(3), R, w)  # noqa: E731
-            dr = np.hypot(pts[:, 0], pts[:, 2]) - R
-            dy = np.abs(pts[:, 1]) - 0.5 * w
-            ref = np.where((dr > 0) & (dy > 0), np.hypot(dr, dy), np.maximum(dr, dy))
-        d, n = (np.asarray(a) for a in f(jnp.asarray(pts)))
-        np.testing.assert_allclose(d, ref, atol=1e-12)
-        eps = 1e-7
-        grad = np.stack(
-            [(np.asarray(f(jnp.asarray(pts + eps * np.eye(3)[k]))[0]) - d) / eps for k in range(3)],
-            1,
-        )
-        err = np.linalg.norm(grad - n, axis=1)
-        assert np.percentile(err, 99) < 1e-5, np.percentile(err, 99)
-        if sides:
-            many, _ = polygon_ring_sdf(jnp.asarray(pts), jnp.zeros(3), R, w, 2000, ang)
-            cyl, _ = cylinder_sdf(jnp.asarray(pts), jnp.zeros(3), R, w)
-            np.testing.assert_allclose(np.asarray(many), np.asarray(cyl), atol=1e-6)
-    finally:
-        jax.config.update("jax_enable_x64", old)

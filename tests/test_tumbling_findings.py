@@ -1,7 +1,9 @@
 """The seed's tumbling findings (docs/model.md §7, R6/R7) as inequalities on the quick runs of
-experiments/tumbling_terrains.py: the wheel (r 0.20 m, 6 kg, ω = π/4) on a 24° slope, 4 s on
-rigid ground (seed law, μ = 0.6) and on the over-damped compliant ground, 0.3 s drop + 0.5 s on
-the small CPU DEM bed (233 clumps of 4 cm grains, E = 1e7). Only orderings, no thesis numbers.
+experiments/tumbling_terrains.py: the wheel (r 0.20 m, 6 kg, ω = π/4; a fine ring of 36
+capsules, the same body and the same tumbler on every ground) on a 24° slope, 4 s on rigid ground
+(seed law, μ = 0.6) and on the over-damped compliant ground, 0.3 s drop + 0.5 s on the small CPU
+DEM bed of configs/tumble_dem_cpu.yaml (233 clumps of 4 cm grains, E = 1e7). Only orderings, no
+thesis numbers.
 
 What the small bed does not reproduce is kept as strict xfails (they flag the day it does):
 DEM slower than rigid (also in tests/test_dem_physics.py), a lower peak normal force on DEM than
@@ -15,7 +17,8 @@ import shutil
 import numpy as np
 import pytest
 
-from cobrax.dem import tumble
+from cobrax.config import safe_load
+from cobrax.dem.ground import parse_dem_config
 
 _spec = importlib.util.spec_from_file_location(
     "tumbling_terrains", os.path.join(os.path.dirname(__file__), "..", "experiments",
@@ -47,21 +50,25 @@ def ground(tmp_path_factory):
 def dem(tmp_path_factory, ground, shared_dem_bed):
     """The quick DEM run with DEM_DRIVE s of drive, in two pieces as a wall-clock-limited job runs
     it (``--max-wall``): the first stops after one frame with a checkpoint, the second resumes
-    (the same compiled program, so the same run as an uninterrupted one:
-    tests/test_dem_physics.py). The settled bed is the test run's shared one
+    (the same compiled frame, so the same run as an uninterrupted one:
+    tests/test_tumbling_dem.py). The settled bed is the test run's shared one
     (tests/conftest.py ``shared_dem_bed``, also tests/test_dem_physics.py's), copied to where the
-    experiment looks for it."""
+    experiment looks for it; neither piece pours a bed of its own."""
     out = tmp_path_factory.mktemp("tumble_dem")
-    cfg = tumble.validate_config(tt.dem_cfg(True, DEM_DRIVE, str(out)))
-    _, shared = shared_dem_bed(cfg)
-    os.makedirs(os.path.dirname(cfg["bed"]["cache"]))
-    shutil.copyfile(shared, cfg["bed"]["cache"])
+    with open("configs/tumble_dem_cpu.yaml") as f:
+        sec = parse_dem_config(safe_load(f)["terrain"]["dem"])
+    _, shared = shared_dem_bed(sec)
+    cache = tt.dem_raw("wheel", True, DEM_DRIVE, str(out))["terrain"]["dem"]["bed"]["cache"]
+    os.makedirs(os.path.dirname(cache))
+    shutil.copyfile(shared, cache)
+    stamp = os.stat(cache).st_mtime_ns
     with pytest.raises(tt.Unfinished, match="rerun the same command to resume"):
         tt.run_all(True, str(out), terrains=("dem",), max_wall_s=1e-6, dem_duration=DEM_DRIVE)
     results, series = tt.run_all(True, str(out), terrains=("dem",), dem_duration=DEM_DRIVE)
     assert results["dem"]["ended"] == "duration"
+    assert os.stat(cache).st_mtime_ns == stamp  # the shared bed was used, not a new pour
     with open(out / "tumbling_runs" / "dem" / "summary.json") as f:
-        assert json.load(f)["bed_from_cache"]
+        assert json.load(f)["resumed_from_frame"] > 0
     return ground[0], results["dem"], series["dem"]
 
 
@@ -94,7 +101,7 @@ def test_r6_rigid_faster_than_overdamped_compliant(ground):
 
 def test_dem_run_carries_the_wheel(dem):
     _, d, _ = dem
-    assert d["error"] is None
+    assert not d["diverged"]
     assert d["mean_normal_force"] == pytest.approx(WEIGHT_N, rel=0.15)
     assert d["distance_descended"] > 0
 

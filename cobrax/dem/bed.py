@@ -19,7 +19,6 @@ from cobrax import io
 from cobrax.dem import simulate as sim
 from cobrax.dem.clumps import ClumpTemplate, random_quaternions
 from cobrax.dem.neighbors import Grid
-from cobrax.dem.wheel import wheel_params
 
 
 def hcp_points(lo, hi, spacing: float) -> np.ndarray:
@@ -97,7 +96,6 @@ def bed_model(
     W=12,
     skin=None,
     rebuild_every=40,
-    wheel=False,
     build_chunk=32768,
 ) -> sim.DEMModel:
     """DEMModel for a bed in the box [0, domain] with the cell grid up to ``height`` (spheres above
@@ -114,7 +112,6 @@ def bed_model(
         skin=skin,
         rebuild_every=rebuild_every,
         n_planes=5,
-        wheel=wheel,
         build_chunk=build_chunk,
     )
 
@@ -159,7 +156,6 @@ def settle(
         dt,
         [0.0, 0.0, -g],
         sim.box_planes(domain[0], domain[1], dtype=dtype),
-        wheel_params(dtype=dtype),
         dtype=dtype,
     )
     vel = np.zeros((n, 3))

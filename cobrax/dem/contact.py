@@ -6,7 +6,7 @@ Notation (per contact, A the body the force acts on, B the other one):
 * δ overlap (> 0 in contact), n unit normal from B to A, v_rel = velocity of A minus that of B at
   the contact point (rotation included), v_n = v_rel·n, v_t = v_rel − v_n n.
 * R* = R_A R_B/(R_A+R_B) of the *component spheres* (R* = r_sphere against analytic boundaries),
-  m* = m_A m_B/(m_A+m_B) of the *owners* (whole clump, wheel).
+  m* = m_A m_B/(m_A+m_B) of the *owners* (whole clump, moving body).
 * S_n = 2E*√(R*δ), k_n = (2/3)S_n, γ_n = 2√(5/6)·β·√(S_n m*)  (β < 0, so γ_n < 0);
   **F_n = (k_n δ + γ_n v_n) n**, not clamped at zero (a damped contact may pull at separation).
 * History: ξ ← ξ + h v_t, ξ ← ξ − (ξ·n)n (re-projected, not rescaled); age ← age + h.

@@ -34,13 +34,13 @@ diverged. Raise ``terrain.dem.K``/``W``/``skin`` (or lower ``rebuild_every``) an
 
 Config (``terrain: {model: dem, dem: {...}}``, :class:`DEMSection`) and build
 (:func:`make_dem_ground`): the bed is prepared (HCP fill to ``depth``, settling) and cached by
-:func:`cobrax.dem.tumble.load_or_prepare_bed`, the same bed cache as the tumbling case.
+:func:`load_or_prepare_bed` (one bed cache for the robot and the tumbling body).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -51,6 +51,7 @@ import numpy as np
 from cobrax.config import ConfigError, from_dict
 from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
 from cobrax.contact.ground import Surface, SurfaceParams
+from cobrax.dem import bed as bed_mod
 from cobrax.dem import simulate as sim
 from cobrax.dem.clumps import TEMPLATES, get_template, quat_to_mat
 from cobrax.dem.contact import ContactOut, hertz_mindlin_soa
@@ -450,18 +451,86 @@ def substeps(sec: DEMSection, robot_dt: float, path: str = "terrain.dem") -> tup
     return n_sub, n_chunks
 
 
-def _tumble_like(sec: DEMSection, K, W) -> dict:
-    """The bed part of a tumbling config for :func:`cobrax.dem.tumble.load_or_prepare_bed`."""
-    b = dataclasses.asdict(sec.bed)
-    b["fill_height"] = sec.depth
+# Starting neighbour capacity while settling a lattice with K: auto (grown on overflow as the
+# bed compacts).
+_K_SETTLE = 16
+
+
+def bed_request(sec: DEMSection) -> dict:
+    """What a settled bed depends on, as JSON values: a cached bed is reused only when its
+    metadata hold every entry (:func:`cobrax.dem.bed.get_bed`)."""
+    b, mat = sec.bed, sec.merged_materials()
     return {
-        "grains": dataclasses.asdict(sec.grains),
-        "materials": sec.merged_materials(),
-        "pairs": sec.merged_pairs(),
-        "domain": {"length": sec.size[0], "width": sec.size[1], "height": 2.0 * sec.depth},
-        "bed": b,
-        "simulation": {"K": K, "W": W},
+        "template_name": sec.grains.template,
+        "scale": sec.grains.scale,
+        "density": sec.grains.density,
+        "domain_lw": [sec.size[0], sec.size[1]],
+        "fill_height": sec.depth,
+        "spacing_factor": b.spacing_factor,
+        "settle_time_req": b.settle_time,
+        "settle_dt": b.settle_dt,
+        "settle_v_tol": b.settle_v_tol,
+        "settle_min_time": b.settle_min_time,
+        "seed": b.seed,
+        "terrain": mat["terrain"],
+        "boundary": mat["boundary"],
+        "settle_mu": b.settle_mu,  # a bed saved before the option existed reads as None
     }
+
+
+def settling_materials(mat, settle_mu):
+    """``mat`` with the grains' friction (grain–grain and grain–wall) replaced by ``settle_mu``
+    for bed preparation: a pour with little friction packs denser (0: close to random close
+    packing), and the run then uses the configured friction on that denser bed."""
+    if settle_mu is None:
+        return mat
+    t, w = MATERIAL_NAMES.index("terrain"), MATERIAL_NAMES.index("boundary")
+    mu = mat.mu.at[t, t].set(settle_mu).at[t, w].set(settle_mu).at[w, t].set(settle_mu)
+    return mat._replace(mu=mu)
+
+
+def load_or_prepare_bed(
+    sec: DEMSection, progress: bool = False, path: str = "terrain.dem"
+) -> tuple[bed_mod.Bed, bool]:
+    """The settled flat bed of a ``terrain.dem`` section: from ``bed.cache`` if the cached bed's
+    metadata match :func:`bed_request`, else poured (HCP lattice filled to ``depth`` in a box
+    ``size`` × 2 ``depth``, settled under vertical gravity, docs/dem.md §1.2) and saved there
+    (atomically). Returns (bed, loaded from the cache). A bed that did not settle within
+    ``bed.settle_time`` warns, naming the field."""
+    b = sec.bed
+    tmpl = _template(sec)
+
+    def make():
+        return bed_mod.prepare_bed(
+            tmpl,
+            settling_materials(sec.material_params(), b.settle_mu),
+            (sec.size[0], sec.size[1], 2.0 * sec.depth),
+            sec.depth,
+            sec.grains.density,
+            b.settle_dt,
+            b.settle_time,
+            spacing=b.spacing_factor * sec.grains.scale,
+            seed=b.seed,
+            progress=progress,
+            v_tol=b.settle_v_tol,
+            min_time=b.settle_min_time,
+            rebuild_every=int(b.settle_rebuild_every),
+            skin=b.settle_skin,
+            K=_K_SETTLE if sec.K == "auto" else int(sec.K),
+            W=int(sec.W),
+        )
+
+    bed, cached = bed_mod.get_bed(b.cache, bed_request(sec), make)
+    if bed.meta.get("settled") is False:
+        warnings.warn(
+            f"{path}.bed.settle_time: the bed did not settle within "
+            f"{bed.meta.get('settle_time')} s (fastest clump "
+            f"{bed.meta.get('final_max_speed', float('nan')):.3g} m/s, bed.settle_v_tol "
+            f"{b.settle_v_tol} m/s); the run starts from a moving bed. Raise bed.settle_time "
+            f"(and change bed.cache) to settle it further",
+            stacklevel=2,
+        )
+    return bed, cached
 
 
 def make_dem_ground(
@@ -480,16 +549,13 @@ def make_dem_ground(
     centre at ``center``, size the sub-cycling and the neighbour capacity. ``slope_deg``: gravity
     on the grains tilted by this angle about y, (g sin θ, 0, −g cos θ), so that the flat bed is a
     slope descending along +x (docs/dem.md §3.1); 0: gravity −z."""
-    from cobrax.dem import tumble
-    from cobrax.dem.wheel import wheel_params
-
     sec = parse_dem_config(cfg, path)
     n_sub, n_chunks = substeps(sec, robot_dt, path)
     per_chunk = n_sub // n_chunks
     tmpl = _template(sec)
     K0 = 16 if sec.K == "auto" else int(sec.K)
     if bed is None:
-        bed, _ = tumble.load_or_prepare_bed(_tumble_like(sec, sec.K, sec.W), progress)
+        bed, _ = load_or_prepare_bed(sec, progress, path)
     if bed.n_clumps == 0:
         raise ConfigError(f"{path}.depth: the bed holds no grains")
     L, Wd = sec.size
@@ -510,7 +576,7 @@ def make_dem_ground(
     g_vec = [0.0, 0.0, -gravity] if slope_deg == 0 else [gravity * np.sin(th), 0.0,
                                                           -gravity * np.cos(th)]  # fmt: skip
     params = sim.make_params(tmpl, mat, sec.grains.density, sec.dt, g_vec, planes,
-                             wheel_params(dtype=dtype), sec.v_cap, sec.v_err, dtype)  # fmt: skip
+                             sec.v_cap, sec.v_err, dtype)  # fmt: skip
     if sec.K == "auto":
         s0 = sim.init_state(model, pos, bed.quat, dtype=dtype)
         model, _ = sim.fit_capacity(model, params, s0)

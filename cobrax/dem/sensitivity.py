@@ -1,15 +1,19 @@
-"""Forward-mode sensitivities of the wheel's descent to material parameters (docs/dem.md §3.6).
+"""Forward-mode sensitivities of a tumbling body's descent on the DEM bed to the bed's material
+parameters (docs/dem.md §3.6).
 
-``descent_jvp`` pushes one tangent through a short-horizon rollout (``jax.jvp`` of
-:func:`cobrax.dem.simulate.advance`): O(1) extra memory, ≈ 2–3× the primal cost. It holds
-the neighbour list and capacities fixed over the horizon (integers carry no tangent; the force is
-zero at the list boundary, docs/dem.md §2.3 item 8(e)) and reports the overflow flags so a caller
+:func:`descent_jvp` pushes one tangent through a short-horizon run of the tumbler
+(:class:`cobrax.tumbling.Tumbler` on ``terrain.model: dem``, the ``tilted_gravity`` frame, so
+down-slope is +x): ``jax.jvp`` of ``n_frames`` log intervals, O(1) extra memory, ≈ 2–3× the
+primal cost. The neighbour lists and capacities are integers and carry no tangent (the force is
+zero at the list boundary, docs/dem.md §2.3 item 8(e)); the overflow flags come back so a caller
 can reject a horizon whose list overflowed. Granular flow is chaotic and the Coulomb cap is
-piecewise, so use short horizons (≲ 10³ steps) or ensemble averages; derivatives are of the
-time-discrete simulation.
+piecewise, so use short horizons (≲ 10³ DEM sub-steps) or ensemble averages; derivatives are of
+the time-discrete simulation.
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -35,28 +39,35 @@ def with_material(params: sim.DEMParams, name: str, a: str, b: str, value) -> si
     return params._replace(mat=mat)
 
 
-def descent_jvp(model, params, state, n_chunks: int, name="mu", a="wheel", b="terrain"):
-    """Down-slope descent D = x_wheel(T) − x_wheel(0) over ``n_chunks × rebuild_every`` steps and
-    its derivative dD/dθ w.r.t. one material parameter θ (see :func:`with_material`).
-
-    Returns (D, dD/dθ, flags) with flags the :class:`~cobrax.dem.simulate.Flags` of the horizon.
-    """
+def material_value(params: sim.DEMParams, name: str, a: str, b: str):
+    """The current value of the quantity :func:`with_material` sets."""
     ia, ib = MATERIAL_NAMES.index(a), MATERIAL_NAMES.index(b)
-    theta0 = params.mat.E[ia] if name == "E" else getattr(params.mat, name)[ia, ib]
+    return params.mat.E[ia] if name == "E" else getattr(params.mat, name)[ia, ib]
 
-    key = (sim.model_key(model), n_chunks, name, a, b)
-    if key not in _JVP_CACHE:
 
-        def g(p, s, t, v):
-            def f(theta):
-                st, _ = sim.advance(model, with_material(p, name, a, b, theta), s, n_chunks)
-                return st.wheel.pos[0] - s.wheel.pos[0], st.flags
+def descent_jvp(tum, params, state, n_frames: int, name="mu", a="wheel", b="terrain"):
+    """Down-slope descent D = x(T) − x(0) of the tumbler ``tum``'s body over ``n_frames`` log
+    intervals from ``state`` (``params``: the DEM ground's :class:`DEMGroundParams`, from
+    :func:`cobrax.tumbling.make_tumbler`) and its derivative dD/dθ with respect to one material
+    parameter θ of the bed (see :func:`with_material`; ``wheel`` is the body's material).
 
-            return jax.jvp(f, (t,), (v,))
+    Returns (D, dD/dθ, flags) with flags the DEM's :class:`~cobrax.dem.simulate.Flags` over the
+    horizon. One compiled program per (tumbler, horizon, parameter): ``jax.jit`` caches by
+    their values."""
+    if name not in PARAMS:
+        raise ValueError(f"parameter must be one of {PARAMS} (got {name!r})")
+    return _descent_jvp(tum, int(n_frames), name, a, b, params, state)
 
-        _JVP_CACHE[key] = (model, jax.jit(g))
-    (d, flags), (dd, _) = _JVP_CACHE[key][1](params, state, theta0, jnp.ones_like(theta0))
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def _descent_jvp(tum, n_frames, name, a, b, params, state):
+    theta0 = material_value(params.dem, name, a, b)
+
+    def descent(theta):
+        p = params._replace(dem=with_material(params.dem, name, a, b, theta))
+        st, _ = jax.lax.scan(lambda s, _: (tum.frame(p, s)[0], None), state, None,
+                             length=n_frames)  # fmt: skip
+        return st.p[0] - state.p[0], st.ground.dem.flags
+
+    (d, flags), (dd, _) = jax.jvp(descent, (theta0,), (jnp.ones_like(theta0),))
     return d, dd, flags
-
-
-_JVP_CACHE: dict = {}

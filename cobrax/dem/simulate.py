@@ -2,13 +2,14 @@
 
 Static structure lives in :class:`DEMModel` (counts, capacities, grid, rebuild period, flags
 that change the compiled program); traced data in :class:`DEMParams` (materials, masses,
-gravity, dt, planes, wheel); the evolving state in :class:`DEMState`. One pure step::
+gravity, dt, planes); the evolving state in :class:`DEMState`. One pure step::
 
     state, aux = step(model, params, state)
 
 chains named stages: clump poses → sphere kinematics → sphere–sphere contacts (dense both-sided
-neighbour slots, row sums, no scatter) → sphere–plane contacts → sphere–wheel contacts →
-wheel–floor contact → clump reduction (reshape-and-sum) → extended-Taylor integration.
+neighbour slots, row sums, no scatter) → sphere–plane contacts → contacts with moving bodies
+(the ``bodies`` function: the robot's links or the tumbling body, :mod:`cobrax.dem.ground`) →
+clump reduction (reshape-and-sum) → extended-Taylor integration.
 
 Time loop: :func:`advance` runs ``n_chunks`` × [neighbour rebuild with history remap;
 ``rebuild_every`` steps] as nested ``lax.scan``s. Capacities are fixed; overflow and
@@ -27,28 +28,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from cobrax.dem.clumps import ClumpTemplate, quat_expm1, quat_mul, quat_to_mat
-from cobrax.dem.contact import hertz_mindlin, hertz_mindlin_soa
-from cobrax.dem.materials import BOUNDARY, TERRAIN, WHEEL, MaterialParams, pair_coeffs
+from cobrax.dem.contact import hertz_mindlin_soa
+from cobrax.dem.materials import BOUNDARY, TERRAIN, MaterialParams, pair_coeffs
 from cobrax.dem.neighbors import Grid, build_neighbors, remap_history
-from cobrax.dem.wheel import WheelParams, WheelState, cylinder_sdf, hoop_sdf, polygon_ring_sdf
 from cobrax.mathx import safe_norm
 
 
 @dataclass(frozen=True, eq=False)
 class DEMModel:
-    """Static structure (changing any field recompiles).
+    """Static structure (changing any field recompiles). Equal and hashed by value
+    (:func:`model_key`), so it is a static argument of ``jax.jit``: equal models built
+    separately (by two tests, or a resumed run) share one compiled program.
 
     n_clumps, template (one clump template per bed), grid (cell list), K (neighbour slots per
     sphere), W (cell window), skin (neighbour-list margin, m), rebuild_every (steps between
-    rebuilds), n_planes, wheel (whether the analytic wheel exists), wheel_sides (0: the smooth
-    cylinder of docs/model.md §6; N ≥ 3: a regular prism of N faces, the closed ring of N straight
-    links, :func:`cobrax.dem.wheel.polygon_ring_sdf`), wheel_link_radius (> 0 with wheel_sides: a
-    hollow hoop of capsule links of this radius instead, :func:`cobrax.dem.wheel.hoop_sdf`),
-    gyroscopic (add −ω×Iω to the clump Euler equations; DEM-Engine omits it, so the default is off
-    for parity), build_chunk (spheres per batch in the neighbour build), reduce (how contact forces
-    and torques are summed over slots and spheres, :func:`_clump_sums`: "fused", "rows", "flat"
-    or "auto", which is "fused" on the CPU and "flat" elsewhere — the fastest of each, measured
-    on an H100; same numbers, different kernels).
+    rebuilds), n_planes, gyroscopic (add −ω×Iω to the clump Euler equations; DEM-Engine omits
+    it, so the default is off for parity), build_chunk (spheres per batch in the neighbour
+    build), reduce (how contact forces and torques are summed over slots and spheres,
+    :func:`_clump_sums`: "fused", "rows", "flat" or "auto", which is "fused" on the CPU and
+    "flat" elsewhere — the fastest of each, measured on an H100; same numbers, different
+    kernels).
     """
 
     n_clumps: int
@@ -59,9 +58,6 @@ class DEMModel:
     skin: float = 2e-3
     rebuild_every: int = 40
     n_planes: int = 5
-    wheel: bool = False
-    wheel_sides: int = 0
-    wheel_link_radius: float = 0.0
     gyroscopic: bool = False
     build_chunk: int = 32768
     reduce: str = "auto"
@@ -73,6 +69,12 @@ class DEMModel:
     def replace(self, **kw) -> DEMModel:
         return dataclasses.replace(self, **kw)
 
+    def __eq__(self, other):
+        return isinstance(other, DEMModel) and model_key(self) == model_key(other)
+
+    def __hash__(self):
+        return hash(model_key(self))
+
 
 class DEMParams(NamedTuple):
     """Traced parameters.
@@ -80,7 +82,7 @@ class DEMParams(NamedTuple):
     mat: MaterialParams; clump_mass: (); clump_inertia: (3,) principal; local: (S, 3) and
     radius: (S,) template spheres; gravity: (3,); dt: (); v_cap, v_err: () velocity cap and
     error threshold (m/s); plane_point, plane_normal: (P, 3) analytic planes (normals point into
-    the domain); wheel: WheelParams.
+    the domain).
     """
 
     mat: MaterialParams
@@ -94,7 +96,6 @@ class DEMParams(NamedTuple):
     v_err: jax.Array
     plane_point: jax.Array
     plane_normal: jax.Array
-    wheel: WheelParams
 
 
 class Flags(NamedTuple):
@@ -118,8 +119,8 @@ def no_flags() -> Flags:
 class DEMState(NamedTuple):
     """pos (Nc, 3), quat (Nc, 4) body→world, vel (Nc, 3), omega (Nc, 3) *body frame* (as DEME's
     omgBar); nbr (Ns, K) int32 (padding = Ns); pair_xi (Ns, K, 3), pair_age (Ns, K);
-    wall_xi (Ns, P, 3), wall_age (Ns, P); wheel_xi (Ns, 3), wheel_age (Ns,);
-    ref_x (Ns, 3) sphere positions at the last rebuild; wheel: WheelState; t () the time (a
+    wall_xi (Ns, P, 3), wall_age (Ns, P);
+    ref_x (Ns, 3) sphere positions at the last rebuild; t () the time (a
     plain float32 sum: past 4 s each 5 µs step adds ~5 % too little or too much; nothing in
     the physics reads it, the drivers count frames); flags;
     pos_lo (Nc, 3), quat_lo (Nc, 4): the rounding remainders of pos and quat (compensated
@@ -134,18 +135,15 @@ class DEMState(NamedTuple):
     pair_age: jax.Array
     wall_xi: jax.Array
     wall_age: jax.Array
-    wheel_xi: jax.Array
-    wheel_age: jax.Array
     ref_x: jax.Array
-    wheel: WheelState
     t: jax.Array
     flags: Flags
     pos_lo: jax.Array
     quat_lo: jax.Array
 
 
-#: layout version of DEMState/WheelState leaves (checkpoints of another layout are not resumed)
-STATE_LAYOUT = 2
+#: layout version of DEMState leaves (checkpoints of another layout are not resumed)
+STATE_LAYOUT = 3
 
 
 def kahan_add(hi, lo, inc):
@@ -165,14 +163,9 @@ def kahan_add(hi, lo, inc):
 
 
 class StepAux(NamedTuple):
-    """wheel_force (3,): total contact force on the wheel (grains + floor); wheel_grain_force
-    (3,): grains only; wheel_contacts (): number of grain spheres touching the wheel; bodies:
-    what the ``bodies`` contact function of :func:`step` returned beside its forces (None
-    without one)."""
+    """bodies: what the ``bodies`` contact function of :func:`step` returned beside its forces
+    (None without one)."""
 
-    wheel_force: jax.Array
-    wheel_grain_force: jax.Array
-    wheel_contacts: jax.Array
     bodies: Any = None
 
 
@@ -182,17 +175,12 @@ def init_state(
     quat,
     vel=None,
     omega=None,
-    wheel: WheelState | None = None,
     dtype=jnp.float32,
 ):
     """State with empty neighbour list and zero histories (the first chunk rebuilds)."""
     nc, ns, K, P = model.n_clumps, model.n_spheres, model.K, model.n_planes
     pos = jnp.asarray(pos, dtype).reshape(nc, 3)
     z3 = jnp.zeros((nc, 3), dtype)
-    if wheel is None:
-        from cobrax.dem.wheel import wheel_state
-
-        wheel = wheel_state([0.0, 0.0, 1e3], dtype)
     return DEMState(
         pos=pos,
         quat=jnp.asarray(quat, dtype).reshape(nc, 4),
@@ -203,10 +191,7 @@ def init_state(
         pair_age=jnp.zeros((ns, K), dtype),
         wall_xi=jnp.zeros((ns, P, 3), dtype),
         wall_age=jnp.zeros((ns, P), dtype),
-        wheel_xi=jnp.zeros((ns, 3), dtype),
-        wheel_age=jnp.zeros((ns,), dtype),
         ref_x=jnp.zeros((ns, 3), dtype),
-        wheel=wheel,
         t=jnp.zeros((), dtype),
         flags=no_flags(),
         pos_lo=jnp.zeros((nc, 3), dtype),
@@ -358,7 +343,6 @@ def step(model: DEMModel, p: DEMParams, s: DEMState, bodies=None):
     ns, nc, S = model.n_spheres, model.n_clumps, model.template.n_spheres
     xs, arm, v_s, w_s, r_s, rot = sphere_kinematics(model, p, s)
     m_c = p.clump_mass
-    zero3 = jnp.zeros(3, dtype)
 
     groups = []  # component-first (3, Ns, M) slot arrays (r_a, force, force + roll)
     if ns > 0:
@@ -439,87 +423,6 @@ def step(model: DEMModel, p: DEMParams, s: DEMState, bodies=None):
         group, bodies_out = bodies(SphereKin(xs.T, arm.T, v_s.T, w_s.T, r_s, m_c))
         groups.append(group)
 
-    # sphere–wheel and wheel–floor
-    wh, wpar = s.wheel, p.wheel
-    w_wheel = jnp.stack([jnp.zeros((), dtype), wpar.omega.astype(dtype), jnp.zeros((), dtype)])
-    if model.wheel and ns > 0:
-        if model.wheel_sides and model.wheel_link_radius > 0:
-            dist_w, n_w = hoop_sdf(
-                xs, wh.pos, wpar.radius, model.wheel_link_radius, model.wheel_sides, wh.angle
-            )
-        elif model.wheel_sides:
-            dist_w, n_w = polygon_ring_sdf(
-                xs, wh.pos, wpar.radius, wpar.width, model.wheel_sides, wh.angle
-            )
-        else:
-            dist_w, n_w = cylinder_sdf(xs, wh.pos, wpar.radius, wpar.width)
-        delta_w = r_s - dist_w
-        lev = (r_s - 0.5 * delta_w) * n_w.T
-        r_a = arm_c - lev
-        r_b = xs_c - lev - wh.pos[:, None]
-        rot_a = _cross0(w_c, r_a)
-        rot_b = _cross0(w_wheel[:, None], r_b)
-        v_rel = v_c + rot_a - wh.vel[:, None] - rot_b
-        c = pair_coeffs(p.mat, TERRAIN, WHEEL)
-        m_eff = m_c * wpar.mass / (m_c + wpar.mass)
-        ww = hertz_mindlin_soa(
-            delta_w,
-            n_w.T,
-            v_rel,
-            rot_a,
-            rot_b,
-            s.wheel_xi.T,
-            s.wheel_age,
-            r_s,
-            m_eff,
-            c.E,
-            c.G,
-            c.beta,
-            c.mu,
-            c.crr,
-            h,
-        )
-        groups.append((r_a[:, :, None], ww.force[:, :, None], (ww.force + ww.roll)[:, :, None]))
-        f_grain_on_wheel = -jnp.sum(ww.force, axis=1)
-        n_wc = jnp.sum(delta_w > 0).astype(dtype)
-        wheel_xi, wheel_age = ww.xi.T, ww.age
-    else:
-        f_grain_on_wheel = zero3
-        n_wc = jnp.zeros((), dtype)
-        wheel_xi, wheel_age = s.wheel_xi, s.wheel_age
-    if model.wheel:
-        # wheel–floor (plane 0): one point contact at the lowest rim point, R* = R_wheel
-        n0 = p.plane_normal[0]
-        delta_f = wpar.radius - jnp.dot(wh.pos - p.plane_point[0], n0)
-        r_aw = -(wpar.radius - 0.5 * delta_f) * n0
-        rot_aw = _cross(w_wheel, r_aw)
-        c = pair_coeffs(p.mat, WHEEL, BOUNDARY)
-        fw = hertz_mindlin(
-            delta_f,
-            n0,
-            wh.vel + rot_aw,
-            rot_aw,
-            zero3,
-            wh.xi,
-            wh.age,
-            wpar.radius,
-            wpar.mass,
-            c.E,
-            c.G,
-            c.beta,
-            c.mu,
-            c.crr,
-            h,
-        )
-        f_wheel = f_grain_on_wheel + fw.force
-        a_w = f_wheel / wpar.mass + p.gravity
-        a_w = a_w.at[1].set(0.0)
-        new_pos, new_lo = kahan_add(wh.pos, wh.pos_lo, h * (wh.vel + 0.5 * h * a_w))
-        new_vel = (wh.vel + h * a_w).at[1].set(0.0)
-        wheel = WheelState(new_pos, new_vel, wh.angle + h * wpar.omega, fw.xi, fw.age, new_lo)
-    else:
-        f_wheel, wheel = zero3, wh
-
     # clump reduction and extended-Taylor integration (docs/dem.md §1.1)
     if groups:
         f_c, t_c = _clump_sums(groups, nc, S, model.reduce)
@@ -558,16 +461,13 @@ def step(model: DEMModel, p: DEMParams, s: DEMState, bodies=None):
         pair_age,
         wall_xi,
         wall_age,
-        wheel_xi,
-        wheel_age,
         s.ref_x,
-        wheel,
         s.t + h,
         flags,
         pos_lo,
         quat_lo,
     )
-    return new, StepAux(f_wheel, f_grain_on_wheel, n_wc, bodies_out)
+    return new, StepAux(bodies_out)
 
 
 def chunk(model: DEMModel, p: DEMParams, s: DEMState):
@@ -584,19 +484,14 @@ def chunk(model: DEMModel, p: DEMParams, s: DEMState):
 
 
 def advance(model: DEMModel, p: DEMParams, s: DEMState, n_chunks: int):
-    """``n_chunks`` chunks with flags reset at the start. Returns (state, frame-mean StepAux,
-    last-step wheel force (3,))."""
+    """``n_chunks`` chunks with flags reset at the start. Returns (state, frame-mean StepAux)."""
     s = s._replace(flags=no_flags())
     s, aux = jax.lax.scan(lambda st, _: chunk(model, p, st), s, None, length=n_chunks)
     return s, jax.tree_util.tree_map(lambda a: jnp.mean(a, axis=0), aux)
 
 
-_JIT_CACHE: dict = {}
-
-
 def model_key(model: DEMModel) -> tuple:
-    """Value key of a model (all static fields; the template by its geometry), so equal models
-    built separately (e.g. by two tests, or a resumed run) share one compiled program."""
+    """Value key of a model (all static fields; the template by its geometry)."""
     t = model.template
     tk = (t.name, t.local.tobytes(), t.radius.tobytes(), float(t.volume), t.moi.tobytes())
     fields = tuple(
@@ -605,13 +500,13 @@ def model_key(model: DEMModel) -> tuple:
     return (tk, *fields)
 
 
+_advance = jax.jit(advance, static_argnums=(0, 3))
+
+
 def advance_jit(model: DEMModel, n_chunks: int):
-    """Compiled :func:`advance` for (model, n_chunks), cached by the model's value
-    (:func:`model_key`)."""
-    key = (model_key(model), n_chunks)
-    if key not in _JIT_CACHE:
-        _JIT_CACHE[key] = (model, jax.jit(lambda p, s: advance(model, p, s, n_chunks)))
-    return _JIT_CACHE[key][1]
+    """Compiled :func:`advance` for (model, n_chunks): ``f(params, state)``. ``jax.jit`` caches
+    by the model's value, so equal models share one program."""
+    return lambda p, s: _advance(model, p, s, n_chunks)
 
 
 def grow_state(s: DEMState, K_new: int) -> DEMState:
@@ -640,7 +535,7 @@ def fit_capacity(
     K = max(k_min, ceil(margin · c_max) + 2). Every sphere–sphere slot costs the full contact law
     each step whether it holds a neighbour or not, so K sets the step's cost; a settled bed of
     seed grains at the default skin has c_max = 7 (mean 2.2), so K = 13, where the old fixed
-    K = 32 did 2.5× the slot work. Contacts added later (the wheel pressing in) overflow K, and
+    K = 32 did 2.5× the slot work. Contacts added later (a body pressing in) overflow K, and
     :func:`run_frames` grows it and replays the frame, as before.
 
     Only for a state without contact history (fresh from :func:`init_state`); returns the new
@@ -759,7 +654,6 @@ def make_params(
     dt: float,
     gravity,
     planes,
-    wheel: WheelParams,
     v_cap: float = 20.0,
     v_err: float = 35.0,
     dtype=jnp.float32,
@@ -780,5 +674,4 @@ def make_params(
         v_err=jnp.asarray(v_err, dtype),
         plane_point=jnp.asarray(pts, dtype),
         plane_normal=jnp.asarray(nrm, dtype),
-        wheel=jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), wheel),
     )
