@@ -1,7 +1,8 @@
 """The DEM bed as a ground model (cobrax/dem/ground.py), float64, on a tiny bed of 64 spheres:
 the sphere–capsule contact against a NumPy transcription of the law, momentum of a capsule and
-grains in free fall, a capsule resting on the bed carrying its weight, jit against no-jit, and
-config errors naming their field. One compiled step serves the dynamic tests."""
+grains in free fall, a capsule resting on the bed carrying its weight, jit against no-jit,
+slotted contacts against every pair, and config errors naming their field. One compiled step
+serves the dynamic tests."""
 
 import jax
 import jax.numpy as jnp
@@ -246,6 +247,59 @@ def test_step_jit_equals_no_jit(world):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
 
 
+# ----------------------------------------------------------------------------- slotted contacts
+
+
+def _three_links():
+    """Three parallel capsules along x, 8 cm apart in y over rows of spheres, 1 mm into the
+    sphere tops, sliding +x at 5 cm/s and turning about z: (kinematics, shape)."""
+    y = N * R + R + np.array([-4 * R, 0.0, 4 * R])
+    x = np.stack([np.full(3, N * R), y, np.full(3, 2 * R + RC - 1e-3)], -1)
+    v = jnp.tile(jnp.asarray([0.05, 0.0, 0.0], F64), (3, 1))
+    w = jnp.tile(jnp.asarray([0.0, 0.0, 0.3], F64), (3, 1))
+    rot = jnp.tile(jnp.asarray(ROT_X)[None], (3, 1, 1))
+    kin = Kinematics(center=jnp.asarray(x), rot=rot, com=jnp.asarray(x), vel=v, omega=w)
+    return kin, LinkShape(jnp.full(3, RC), jnp.full(3, HALF), jnp.full(3, M))
+
+
+def test_slotted_contacts_equal_every_pair():
+    """Each sphere's 2 nearest links (``body_slots: 2``, reach 2 cm: the spheres midway between
+    two links hold both) give the same 20 robot steps of three links pressed into the bed as
+    every (sphere, link) pair (``body_slots: 0``): wrenches, grain states and pair histories to
+    rounding (float64), with no flag set. With 1 slot and a reach of
+    5 cm some sphere has two links within reach (body_overflow); with a reach of 1 µm the step's
+    motion exceeds it (body_skin_violation)."""
+    cfg = {"size": [2 * R * N] * 2, "center": [R * N] * 2, "depth": 0.1, "walls": False,
+           "grains": {"template": "sphere", "scale": R, "density": 2600.0}, "materials": MATS,
+           "pairs": {}, "dt": 1e-4, "K": 8, "bed": {"cache": None}}  # fmt: skip
+    kin, shape = _three_links()
+    runs = {}
+    for name, over in (("all", {"body_slots": 0}), ("slots", {"body_slots": 2, "body_skin": 0.02}),
+                       ("overflow", {"body_slots": 1, "body_skin": 0.05}),
+                       ("skin", {"body_slots": 2, "body_skin": 1e-6})):  # fmt: skip
+        ground, params = make_dem_ground({**cfg, **over}, 3, DT, G, F64, bed=Bed(*_lattice(), {}))
+        assert ground.slotted == (name != "all")
+        step = jax.jit(ground.step)
+        state, outs = ground.init(params), []
+        for k in range(20):
+            moved = kin._replace(
+                center=kin.center + k * DT * kin.vel, com=kin.com + k * DT * kin.vel
+            )
+            out, state = step(params, state, moved, shape, DT)
+            outs.append(out)
+        runs[name] = (jax.device_get(outs), jax.device_get(state), ground.diagnostics(state))
+    (oa, sa, da), (os_, ss, ds) = runs["all"], runs["slots"]
+    assert float(oa[-1].normal_force.min()) > 0.5  # every link is loaded
+    assert not any(da.values()) and not any(ds.values())
+    for a, b in zip(jax.tree.leaves(oa), jax.tree.leaves(os_), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    for a, b in zip(jax.tree.leaves(sa), jax.tree.leaves(ss), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    assert np.count_nonzero(np.asarray(sa.age)) > 10  # histories were kept and compared
+    assert runs["overflow"][2]["body_overflow"] and not runs["overflow"][2]["body_skin_violation"]
+    assert runs["skin"][2]["body_skin_violation"] and not runs["skin"][2]["body_overflow"]
+
+
 # ----------------------------------------------------------------------------- (d) config
 
 
@@ -263,6 +317,8 @@ def test_step_jit_equals_no_jit(world):
         ({"K": "many"}, "terrain.dem.K"),
         ({"depth": 0.01}, "terrain.dem.depth"),
         ({"grain": {}}, "terrain.dem.grain"),
+        ({"body_slots": -1}, "terrain.dem.body_slots"),
+        ({"body_skin": 0.0}, "terrain.dem.body_skin"),
     ],
 )
 def test_config_error_names_the_field(override, field):

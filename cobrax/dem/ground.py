@@ -99,15 +99,18 @@ def _cross0(a, b):
 
 
 def capsule_contacts(sk: sim.SphereKin, caps: Capsules, xi, age, coeffs, h) -> CapsuleContacts:
-    """The Hertz–Mindlin contacts of every sphere (A) with every capsule (B).
+    """The Hertz–Mindlin contacts of every sphere (A) with every capsule (B), or with the
+    capsules of its own slots.
 
     Capsule: the segment c + t a, |t| ≤ half, with radius R. Closest point
     q = c + clip((x − c)·a, −half, half) a; d = x − q, n = d/|d| (B → A), δ = r + R − |d|;
     contact point p = x − (r − δ/2) n; v_rel = v_A(p) − v_B(p) with v_B(p) = v + ω × (p − com).
-    sk: the spheres (:class:`cobrax.dem.simulate.SphereKin`); xi (3, Ns, L), age (Ns, L): the
-    pairs' tangential history; coeffs: :class:`cobrax.dem.materials.PairCoeffs`; h: time step.
+    sk: the spheres (:class:`cobrax.dem.simulate.SphereKin`); caps: one capsule per link
+    ((3, L) and (L,) fields: every pair) or per slot ((3, Ns, M) and (Ns, M): each sphere's
+    slots); xi (3, Ns, L|M), age (Ns, L|M): the pairs' tangential history; coeffs:
+    :class:`cobrax.dem.materials.PairCoeffs`; h: time step.
     """
-    e = lambda v: v[:, None, :]  # noqa: E731  (3, L) -> (3, 1, L)
+    e = lambda v: v if v.ndim == 3 else v[:, None, :]  # noqa: E731  (3, L) -> (3, 1, L)
     x = sk.x[:, :, None]
     rel = x - e(caps.center)
     t = jnp.clip(jnp.sum(rel * e(caps.axis), axis=0), -caps.half, caps.half)
@@ -130,13 +133,25 @@ def capsule_contacts(sk: sim.SphereKin, caps: Capsules, xi, age, coeffs, h) -> C
     return CapsuleContacts(law, r_a, r_b, delta)
 
 
-def link_sums(cc: CapsuleContacts):
+def link_sums(cc: CapsuleContacts, onehot=None):
     """Per-link reaction of the spheres' contacts: force (L, 3) = −Σ f and torque (L, 3) about
     the link's centre of mass = Σ r_b × −(f + f_roll) (the rolling-resistance force acts on
-    both bodies, as between two grains)."""
-    f = -jnp.sum(cc.law.force, axis=1)
-    tq = -jnp.sum(_cross0(cc.r_b, cc.law.force + cc.law.roll), axis=1)
-    return f.T, tq.T
+    both bodies, as between two grains). ``onehot`` (Ns, M, L): which link each slot holds
+    (slotted contacts); None: the contacts are (sphere, link) pairs."""
+    tq = _cross0(cc.r_b, cc.law.force + cc.law.roll)
+    if onehot is None:
+        return -jnp.sum(cc.law.force, axis=1).T, -jnp.sum(tq, axis=1).T
+    return (-jnp.einsum("cnm,nml->lc", cc.law.force, onehot),
+            -jnp.einsum("cnm,nml->lc", tq, onehot))  # fmt: skip
+
+
+def capsule_gaps(x, r, caps: Capsules):
+    """Gap |x − q| − r − R of every sphere (x (3, Ns), r (Ns,)) to every capsule ((3, L)):
+    (Ns, L); negative where they overlap."""
+    rel = x[:, :, None] - caps.center[:, None, :]
+    t = jnp.clip(jnp.sum(rel * caps.axis[:, None, :], axis=0), -caps.half, caps.half)
+    d = rel - t * caps.axis[:, None, :]
+    return safe_norm(d, axis=0) - r[:, None] - caps.radius
 
 
 # ----------------------------------------------------------------------------- ground model
@@ -156,11 +171,18 @@ class DEMGroundParams(NamedTuple):
 
 class DEMGroundState(NamedTuple):
     """dem: :class:`cobrax.dem.simulate.DEMState`; xi (Ns, L, 3), age (Ns, L): the tangential
-    history of each (sphere, link) pair."""
+    history of each (sphere, link) pair; body_flags (2,) bool, OR-accumulated over the rollout:
+    [a sphere had more links within reach than its slots hold, a sphere and a link moved
+    further relative to each other in one robot step than ``body_skin``] (slotted contacts);
+    since () int32: robot steps since the last neighbour rebuild (when a robot step is shorter
+    than the rebuild interval, :meth:`DEMGround.step`; a fresh state rebuilds on its first
+    step)."""
 
     dem: sim.DEMState
     xi: jax.Array
     age: jax.Array
+    body_flags: jax.Array
+    since: jax.Array
 
 
 class _Acc(NamedTuple):
@@ -174,9 +196,12 @@ class _Acc(NamedTuple):
 @dataclass(frozen=True, eq=False)
 class DEMGround:
     """Static: the bed's :class:`cobrax.dem.simulate.DEMModel` (its ``rebuild_every`` is the
-    sub-steps between neighbour rebuilds), n_links, n_sub (DEM sub-steps per robot step),
+    sub-steps between neighbour rebuilds: n_sub / n_chunks, or a whole number of robot steps,
+    :attr:`rebuild_steps`), n_links, n_sub (DEM sub-steps per robot step),
     n_chunks (neighbour rebuilds per robot step; n_sub is a multiple of it), surface (the
-    placement plane's kind). Equal by value (the DEM model by
+    placement plane's kind), slots and body_skin (the sphere–link pairs evaluated: 0, every
+    pair each sub-step; M > 0, each sphere's M nearest links, chosen once per robot step among
+    those within ``body_skin`` of touching; see :meth:`step`). Equal by value (the DEM model by
     :func:`cobrax.dem.simulate.model_key`), so grounds built from equal configs share compiled
     programs."""
 
@@ -185,9 +210,12 @@ class DEMGround:
     n_sub: int
     n_chunks: int
     surface: Surface = Surface("plane")
+    slots: int = 0
+    body_skin: float = 0.0
 
     def _key(self):
-        return (sim.model_key(self.dem), self.n_links, self.n_sub, self.n_chunks, self.surface)
+        return (sim.model_key(self.dem), self.n_links, self.n_sub, self.n_chunks, self.surface,
+                self.slots, self.body_skin)  # fmt: skip
 
     def __eq__(self, other):
         return isinstance(other, DEMGround) and self._key() == other._key()
@@ -199,10 +227,42 @@ class DEMGround:
         dtype = params.pos0.dtype
         s = sim.init_state(self.dem, params.pos0, params.quat0, dtype=dtype)
         ns, L = self.dem.n_spheres, self.n_links
-        return DEMGroundState(s, jnp.zeros((ns, L, 3), dtype), jnp.zeros((ns, L), dtype))
+        return DEMGroundState(s, jnp.zeros((ns, L, 3), dtype), jnp.zeros((ns, L), dtype),
+                              jnp.zeros((2,), bool),
+                              jnp.asarray(self.rebuild_steps - 1, jnp.int32))  # fmt: skip
+
+    @property
+    def rebuild_steps(self) -> int:
+        """Most robot steps between neighbour rebuilds: 1 when a robot step holds at least
+        ``rebuild_every`` sub-steps (it rebuilds ``n_chunks`` times per step), else as many
+        whole robot steps as fit in ``rebuild_every`` sub-steps (and fewer where the grains move
+        fast, :meth:`step`)."""
+        return max(1, self.dem.rebuild_every // self.n_sub)
+
+    @property
+    def slotted(self) -> bool:
+        """Whether contacts are evaluated in per-sphere slots (fewer than n_links)."""
+        return 0 < self.slots < self.n_links
 
     def step(self, params: DEMGroundParams, state: DEMGroundState, kin: Kinematics,
              shape: LinkShape, dt):  # fmt: skip
+        """One robot step: ``n_sub`` DEM sub-steps with the links as prescribed capsules.
+
+        Slotted contacts (``slots`` M < n_links): at the step's start each sphere keeps the M
+        links with the smallest gap (:func:`capsule_gaps`) and evaluates only those pairs in the
+        sub-steps; the pairs' histories are gathered into the slots and scattered back, and a
+        pair not in a sphere's slots ends the step with zero history, as the law leaves a pair
+        out of contact. This equals every-pair evaluation as long as no pair outside the slots
+        touches within the step: ``body_flags[0]`` is set when a sphere had more than M links
+        within ``body_skin`` of touching at the start, ``body_flags[1]`` when a sphere's
+        displacement over the step plus a link's largest point displacement exceeded
+        ``body_skin``.
+
+        Neighbour rebuilds: ``n_chunks`` per step when a step holds at least ``rebuild_every``
+        sub-steps; otherwise at the start of a step once :attr:`rebuild_steps` steps have passed
+        since the last one, or earlier when a sphere's displacement since it plus twice its
+        current speed times dt would exceed half the skin (the Verlet-list criterion; a
+        displacement beyond half the skin at a chunk's end still sets ``skin_violation``)."""
         dem = self.dem
         dtype = params.pos0.dtype
         h = jnp.asarray(dt, dtype) / self.n_sub
@@ -219,6 +279,24 @@ class DEMGround:
         radius, half, mass = (jnp.asarray(x, dtype) for x in shape)
         L = self.n_links
         per_chunk = self.n_sub // self.n_chunks
+        xi0 = jnp.moveaxis(state.xi, -1, 0)  # (3, Ns, L)
+        age0 = state.age
+        body_flags = state.body_flags
+        onehot = None
+        if self.slotted:
+            x0, _, _, _, r0, _ = sim.sphere_kinematics(dem, p, state.dem)
+            start = Capsules(center, axis, com, vel, omega, radius, half, mass)
+            gap = capsule_gaps(x0.T, r0, start)
+            neg, idx = jax.lax.top_k(-gap, min(self.slots + 1, L))
+            overflow = jnp.any(-neg[:, self.slots :] < self.body_skin)
+            idx = idx[:, : self.slots]  # (Ns, M), distinct per row
+            onehot = (idx[..., None] == jnp.arange(L)).astype(dtype)  # (Ns, M, L)
+            pick = lambda v: v[:, idx]  # noqa: E731  (3, L) -> (3, Ns, M)
+            center, axis, com, vel, omega = (pick(v) for v in (center, axis, com, vel, omega))
+            v_center, w_axis = pick(v_center), pick(w_axis)
+            radius, half, mass = radius[idx], half[idx], mass[idx]
+            xi0 = jnp.take_along_axis(xi0, idx[None], axis=2)
+            age0 = jnp.take_along_axis(age0, idx, axis=1)
 
         def caps_at(tau):
             ax = axis + tau * w_axis
@@ -226,16 +304,21 @@ class DEMGround:
             return Capsules(center + tau * v_center, ax, com + tau * vel, vel, omega, radius,
                             half, mass)  # fmt: skip
 
+        def per_link(cc):
+            f, tq = link_sums(cc, onehot)
+            pen = jnp.maximum(cc.delta, 0.0)
+            if onehot is None:
+                return f, tq, jnp.any(cc.delta > 0.0, axis=0), jnp.max(pen, axis=0)
+            touch = jnp.einsum("nm,nml->l", (cc.delta > 0.0).astype(dtype), onehot) > 0
+            return f, tq, touch, jnp.max(pen[..., None] * onehot, axis=(0, 1))
+
         def sub(carry, k):
             s, xi, age, acc = carry
             caps = caps_at(k.astype(dtype) * h)
 
             def bodies(sk):
                 cc = capsule_contacts(sk, caps, xi, age, coeffs, h)
-                f, tq = link_sums(cc)
-                touch = jnp.any(cc.delta > 0.0, axis=0)
-                dmax = jnp.max(jnp.maximum(cc.delta, 0.0), axis=0)
-                out = (cc.law.xi, cc.law.age, f, tq, touch, dmax)
+                out = (cc.law.xi, cc.law.age, *per_link(cc))
                 return (cc.r_a, cc.law.force, cc.law.force + cc.law.roll), out
 
             s, aux = sim.step(dem, p, s, bodies)
@@ -244,9 +327,20 @@ class DEMGround:
                        jnp.maximum(acc.delta, dmax), acc.touch | touch)  # fmt: skip
             return (s, xi, age, acc), None
 
+        since = jnp.zeros((), jnp.int32)
+        if self.rebuild_steps > 1:  # one chunk per step: rebuild at its start when due
+            xs, arm, v_s, w_s, _, _ = sim.sphere_kinematics(dem, p, state.dem)
+            speed = safe_norm(v_s) + safe_norm(w_s) * safe_norm(arm)
+            ahead = jnp.max(safe_norm(xs - state.dem.ref_x) + 2.0 * speed * dt)
+            due = (state.since + 1 >= self.rebuild_steps) | (ahead > 0.5 * dem.skin)
+            since = jnp.where(due, 0, state.since + 1).astype(jnp.int32)
+
         def chunk(carry, c):
             s, xi, age, acc = carry
-            s = sim.rebuild(dem, p, s)
+            if self.rebuild_steps == 1:
+                s = sim.rebuild(dem, p, s)
+            else:
+                s = jax.lax.cond(due, lambda q: sim.rebuild(dem, p, q), lambda q: q, s)
             ks = c * per_chunk + jnp.arange(per_chunk)
             (s, xi, age, acc), _ = jax.lax.scan(sub, (s, xi, age, acc), ks)
             xs, *_ = sim.sphere_kinematics(dem, p, s)
@@ -260,9 +354,17 @@ class DEMGround:
         z3 = jnp.zeros((L, 3), dtype)
         z1 = jnp.zeros((L,), dtype)
         acc0 = _Acc(z3, z3, z1, z1, jnp.zeros((L,), bool))
-        xi0 = jnp.moveaxis(state.xi, -1, 0)
-        carry = (state.dem, xi0, state.age, acc0)
+        carry = (state.dem, xi0, age0, acc0)
         (s, xi, age, acc), _ = jax.lax.scan(chunk, carry, jnp.arange(self.n_chunks))
+        if self.slotted:
+            x1, *_ = sim.sphere_kinematics(dem, p, s)
+            moved = jnp.max(safe_norm(x1 - x0, axis=-1))
+            reach = (safe_norm(v_center[:, 0], axis=0)
+                     + safe_norm(omega[:, 0], axis=0) * (half[0] + radius[0]))  # fmt: skip
+            link_move = jnp.max(reach) * jnp.asarray(dt, dtype)
+            body_flags = body_flags | jnp.stack([overflow, moved + link_move > self.body_skin])
+            xi = jnp.einsum("cnm,nml->cnl", xi, onehot)  # back to (sphere, link) pairs
+            age = jnp.einsum("nm,nml->nl", age, onehot)
         n = jnp.asarray(self.n_sub, dtype)
         out = TerrainOutput(
             wrench=jnp.concatenate([acc.force, acc.torque], axis=-1) / n,
@@ -270,12 +372,15 @@ class DEMGround:
             in_contact=acc.touch.astype(dtype),
             penetration=acc.delta,
         )
-        return out, DEMGroundState(s, jnp.moveaxis(xi, 0, -1), age)
+        return out, DEMGroundState(s, jnp.moveaxis(xi, 0, -1), age, body_flags, since)
 
     def diagnostics(self, state: DEMGroundState) -> dict:
         """The DEM's error flags over the rollout so far (True: the run is not to be trusted)."""
         f = jax.device_get(state.dem.flags)
-        return {k: bool(np.any(getattr(f, k))) for k in FLAG_NAMES}
+        out = {k: bool(np.any(getattr(f, k))) for k in FLAG_NAMES}
+        b = np.asarray(jax.device_get(state.body_flags)).reshape(-1, 2)
+        out.update(body_overflow=bool(np.any(b[:, 0])), body_skin_violation=bool(np.any(b[:, 1])))
+        return out
 
 
 # ----------------------------------------------------------------------------- config
@@ -341,7 +446,12 @@ class DEMSection:
     robot links' material; a material given in part keeps the defaults' other keys); the DEM step
     ``dt`` must divide the robot's ``sim.dt``. K: neighbour slots per sphere ("auto": fitted to
     the settled bed, :func:`cobrax.dem.simulate.fit_capacity`); skin: null = max(0.1 r_sphere,
-    2 · 3 m/s · rebuild_every · dt)."""
+    2 · 3 m/s · rebuild_every · dt). body_slots: links each sphere evaluates contacts with in a
+    robot step (its nearest, chosen at the step's start; 0: every link; at least the number
+    of links: every link), body_skin: how close to touching (m) a link must be to need a slot
+    (null: ``skin``); a sphere with more links that close than slots, or a step that moves a
+    sphere and a link further than body_skin relative to each other, sets the ground's
+    ``body_overflow`` / ``body_skin_violation`` flags (:meth:`DEMGround.step`)."""
 
     size: list[float] = field(default_factory=lambda: [3.0, 2.0])
     center: list[float] = field(default_factory=lambda: [0.0, 0.0])
@@ -358,14 +468,19 @@ class DEMSection:
     skin: float | None = None
     v_cap: float = 20.0
     v_err: float = 35.0
+    body_slots: int = 4
+    body_skin: float | None = None
 
     def validate(self, path):
+        if isinstance(self.body_slots, bool) or self.body_slots < 0:
+            raise ConfigError(f"{path}.body_slots: must be an integer >= 0, got {self.body_slots}")
         for n, v in (("size", self.size), ("center", self.center)):
             if len(v) != 2:
                 raise ConfigError(f"{path}.{n}: expected [x, y], got {v}")
         if not min(self.size) > 0:
             raise ConfigError(f"{path}.size: must be > 0, got {self.size}")
-        _positive(self, path, ("depth", "dt", "rebuild_every", "W", "skin", "v_cap", "v_err"))
+        _positive(self, path, ("depth", "dt", "rebuild_every", "W", "skin", "v_cap", "v_err",
+                               "body_skin"))  # fmt: skip
         if isinstance(self.K, str) and self.K != "auto":
             raise ConfigError(f"{path}.K: expected 'auto' or an integer > 0, got {self.K!r}")
         if isinstance(self.K, int) and self.K <= 0:
@@ -551,7 +666,10 @@ def make_dem_ground(
     slope descending along +x (docs/dem.md §3.1); 0: gravity −z."""
     sec = parse_dem_config(cfg, path)
     n_sub, n_chunks = substeps(sec, robot_dt, path)
+    # sub-steps between neighbour rebuilds: a chunk of the robot step, or whole robot steps when
+    # one robot step is shorter than rebuild_every (DEMGround.rebuild_steps)
     per_chunk = n_sub // n_chunks
+    interval = per_chunk if n_chunks > 1 else max(1, sec.rebuild_every // n_sub) * n_sub
     tmpl = _template(sec)
     K0 = 16 if sec.K == "auto" else int(sec.K)
     if bed is None:
@@ -565,10 +683,10 @@ def make_dem_ground(
     rot = np.asarray(quat_to_mat(np.asarray(bed.quat, np.float64)))
     xs = pos[:, None, :] + np.einsum("cij,sj->csi", rot, tmpl.local)
     z_top = float(np.max(xs[..., 2] + tmpl.radius[None, :]))
-    skin = sec.skin if sec.skin is not None else max(0.1 * r_max, 2 * 3.0 * per_chunk * sec.dt)
+    skin = sec.skin if sec.skin is not None else max(0.1 * r_max, 2 * 3.0 * interval * sec.dt)
     grid = Grid.covering(off, off + np.array([L, Wd, z_top + 0.2]), 2.0 * r_max + skin)
     model = sim.DEMModel(bed.n_clumps, tmpl, grid, K=K0, W=sec.W, skin=skin,
-                         rebuild_every=per_chunk, n_planes=5 if sec.walls else 1)  # fmt: skip
+                         rebuild_every=interval, n_planes=5 if sec.walls else 1)  # fmt: skip
     pts, nrm = sim.box_planes(L, Wd, sec.walls, dtype=dtype)
     planes = (np.asarray(pts) + off, np.asarray(nrm))
     mat = sec.material_params(dtype)
@@ -588,4 +706,6 @@ def make_dem_ground(
         spacing=jnp.asarray(1.0, dtype),
     )
     gp = DEMGroundParams(params, jnp.asarray(pos, dtype), jnp.asarray(bed.quat, dtype), surface)
-    return DEMGround(model, int(n_links), n_sub, n_chunks), gp
+    body_skin = float(skin if sec.body_skin is None else sec.body_skin)
+    return DEMGround(model, int(n_links), n_sub, n_chunks, slots=int(sec.body_slots),
+                     body_skin=body_skin), gp  # fmt: skip
