@@ -1,5 +1,11 @@
 """Whole-model SCM checks on small grids: quasi-static plate vs Bekker-Wong, drop, jit/no-jit,
-vmap over presets, overflow reporting, gradients vs central finite differences (float64)."""
+vmap over presets, overflow reporting, gradients vs central finite differences (float64).
+
+The plate runs go through one jitted function (:func:`plate_run`: the model and the step count
+static, mass, damping and position traced), so runs of one length share a compiled program: the
+two quasi-static loads and the drop run 2.5 s on one."""
+
+import functools
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -29,9 +35,18 @@ def plate():
     return model, params
 
 
-def plate_run(model, params, n_steps, mass=10.0, damping=0.0):
-    return run_single_body(model, params, half_extents=HALF, x0=D / 2, y0=D / 2, z0=HALF[2],
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _plate_run(model, params, n_steps, mass, damping, x0, y0):
+    return run_single_body(model, params, half_extents=HALF, x0=x0, y0=y0, z0=HALF[2],
                            mass=mass, dt=1e-3, n_steps=n_steps, damping=damping)  # fmt: skip
+
+
+def plate_run(model, params, n_steps, mass=10.0, damping=0.0, x0=D / 2, y0=D / 2):
+    """The 0.2 x 0.2 m plate (HALF) released at rest touching the surface at (x0, y0), dt 1 ms;
+    every float passed to the jit (traced), so only the model and n_steps select the program."""
+    return _plate_run(
+        model, params, n_steps, *(jnp.asarray(v, F64) for v in (mass, damping, x0, y0))
+    )
 
 
 @pytest.mark.parametrize(
@@ -41,7 +56,7 @@ def test_quasi_static_plate_matches_bekker_wong(plate, preset, mass, damping):
     model, params = plate
     params = params._replace(soil=soil_params(preset, dtype=F64))
     # Heavy body damping -> monotonic (quasi-static) loading, always on the Bekker branch.
-    traj, st = jax.jit(lambda p: plate_run(model, p, 2500, mass, damping))(params)
+    traj, st = plate_run(model, params, 2500, mass, damping)
     sink = HALF[2] - float(traj["z"][-1])
     # Half-cell offset plate: exactly 10 x 10 nodes, hull 0.18 x 0.18 -> b = 0.09 m.
     assert int(jnp.sum(st.sigma > 0)) == 100
@@ -55,7 +70,7 @@ def test_quasi_static_plate_matches_bekker_wong(plate, preset, mass, damping):
 
 def test_drop_overshoots_and_settles_deeper(plate):
     model, params = plate
-    traj, st = jax.jit(lambda p: plate_run(model, p, 1500))(params)
+    traj, st = plate_run(model, params, 2500)  # the quasi-static loads' program
     s = params.soil
     ref = bekker_wong_sinkage(98.1, 0.04, 0.09, float(s.K_c), float(s.K_phi), float(s.n))
     sink = HALF[2] - np.asarray(traj["z"])
@@ -107,10 +122,9 @@ def test_overflow_is_reported(plate):
     model, params = plate
     small, p = make_scm({"size": [0.4, 0.4], "spacing": D, "window": 8}, 1, dtype=F64,
                         kinds=("box",))  # fmt: skip
-    _, st = jax.jit(lambda p: plate_run(small, p, 5))(p)
+    _, st = plate_run(small, p, 5)
     assert int(st.overflow) == 5  # 0.2 m plate does not fit an 8-node window
-    _, st = jax.jit(lambda p: run_single_body(model, p, half_extents=HALF, x0=0.15, y0=0.0,
-                                              z0=HALF[2], n_steps=3))(params)  # fmt: skip
+    _, st = plate_run(model, params, 3, mass=1.0, x0=0.15, y0=0.0)
     assert int(st.off_grid) == 3
 
 
