@@ -646,17 +646,19 @@ def test_bootstrap_interval_end_to_end(problem, tmp_path):
     assert rlo <= lo and rhi >= hi
 
 
+@pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
 def test_scm_report_notes_that_the_laplace_interval_undercovers(problem, monkeypatch):
     """On SCM ground a Laplace or profile fit's report carries the coverage note (its loss is
     rough at the interval's scale; test_noisy_truth_inside_two_sigma: rigid ground has none).
     The ground is relabelled here (the rigid problem, its compiled programs), since the note
-    depends only on the model."""
+    depends only on the model; 2 LM steps, as the resume and one-sided tests (their compiled LM
+    update), since it depends on nothing the fit finds either."""
     import cobrax.calibrate.fit as cfit
 
     sim, recording = problem
     rec = recording(0.002, 8)
     real = cfit._parameters
     monkeypatch.setattr(cfit, "_parameters", lambda *a: ("scm", real(*a)[1]))
-    res = _fit(sim, rec, jacobian="tangent")
+    res = _fit(sim, rec, jacobian="tangent", steps=2)
     assert res.report["uncertainty"]["coverage_note"] == cfit.ROUGH_LOSS_NOTE
     assert "--interval bootstrap" in cfit.ROUGH_LOSS_NOTE
