@@ -132,17 +132,30 @@ def test_noise_free_recovery_and_unidentifiable_flag(problem, tmp_path, capsys):
         assert json.load(f)["stop_reason"] == "converged"
 
 
-def test_noisy_truth_inside_two_sigma(problem):
+NOISE_SIGMA = 0.002  # m, the noisy fits' recording noise
+
+
+@pytest.fixture(scope="module")
+def noisy_fit(problem, tmp_path_factory):
+    """(result, out_dir) of the noisy-truth fit (noise seed 8), run once for the module with its
+    checkpoints in out_dir. The bootstrap and SCM-note tests resume this finished run: the
+    interval method, the identifiability rule and the ground's label are not part of the run
+    configuration, so a resumed run repeats only the analysis at the fit's own estimate."""
     sim, recording = problem
+    out = str(tmp_path_factory.mktemp("noisy_fit"))
+    # 1.2 s of a 6-link robot at 2 mm narrow mu_d's prior range 6x; the default rule asks 10x
+    return _fit(sim, recording(NOISE_SIGMA, 8), ident_factor=5.0, out_dir=out, plot=False), out
+
+
+def test_noisy_truth_inside_two_sigma(noisy_fit):
     # A 2σ statement fails 5 % of the time by design. Measured over noise seeds 7-10 (on the
     # 12-link robot): mu_d's
     # error was 2.5, 1.7, 1.7, 0.6 reported σ, an empirical spread ~1.5x the Laplace σ: the free
     # sloppy (mu_s, v_crit) direction wanders to its bounds, which the linear covariance does
     # not capture. Seed 8 is one of the three inside; fixing the flagged parameters and
     # refitting is the remedy for real data.
-    sigma = 0.002
-    # 1.2 s of a 6-link robot at 2 mm narrow mu_d's prior range 6x; the default rule asks 10x
-    res = _fit(sim, recording(sigma, 8), ident_factor=5.0)
+    sigma = NOISE_SIGMA
+    res, _ = noisy_fit
     for k in IDENT:
         j = res.names.index(k)
         lo, hi = res.interval[j]
@@ -613,16 +626,20 @@ def test_cli_choices_match_the_library():
     assert acts["bootstrap_starts"].default == sig["bootstrap_starts"].default
 
 
-def test_bootstrap_interval_end_to_end(problem, tmp_path):
+def test_bootstrap_interval_end_to_end(problem, noisy_fit, tmp_path):
     """interval='bootstrap': the fit repeated on replicate recordings synthesised at the
     estimate (cobrax.calibrate.bootstrap), reported beside the Laplace interval; a bad
-    replicate count is refused before any work."""
+    replicate count is refused before any work. The fit is the noisy-truth one, resumed from
+    its finished checkpoint (noisy_fit), so only the bootstrap and the analysis run here."""
     sim, recording = problem
-    rec = recording(0.002, 8)
+    rec = recording(NOISE_SIGMA, 8)
     with pytest.raises(ValueError, match="bootstrap must be an integer >= 3"):
         _fit(sim, rec, interval="bootstrap", bootstrap=2, out_dir=str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad")
-    res = _fit(sim, rec, interval="bootstrap", bootstrap=4, ident_factor=5.0)
+    fit, out = noisy_fit
+    res = _fit(sim, rec, interval="bootstrap", bootstrap=4, ident_factor=5.0, out_dir=out,
+               resume=True, plot=False)  # fmt: skip
+    np.testing.assert_array_equal(res.theta_starts, fit.theta_starts)  # the same fit
     unc = res.report["uncertainty"]
     assert unc["interval_method"] == "bootstrap"
     bs = unc["bootstrap"]
@@ -646,19 +663,20 @@ def test_bootstrap_interval_end_to_end(problem, tmp_path):
     assert rlo <= lo and rhi >= hi
 
 
-@pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
-def test_scm_report_notes_that_the_laplace_interval_undercovers(problem, monkeypatch):
+def test_scm_report_notes_that_the_laplace_interval_undercovers(problem, noisy_fit, monkeypatch):
     """On SCM ground a Laplace or profile fit's report carries the coverage note (its loss is
     rough at the interval's scale; test_noisy_truth_inside_two_sigma: rigid ground has none).
     The ground is relabelled here (the rigid problem, its compiled programs), since the note
-    depends only on the model; 2 LM steps, as the resume and one-sided tests (their compiled LM
-    update), since it depends on nothing the fit finds either."""
+    depends only on the model; the fit is the noisy-truth one, resumed from its finished
+    checkpoint (noisy_fit: the label is not part of the run configuration)."""
     import cobrax.calibrate.fit as cfit
 
     sim, recording = problem
-    rec = recording(0.002, 8)
+    rec = recording(NOISE_SIGMA, 8)
     real = cfit._parameters
     monkeypatch.setattr(cfit, "_parameters", lambda *a: ("scm", real(*a)[1]))
-    res = _fit(sim, rec, jacobian="tangent", steps=2)
+    fit, out = noisy_fit
+    res = _fit(sim, rec, jacobian="tangent", out_dir=out, resume=True, plot=False)
+    np.testing.assert_array_equal(res.theta_starts, fit.theta_starts)  # the same fit
     assert res.report["uncertainty"]["coverage_note"] == cfit.ROUGH_LOSS_NOTE
     assert "--interval bootstrap" in cfit.ROUGH_LOSS_NOTE
