@@ -76,33 +76,19 @@ def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume(index):
         sigma[oy : oy + W, ox : ox + W][touched[b]] = 1e3
     V = np.array([0.02, 0.01, 0.03])
     ref = dense_reference(level, sigma, origin, touched, V, 25.0, 1.0, W, d, iters, rings)
-    new, new0 = jax.jit(lambda *a: bulldoze(*a, nx=nx, ny=ny, window=W, spacing=d,
-                                            iterations=iters, rings=rings, index=index))(
-        jnp.asarray(level), jnp.asarray(level), jnp.asarray(sigma), jnp.asarray(origin),
-        jnp.asarray(touched), jnp.asarray(V), 25.0, 1.0)  # fmt: skip
+    # one compiled program for both calls below (the displaced volumes are traced)
+    bz = jax.jit(lambda *a: bulldoze(*a, nx=nx, ny=ny, window=W, spacing=d, iterations=iters,
+                                     rings=rings, index=index))  # fmt: skip
+    grid = (jnp.asarray(level), jnp.asarray(level), jnp.asarray(sigma), jnp.asarray(origin),
+            jnp.asarray(touched))  # fmt: skip
+    new, new0 = bz(*grid, jnp.asarray(V), 25.0, 1.0)
     np.testing.assert_allclose(np.asarray(new), ref, atol=1e-14)
     np.testing.assert_allclose(np.asarray(new0), ref, atol=1e-14)
     assert np.sum(np.abs(ref - level)) > 0.01  # material actually moved
     # Volume: the raise adds exactly sum(V); erosion moves material without loss.
     assert float(jnp.sum(new)) - level.sum() == pytest.approx(V.sum(), abs=1e-12)
     # Erosion alone (no displaced volume) conserves the height sum to float precision.
-    ero, _ = bulldoze(
-        jnp.asarray(level),
-        jnp.asarray(level),
-        jnp.asarray(sigma),
-        jnp.asarray(origin),
-        jnp.asarray(touched),
-        jnp.zeros(3),
-        25.0,
-        1.0,
-        nx=nx,
-        ny=ny,
-        window=W,
-        spacing=d,
-        iterations=iters,
-        rings=rings,
-        index=index,
-    )
+    ero, _ = bz(*grid, jnp.zeros(3, jnp.asarray(V).dtype), 25.0, 1.0)
     assert abs(float(jnp.sum(ero)) - level.sum()) < 1e-13
     assert float(jnp.max(jnp.abs(ero - level))) > 1e-3
 
