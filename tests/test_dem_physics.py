@@ -9,6 +9,7 @@ per test run and shared.
 
 import dataclasses
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -125,7 +126,7 @@ def _with_bed(sec, **bed):
 def small_bed(shared_dem_bed):
     """(sec, bed, path): the bed poured once per test run (tests/conftest.py ``shared_dem_bed``),
     ``sec`` reading it from ``path``. The fresh pour and save of :func:`load_or_prepare_bed` are
-    checked by test_settle_mu_pours_a_denser_bed_and_keys_the_cache and
+    also checked by test_settle_mu_pours_a_denser_bed_and_keys_the_cache and
     test_unsettled_bed_is_flagged."""
     bed, path = shared_dem_bed(SEC)
     return _with_bed(SEC, cache=path), bed, path
@@ -149,17 +150,23 @@ def test_bed_preparation_and_reload(small_bed):
 
 
 @pytest.mark.slow
-def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(small_bed, tmp_path):
+def test_settle_mu_pours_a_denser_bed_and_keys_the_cache(tmp_path):
     """bed.settle_mu = 0: the same lattice settled with frictionless grains and walls packs
     denser than the loose pour at the terrain's mu; only the settling uses it. A cached bed
-    answers only a request with the same settle_mu."""
-    sec, loose, _ = small_bed
+    answers only a request with the same settle_mu. On the 38-clump bed of
+    configs/tumble_ring_dem_cpu.yaml (its loose pour is tests/data/ring_dem_cpu_bed.npz):
+    measured solid fraction 0.40 against 0.33."""
+    with open("configs/tumble_ring_dem_cpu.yaml") as f:
+        sec = parse_dem_config(safe_load(f)["terrain"]["dem"])
+    shutil.copyfile("tests/data/ring_dem_cpu_bed.npz", tmp_path / "loose.npz")  # read, never write
+    loose, cached = load_or_prepare_bed(_with_bed(sec, cache=str(tmp_path / "loose.npz")))
+    assert cached and loose.meta["settle_mu"] is None
     path = str(tmp_path / "dense.npz")
     dense_sec = _with_bed(sec, cache=path, settle_mu=0.0)
     dense, cached = load_or_prepare_bed(dense_sec)
     assert not cached and dense.meta["settled"] is True and dense.meta["settle_mu"] == 0.0
+    assert dense.n_clumps == loose.n_clumps
     assert dense.meta["solid_fraction"] > loose.meta["solid_fraction"] + 0.03
-    assert loose.meta["settle_mu"] is None
     again, cached = load_or_prepare_bed(dense_sec)
     assert cached and np.array_equal(again.pos, dense.pos)
     made = []

@@ -35,7 +35,7 @@ DEM_DRIVE = 0.5  # s of drive after the quick run's 0.3 s drop
 WEIGHT_N = 6 * 9.81 * np.cos(np.deg2rad(24))
 
 SMALL_BED = (
-    "small CPU bed (wheel R / grain d = 5, 2.4 grains deep, 3-6 clump spheres under the wheel)"
+    "small CPU bed (wheel R / grain d = 5, 2.4 grains deep)"
 )
 
 
@@ -108,7 +108,7 @@ def test_dem_run_carries_the_wheel(dem):
 
 def test_r7_dem_com_oscillates_more_than_on_rigid_ground(dem):
     """R7 (vertical oscillation part): the axle bobs on the grains well beyond the 36-gon's
-    ripple on rigid ground (measured 0.81 mm vs 0.28 mm half 5-95 % spread, detrended)."""
+    ripple on rigid ground (measured 2.30 mm vs 0.28 mm half 5-95 % spread, detrended)."""
     ground, d, _ = dem
     assert d["com_height_oscillation"] > 2 * ground["rigid"]["com_height_oscillation"]
 
@@ -116,7 +116,7 @@ def test_r7_dem_com_oscillates_more_than_on_rigid_ground(dem):
 @pytest.mark.xfail(
     strict=True,
     reason=f"not reproduced on the {SMALL_BED}: the clumps roll with the wheel, which covers "
-    "0.118 m in 0.5 s vs omega r t = 0.079 m",
+    "0.147 m in 0.5 s vs omega r t = 0.079 m",
 )
 def test_r6_dem_descends_slower_than_rigid(dem):
     ground, d, _ = dem
@@ -126,7 +126,7 @@ def test_r6_dem_descends_slower_than_rigid(dem):
 @pytest.mark.xfail(
     strict=True,
     reason=f"not reproduced on the {SMALL_BED}: grain-scale impacts give 5 ms-mean peaks of "
-    "68 N on DEM vs 59 N on the seed's rigid law (same 5 ms windows, start-up skipped)",
+    "77 N on DEM vs 59 N on the seed's rigid law (same 5 ms windows, start-up skipped)",
 )
 def test_r7_dem_peak_normal_force_lower_than_rigid(dem):
     ground, d, _ = dem
@@ -135,8 +135,8 @@ def test_r7_dem_peak_normal_force_lower_than_rigid(dem):
 
 @pytest.mark.xfail(
     strict=True,
-    reason=f"not reproduced on the {SMALL_BED}: the wheel always touches 4-8 grain spheres; no "
-    "5 ms window has a mean normal force below 1 % of m g cos 24 deg",
+    reason=f"not reproduced on the {SMALL_BED}: the wheel never leaves the grains; the lowest "
+    "5 ms-mean normal force is 42 N, 78 % of m g cos 24 deg",
 )
 def test_r7_dem_brief_loss_of_support(dem):
     _, d, _ = dem

@@ -285,6 +285,9 @@ class DEMGround:
         onehot = None
         if self.slotted:
             x0, _, _, _, r0, _ = sim.sphere_kinematics(dem, p, state.dem)
+            # the largest displacement of any point of any link over the step
+            reach = safe_norm(v_center, axis=0) + safe_norm(omega, axis=0) * (half + radius)
+            link_move = jnp.max(reach) * jnp.asarray(dt, dtype)
             start = Capsules(center, axis, com, vel, omega, radius, half, mass)
             gap = capsule_gaps(x0.T, r0, start)
             neg, idx = jax.lax.top_k(-gap, min(self.slots + 1, L))
@@ -359,9 +362,6 @@ class DEMGround:
         if self.slotted:
             x1, *_ = sim.sphere_kinematics(dem, p, s)
             moved = jnp.max(safe_norm(x1 - x0, axis=-1))
-            reach = (safe_norm(v_center[:, 0], axis=0)
-                     + safe_norm(omega[:, 0], axis=0) * (half[0] + radius[0]))  # fmt: skip
-            link_move = jnp.max(reach) * jnp.asarray(dt, dtype)
             body_flags = body_flags | jnp.stack([overflow, moved + link_move > self.body_skin])
             xi = jnp.einsum("cnm,nml->cnl", xi, onehot)  # back to (sphere, link) pairs
             age = jnp.einsum("nm,nml->nl", age, onehot)

@@ -1,0 +1,150 @@
+"""Where the first call's wait goes: tracing, lowering and XLA-compiling each program a user
+waits on, in process CPU seconds and wall seconds, each program in its own fresh process with the
+persistent compilation cache off (so nothing is shared or cached between programs).
+
+    python benchmarks/compile_times.py --out FILE.json              # every program
+    python benchmarks/compile_times.py --programs rollout_rigid,jac_secant --duration 1
+
+Programs (float32, 12 links; ``robot.dynamics`` auto: the serial chain on a CPU, MJX on a GPU):
+
+* ``rollout_rigid``: ``jax.jit(cobrax.rollout.rollout)`` of configs/sidewinding_rigid.yaml;
+* ``grad_rigid``: value and reverse-mode gradient of the final head position's x with respect
+  to the rigid law (μ_s, μ_d) over the same rollout;
+* ``rollout_scm``: the calibration headline's SCM rollout (Gait 1 on seed sand, 3 × 2.4 m grid
+  at 2 cm, bulldozing; benchmarks/bench_calibrate.py);
+* ``jac_tangent`` / ``jac_secant``: the calibration's Jacobian program of that problem for
+  (K_φ, n, c, φ, k) and 2 starts, forward-mode tangents or central differences
+  (``cobrax.calibrate.programs.compiled_programs``);
+* ``loss_scm``: its screening loss (forward rollouts only).
+
+Stages: trace (``jax.jit(f).trace``: Python to jaxpr), lower (jaxpr to StableHLO), compile (XLA);
+``XLA_FLAGS`` applies as set by the caller (the test suite compiles at
+``--xla_backend_optimization_level=0``). Writes the rows as JSON (``--out``) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+PROGRAMS = ("rollout_rigid", "grad_rigid", "rollout_scm", "jac_tangent", "jac_secant", "loss_scm")
+SOIL = "kphi,n,c,phi,k"
+
+
+def _build(name: str, duration: float):
+    """(jitted function, its arguments) of program ``name``."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cobrax import rollout as ro
+    from cobrax.config import load_config
+    from cobrax.reparam import resolve
+    from cobrax.simulate import make_simulation
+
+    if name in ("rollout_rigid", "grad_rigid"):
+        cfg = load_config(os.path.join(ROOT, "configs/sidewinding_rigid.yaml"),
+                          [f"sim.duration={duration}"])  # fmt: skip
+        sim = make_simulation(cfg)
+        st = ro.init(sim.model, sim.params, sim.qpos0)
+        if name == "rollout_rigid":
+            return jax.jit(ro.rollout), (sim.model, sim.params, st)
+        pset = resolve("mu_s,mu_d", sim.params)
+
+        def head_x(u):
+            _, log = ro.rollout(sim.model, pset.apply(sim.params, u), st)
+            return log.xpos[-1, 0, 0]
+
+        return jax.jit(jax.value_and_grad(head_x)), (jnp.asarray([0.6, 0.4], jnp.float32),)
+    sys.path.insert(0, HERE)
+    from bench_calibrate import headline_simulation
+
+    import cobrax.calibrate as cal
+    import cobrax.calibrate.programs as cprog
+    import cobrax.calibrate.targets as ctarg
+
+    sim = headline_simulation(duration)
+    if name == "rollout_scm":
+        st = ro.init(sim.model, sim.params, sim.qpos0)
+        return jax.jit(ro.rollout), (sim.model, sim.params, st)
+    pset = resolve(SOIL, sim.params)
+    truth = np.array([65000.0, 0.7, 40.0, 31.0, 0.03])
+    rec = cal.synthetic_recording(sim, SOIL, truth, rate_hz=30.0, noise_sigma=0.002, seed=1)
+    targets = ctarg.as_targets([cal.prepare_target(sim, rec)])
+    data = cprog.target_data(targets, jnp.float32)
+    u = jnp.asarray(pset.to_raw(np.array([[50000.0, 0.6, 25.0, 28.0, 0.04]] * 2)), jnp.float32)
+    h = jnp.asarray(cal.SECANT_STEP, jnp.float32)
+    jacobian = "secant" if name == "jac_secant" else "tangent"
+    _, jac, loss_only = cprog.compiled_programs(
+        targets, pset, "yaw", ctarg.COMPONENTS["xyz"], "forward", jacobian
+    )
+    return (loss_only, (u, data)) if name == "loss_scm" else (jac, (u, data, h))
+
+
+def measure(name: str, duration: float) -> dict:
+    """Time the three stages of one program (in this process: call it in a fresh one)."""
+    import jax
+
+    t_setup = time.perf_counter()
+    fn, args = _build(name, duration)
+    row = {"program": name, "duration_s": duration, "setup_wall_s": time.perf_counter() - t_setup}
+
+    def timed(stage, do):
+        c0, w0 = time.process_time(), time.perf_counter()
+        out = do()
+        row[f"{stage}_cpu_s"] = time.process_time() - c0
+        row[f"{stage}_wall_s"] = time.perf_counter() - w0
+        return out
+
+    traced = timed("trace", lambda: fn.trace(*args))
+    lowered = timed("lower", traced.lower)
+    row["hlo_chars"] = len(lowered.as_text())
+    timed("compile", lowered.compile)
+    row.update(backend=jax.default_backend(), jax=jax.__version__,
+               xla_flags=os.environ.get("XLA_FLAGS", ""))  # fmt: skip
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--programs", default=",".join(PROGRAMS))
+    ap.add_argument("--duration", type=float, default=2.0, help="seconds simulated (default 2)")
+    ap.add_argument("--out", default=None, help="JSON file for the rows")
+    ap.add_argument("--one", default=None, help=argparse.SUPPRESS)  # the child process
+    a = ap.parse_args(argv)
+    if a.one:
+        print(json.dumps(measure(a.one, a.duration)))
+        return 0
+    names = [n for n in a.programs.split(",") if n]
+    bad = sorted(set(names) - set(PROGRAMS))
+    if bad:
+        ap.error(f"--programs: unknown {bad} (have {', '.join(PROGRAMS)})")
+    env = dict(os.environ, COBRAX_COMPILE_CACHE="off")
+    rows = []
+    print(f"{'program':14s} {'trace':>8s} {'lower':>8s} {'compile':>8s}  (CPU s; wall in the JSON)")
+    for n in names:
+        p = subprocess.run([sys.executable, __file__, "--one", n, "--duration", str(a.duration)],
+                           capture_output=True, text=True, env=env, cwd=ROOT)  # fmt: skip
+        if p.returncode:
+            print(f"{n}: failed\n{p.stderr[-2000:]}", file=sys.stderr)
+            return 1
+        r = json.loads(p.stdout.strip().splitlines()[-1])
+        rows.append(r)
+        print(f"{n:14s} {r['trace_cpu_s']:8.1f} {r['lower_cpu_s']:8.1f} {r['compile_cpu_s']:8.1f}",
+              flush=True)  # fmt: skip
+    if a.out:
+        sys.path.insert(0, ROOT)
+        from cobrax import io
+
+        io.write_json(a.out, {"rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
