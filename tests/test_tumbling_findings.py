@@ -34,9 +34,7 @@ OMEGA_R = np.pi / 4 * 0.2
 DEM_DRIVE = 0.5  # s of drive after the quick run's 0.3 s drop
 WEIGHT_N = 6 * 9.81 * np.cos(np.deg2rad(24))
 
-SMALL_BED = (
-    "small CPU bed (wheel R / grain d = 5, 2.4 grains deep)"
-)
+SMALL_BED = "small CPU bed (wheel R / grain d = 5, 2.4 grains deep)"
 
 
 @pytest.fixture(scope="module")
