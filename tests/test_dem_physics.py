@@ -122,21 +122,30 @@ def _with_bed(sec, **bed):
     return dataclasses.replace(sec, bed=dataclasses.replace(sec.bed, **bed))
 
 
+BED = "tests/data/dem_cpu_bed.npz"  # the settled bed of SEC (what `cobrax tumble` caches)
+
+
 @pytest.fixture(scope="module")
-def small_bed(shared_dem_bed):
-    """(sec, bed, path): the bed poured once per test run (tests/conftest.py ``shared_dem_bed``),
-    ``sec`` reading it from ``path``. The fresh pour and save of :func:`load_or_prepare_bed` are
-    also checked by test_settle_mu_pours_a_denser_bed_and_keys_the_cache and
+def small_bed(tmp_path_factory):
+    """(sec, bed, path): the settled bed of configs/tumble_dem_cpu.yaml, committed as
+    tests/data/dem_cpu_bed.npz (the pour :func:`load_or_prepare_bed` makes for that section and
+    caches), read from a copy so that no test can overwrite it; ``sec`` reads it from ``path``.
+    Fresh pours are checked by test_settle_mu_pours_a_denser_bed_and_keys_the_cache and
     test_unsettled_bed_is_flagged."""
-    bed, path = shared_dem_bed(SEC)
-    return _with_bed(SEC, cache=path), bed, path
+    path = str(tmp_path_factory.mktemp("bed") / "bed.npz")
+    shutil.copyfile(BED, path)
+    sec = _with_bed(SEC, cache=path)
+    bed, cached = load_or_prepare_bed(sec)
+    assert cached, f"{BED} does not match configs/tumble_dem_cpu.yaml's bed request"
+    return sec, bed, path
 
 
 @pytest.mark.slow
 def test_bed_preparation_and_reload(small_bed):
-    """HCP fill + settling until every clump is slower than v_tol = 1 cm/s (physical damping only):
-    the criterion is met, solid fraction in 0.38–0.6 (a loose pour of flat clumps, 2.5 grains
-    deep, 6 grains wide between walls), and the cached npz reloads bit-identically."""
+    """The bed of configs/tumble_dem_cpu.yaml (HCP fill + settling until every clump is slower
+    than v_tol = 1 cm/s, physical damping only): the criterion was met, solid fraction in
+    0.38–0.6 (a loose pour of flat clumps, 2.5 grains deep, 6 grains wide between walls;
+    measured 0.44), and the cached npz reloads bit-identically."""
     sec, bed, path = small_bed
     assert 150 < bed.n_clumps < 600
     assert bed.meta["settled"] is True

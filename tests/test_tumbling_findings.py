@@ -17,9 +17,6 @@ import shutil
 import numpy as np
 import pytest
 
-from cobrax.config import safe_load
-from cobrax.dem.ground import parse_dem_config
-
 _spec = importlib.util.spec_from_file_location(
     "tumbling_terrains", os.path.join(os.path.dirname(__file__), "..", "experiments",
                                       "tumbling_terrains.py")
@@ -45,20 +42,17 @@ def ground(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def dem(tmp_path_factory, ground, shared_dem_bed):
+def dem(tmp_path_factory, ground):
     """The quick DEM run with DEM_DRIVE s of drive, in two pieces as a wall-clock-limited job runs
     it (``--max-wall``): the first stops after one frame with a checkpoint, the second resumes
     (the same compiled frame, so the same run as an uninterrupted one:
-    tests/test_tumbling_dem.py). The settled bed is the test run's shared one
-    (tests/conftest.py ``shared_dem_bed``, also tests/test_dem_physics.py's), copied to where the
-    experiment looks for it; neither piece pours a bed of its own."""
+    tests/test_tumbling_dem.py). The settled bed is the committed one of
+    configs/tumble_dem_cpu.yaml (tests/data/dem_cpu_bed.npz, also tests/test_dem_physics.py's),
+    copied to where the experiment looks for it; neither piece pours a bed of its own."""
     out = tmp_path_factory.mktemp("tumble_dem")
-    with open("configs/tumble_dem_cpu.yaml") as f:
-        sec = parse_dem_config(safe_load(f)["terrain"]["dem"])
-    _, shared = shared_dem_bed(sec)
     cache = tt.dem_raw("wheel", True, DEM_DRIVE, str(out))["terrain"]["dem"]["bed"]["cache"]
     os.makedirs(os.path.dirname(cache))
-    shutil.copyfile(shared, cache)
+    shutil.copyfile("tests/data/dem_cpu_bed.npz", cache)
     stamp = os.stat(cache).st_mtime_ns
     with pytest.raises(tt.Unfinished, match="rerun the same command to resume"):
         tt.run_all(True, str(out), terrains=("dem",), max_wall_s=1e-6, dem_duration=DEM_DRIVE)
