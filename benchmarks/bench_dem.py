@@ -41,7 +41,7 @@ from cobrax.dem import bed as bedmod
 from cobrax.dem import clumps, materials
 from cobrax.dem import simulate as sim
 from cobrax.dem.ground import DEMSection
-from cobrax.tumbling import TumbleConfig, _frame, make_tumbler
+from cobrax.tumbling import TumbleConfig, frame_jit, make_tumbler
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SEED_CFG = os.path.join(HERE, "..", "configs", "tumble_ring_dem.yaml")
@@ -121,12 +121,12 @@ def bench_seed(frames: int, depth: float, cfg_path=SEED_CFG, spacing_factor=2.45
     bed = bedmod.Bed(pos, quat, {"lattice_only": True})
     tum, params, st, _ = make_tumbler(cfg, bed=bed)
     t0 = time.perf_counter()
-    st1, rec = _frame(tum, params, st)
+    st1, rec = frame_jit(tum, params, st)
     jax.block_until_ready(st1.p)
     t_first = time.perf_counter() - t0
     t = time.perf_counter()
     for _ in range(frames):
-        st1, rec = _frame(tum, params, st1)
+        st1, rec = frame_jit(tum, params, st1)
     jax.block_until_ready(st1.p)
     dt = time.perf_counter() - t
     g = tum.ground

@@ -286,7 +286,8 @@ class Tumbler:
         return s1, rec
 
 
-_frame = jax.jit(Tumbler.frame, static_argnums=0)
+#: :meth:`Tumbler.frame` compiled; ``jax.jit`` caches it by the tumbler's value
+frame_jit = jax.jit(Tumbler.frame, static_argnums=0)
 
 
 def make_tumbler(cfg: TumbleConfig, dtype=jnp.float32, bed=None, progress=False):
@@ -533,7 +534,7 @@ def _run_frames(cfg, out_dir, progress, max_wall_s, stop_after, resume, bed):
     while fr < stop_at:
         if fr == n_drop and n_drop > 0:
             st = st._replace(omega=jnp.asarray(omega_drive, dtype))
-        st, rec = _frame(drop_tum if fr < n_drop else tum, params, st)
+        st, rec = frame_jit(drop_tum if fr < n_drop else tum, params, st)
         rows.append(jax.device_get(rec))
         fr += 1
         pe = np.asarray(st.p)

@@ -13,7 +13,7 @@ import cobrax  # noqa: F401
 from cobrax.config import from_dict
 from cobrax.dem import bed as bedmod
 from cobrax.dem import clumps, sensitivity
-from cobrax.tumbling import TumbleConfig, _frame, make_tumbler
+from cobrax.tumbling import TumbleConfig, frame_jit, make_tumbler
 
 N_FRAMES = 5  # 5 frames x 4 wheel steps of 1 ms x 5 DEM sub-steps of 2e-4 s = 0.02 s
 
@@ -56,7 +56,7 @@ def test_descent_jvp_matches_central_difference(x64):
     assert math.isfinite(d) and math.isfinite(dd) and dd > 0
     s = st
     for _ in range(N_FRAMES):
-        s, _ = _frame(tum, params, s)
+        s, _ = frame_jit(tum, params, s)
     assert float(s.p[0] - st.p[0]) == pytest.approx(d, rel=1e-12)
 
     def descent(mu):  # the primal of the (already compiled) jvp program

@@ -19,7 +19,7 @@ import yaml
 from cobrax import io
 from cobrax.cli import main
 from cobrax.config import ConfigError, from_dict, safe_load
-from cobrax.tumbling import TumbleConfig, _frame, make_tumbler, run_tumble, summarize_tumble
+from cobrax.tumbling import TumbleConfig, frame_jit, make_tumbler, run_tumble, summarize_tumble
 
 CPU = "configs/tumble_ring_dem_cpu.yaml"
 BED = "tests/data/ring_dem_cpu_bed.npz"
@@ -101,7 +101,7 @@ def dem(raw):
 def _frames(tum, params, st, n):
     recs = []
     for _ in range(n):
-        st, r = _frame(tum, params, st)
+        st, r = frame_jit(tum, params, st)
         recs.append(jax.device_get(r))
     return st, {k: np.stack([r[k] for r in recs]) for k in recs[0]}
 
