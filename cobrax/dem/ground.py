@@ -98,6 +98,14 @@ def _cross0(a, b):
     )
 
 
+def _segment_offset(x, c, a, half):
+    """x − q with q = c + clip((x − c)·a, −half, half) a the closest point of the segment
+    (component-first arrays, broadcast against each other)."""
+    rel = x - c
+    t = jnp.clip(jnp.sum(rel * a, axis=0), -half, half)
+    return rel - t * a
+
+
 def capsule_contacts(sk: sim.SphereKin, caps: Capsules, xi, age, coeffs, h) -> CapsuleContacts:
     """The Hertz–Mindlin contacts of every sphere (A) with every capsule (B), or with the
     capsules of its own slots.
@@ -112,9 +120,7 @@ def capsule_contacts(sk: sim.SphereKin, caps: Capsules, xi, age, coeffs, h) -> C
     """
     e = lambda v: v if v.ndim == 3 else v[:, None, :]  # noqa: E731  (3, L) -> (3, 1, L)
     x = sk.x[:, :, None]
-    rel = x - e(caps.center)
-    t = jnp.clip(jnp.sum(rel * e(caps.axis), axis=0), -caps.half, caps.half)
-    d = rel - t * e(caps.axis)
+    d = _segment_offset(x, e(caps.center), e(caps.axis), caps.half)
     dist = safe_norm(d, axis=0)
     nrm = d / jnp.where(dist > 0, dist, 1.0)
     r = sk.r[:, None]
@@ -148,9 +154,7 @@ def link_sums(cc: CapsuleContacts, onehot=None):
 def capsule_gaps(x, r, caps: Capsules):
     """Gap |x − q| − r − R of every sphere (x (3, Ns), r (Ns,)) to every capsule ((3, L)):
     (Ns, L); negative where they overlap."""
-    rel = x[:, :, None] - caps.center[:, None, :]
-    t = jnp.clip(jnp.sum(rel * caps.axis[:, None, :], axis=0), -caps.half, caps.half)
-    d = rel - t * caps.axis[:, None, :]
+    d = _segment_offset(x[:, :, None], caps.center[:, None, :], caps.axis[:, None, :], caps.half)
     return safe_norm(d, axis=0) - r[:, None] - caps.radius
 
 
@@ -283,8 +287,9 @@ class DEMGround:
         age0 = state.age
         body_flags = state.body_flags
         onehot = None
+        if self.slotted or self.rebuild_steps > 1:  # the spheres at the step's start
+            x0, arm0, v0, w0, r0, _ = sim.sphere_kinematics(dem, p, state.dem)
         if self.slotted:
-            x0, _, _, _, r0, _ = sim.sphere_kinematics(dem, p, state.dem)
             # the largest displacement of any point of any link over the step
             reach = safe_norm(v_center, axis=0) + safe_norm(omega, axis=0) * (half + radius)
             link_move = jnp.max(reach) * jnp.asarray(dt, dtype)
@@ -332,9 +337,8 @@ class DEMGround:
 
         since = jnp.zeros((), jnp.int32)
         if self.rebuild_steps > 1:  # one chunk per step: rebuild at its start when due
-            xs, arm, v_s, w_s, _, _ = sim.sphere_kinematics(dem, p, state.dem)
-            speed = safe_norm(v_s) + safe_norm(w_s) * safe_norm(arm)
-            ahead = jnp.max(safe_norm(xs - state.dem.ref_x) + 2.0 * speed * dt)
+            speed = safe_norm(v0) + safe_norm(w0) * safe_norm(arm0)
+            ahead = jnp.max(safe_norm(x0 - state.dem.ref_x) + 2.0 * speed * dt)
             due = (state.since + 1 >= self.rebuild_steps) | (ahead > 0.5 * dem.skin)
             since = jnp.where(due, 0, state.since + 1).astype(jnp.int32)
 
