@@ -1,37 +1,42 @@
+import inspect
 import os
-import shutil
-import sys
-import tempfile
 
-# One persistent compilation cache per test run, fresh at its start (so a run's time is that of a
-# clean machine) and shared by the xdist workers and the subprocesses the tests start (CLI runs,
-# notebook kernels), which inherit the variable: a program compiled in one process is loaded, not
-# recompiled, by the others. Set before cobrax configures JAX; removed by the process that made it.
-_OWN_CACHE = None
+# One persistent compilation cache per checkout (.pytest_cache/cobrax-jax), shared by the two
+# runs of the README's test command, their xdist workers and the subprocesses the tests start
+# (CLI runs, notebook kernels), which inherit the variable: a program compiled in one process is
+# loaded, not recompiled, by the others (the slow checks reuse the default run's calibration
+# programs). Entries are keyed by the program, its compile options and the JAX version, and the
+# cache is capped like cobrax's own (least recently used entries go), so a rerun on the same
+# checkout loads what did not change; a fresh clone (CI) starts empty. Set before cobrax
+# configures JAX; COBRAX_COMPILE_CACHE picks another folder (or off).
 if not os.environ.get("COBRAX_COMPILE_CACHE"):
-    _OWN_CACHE = tempfile.mkdtemp(prefix="cobrax-test-jax-cache-")
-    os.environ["COBRAX_COMPILE_CACHE"] = _OWN_CACHE
+    _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                          ".pytest_cache", "cobrax-jax")  # fmt: skip
+    os.makedirs(_cache, exist_ok=True)
+    os.environ["COBRAX_COMPILE_CACHE"] = _cache
 
 
-# The default run compiles with XLA's CPU backend at optimisation level 0 and without LLVM's
-# expensive passes: it is compile-bound, and this takes about a fifth of its CPU time (half on
-# the small DEM files) while every check passes unchanged. The slow checks (`-m slow`) are
-# run-bound (bed-scale DEM: 4x slower unoptimised), so they keep XLA's optimised code generation.
-# The controller decides and its workers and subprocesses inherit the decision;
-# COBRAX_TEST_XLA_OPT=1 / 0 forces it either way.
-def _is_slow_run(markexpr) -> bool:
-    """Whether a marker expression selects the slow checks (``-m slow``)."""
-    return (markexpr or "").replace(" ", "") == "slow"
-
-
-if "COBRAX_TEST_XLA_OPT" not in os.environ:
-    _args = sys.argv[1:]
-    _slow = any(a == "-m" and _is_slow_run(b) for a, b in zip(_args, _args[1:]))
-    os.environ["COBRAX_TEST_XLA_OPT"] = "1" if _slow or "-mslow" in _args else "0"
-if os.environ["COBRAX_TEST_XLA_OPT"] != "1":
-    _QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    if _QUICK_CODEGEN not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_QUICK_CODEGEN}".strip()
+# Code generation per test. The suite is mostly compile-bound, so every test compiles with XLA's
+# CPU backend at optimisation level 0 and without LLVM's expensive passes (about half the XLA
+# time; every check passes unchanged). A test marked ``run_bound`` spends its time running
+# compiled code instead (long rollouts, bed-scale DEM, many LM iterations, 3-6x slower
+# unoptimised): while it runs (set-up included) programs are compiled with XLA's optimised
+# defaults, in this process through the compile options' overrides and in the subprocesses it
+# starts (CLI runs, notebook kernels) through their XLA_FLAGS. COBRAX_TEST_XLA_OPT=1 compiles
+# everything optimised, COBRAX_TEST_XLA_OPT=0 everything at level 0.
+_QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+_OPTIMISED_OVERRIDES = {
+    "xla_backend_optimization_level": 2,
+    "xla_llvm_disable_expensive_passes": False,
+}
+_XLA_FLAGS_OPTIMISED = os.environ.get("XLA_FLAGS", "").replace(_QUICK_CODEGEN, "").strip()
+_XLA_OPT = os.environ.get("COBRAX_TEST_XLA_OPT", "")
+if _XLA_OPT not in ("", "0", "1"):
+    raise RuntimeError(f"COBRAX_TEST_XLA_OPT: expected 0 or 1, got {_XLA_OPT!r}")
+os.environ["XLA_FLAGS"] = (
+    _XLA_FLAGS_OPTIMISED if _XLA_OPT == "1" else f"{_XLA_FLAGS_OPTIMISED} {_QUICK_CODEGEN}".strip()
+)
+_XLA_FLAGS_QUICK = os.environ["XLA_FLAGS"]
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -39,6 +44,52 @@ import pytest  # noqa: E402
 import cobrax  # noqa: E402, F401  (sets XLA CPU flags, matmul precision, the cache)
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def _is_slow_run(markexpr) -> bool:
+    """Whether a marker expression selects the slow checks (``-m slow``)."""
+    return (markexpr or "").replace(" ", "") == "slow"
+
+
+# run_bound tests: this process compiles with the optimised overrides while one runs. The hook is
+# the one place where jit's compiler options become XLA's (jax._src.compiler.get_compile_options,
+# called by pxla with ``env_options_overrides=``); the persistent cache keys include them.
+from jax._src import compiler as _jax_compiler  # noqa: E402
+
+_get_compile_options = _jax_compiler.get_compile_options
+_optimised_codegen = False
+
+
+def _get_compile_options_per_test(*args, env_options_overrides=None, **kwargs):
+    if _optimised_codegen:
+        env_options_overrides = {**_OPTIMISED_OVERRIDES, **(env_options_overrides or {})}
+    return _get_compile_options(*args, env_options_overrides=env_options_overrides, **kwargs)
+
+
+if "env_options_overrides" not in inspect.signature(_get_compile_options).parameters:
+    raise RuntimeError(
+        "tests/conftest.py: jax._src.compiler.get_compile_options has no env_options_overrides "
+        "argument in this JAX version; the run_bound marker needs another hook"
+    )
+_jax_compiler.get_compile_options = _get_compile_options_per_test
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """Optimised XLA code generation for the whole of a ``run_bound`` test: set-up (so the module
+    fixtures it is the first to use), call and teardown, in this process and its subprocesses."""
+    global _optimised_codegen
+    mark = item.get_closest_marker("run_bound")  # a test's run_bound(False) overrides its module's
+    if _XLA_OPT or mark is None or not (mark.args[0] if mark.args else True):
+        yield
+        return
+    _optimised_codegen = True
+    os.environ["XLA_FLAGS"] = _XLA_FLAGS_OPTIMISED
+    try:
+        yield
+    finally:
+        _optimised_codegen = False
+        os.environ["XLA_FLAGS"] = _XLA_FLAGS_QUICK
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -66,54 +117,50 @@ def x64():
 # processing time first) lets the two workers finish together instead of one idling while the
 # other runs a heavy file last. Files not listed are light and go last, in name order.
 FILE_SECONDS = {
-    "test_calibrate.py": 111,
-    "test_scm_plate.py": 46,
-    "test_sweep.py": 35,
-    "test_scm_tangents.py": 34,
-    "test_dem_ground.py": 33,
-    "test_rollout_modes.py": 31,
-    "test_model.py": 28,
-    "test_notebooks.py": 27,
-    "test_gradients.py": 26,
-    "test_scm_robot.py": 24,
-    "test_tumbling_dem.py": 24,
-    "test_dem_contact.py": 23,
-    "test_brax_env.py": 21,
-    "test_scm_smoothing.py": 20,
-    "test_observations.py": 18,
-    "test_design.py": 16,
-    "test_scm_bulldozing.py": 16,
-    "test_gradient_usefulness.py": 16,
-    "test_calibrate_lm.py": 16,
-    "test_dem_sensitivity.py": 15,
-    "test_robot.py": 15,
-    "test_scm_window_fit.py": 14,
-    "test_scm_raycast.py": 14,
-    "test_rollout.py": 13,
-    "test_config_cli.py": 13,
-    "test_recording.py": 11,
-    "test_render.py": 10,
-    "test_soil_sweep.py": 10,
-    "test_intervals.py": 8,
-    "test_scm_law.py": 8,
-    "test_dem_neighbors.py": 8,
-    "test_chain.py": 7,
+    "test_calibrate.py": 149,
+    "test_scm_plate.py": 82,
+    "test_sweep.py": 58,
+    "test_dem_ground.py": 45,
+    "test_rollout_modes.py": 45,
+    "test_model.py": 43,
+    "test_notebooks.py": 40,
+    "test_gradients.py": 38,
+    "test_tumbling_dem.py": 31,
+    "test_brax_env.py": 31,
+    "test_scm_smoothing.py": 30,
+    "test_scm_tangents.py": 29,
+    "test_scm_robot.py": 28,
+    "test_dem_contact.py": 26,
+    "test_observations.py": 26,
+    "test_gradient_usefulness.py": 24,
+    "test_robot.py": 24,
+    "test_calibrate_lm.py": 23,
+    "test_scm_window_fit.py": 23,
+    "test_rollout.py": 23,
+    "test_design.py": 22,
+    "test_scm_raycast.py": 22,
+    "test_dem_sensitivity.py": 21,
+    "test_scm_bulldozing.py": 20,
+    "test_recording.py": 20,
+    "test_config_cli.py": 20,
+    "test_dem_neighbors.py": 19,
+    "test_render.py": 14,
+    "test_scm_law.py": 14,
+    "test_soil_sweep.py": 13,
+    "test_dem_physics.py": 10,
+    "test_cli_edges.py": 10,
+    "test_surface.py": 10,
 }
 SLOW_FILE_SECONDS = {
-    "test_calibrate.py": 83,
-    "test_seed_findings.py": 68,
-    "test_notebooks.py": 64,
-    "test_tumbling_findings.py": 60,
-    "test_brax_env.py": 56,
-    "test_dem_physics.py": 45,
-    "test_gradients.py": 36,
-    "test_soil_sweep.py": 17,
+    "test_notebooks.py": 87,
+    "test_seed_findings.py": 82,
+    "test_brax_env.py": 79,
+    "test_dem_physics.py": 69,
+    "test_tumbling_findings.py": 67,
+    "test_calibrate.py": 63,
+    "test_gradients.py": 40,
+    "test_soil_sweep.py": 20,
 }
-
-
-def pytest_unconfigure(config):
-    if _OWN_CACHE is not None:
-        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def pytest_configure(config):

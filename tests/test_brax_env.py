@@ -145,6 +145,7 @@ def test_gait_optimizer_reduces_loss(small_sim, analytic_opt):
 
 
 @pytest.mark.slow
+@pytest.mark.run_bound  # antithetic pairs of rollouts: 28 s optimised, 52 s at level 0
 def test_smoothed_gradient_matches_analytic_on_smooth_ground(small_sim, analytic_opt):
     """On rigid ground the loss is smooth, so at a small smoothing scale the antithetic estimator
     of the smoothed gradient agrees with reverse mode (cosine and norm, 128 pairs; its error

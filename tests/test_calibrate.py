@@ -60,6 +60,10 @@ NAMES = "mu_s,mu_d,v_crit"
 TRUTH = np.array([0.6, 0.4, 1e-3])
 IDENT = ["mu_d"]
 WEAK = ["mu_s", "v_crit"]
+# the fits run many LM iterations of programs the tests share: compiled optimised, the file
+# takes 162 s instead of 185 s (tests/conftest.py)
+pytestmark = pytest.mark.run_bound
+
 STEPS_MAX = 25  # LM budget of the noise-free fit, which must stop before it (measured: 16)
 
 
@@ -271,6 +275,7 @@ def test_resume_equals_uninterrupted(problem, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.run_bound(False)  # compile-bound 16-start programs: 33 s at level 0, 41 s optimised
 @pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
 def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
     """3 starts screened to 2, pruned to 1 after 1 iteration: the start of lowest accepted loss

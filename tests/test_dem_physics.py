@@ -260,6 +260,7 @@ def _tilt(sec, bed, slope, n_frames):
 
 
 @pytest.mark.slow
+@pytest.mark.run_bound  # bed-scale DEM frames: 37 s optimised, 110 s at level 0
 def test_tilted_bed_stays_put_at_24_deg_and_flows_at_50_deg(small_bed):
     """Angle-of-repose bracket (docs/dem.md §3.7 steps 3–4; μ = 0.67, C_rr = 0.05 must give a repose
     angle > 24°). Gravity is tilted suddenly over the flat settled bed (as DEME WheelSlopeSlip

@@ -28,12 +28,17 @@ TEST_SIZE = {
 }
 
 
-# the two heaviest run with the slow checks (`pytest -m slow`)
+# the two heaviest run with the slow checks (`pytest -m slow`), and their kernels compile
+# optimised (run-bound: 45 + 53 s against 59 + 64 s at level 0; tests/conftest.py)
 SLOW = {"02_soil_study.ipynb", "03_calibration.ipynb"}
 
 
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in NOTEBOOKS]
+    "name",
+    [
+        pytest.param(n, marks=[pytest.mark.slow, pytest.mark.run_bound]) if n in SLOW else n
+        for n in NOTEBOOKS
+    ],
 )
 def test_notebook_executes(name):
     path = os.path.join("notebooks", name)

@@ -132,8 +132,9 @@ SOIL_NAMES = ("K_phi", "K_c", "n", "c", "phi_deg", "k", "K", "R")
 
 
 def _fd_check(loss, soil, names, rel_step=1e-6, rtol=2e-3):
-    g = jax.jit(jax.grad(loss))(soil)
+    value, g = jax.jit(jax.value_and_grad(loss))(soil)
     f = jax.jit(loss)
+    floor = 1e-9 * abs(float(value))  # of the derivative times the parameter
     for name in names:
         x = getattr(soil, name)
         h = rel_step * float(x)
@@ -142,7 +143,7 @@ def _fd_check(loss, soil, names, rel_step=1e-6, rtol=2e-3):
         fd = (float(fp) - float(fm)) / (2 * h)
         ga = float(getattr(g, name))
         assert np.isfinite(ga), name
-        assert ga == pytest.approx(fd, rel=rtol, abs=1e-9 * abs(float(f(soil))) / float(x)), name
+        assert ga == pytest.approx(fd, rel=rtol, abs=floor / float(x)), name
 
 
 def test_gradient_plate_final_z_vs_finite_differences(plate):

@@ -39,7 +39,8 @@ RIGID_GAITS = {  # Gait 1, Gait 2, and Gait 1's frequency at zero amplitude (the
 }
 
 # the seed's findings at their test size: `pytest -m slow` (README, "Tests")
-pytestmark = pytest.mark.slow
+# and run-bound: 8.5 s rigid and 7 s SCM rollouts, 71 s optimised against 224 s at level 0
+pytestmark = [pytest.mark.slow, pytest.mark.run_bound]
 
 
 def _run(config, extra, gaits=GAITS):

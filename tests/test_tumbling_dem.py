@@ -171,6 +171,7 @@ def test_ring_rests_on_the_flat_bed_carrying_its_weight(dem):
     assert not any(tum.ground.diagnostics(s.ground).values())
 
 
+@pytest.mark.run_bound  # the `run` fixture's DEM frames: 4 s optimised, 8 s at level 0
 def test_ring_on_the_tilted_bed_carries_m_g_cos_theta(run):
     """The run on the 24° bed (drop, then the prescribed spin): the summary has the fields of
     the rigid tumbler, the mean normal force over the drive is m g cos θ + m Δv_n / T exactly
@@ -197,6 +198,7 @@ def test_ring_on_the_tilted_bed_carries_m_g_cos_theta(run):
         assert os.path.exists(os.path.join(out, f)), f
 
 
+@pytest.mark.run_bound
 def test_max_wall_stop_and_resume_equal_an_uninterrupted_run(raw, run, tmp_path, capsys):
     """cobrax tumble with --max-wall stops after its first frame with a checkpoint; the same
     command without it resumes and ends equal to the uninterrupted run (1e-6)."""

@@ -25,7 +25,8 @@ tt = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(tt)
 
 # the seed's findings at their test size: `pytest -m slow` (README, "Tests")
-pytestmark = pytest.mark.slow
+# and run-bound: the DEM run, 84 s optimised against 202 s at level 0
+pytestmark = [pytest.mark.slow, pytest.mark.run_bound]
 
 OMEGA_R = np.pi / 4 * 0.2
 DEM_DRIVE = 0.5  # s of drive after the quick run's 0.3 s drop
