@@ -36,7 +36,6 @@ if _XLA_OPT not in ("", "0", "1"):
 os.environ["XLA_FLAGS"] = (
     _XLA_FLAGS_OPTIMISED if _XLA_OPT == "1" else f"{_XLA_FLAGS_OPTIMISED} {_QUICK_CODEGEN}".strip()
 )
-_XLA_FLAGS_QUICK = os.environ["XLA_FLAGS"]
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -83,13 +82,14 @@ def pytest_runtest_protocol(item, nextitem):
     if _XLA_OPT or mark is None or not (mark.args[0] if mark.args else True):
         yield
         return
+    flags = os.environ.get("XLA_FLAGS", "")  # as cobrax left them (its own CPU flags included)
     _optimised_codegen = True
-    os.environ["XLA_FLAGS"] = _XLA_FLAGS_OPTIMISED
+    os.environ["XLA_FLAGS"] = flags.replace(_QUICK_CODEGEN, "").strip()
     try:
         yield
     finally:
         _optimised_codegen = False
-        os.environ["XLA_FLAGS"] = _XLA_FLAGS_QUICK
+        os.environ["XLA_FLAGS"] = flags
 
 
 @pytest.fixture(scope="module", autouse=True)

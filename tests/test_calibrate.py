@@ -61,7 +61,7 @@ TRUTH = np.array([0.6, 0.4, 1e-3])
 IDENT = ["mu_d"]
 WEAK = ["mu_s", "v_crit"]
 # the fits run many LM iterations of programs the tests share: compiled optimised, the file
-# takes 162 s instead of 185 s (tests/conftest.py)
+# takes 149 s instead of 185 s in the default run (tests/conftest.py)
 pytestmark = pytest.mark.run_bound
 
 STEPS_MAX = 25  # LM budget of the noise-free fit, which must stop before it (measured: 16)

@@ -19,7 +19,7 @@ SCM = (
 )
 
 
-@pytest.mark.run_bound  # three 2 s float64 SCM rollouts, tangents: 39 s optimised, 56 at level 0
+@pytest.mark.run_bound  # three 2 s float64 SCM rollouts, tangents: 29 s optimised, 51 at level 0
 def test_forward_derivative_over_2s_matches_fd(x64):
     sets = [SCM, "gait.t_settle=0.1", "gait.t_ramp=0.2", "sim.duration=2.0", "sim.log_rate=50",
             "sim.dtype=float64", "output.plot=false"]  # fmt: skip
