@@ -97,6 +97,14 @@ VARIANTS = {
         for mm in ("0.3", "0.5", "1", "3", "10")
         for tag, bz in (("no_bz", False), ("bz", True))
     },
+    **{  # bulldozing on, its touched set ramped in over a width well above the node ramp's
+        f"ramp0p5mm_touch{mm.replace('.', 'p')}mm": (
+            {"extra": ", contact_ramp: 5.0e-4", "touch_ramp": float(mm) * 1e-3},
+            {},
+            f"node force over 0.5 mm, bulldozing's touched set over {mm} mm",
+        )
+        for mm in ("1", "2", "5")
+    },
     **{
         f"ramp3mm_damp3mm_{tag}": (
             {"extra": ", contact_ramp: 3.0e-3, damping_ramp: 3.0e-3", "bulldozing": bz},

@@ -1,6 +1,5 @@
 import inspect
 import os
-from importlib.metadata import version
 
 # One persistent compilation cache per checkout (.pytest_cache/cobrax-jax), shared by the two
 # runs of the README's test command, their xdist workers and the subprocesses the tests start
@@ -25,15 +24,7 @@ if not os.environ.get("COBRAX_COMPILE_CACHE"):
 # defaults, in this process through the compile options' overrides and in the subprocesses it
 # starts (CLI runs, notebook kernels) through their XLA_FLAGS. COBRAX_TEST_XLA_OPT=1 compiles
 # everything optimised, COBRAX_TEST_XLA_OPT=0 everything at level 0.
-#
-# At level 0 the CPU backend also compiles each program as one LLVM module instead of splitting
-# it for parallel code generation (--xla_cpu_parallel_codegen_split_count=1, jaxlib 0.10, whose
-# flag it is): xdist's workers already keep both cores busy, and the split costs CPU time of its
-# own (four calibration and rollout programs at level 0: 20.8 and 21.0 CPU-s of XLA compile
-# against 18.9 and 18.1 unsplit, benchmarks/compile_times.py --duration 1; optimised, no change).
 _QUICK_CODEGEN = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-if version("jaxlib").split(".")[:2] == ["0", "10"]:
-    _QUICK_CODEGEN += " --xla_cpu_parallel_codegen_split_count=1"
 _OPTIMISED_OVERRIDES = {
     "xla_backend_optimization_level": 2,
     "xla_llvm_disable_expensive_passes": False,
@@ -54,17 +45,9 @@ import cobrax  # noqa: E402, F401  (sets XLA CPU flags, matmul precision, the ca
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
-def _file_seconds(markexpr) -> dict:
-    """Measured seconds per file of the run a marker expression selects: the default run
-    (``not slow``), the slow checks (``-m slow``) or, for any other expression (the whole suite,
-    ``-m "slow or not slow"``), both added."""
-    expr = " ".join((markexpr or "").split())
-    if expr == "not slow":
-        return FILE_SECONDS
-    if expr == "slow":
-        return SLOW_FILE_SECONDS
-    return {f: FILE_SECONDS.get(f, 0) + SLOW_FILE_SECONDS.get(f, 0)
-            for f in {*FILE_SECONDS, *SLOW_FILE_SECONDS}}  # fmt: skip
+def _is_slow_run(markexpr) -> bool:
+    """Whether a marker expression selects the slow checks (``-m slow``)."""
+    return (markexpr or "").replace(" ", "") == "slow"
 
 
 # run_bound tests: this process compiles with the optimised overrides while one runs. The hook is
@@ -129,8 +112,7 @@ def x64():
 
 
 # Seconds per file in a full `pytest -n 2 --dist loadfile` run (2-core CPU machine, measured), of
-# the default run (FILE_SECONDS) and of the slow checks (SLOW_FILE_SECONDS, `-m slow`); the whole
-# suite in one run (`-m "slow or not slow"`, quick start command 2) orders by their sum. With
+# the default run (FILE_SECONDS) and of the slow checks (SLOW_FILE_SECONDS, `-m slow`). With
 # --dist loadfile, xdist hands out whole files in collection order; heaviest first (longest
 # processing time first) lets the two workers finish together instead of one idling while the
 # other runs a heavy file last. Files not listed are light and go last, in name order.
@@ -188,5 +170,5 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
-    seconds = _file_seconds(config.option.markexpr)
+    seconds = SLOW_FILE_SECONDS if _is_slow_run(config.option.markexpr) else FILE_SECONDS
     items.sort(key=lambda item: -seconds.get(item.path.name, 0))  # stable within a file
