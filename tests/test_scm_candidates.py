@@ -49,7 +49,10 @@ def _poses():
             poses.append(_chain(yaw, pitch, rng.uniform(-0.01, 0.03, NL) + R - 0.01))
     c, rot = _chain(np.full(NL, 2 * np.pi / 7), np.zeros(NL), R - 0.008, (0.0, -0.2))  # coil
     poses.append((c, rot))
-    c, rot = _chain(np.zeros(NL), np.zeros(NL), R - 0.006)  # straight, links 3 and 9 on link 6
+    # straight along x, links 3 and 9 on link 6; its axis off the node lines (y = -0.3 is one, and
+    # so are y +- R), so that no node sits on the silhouette, where hit or miss is decided by the
+    # last bit of rounding (the two programs' layouts differ and round differently on some CPUs)
+    c, rot = _chain(np.zeros(NL), np.zeros(NL), R - 0.006, (-0.75, -0.2947))
     c[3], rot[3], c[9], rot[9] = c[6], rot[6], c[6], rot[6]
     poses.append((c, rot))
     c, rot = _chain(np.full(NL, 0.9), np.full(NL, 0.0), R - 0.006)  # tight zigzag
@@ -127,7 +130,14 @@ def test_culled_rays_equal_all_links(setup):
         np.testing.assert_allclose(
             np.asarray(zh)[ok][m], np.asarray(zh_all)[ok][m], rtol=1e-9
         )  # float64 rounding: two programs (1.2e-10 seen at XLA's optimisation level 0)
-        np.testing.assert_array_equal(np.asarray(own)[ok][m], np.asarray(own_all)[ok][m])
+        # the same lowest body; where two bodies' hits tie to rounding (links 7 apart in the
+        # zigzag lie almost on each other) either is right: the owner's own hit must be the lowest
+        own = np.asarray(own)
+        z_own = np.take_along_axis(np.asarray(z_all), own[:, :, None], axis=2)[:, :, 0]
+        same = own[ok][m] == np.asarray(own_all)[ok][m]
+        tie = np.isclose(z_own[ok][m], np.asarray(zh_all)[ok][m], rtol=1e-9, atol=0.0)
+        assert np.all(same | tie), np.nonzero(~(same | tie))
+        assert same.mean() > 0.99
 
 
 def test_config():
