@@ -57,13 +57,8 @@ CONFIG = "configs/sidewinding_scm.yaml"
 SCALARS = ("head_y", "residual", "gait")
 
 
-def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra="", touch_ramp=0.0,
-                touch_measure="pressure"):  # fmt: skip
-    bz = (
-        f"{{enabled: true, touch_ramp: {touch_ramp}, touch_measure: {touch_measure}}}"
-        if bulldozing
-        else "{enabled: false}"
-    )
+def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra="", touch_ramp=0.0):
+    bz = f"{{enabled: true, touch_ramp: {touch_ramp}}}" if bulldozing else "{enabled: false}"
     return (
         f"terrain.scm={{soil: seed_sand, size: [{size[0]}, {size[1]}], center: [{center[0]}, "
         f"{center[1]}], spacing: {spacing}, window: auto, slip_eps: {slip_eps}, "
@@ -109,15 +104,6 @@ VARIANTS = {
             f"node force over 0.5 mm, bulldozing's touched set over {mm} mm",
         )
         for mm in ("1", "2", "5")
-    },
-    **{  # bulldozing on, a hit node counts as touched by its gap to contact (loaded nodes fully)
-        f"ramp0p5mm_gap{mm.replace('.', 'p')}mm": (
-            {"extra": ", contact_ramp: 5.0e-4", "touch_ramp": float(mm) * 1e-3,
-             "touch_measure": "gap"},  # fmt: skip
-            {},
-            f"node force over 0.5 mm, bulldozing's touched set by a gap of {mm} mm",
-        )
-        for mm in ("0.5", "1", "2", "5")
     },
     **{
         f"ramp3mm_damp3mm_{tag}": (

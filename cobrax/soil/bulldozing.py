@@ -131,10 +131,7 @@ def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angl
     dor = origin - P
     ve = windows.inside(dor - Q, Wd + 2 * Q, (ny, nx)).astype(level.dtype)
     sig_e = windows.gather(sigma, dor - Q, Wd + 2 * Q, index=index)
-    if stiffness is None:  # sigma holds the touched weights themselves (touch_measure "gap")
-        T_e = jnp.clip(sig_e, 0.0, 1.0) * ve
-    else:
-        T_e = smoothstep(sig_e / stiffness, touch_ramp) * ve
+    T_e = smoothstep(sig_e / stiffness, touch_ramp) * ve
     B_e = soft_dilate4(T_e) * (1.0 - T_e) * ve
     D_e = B_e
     for _ in range(rings):

@@ -6,8 +6,7 @@ Example dict (every key optional)::
     {"soil": "seed_sand", "overrides": {"c": 100.0},
      "size": [9.0, 8.0], "spacing": 0.02, "center": [0.0, 0.0],
      "bulldozing": {"enabled": True, "erosion_angle": 25.0, "flow_factor": 1.0,
-                    "iterations": 2, "rings": 3, "touch_ramp": 0.0,
-                    "touch_measure": "pressure"},
+                    "iterations": 2, "rings": 3, "touch_ramp": 0.0},
      "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
      "contact_ramp": 0.0, "damping_ramp": 0.0, "owner_ramp": 0.0,
      "window_transfer": "auto", "node_law": "chrono", "ray_candidates": "auto",
@@ -139,9 +138,6 @@ def _preset(name, path):
     return name
 
 
-TOUCH_MEASURES = ("pressure", "gap")
-
-
 @dataclass(frozen=True)
 class BulldozingConfig:
     enabled: bool = False
@@ -150,7 +146,6 @@ class BulldozingConfig:
     iterations: int = 2
     rings: int = 3
     touch_ramp: float = 0.0
-    touch_measure: str = "pressure"
 
     @classmethod
     def from_dict(cls, d, path):
@@ -173,11 +168,6 @@ class BulldozingConfig:
             kw["rings"] = _int(d["rings"], f"{path}.rings", 0)
         if "touch_ramp" in d:
             kw["touch_ramp"] = _num(d["touch_ramp"], f"{path}.touch_ramp", nonneg=True)
-        if "touch_measure" in d:
-            if d["touch_measure"] not in TOUCH_MEASURES:
-                raise ValueError(f"{path}.touch_measure: expected one of {TOUCH_MEASURES}, "
-                                 f"got {d['touch_measure']!r}")  # fmt: skip
-            kw["touch_measure"] = d["touch_measure"]
         return cls(**kw)
 
 

@@ -288,7 +288,6 @@ class SCMModel:
     contact_ramp: float = 0.0
     damping_ramp: float = 0.0
     touch_ramp: float = 0.0
-    touch_measure: str = "pressure"
     owner_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
@@ -518,25 +517,15 @@ class SCMModel:
 
         level0 = state.level0
         if self.bulldozing:
-            Ks, t_grid = None, sigma
-            if self.touch_ramp > 0.0 and self.touch_measure == "gap":
-                # smooth touched weights by the gap to contact: a hit node whose elastic trial
-                # penetration e = s* - s_p is negative (the body above it by -e) counts as
-                # touched by smoothstep(e + w, w); a node in contact (e >= 0) as the exact law
-                e = N[..., 2] * (lev0 - z_hit) - sp_w
-                near = smoothstep(jnp.where(hit, e, -1.0) + self.touch_ramp, self.touch_ramp)
-                touched = jnp.where(hit & (e >= 0.0), touched.astype(dtype), near)
-                dsp = touched * (res.sp - sp_w)
-                t_grid = windows.add(jnp.zeros_like(sigma), origin, touched, in_grid=True,
-                                     index=ix)  # fmt: skip
-            elif self.touch_ramp > 0.0:  # smooth touched weights (bulldozing.touch_ramp, m)
+            Ks = None
+            if self.touch_ramp > 0.0:  # smooth touched weights (bulldozing.touch_ramp, m)
                 Ks = soil_scalar(jnp.maximum(params.soil.K, params.soil.K_phi))
                 touched = smoothstep(res.sigma / Ks, self.touch_ramp)
                 dsp = touched * (res.sp - sp_w)
             else:
                 dsp = jnp.where(touched, res.sp - sp_w, 0.0)
             level, level0 = bz.bulldoze(
-                level, level0, t_grid, origin, touched, jnp.sum(dsp, axis=(1, 2)),
+                level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
                 nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
                 rings=self.rings, index=ix, touch_ramp=self.touch_ramp, stiffness=Ks,
@@ -698,8 +687,8 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
         contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
-        touch_ramp=cfg.bulldozing.touch_ramp, touch_measure=cfg.bulldozing.touch_measure,
-        owner_ramp=cfg.owner_ramp, transfer=cfg.window_transfer, node_law=cfg.node_law,
+        touch_ramp=cfg.bulldozing.touch_ramp, owner_ramp=cfg.owner_ramp,
+        transfer=cfg.window_transfer, node_law=cfg.node_law,
         candidates=AUTO_CANDIDATES if cfg.ray_candidates == "auto" else cfg.ray_candidates,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
