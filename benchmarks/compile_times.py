@@ -87,7 +87,7 @@ def _build(name: str, duration: float):
     return (loss_only, (u, data)) if name == "loss_scm" else (jac, (u, data, h))
 
 
-def measure(name: str, duration: float) -> dict:
+def measure(name: str, duration: float, runs: int = 0) -> dict:
     """Time the three stages of one program (in this process: call it in a fresh one)."""
     import jax
 
@@ -105,7 +105,21 @@ def measure(name: str, duration: float) -> dict:
     traced = timed("trace", lambda: fn.trace(*args))
     lowered = timed("lower", traced.lower)
     row["hlo_chars"] = len(lowered.as_text())
-    timed("compile", lowered.compile)
+    compiled = timed("compile", lowered.compile)
+    if runs:  # run time of the compiled program: the first call, then the median of ``runs``
+
+        def call():
+            jax.block_until_ready(compiled(*args))
+
+        timed("first_run", call)
+        walls, cpus = [], []
+        for _ in range(runs):
+            c0, w0 = time.process_time(), time.perf_counter()
+            call()
+            cpus.append(time.process_time() - c0)
+            walls.append(time.perf_counter() - w0)
+        row["run_wall_s"] = sorted(walls)[len(walls) // 2]
+        row["run_cpu_s"] = sorted(cpus)[len(cpus) // 2]
     row.update(backend=jax.default_backend(), jax=jax.__version__,
                xla_flags=os.environ.get("XLA_FLAGS", ""))  # fmt: skip
     return row
@@ -116,28 +130,54 @@ def main(argv=None):
     ap.add_argument("--programs", default=",".join(PROGRAMS))
     ap.add_argument("--duration", type=float, default=2.0, help="seconds simulated (default 2)")
     ap.add_argument("--out", default=None, help="JSON file for the rows")
+    ap.add_argument(
+        "--runs",
+        type=int,
+        default=0,
+        help="also run each compiled program this many times (median; default 0)",
+    )
+    ap.add_argument(
+        "--flags",
+        default="",
+        help="code-generation variants NAME=XLA_FLAGS separated by ';', each "
+        "appended to XLA_FLAGS for every program (default: XLA_FLAGS as set)",
+    )
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)  # the child process
     a = ap.parse_args(argv)
     if a.one:
-        print(json.dumps(measure(a.one, a.duration)))
+        print(json.dumps(measure(a.one, a.duration, a.runs)))
         return 0
+    variants = [("as set", "")]
+    if a.flags:
+        variants = []
+        for item in a.flags.split(";"):
+            label, sep, flags = item.partition("=")
+            if not sep or not label.strip():
+                ap.error(f"--flags: expected NAME=XLA_FLAGS, got {item!r}")
+            variants.append((label.strip(), flags.strip()))
     names = [n for n in a.programs.split(",") if n]
     bad = sorted(set(names) - set(PROGRAMS))
     if bad:
         ap.error(f"--programs: unknown {bad} (have {', '.join(PROGRAMS)})")
-    env = dict(os.environ, COBRAX_COMPILE_CACHE="off")
     rows = []
-    print(f"{'program':14s} {'trace':>8s} {'lower':>8s} {'compile':>8s}  (CPU s; wall in the JSON)")
+    print(f"{'program':14s} {'variant':12s} {'trace':>7s} {'lower':>7s} {'compile':>8s} "
+          f"{'run':>8s}  (CPU s; run: wall s; wall of each stage in the JSON)")  # fmt: skip
     for n in names:
-        p = subprocess.run([sys.executable, __file__, "--one", n, "--duration", str(a.duration)],
-                           capture_output=True, text=True, env=env, cwd=ROOT)  # fmt: skip
-        if p.returncode:
-            print(f"{n}: failed\n{p.stderr[-2000:]}", file=sys.stderr)
-            return 1
-        r = json.loads(p.stdout.strip().splitlines()[-1])
-        rows.append(r)
-        print(f"{n:14s} {r['trace_cpu_s']:8.1f} {r['lower_cpu_s']:8.1f} {r['compile_cpu_s']:8.1f}",
-              flush=True)  # fmt: skip
+        for label, flags in variants:
+            env = dict(os.environ, COBRAX_COMPILE_CACHE="off")
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flags}".strip()
+            p = subprocess.run([sys.executable, __file__, "--one", n, "--duration",
+                                str(a.duration), "--runs", str(a.runs)],
+                               capture_output=True, text=True, env=env, cwd=ROOT)  # fmt: skip
+            if p.returncode:
+                print(f"{n} ({label}): failed\n{p.stderr[-2000:]}", file=sys.stderr)
+                return 1
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            r["variant"] = label
+            rows.append(r)
+            run = f"{r['run_wall_s']:8.3f}" if "run_wall_s" in r else f"{'-':>8s}"
+            print(f"{n:14s} {label:12s} {r['trace_cpu_s']:7.1f} {r['lower_cpu_s']:7.1f} "
+                  f"{r['compile_cpu_s']:8.1f} {run}", flush=True)  # fmt: skip
     if a.out:
         sys.path.insert(0, ROOT)
         from cobrax import io
