@@ -57,13 +57,8 @@ CONFIG = "configs/sidewinding_scm.yaml"
 SCALARS = ("head_y", "residual", "gait")
 
 
-def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra="", touch_ramp=0.0,
-                erosion_gate="domain"):  # fmt: skip
-    bz = (
-        f"{{enabled: true, touch_ramp: {touch_ramp}, erosion_gate: {erosion_gate}}}"
-        if bulldozing
-        else "{enabled: false}"
-    )
+def scm_section(size, spacing, center, bulldozing=True, slip_eps=0.01, extra="", touch_ramp=0.0):
+    bz = f"{{enabled: true, touch_ramp: {touch_ramp}}}" if bulldozing else "{enabled: false}"
     return (
         f"terrain.scm={{soil: seed_sand, size: [{size[0]}, {size[1]}], center: [{center[0]}, "
         f"{center[1]}], spacing: {spacing}, window: auto, slip_eps: {slip_eps}, "
@@ -109,16 +104,6 @@ VARIANTS = {
             f"node force over 0.5 mm, bulldozing's touched set over {mm} mm",
         )
         for mm in ("1", "2", "5")
-    },
-    **{  # smooth touched weights, erosion gated by smooth tapers around the bodies
-        f"ramp{r}_touch{mm.replace('.', 'p')}mm_spatial": (
-            {"extra": f", contact_ramp: {float(r[:-2].replace('p', '.')) * 1e-3}",
-             "touch_ramp": float(mm) * 1e-3, "erosion_gate": "spatial"},  # fmt: skip
-            {},
-            f"node force over {r}, touched set over {mm} mm, erosion gated around the bodies",
-        )
-        for r in ("0p2mm", "0p5mm")
-        for mm in ("0.2", "1")
     },
     **{
         f"ramp3mm_damp3mm_{tag}": (

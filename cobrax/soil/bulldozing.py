@@ -70,7 +70,7 @@ def soft_dilate4(m):
 
 def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle, flow_factor, *,
              nx, ny, window, spacing, iterations, rings, index=False, touch_ramp=0.0,
-             stiffness=None, centers=None):  # fmt: skip
+             stiffness=None):  # fmt: skip
     """Apply boundary raise and erosion; returns new (level, level0), grid arrays (ny, nx).
 
     sigma: (ny, nx) this step's pressure; origin: (nb, 2) core window origins (ix, iy);
@@ -90,8 +90,7 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
         return _bulldoze_smooth(level, level0, sigma, origin, touched_core, dsp_sum,
                                 erosion_angle, flow_factor, nx=nx, ny=ny, window=window,
                                 spacing=spacing, iterations=iterations, rings=rings, index=index,
-                                touch_ramp=touch_ramp, stiffness=stiffness,
-                                centers=centers)  # fmt: skip
+                                touch_ramp=touch_ramp, stiffness=stiffness)  # fmt: skip
     P = rings + 2
     Q = rings + 1
     Wd = window + 2 * P
@@ -124,7 +123,7 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
 
 def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angle, flow_factor, *,
                      nx, ny, window, spacing, iterations, rings, index, touch_ramp,
-                     stiffness, centers=None):  # fmt: skip
+                     stiffness):  # fmt: skip
     """:func:`bulldoze` with touched / boundary / domain weights instead of masks."""
     P = rings + 2
     Q = rings + 1
@@ -149,44 +148,12 @@ def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angl
     level = windows.add(level, dor, dh, index=index)
     level0 = windows.add(level0, dor, dh, index=index)
 
-    if centers is not None:  # erosion gated by smooth tapers around the bodies (experimental)
-        act_h, act_v = _spatial_gates(dor, Wd, window, P, centers, valid)
-    else:
-        own_h, own_v = edge_ownership(dor, Wd)
-        free = valid * (1.0 - T)
-        act_h = own_h * free[:, :, :-1] * free[:, :, 1:] * jnp.maximum(D[:, :, :-1], D[:, :, 1:])
-        act_v = own_v * free[:, :-1, :] * free[:, 1:, :] * jnp.maximum(D[:, :-1, :], D[:, 1:, :])
+    own_h, own_v = edge_ownership(dor, Wd)
+    free = valid * (1.0 - T)
+    act_h = own_h * free[:, :, :-1] * free[:, :, 1:] * jnp.maximum(D[:, :, :-1], D[:, :, 1:])
+    act_v = own_v * free[:, :-1, :] * free[:, 1:, :] * jnp.maximum(D[:, :-1, :], D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
     return _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, _weighted)
-
-
-def _spatial_gates(dor, Wd, window, P, centers, valid):
-    """Erosion gates (nb, Wd, Wd-1) and (nb, Wd-1, Wd) of the dilated windows at ``dor`` from
-    smooth tapers around each body: t_a(node) = prod over x, y of smoothstep(half - |u - c_a|, P)
-    (node units; 0 before the window's edge), an edge's t_a the product over its two nodes; the
-    union gate g = 1 - prod_a (1 - t_a) is shared among the windows as g t_b / sum_a t_a, so the
-    flux of every edge is applied once in total and all of it is smooth in the body positions.
-    centers: (nb, 2) body centres in node units."""
-    half = (window - 1) // 2 + P - 1.0
-    ar = jnp.arange(Wd, dtype=centers.dtype)
-    ux = dor[:, None, 0].astype(centers.dtype) + ar[None, :]  # (nw, Wd) node x of window b
-    uy = dor[:, None, 1].astype(centers.dtype) + ar[None, :]
-    tx = smoothstep(half - jnp.abs(ux[:, None, :] - centers[None, :, 0, None]), float(P))
-    ty = smoothstep(half - jnp.abs(uy[:, None, :] - centers[None, :, 1, None]), float(P))
-    t = ty[:, :, :, None] * tx[:, :, None, :]  # (nw, nb, Wd, Wd): body a's taper at b's nodes
-
-    def gate(te, own):
-        s = jnp.sum(te, axis=1)
-        g = 1.0 - jnp.prod(1.0 - te, axis=1)
-        return jnp.where(s > 0, g * own / jnp.where(s > 0, s, 1.0), 0.0)
-
-    nw = dor.shape[0]
-    idx = jnp.arange(nw)
-    th = t[:, :, :, :-1] * t[:, :, :, 1:]
-    tv = t[:, :, :-1, :] * t[:, :, 1:, :]
-    gh = gate(th, th[idx, idx]) * valid[:, :, :-1] * valid[:, :, 1:]
-    gv = gate(tv, tv[idx, idx]) * valid[:, :-1, :] * valid[:, 1:, :]
-    return gh, gv
 
 
 def _masked(act, f):

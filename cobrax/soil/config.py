@@ -146,7 +146,6 @@ class BulldozingConfig:
     iterations: int = 2
     rings: int = 3
     touch_ramp: float = 0.0
-    erosion_gate: str = "domain"
 
     @classmethod
     def from_dict(cls, d, path):
@@ -169,10 +168,6 @@ class BulldozingConfig:
             kw["rings"] = _int(d["rings"], f"{path}.rings", 0)
         if "touch_ramp" in d:
             kw["touch_ramp"] = _num(d["touch_ramp"], f"{path}.touch_ramp", nonneg=True)
-        if "erosion_gate" in d:
-            if d["erosion_gate"] not in ("domain", "spatial"):
-                raise ValueError(f"{path}.erosion_gate: expected domain or spatial")
-            kw["erosion_gate"] = d["erosion_gate"]
         return cls(**kw)
 
 

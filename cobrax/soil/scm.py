@@ -288,7 +288,6 @@ class SCMModel:
     contact_ramp: float = 0.0
     damping_ramp: float = 0.0
     touch_ramp: float = 0.0
-    erosion_gate: str = "domain"
     owner_ramp: float = 0.0
     transfer: str = "auto"
     node_law: str = "chrono"
@@ -530,9 +529,6 @@ class SCMModel:
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
                 nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
                 rings=self.rings, index=ix, touch_ramp=self.touch_ramp, stiffness=Ks,
-                centers=(jnp.stack([(kin.center[:, 0] - self.x0) / d,
-                                    (kin.center[:, 1] - self.y0) / d], axis=-1)
-                         if self.erosion_gate == "spatial" else None),
             )  # fmt: skip
 
         out = TerrainOutput(
@@ -691,8 +687,8 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         iterations=cfg.bulldozing.iterations, rings=cfg.bulldozing.rings,
         sharpness=cfg.sharpness, test_height=cfg.test_height, slip_eps=cfg.slip_eps,
         contact_ramp=cfg.contact_ramp, damping_ramp=cfg.damping_ramp,
-        touch_ramp=cfg.bulldozing.touch_ramp, erosion_gate=cfg.bulldozing.erosion_gate,
-        owner_ramp=cfg.owner_ramp, transfer=cfg.window_transfer, node_law=cfg.node_law,
+        touch_ramp=cfg.bulldozing.touch_ramp, owner_ramp=cfg.owner_ramp,
+        transfer=cfg.window_transfer, node_law=cfg.node_law,
         candidates=AUTO_CANDIDATES if cfg.ray_candidates == "auto" else cfg.ray_candidates,
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
