@@ -45,6 +45,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -62,8 +63,11 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
     """name → cases ``{"name", "argv", "json" (the file the case writes), "timeout"}``; with
     ``quick`` every case is shrunk to a CPU-sized smoke run."""
 
-    def case(name, argv, out, timeout):
-        return {"name": name, "argv": argv, "json": out, "timeout": timeout}
+    def case(name, argv, out, timeout, fresh=None):
+        c = {"name": name, "argv": argv, "json": out, "timeout": timeout}
+        if fresh:
+            c["fresh"] = fresh  # the case's own working folder, emptied before each attempt
+        return c
 
     j = lambda name: os.path.join(tmp, f"{name}.json")  # noqa: E731
     if quick:
@@ -246,6 +250,7 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             [*headline, "--jacobian", jac, "--out", os.path.join(tmp, f"cal_{jac}")],
             os.path.join(tmp, f"cal_{jac}", "bench_calibrate.json"),
             540,
+            fresh=os.path.join(tmp, f"cal_{jac}"),
         )
         for jac in ("secant", "tangent")
     ]
@@ -268,6 +273,7 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             ],
             os.path.join(tmp, f"cal_boot{seed}", "bench_calibrate.json"),
             540,
+            fresh=os.path.join(tmp, f"cal_boot{seed}"),
         )  # fmt: skip
         for seed in range(1, 9)
     ]
@@ -387,6 +393,10 @@ def run_suite(name, cases, path, *, force=False, budget=None, log=print) -> dict
         log(f"[{name}] {c['name']}: {' '.join(cmd)}")
         if os.path.exists(c["json"]):
             os.remove(c["json"])  # a result left by an earlier, cut-off attempt is not this one
+        if c.get("fresh") and os.path.isdir(c["fresh"]):
+            # a benchmark starts clean: checkpoints of a cut-off attempt would be resumed (or
+            # refused) and its timing would not be this attempt's
+            shutil.rmtree(c["fresh"])
         ts = time.perf_counter()
         try:
             p = subprocess.run(

@@ -49,6 +49,23 @@ def test_suite_records_resumes_and_survives_a_failure(tmp_path):
     assert rec["cases"]["ok"]["result"] == {"value": 2.5}
 
 
+def test_a_case_with_a_working_folder_starts_clean(tmp_path):
+    """A cut-off calibration case leaves checkpoints in its folder; the next attempt must not
+    find them (bench_calibrate.py refuses a folder with another run's checkpoints)."""
+    work = tmp_path / "cal"
+    (work / "checkpoints").mkdir(parents=True)
+    (work / "checkpoints" / "3").write_text("left by a cut-off attempt")
+    out = str(work / "r.json")
+    check = f"import os, sys; sys.exit(5 if os.path.exists({str(work / 'checkpoints')!r}) else 0)"
+    case = {**_case("cal", out, check), "fresh": str(work)}
+    rec = run.run_suite("demo", [case], str(tmp_path / "cpu.json"), log=lambda m: None)
+    assert rec["cases"]["cal"]["rc"] == 0
+    assert not (work / "checkpoints").exists()
+    # every calibration case of the real suites names its own folder
+    cal = run.suites(False, str(tmp_path / "t"))["calibration"]
+    assert cal and all(c["fresh"] == os.path.dirname(c["json"]) for c in cal)
+
+
 def test_budget_leaves_cases_unstarted_and_timeout_is_recorded(tmp_path):
     path = str(tmp_path / "cpu.json")
     slow = _case("slow", str(tmp_path / "s.json"), "import time; time.sleep(30)", timeout=1)
