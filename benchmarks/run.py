@@ -244,22 +244,22 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
     headline = [PY, "benchmarks/bench_calibrate.py", "--starts", "256", "--keep", "32",
                 "--duration", "5", "--steps", "12", "--tol", "1e-4",
                 "--stop", "settled"]  # fmt: skip
+
+    def calibration(name, args, folder):
+        """A headline case writing into its own ``folder`` (emptied before each attempt)."""
+        out = os.path.join(tmp, folder)
+        return case(name, [*headline, *args, "--out", out],
+                    os.path.join(out, "bench_calibrate.json"), 540, fresh=out)  # fmt: skip
+
     cal = [
-        case(
-            f"headline_{jac}",
-            [*headline, "--jacobian", jac, "--out", os.path.join(tmp, f"cal_{jac}")],
-            os.path.join(tmp, f"cal_{jac}", "bench_calibrate.json"),
-            540,
-            fresh=os.path.join(tmp, f"cal_{jac}"),
-        )
+        calibration(f"headline_{jac}", ["--jacobian", jac], f"cal_{jac}")
         for jac in ("secant", "tangent")
     ]
     # the headline with bootstrap intervals, one case per noise seed (coverage over seeds)
     cal += [
-        case(
+        calibration(
             f"headline_bootstrap_seed{seed}",
             [
-                *headline,
                 "--jacobian",
                 "secant",
                 "--interval",
@@ -268,12 +268,8 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
                 "32",
                 "--noise-seed",
                 str(seed),
-                "--out",
-                os.path.join(tmp, f"cal_boot{seed}"),
             ],
-            os.path.join(tmp, f"cal_boot{seed}", "bench_calibrate.json"),
-            540,
-            fresh=os.path.join(tmp, f"cal_boot{seed}"),
+            f"cal_boot{seed}",
         )  # fmt: skip
         for seed in range(1, 9)
     ]
