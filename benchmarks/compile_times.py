@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -95,11 +96,13 @@ def measure(name: str, duration: float, runs: int = 0) -> dict:
     fn, args = _build(name, duration)
     row = {"program": name, "duration_s": duration, "setup_wall_s": time.perf_counter() - t_setup}
 
-    def timed(stage, do):
+    def clocked(do):
         c0, w0 = time.process_time(), time.perf_counter()
         out = do()
-        row[f"{stage}_cpu_s"] = time.process_time() - c0
-        row[f"{stage}_wall_s"] = time.perf_counter() - w0
+        return out, time.process_time() - c0, time.perf_counter() - w0
+
+    def timed(stage, do):
+        out, row[f"{stage}_cpu_s"], row[f"{stage}_wall_s"] = clocked(do)
         return out
 
     traced = timed("trace", lambda: fn.trace(*args))
@@ -112,14 +115,9 @@ def measure(name: str, duration: float, runs: int = 0) -> dict:
             jax.block_until_ready(compiled(*args))
 
         timed("first_run", call)
-        walls, cpus = [], []
-        for _ in range(runs):
-            c0, w0 = time.process_time(), time.perf_counter()
-            call()
-            cpus.append(time.process_time() - c0)
-            walls.append(time.perf_counter() - w0)
-        row["run_wall_s"] = sorted(walls)[len(walls) // 2]
-        row["run_cpu_s"] = sorted(cpus)[len(cpus) // 2]
+        _, cpus, walls = zip(*(clocked(call) for _ in range(runs)))
+        row["run_wall_s"] = statistics.median(walls)
+        row["run_cpu_s"] = statistics.median(cpus)
     row.update(backend=jax.default_backend(), jax=jax.__version__,
                xla_flags=os.environ.get("XLA_FLAGS", ""))  # fmt: skip
     return row
