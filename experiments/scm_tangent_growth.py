@@ -38,7 +38,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cobrax import gradcheck, io  # noqa: E402
+from cobrax import io  # noqa: E402
 
 DIRECTIONS = ("kphi", "amp_yaw")
 
@@ -54,15 +54,12 @@ def growth_rate(t, y, t0):
 def run_variant(a, variant):
     t0 = time.perf_counter()
     prog, base, x0 = gu.build(a, variant)
-    s = prog["simulation"]
-    _, apply, ns = gradcheck.soil_and_gait(s)
+    ns = prog["ns"]
 
-    def xy(x):
-        xs, _ = gradcheck.head_track(s, apply(x, base))
-        return xs[:, :2]
+    def track(x):  # the head's horizontal track, by the variant's compiled head-track program
+        return prog["track"](x, base)[0][:, :2]
 
-    track = jax.jit(xy)
-    tangent = jax.jit(lambda x, v: jax.jvp(xy, (x,), (v,))[1])
+    tangent = jax.jit(lambda x, v: jax.jvp(track, (x,), (v,))[1])
     n = int(np.asarray(track(x0)).shape[0])
     t = np.arange(n) / a.log_rate
     out = dict(variant=variant, what=gu.VARIANTS[variant][2], t=t.tolist(), directions={})
