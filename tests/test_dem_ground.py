@@ -267,8 +267,9 @@ def test_slotted_contacts_equal_every_pair():
     two links hold both) give the same 20 robot steps of three links pressed into the bed as
     every (sphere, link) pair (``body_slots: 0``): wrenches, grain states and pair histories to
     rounding (float64), with no flag set. With 1 slot and a reach of
-    5 cm some sphere has two links within reach (body_overflow); with a reach of 1 µm the step's
-    motion exceeds it (body_skin_violation)."""
+    5 cm some sphere has two links within reach (body_overflow). The violation flag marks only a
+    step that could have closed a sphere's gap to a link outside its slots: not with a reach of
+    1 µm at 5 cm/s, but with one slot when the links sweep 3 cm in one step."""
     cfg = {"size": [2 * R * N] * 2, "center": [R * N] * 2, "depth": 0.1, "walls": False,
            "grains": {"template": "sphere", "scale": R, "density": 2600.0}, "materials": MATS,
            "pairs": {}, "dt": 1e-4, "K": 8, "bed": {"cache": None}}  # fmt: skip
@@ -297,7 +298,14 @@ def test_slotted_contacts_equal_every_pair():
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
     assert np.count_nonzero(np.asarray(sa.age)) > 10  # histories were kept and compared
     assert runs["overflow"][2]["body_overflow"] and not runs["overflow"][2]["body_skin_violation"]
-    assert runs["skin"][2]["body_skin_violation"] and not runs["skin"][2]["body_overflow"]
+    assert not any(runs["skin"][2].values())  # a tiny margin alone is no missed contact
+    ground, params = make_dem_ground({**cfg, "body_slots": 1, "body_skin": 1e-6}, 3, DT, G, F64,
+                                     bed=Bed(*_lattice(), {}))  # fmt: skip
+    fast = kin._replace(vel=kin.vel * 600.0)  # 30 m/s: 3 cm in the step
+    for k, flagged in ((kin, False), (fast, True)):
+        _, state = jax.jit(ground.step)(params, ground.init(params), k, shape, DT)
+        d = ground.diagnostics(state)
+        assert d["body_skin_violation"] == flagged and not d["body_overflow"], d
 
 
 # ----------------------------------------------------------------------------- (d) config

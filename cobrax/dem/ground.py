@@ -176,8 +176,8 @@ class DEMGroundParams(NamedTuple):
 class DEMGroundState(NamedTuple):
     """dem: :class:`cobrax.dem.simulate.DEMState`; xi (Ns, L, 3), age (Ns, L): the tangential
     history of each (sphere, link) pair; body_flags (2,) bool, OR-accumulated over the rollout:
-    [a sphere had more links within reach than its slots hold, a sphere and a link moved
-    further relative to each other in one robot step than ``body_skin``] (slotted contacts);
+    [a sphere had more links within ``body_skin`` than its slots hold, a sphere came within
+    touching distance of a link outside its slots in one robot step] (slotted contacts);
     since () int32: robot steps since the last neighbour rebuild (when a robot step is shorter
     than the rebuild interval, :meth:`DEMGround.step`; a fresh state rebuilds on its first
     step)."""
@@ -257,10 +257,11 @@ class DEMGround:
         sub-steps; the pairs' histories are gathered into the slots and scattered back, and a
         pair not in a sphere's slots ends the step with zero history, as the law leaves a pair
         out of contact. This equals every-pair evaluation as long as no pair outside the slots
-        touches within the step: ``body_flags[0]`` is set when a sphere had more than M links
-        within ``body_skin`` of touching at the start, ``body_flags[1]`` when a sphere's
-        displacement over the step plus a link's largest point displacement exceeded
-        ``body_skin``.
+        touches within the step: ``body_flags[1]`` is set when, for some sphere, its displacement
+        over the step plus the largest point displacement of any link reached its gap to the
+        nearest link outside its slots (the only way such a pair can touch); ``body_flags[0]``
+        when a sphere had more than M links within ``body_skin`` of touching at the start
+        (slots too few for that margin).
 
         Neighbour rebuilds: ``n_chunks`` per step when a step holds at least ``rebuild_every``
         sub-steps; otherwise at the start of a step once :attr:`rebuild_steps` steps have passed
@@ -296,7 +297,8 @@ class DEMGround:
             start = Capsules(center, axis, com, vel, omega, radius, half, mass)
             gap = capsule_gaps(x0.T, r0, start)
             neg, idx = jax.lax.top_k(-gap, min(self.slots + 1, L))
-            overflow = jnp.any(-neg[:, self.slots :] < self.body_skin)
+            g_next = -neg[:, self.slots]  # each sphere's nearest link outside its slots
+            overflow = jnp.any(g_next < self.body_skin)
             idx = idx[:, : self.slots]  # (Ns, M), distinct per row
             onehot = (idx[..., None] == jnp.arange(L)).astype(dtype)  # (Ns, M, L)
             pick = lambda v: v[:, idx]  # noqa: E731  (3, L) -> (3, Ns, M)
@@ -365,8 +367,11 @@ class DEMGround:
         (s, xi, age, acc), _ = jax.lax.scan(chunk, carry, jnp.arange(self.n_chunks))
         if self.slotted:
             x1, *_ = sim.sphere_kinematics(dem, p, s)
-            moved = jnp.max(safe_norm(x1 - x0, axis=-1))
-            body_flags = body_flags | jnp.stack([overflow, moved + link_move > self.body_skin])
+            # a pair outside a sphere's slots can have touched within the step only where the
+            # sphere's motion plus the links' largest closed the gap to its nearest such link
+            moved = safe_norm(x1 - x0, axis=-1)
+            missed = jnp.any(g_next < moved + link_move)
+            body_flags = body_flags | jnp.stack([overflow, missed])
             xi = jnp.einsum("cnm,nml->cnl", xi, onehot)  # back to (sphere, link) pairs
             age = jnp.einsum("nm,nml->nl", age, onehot)
         n = jnp.asarray(self.n_sub, dtype)
@@ -453,9 +458,9 @@ class DEMSection:
     2 · 3 m/s · rebuild_every · dt). body_slots: links each sphere evaluates contacts with in a
     robot step (its nearest, chosen at the step's start; 0: every link; at least the number
     of links: every link), body_skin: how close to touching (m) a link must be to need a slot
-    (null: ``skin``); a sphere with more links that close than slots, or a step that moves a
-    sphere and a link further than body_skin relative to each other, sets the ground's
-    ``body_overflow`` / ``body_skin_violation`` flags (:meth:`DEMGround.step`)."""
+    (null: ``skin``); a sphere with more links that close than slots sets the ground's
+    ``body_overflow`` flag, a step in which a sphere could have touched a link outside its slots
+    ``body_skin_violation`` (:meth:`DEMGround.step`)."""
 
     size: list[float] = field(default_factory=lambda: [3.0, 2.0])
     center: list[float] = field(default_factory=lambda: [0.0, 0.0])
