@@ -1,7 +1,8 @@
-"""Wall time to calibrate soil parameters from a recorded head trajectory (issue: calibration).
+"""Wall time and accuracy of a soil calibration from synthetic recordings (issue: calibration).
 
     python benchmarks/bench_calibrate.py --starts 256 --duration 5 --out DIR      # GPU case
     python benchmarks/bench_calibrate.py --starts 2 --duration 1 --steps 2 --out DIR  # smoke
+    python benchmarks/bench_calibrate.py --observe design --out DIR   # the data design picks
 
 A synthetic 30 Hz VIO-like recording (2 mm noise, random start frame) of Gait 1 on SCM seed
 sand with hidden soil parameters, then ``cobrax.calibrate.calibrate`` of (K_φ, n, c, φ, k) with
@@ -12,6 +13,15 @@ The grid covers the trajectory (``--size``, 2 cm nodes, bulldozing on); the shea
 regularised (``slip_eps`` 0.01 m/s) so the 5 s Jacobian stays bounded. Reports the compile
 time (first iteration) and the wall time of the whole fit, and the estimate vs the truth, in
 ``DIR/bench_calibrate.json`` (written atomically) beside the calibration report.
+
+``--observe`` picks the recordings fitted (docs/calibration.md §10–11): ``head`` (default: the
+head trajectory alone, residual in metres), a comma list of ``head,links,servo,scan`` (each at
+``cobrax.design``'s default rate and noise: head --noise at 30 Hz, mocap of all 12 links 1 mm at
+30 Hz, servo angle and current at the XH540's register resolution at 50 Hz, the final height
+field on the grid's nodes with 2 mm noise; each block whitened by its σ), or ``design``: the
+smallest set :func:`cobrax.design.design` recommends for the five parameters at the prior guess
+(the config's seed-sand values, not the truth), from one candidate per kind. Every recording is
+synthesised from one rollout at the hidden truth with its own noise seed.
 """
 
 from __future__ import annotations
@@ -30,10 +40,14 @@ import numpy as np  # noqa: E402
 import cobrax.calibrate as cal  # noqa: E402
 import cobrax.calibrate.programs as cprog  # noqa: E402
 import cobrax.calibrate.targets as ctarg  # noqa: E402
+from cobrax import observations as ob  # noqa: E402
+from cobrax import rollout as ro  # noqa: E402
 from cobrax.bench import device_meta  # noqa: E402
 from cobrax.calibrate import calibrate, prepare_target, synthetic_recording  # noqa: E402
+from cobrax.calibrate.targets import prepare  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
 from cobrax.io import write_json  # noqa: E402
+from cobrax.recording import synthesize  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
@@ -65,6 +79,72 @@ def headline_simulation(
     further config overrides (e.g. the smooth SCM options), applied last."""
     over = headline_overrides(duration, size, center, dtype) + list(sets)
     return make_simulation(load_config("configs/sidewinding_scm.yaml", over))
+
+
+def observation_kinds(spec: str, duration, size, center, dtype, sets, log=print):
+    """The observation kinds of ``--observe`` (and the design report when ``spec`` is
+    ``design``)."""
+    from cobrax.design import KINDS, design
+
+    if spec.strip() == "design":
+        over = headline_overrides(duration, size, center, dtype) + list(sets)
+        rep = design("configs/sidewinding_scm.yaml", PARAMS, sets=over, progress=log)
+        kinds = [s["add"] for s in rep["selection"]]
+        log(f"design: record {kinds} (complete: {rep['complete']})")
+        return kinds, rep
+    kinds = [k.strip() for k in spec.split(",") if k.strip()]
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds or len(set(kinds)) != len(kinds):
+        raise SystemExit(
+            f"--observe: expected 'design' or distinct kinds from {KINDS}, got {spec!r}"
+        )
+    return kinds, None
+
+
+def recorded_targets(sim, truth, kinds, noise, seed):
+    """Calibration targets of ``kinds`` synthesised from one rollout of ``sim`` at ``truth``:
+    ``head`` alone as the head headline (residual in metres); several kinds each whitened by its
+    σ (:data:`cobrax.design.DEFAULT_NOISE`, the head's ``noise``), each with its own noise seed."""
+    from cobrax.design import DEFAULT_NOISE, DEFAULT_RATE
+
+    if kinds == ["head"]:
+        rec = synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=noise, seed=seed)
+        return [prepare_target(sim, rec)]
+    pset = resolve(PARAMS, sim.params)
+    params = pset.apply(sim.params, np.asarray(truth, np.float64))
+    m = sim.model
+    final, log = ro.rollout_jit(m, params, ro.init(m, params, sim.qpos0))
+    t = np.asarray(log.t, np.float64)
+    xpos, xquat = np.asarray(log.xpos, np.float64), np.asarray(log.xquat, np.float64)
+    out = []
+    for i, kind in enumerate(kinds):
+        s = seed + 1000 * i
+        if kind == "head":
+            rec = synthesize(t, xpos[:, 0], xquat[:, 0], rate_hz=DEFAULT_RATE["head"],
+                             noise_sigma=noise, seed=s, source="head")  # fmt: skip
+            out.append(prepare("head", sim, rec, sigma=noise))
+        elif kind == "links":
+            rec = ob.synthesize_link_poses(
+                t, xpos, xquat, range(sim.cfg.robot.n_links), rate_hz=DEFAULT_RATE["links"],
+                noise_sigma=DEFAULT_NOISE["links"], seed=s, source="links",
+            )  # fmt: skip
+            out.append(prepare("links", sim, rec, sigma=DEFAULT_NOISE["links"]))
+        elif kind == "servo":
+            rec = ob.synthesize_servo_log(
+                t, np.asarray(log.q, np.float64), np.asarray(log.torque, np.float64),
+                rate_hz=DEFAULT_RATE["servo"], torque_constant=sim.cfg.robot.torque_constant,
+                seed=s, source="servo",
+            )  # fmt: skip
+            out.append(prepare("servo", sim, rec, sigma_q=rec.sigma_q,
+                               sigma_current=rec.sigma_current))  # fmt: skip
+        else:
+            level = np.asarray(final.ground.level, np.float64)
+            scan = ob.synthesize_scan(
+                *sim.model.ground.node_axes(), level, noise_sigma=DEFAULT_NOISE["scan"], seed=s,
+                source="scan",
+            )  # fmt: skip
+            out.append(prepare("scan", sim, scan, sigma=DEFAULT_NOISE["scan"]))
+    return out
 
 
 def main(argv=None):
@@ -99,27 +179,32 @@ def main(argv=None):
                     help="config override on top of the headline problem (repeatable)")  # fmt: skip
     ap.add_argument("--interval", choices=list(cal.INTERVAL_METHODS), default="laplace")
     ap.add_argument("--bootstrap", type=int, default=32, help="replicates of --interval bootstrap")
+    ap.add_argument("--observe", default="head",
+                    help="recordings fitted: head (default), a comma list of head,links,servo,"
+                         "scan, or design (the set cobrax design recommends)")  # fmt: skip
     ap.add_argument("--out", default="runs/bench_calibrate")
     a = ap.parse_args(argv)
     sx, sy = (float(v) for v in a.size.split(","))
     cx, cy = (float(v) for v in a.center.split(","))
+    t0 = time.perf_counter()
+    kinds, design_report = observation_kinds(
+        a.observe, a.duration, (sx, sy), (cx, cy), a.dtype, a.set
+    )
+    t_design = time.perf_counter() - t0 if design_report else None
     sim = headline_simulation(a.duration, (sx, sy), (cx, cy), a.dtype, a.set)
     pset = resolve(PARAMS, sim.params)
     truth = np.asarray(TRUTH, np.float64)
     t0 = time.perf_counter()
-    rec = synthetic_recording(
-        sim, PARAMS, truth, rate_hz=30.0, noise_sigma=a.noise, seed=a.noise_seed
-    )
+    targets = recorded_targets(sim, truth, kinds, a.noise, a.noise_seed)
     t_truth = time.perf_counter() - t0
     t0 = time.perf_counter()
-    target = prepare_target(sim, rec)
     init = None
     if a.init_from:
         with open(a.init_from) as f:
             fit0 = json.load(f)["fit"]
         init = np.array([[fit0[n] for n in pset.names]] * a.starts)
     res = calibrate(
-        [target], PARAMS, starts=a.starts, keep=a.keep, steps=a.steps, init=init,
+        targets, PARAMS, starts=a.starts, keep=a.keep, steps=a.steps, init=init,
         prune_to=a.prune_to, prune_after=a.prune_after,
         tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
         out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
@@ -130,16 +215,23 @@ def main(argv=None):
     # below the fit's, the optimiser missed it; above, the data prefer the fit
     jac_mode = res.report["settings"]["jacobian"]
     _, _, loss_only = cprog.compiled_programs(
-        [target], pset, "yaw", ctarg.COMPONENTS["xyz"], "forward", jac_mode
+        targets, pset, "yaw", ctarg.COMPONENTS["xyz"], "forward", jac_mode
     )
     dtype = jnp.float64 if a.dtype == "float64" else jnp.float32
     u_truth = jnp.asarray(np.tile(pset.to_raw(truth[None]), (a.starts, 1)), dtype)
-    loss_truth = float(np.asarray(loss_only(u_truth, cprog.target_data([target], dtype)))[0])
+    whiten = ctarg.check_sigmas(targets)
+    data = cprog.target_data(targets, dtype, whiten)
+    loss_truth = float(np.asarray(loss_only(u_truth, data))[0])
     dof = res.report["uncertainty"]["dof"]
     best_loss = float(res.report["best_loss"])
     out = {
         **device_meta(),
         "case": "SCM seed sand, Gait 1 0.4 Hz, forward-mode LM",
+        "observe": kinds,
+        "residuals_per_source": {t.kind: int(t.n_resid(3)) for t in targets},
+        "design": design_report,
+        "design_wall_s": t_design,
+        "chi2_share": res.report.get("sources"),
         "sim_dtype": a.dtype,
         "sets": a.set,
         "params": pset.names,

@@ -30,7 +30,9 @@ Suites (``--list`` prints each case's command):
 * ``calibration``: the headline calibration (Gait 1 on SCM seed sand, 5 s, 256 starts screened
   to 32, head pose at 30 Hz with 2 mm noise) with the secant and the tangent Jacobian, and with
   bootstrap intervals (32 replicates) for noise seeds 1–8 (``headline_bootstrap_seedK``: the
-  coverage of the 2σ intervals over seeds).
+  coverage of the 2σ intervals over seeds); the same fit to the observations ``cobrax design``
+  recommends (``headline_designed``) and to all four kinds (``headline_all_kinds``: head, link
+  mocap, servo telemetry, the terrain scan), bootstrap intervals.
 * ``dem``: DEM throughput (``benchmarks/bench_dem.py``) at three bed sizes and the seed bed.
 * ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``).
 * ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
@@ -272,6 +274,30 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             f"cal_boot{seed}",
         )  # fmt: skip
         for seed in range(1, 9)
+    ]
+    # the headline fitted to the observations `cobrax design` recommends (and to every kind),
+    # realistic noise, bootstrap intervals: all five parameters identified?
+    cal += [
+        calibration(
+            name,
+            [
+                "--jacobian",
+                "secant",
+                "--observe",
+                observe,
+                "--interval",
+                "bootstrap",
+                "--bootstrap",
+                "32",
+                "--noise-seed",
+                "1",
+            ],
+            folder,
+        )  # fmt: skip
+        for name, observe, folder in (
+            ("headline_designed", "design", "cal_designed"),
+            ("headline_all_kinds", "head,links,servo,scan", "cal_all_kinds"),
+        )
     ]
     dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]
     sweep = [
