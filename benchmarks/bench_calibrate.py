@@ -40,14 +40,11 @@ import numpy as np  # noqa: E402
 import cobrax.calibrate as cal  # noqa: E402
 import cobrax.calibrate.programs as cprog  # noqa: E402
 import cobrax.calibrate.targets as ctarg  # noqa: E402
-from cobrax import observations as ob  # noqa: E402
 from cobrax import rollout as ro  # noqa: E402
 from cobrax.bench import device_meta  # noqa: E402
 from cobrax.calibrate import calibrate, prepare_target, synthetic_recording  # noqa: E402
-from cobrax.calibrate.targets import prepare  # noqa: E402
 from cobrax.config import load_config  # noqa: E402
 from cobrax.io import write_json  # noqa: E402
-from cobrax.recording import synthesize  # noqa: E402
 from cobrax.reparam import resolve  # noqa: E402
 from cobrax.simulate import make_simulation  # noqa: E402
 
@@ -103,9 +100,10 @@ def observation_kinds(spec: str, duration, size, center, dtype, sets, log=print)
 
 def recorded_targets(sim, truth, kinds, noise, seed):
     """Calibration targets of ``kinds`` synthesised from one rollout of ``sim`` at ``truth``:
-    ``head`` alone as the head headline (residual in metres); several kinds each whitened by its
-    σ (:data:`cobrax.design.DEFAULT_NOISE`, the head's ``noise``), each with its own noise seed."""
-    from cobrax.design import DEFAULT_NOISE, DEFAULT_RATE
+    ``head`` alone as the head headline (residual in metres); several kinds each with white noise
+    of its σ and whitened by it (:func:`cobrax.design.observation_targets`; the head's σ is
+    ``noise``, the others :data:`cobrax.design.DEFAULT_NOISE`)."""
+    from cobrax.design import Observe, observation_targets
 
     if kinds == ["head"]:
         rec = synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=noise, seed=seed)
@@ -114,36 +112,10 @@ def recorded_targets(sim, truth, kinds, noise, seed):
     params = pset.apply(sim.params, np.asarray(truth, np.float64))
     m = sim.model
     final, log = ro.rollout_jit(m, params, ro.init(m, params, sim.qpos0))
-    t = np.asarray(log.t, np.float64)
-    xpos, xquat = np.asarray(log.xpos, np.float64), np.asarray(log.xquat, np.float64)
     out = []
-    for i, kind in enumerate(kinds):
-        s = seed + 1000 * i
-        if kind == "head":
-            rec = synthesize(t, xpos[:, 0], xquat[:, 0], rate_hz=DEFAULT_RATE["head"],
-                             noise_sigma=noise, seed=s, source="head")  # fmt: skip
-            out.append(prepare("head", sim, rec, sigma=noise))
-        elif kind == "links":
-            rec = ob.synthesize_link_poses(
-                t, xpos, xquat, range(sim.cfg.robot.n_links), rate_hz=DEFAULT_RATE["links"],
-                noise_sigma=DEFAULT_NOISE["links"], seed=s, source="links",
-            )  # fmt: skip
-            out.append(prepare("links", sim, rec, sigma=DEFAULT_NOISE["links"]))
-        elif kind == "servo":
-            rec = ob.synthesize_servo_log(
-                t, np.asarray(log.q, np.float64), np.asarray(log.torque, np.float64),
-                rate_hz=DEFAULT_RATE["servo"], torque_constant=sim.cfg.robot.torque_constant,
-                seed=s, source="servo",
-            )  # fmt: skip
-            out.append(prepare("servo", sim, rec, sigma_q=rec.sigma_q,
-                               sigma_current=rec.sigma_current))  # fmt: skip
-        else:
-            level = np.asarray(final.ground.level, np.float64)
-            scan = ob.synthesize_scan(
-                *sim.model.ground.node_axes(), level, noise_sigma=DEFAULT_NOISE["scan"], seed=s,
-                source="scan",
-            )  # fmt: skip
-            out.append(prepare("scan", sim, scan, sigma=DEFAULT_NOISE["scan"]))
+    for i, k in enumerate(kinds):  # the i-th kind's noise drawn with seed + 1000 i
+        o = Observe(k, sigma=noise if k == "head" else None)
+        out += observation_targets(sim, log, final, [o], seed=seed + 1000 * i, noisy=True)
     return out
 
 

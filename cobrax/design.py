@@ -38,7 +38,7 @@ from cobrax.config import ConfigError, load_config, safe_load
 from cobrax.observations import XH540_CURRENT_LSB, XH540_POSITION_LSB
 
 __all__ = ["Observe", "Candidate", "DEFAULT_NOISE", "load_candidates", "default_candidates",
-           "design"]  # fmt: skip
+           "observation_targets", "design"]  # fmt: skip
 
 KINDS = ("head", "links", "servo", "scan")
 #: noise σ per observation kind when a candidate does not state it: head VIO/mocap 2 mm, link
@@ -153,9 +153,15 @@ def default_candidates(terrain_model: str) -> list[Candidate]:
     return [Candidate(k, (), (Observe(k),)) for k in kinds]
 
 
-def _recordings(sim, log, final, cand: Candidate, seed: int):
-    """Noise-free recordings of ``cand``'s observations from a rollout (Fisher information does
-    not depend on the noise draw), prepared as calibration targets with their σ."""
+def observation_targets(sim, log, final, observe, *, seed: int = 0, noisy: bool = False,
+                        name: str = "synthetic"):  # fmt: skip
+    """Calibration targets of the observations ``observe`` (:class:`Observe`) synthesised from a
+    rollout of ``sim`` (its ``log`` and ``final`` state), each at its rate and σ (defaults:
+    :data:`DEFAULT_RATE`, :data:`DEFAULT_NOISE`) and prepared as a fit of that recording would
+    be. ``noisy`` False: noise-free positions and heights (the Fisher information does not depend
+    on the noise draw); True: white noise of each σ, the i-th observation drawn with seed
+    ``seed + i``. Servo logs are always rounded to the register resolution with dither (their
+    σ). Sources are named ``name:kind``."""
     from cobrax import observations as ob
     from cobrax.calibrate.targets import prepare
     from cobrax.recording import synthesize
@@ -163,18 +169,20 @@ def _recordings(sim, log, final, cand: Candidate, seed: int):
     t = np.asarray(log.t, np.float64)
     xpos, xquat = np.asarray(log.xpos, np.float64), np.asarray(log.xquat, np.float64)
     out = []
-    for i, o in enumerate(cand.observe):
-        src = f"{cand.name}:{o.kind}"
+    for i, o in enumerate(observe):
+        src = f"{name}:{o.kind}"
         rate = o.rate_hz or DEFAULT_RATE.get(o.kind)
+        sigma = o.sigma or DEFAULT_NOISE.get(o.kind)
+        noise = sigma if noisy else 0.0
         if o.kind == "head":
-            rec = synthesize(t, xpos[:, 0], xquat[:, 0], rate_hz=rate, noise_sigma=0.0,
+            rec = synthesize(t, xpos[:, 0], xquat[:, 0], rate_hz=rate, noise_sigma=noise,
                              seed=seed + i, source=src)  # fmt: skip
-            out.append(prepare("head", sim, rec, sigma=o.sigma or DEFAULT_NOISE["head"]))
+            out.append(prepare("head", sim, rec, sigma=sigma))
         elif o.kind == "links":
             ids = list(o.links or range(sim.cfg.robot.n_links))
-            rec = ob.synthesize_link_poses(t, xpos, xquat, ids, rate_hz=rate, noise_sigma=0.0,
+            rec = ob.synthesize_link_poses(t, xpos, xquat, ids, rate_hz=rate, noise_sigma=noise,
                                            seed=seed + i, source=src)  # fmt: skip
-            out.append(prepare("links", sim, rec, sigma=o.sigma or DEFAULT_NOISE["links"]))
+            out.append(prepare("links", sim, rec, sigma=sigma))
         elif o.kind == "servo":
             rec = ob.synthesize_servo_log(
                 t, np.asarray(log.q, np.float64), np.asarray(log.torque, np.float64),
@@ -188,12 +196,13 @@ def _recordings(sim, log, final, cand: Candidate, seed: int):
         else:
             if sim.cfg.terrain.model != "scm":
                 raise ConfigError(
-                    f"candidate {cand.name!r}: a terrain scan needs SCM ground (terrain.model: "
-                    f"scm), the config is on {sim.cfg.terrain.model!r} ground"
+                    f"{src}: a terrain scan needs SCM ground (terrain.model: scm), the config is "
+                    f"on {sim.cfg.terrain.model!r} ground"
                 )
             level = np.asarray(final.ground.level, np.float64)
-            scan = ob.synthesize_scan(*sim.model.ground.node_axes(), level, source=src)
-            out.append(prepare("scan", sim, scan, sigma=o.sigma or DEFAULT_NOISE["scan"]))
+            scan = ob.synthesize_scan(*sim.model.ground.node_axes(), level, noise_sigma=noise,
+                                      seed=seed + i, source=src)  # fmt: skip
+            out.append(prepare("scan", sim, scan, sigma=sigma))
     return out
 
 
@@ -336,7 +345,8 @@ def design(
         # so a block's rows are those it has alone)
         owner, targets = [], []
         for i in members:
-            ts = _recordings(sim, log, final, candidates[i], seed)
+            c = candidates[i]
+            ts = observation_targets(sim, log, final, c.observe, seed=seed, name=c.name)
             targets += ts
             owner += [i] * len(ts)
         say(f"{label}: Jacobian ({jac}, {len(pset)} parameters, {len(targets)} observations)...")

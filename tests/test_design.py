@@ -99,7 +99,7 @@ def world(x64):
     final, log = ro.rollout_jit(sim.model, p, ro.init(sim.model, p, sim.qpos0))
     owner, targets = [], []
     for i, c in enumerate(CANDS):
-        ts = dz._recordings(sim, log, final, c, 0)
+        ts = dz.observation_targets(sim, log, final, c.observe, seed=0, name=c.name)
         targets += ts
         owner += [i] * len(ts)
     data = cprog.target_data(targets, jnp.float64, True)
