@@ -98,16 +98,18 @@ def observation_kinds(spec: str, duration, size, center, dtype, sets, log=print)
     return kinds, None
 
 
-def recorded_targets(sim, truth, kinds, noise, seed):
-    """Calibration targets of ``kinds`` synthesised from one rollout of ``sim`` at ``truth``:
+def recorded_targets(sim, truth, kinds, noise, seed, fit_sim=None):
+    """Calibration targets of ``kinds`` synthesised from one rollout of ``sim`` at ``truth`` and
+    fitted with ``fit_sim`` (default ``sim``; another model of the same grid, e.g. a smoothed law):
     ``head`` alone as the head headline (residual in metres); several kinds each with white noise
     of its σ and whitened by it (:func:`cobrax.design.observation_targets`; the head's σ is
     ``noise``, the others :data:`cobrax.design.DEFAULT_NOISE`)."""
     from cobrax.design import Observe, observation_targets
 
+    fit_sim = sim if fit_sim is None else fit_sim
     if kinds == ["head"]:
         rec = synthetic_recording(sim, PARAMS, truth, rate_hz=30.0, noise_sigma=noise, seed=seed)
-        return [prepare_target(sim, rec)]
+        return [prepare_target(fit_sim, rec)]
     pset = resolve(PARAMS, sim.params)
     params = pset.apply(sim.params, np.asarray(truth, np.float64))
     m = sim.model
@@ -115,7 +117,7 @@ def recorded_targets(sim, truth, kinds, noise, seed):
     out = []
     for i, k in enumerate(kinds):  # the i-th kind's noise drawn with seed + 1000 i
         o = Observe(k, sigma=noise if k == "head" else None)
-        out += observation_targets(sim, log, final, [o], seed=seed + 1000 * i, noisy=True)
+        out += observation_targets(fit_sim, log, final, [o], seed=seed + 1000 * i, noisy=True)
     return out
 
 
@@ -149,6 +151,9 @@ def main(argv=None):
     )
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override on top of the headline problem (repeatable)")  # fmt: skip
+    ap.add_argument("--fit-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override of the fitted model only (the recordings keep the "
+                         "headline's model): e.g. a smoothing width (repeatable)")  # fmt: skip
     ap.add_argument("--interval", choices=list(cal.INTERVAL_METHODS), default="laplace")
     ap.add_argument("--bootstrap", type=int, default=32, help="replicates of --interval bootstrap")
     ap.add_argument("--observe", default="head",
@@ -164,10 +169,13 @@ def main(argv=None):
     )
     t_design = time.perf_counter() - t0 if design_report else None
     sim = headline_simulation(a.duration, (sx, sy), (cx, cy), a.dtype, a.set)
+    fit_sim = None
+    if a.fit_set:  # the recordings from the truth's model, the fit with another
+        fit_sim = headline_simulation(a.duration, (sx, sy), (cx, cy), a.dtype, a.set + a.fit_set)
     pset = resolve(PARAMS, sim.params)
     truth = np.asarray(TRUTH, np.float64)
     t0 = time.perf_counter()
-    targets = recorded_targets(sim, truth, kinds, a.noise, a.noise_seed)
+    targets = recorded_targets(sim, truth, kinds, a.noise, a.noise_seed, fit_sim)
     t_truth = time.perf_counter() - t0
     t0 = time.perf_counter()
     init = None
@@ -206,6 +214,7 @@ def main(argv=None):
         "chi2_share": res.report.get("sources"),
         "sim_dtype": a.dtype,
         "sets": a.set,
+        "fit_sets": a.fit_set,
         "params": pset.names,
         "truth": dict(zip(pset.names, truth.tolist())),
         "fit": res.as_dict(),
