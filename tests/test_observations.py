@@ -289,6 +289,26 @@ def test_each_residual_matches_numpy_on_the_log(world):
     assert np.abs(ts.torque).max() <= world.sim.cfg.robot.torque_limit + 1e-9
 
 
+def test_observation_targets_draw_the_noise_of_each_sigma(world):
+    """cobrax.design.observation_targets from the fixture's rollout, noise-free (as design's
+    Fisher information) and noisy (as the calibration benchmark's recordings), the same seeds:
+    the recorded values differ by white noise of each kind's default σ; the servo log is the
+    same register-rounded draw in both."""
+    from cobrax.design import DEFAULT_NOISE, Observe, observation_targets
+
+    obs = [Observe("head"), Observe("links", links=(0, 2)), Observe("servo"), Observe("scan")]
+    args = (world.sim, world.log, world.final, obs)
+    clean, noisy = (observation_targets(*args, seed=5, noisy=n) for n in (False, True))
+    for c, n, o in zip(clean, noisy, obs, strict=True):
+        assert c.kind == n.kind == o.kind and c.sigma == n.sigma
+        if o.kind == "servo":
+            np.testing.assert_array_equal(c.torque, n.torque)
+            continue
+        d = (n.z - c.z) if o.kind == "scan" else (n.rec_xyz - c.rec_xyz).ravel()
+        assert np.std(d) == pytest.approx(DEFAULT_NOISE[o.kind], rel=0.25), o.kind
+        assert abs(np.mean(d)) < 0.5 * DEFAULT_NOISE[o.kind], o.kind
+
+
 def test_scan_world_dz_profiles_out_an_offset(world):
     sc = world.scan
     shifted = ob.TerrainScan(sc.x, sc.y, sc.z + 0.05, None, "world_dz", SIG_SCAN, "dz")
