@@ -269,7 +269,8 @@ def test_slotted_contacts_equal_every_pair():
     rounding (float64), with no flag set. With 1 slot and a reach of
     5 cm some sphere has two links within reach (body_overflow). The violation flag marks only a
     step that could have closed a sphere's gap to a link outside its slots: not with a reach of
-    1 µm at 5 cm/s, but with one slot when the links sweep 3 cm in one step."""
+    1 µm at 5 cm/s (nor with one slot over the 20 steps), but with one slot when the links
+    sweep 3 cm in one step."""
     cfg = {"size": [2 * R * N] * 2, "center": [R * N] * 2, "depth": 0.1, "walls": False,
            "grains": {"template": "sphere", "scale": R, "density": 2600.0}, "materials": MATS,
            "pairs": {}, "dt": 1e-4, "K": 8, "bed": {"cache": None}}  # fmt: skip
@@ -289,6 +290,10 @@ def test_slotted_contacts_equal_every_pair():
             out, state = step(params, state, moved, shape, DT)
             outs.append(out)
         runs[name] = (jax.device_get(outs), jax.device_get(state), ground.diagnostics(state))
+        if name == "overflow":  # the same compiled step, links sweeping 3 cm (30 m/s) in one
+            fast = kin._replace(vel=kin.vel * 600.0)
+            _, s1 = step(params, ground.init(params), fast, shape, DT)
+            fast_flags = ground.diagnostics(s1)
     (oa, sa, da), (os_, ss, ds) = runs["all"], runs["slots"]
     assert float(oa[-1].normal_force.min()) > 0.5  # every link is loaded
     assert not any(da.values()) and not any(ds.values())
@@ -299,13 +304,7 @@ def test_slotted_contacts_equal_every_pair():
     assert np.count_nonzero(np.asarray(sa.age)) > 10  # histories were kept and compared
     assert runs["overflow"][2]["body_overflow"] and not runs["overflow"][2]["body_skin_violation"]
     assert not any(runs["skin"][2].values())  # a tiny margin alone is no missed contact
-    ground, params = make_dem_ground({**cfg, "body_slots": 1, "body_skin": 1e-6}, 3, DT, G, F64,
-                                     bed=Bed(*_lattice(), {}))  # fmt: skip
-    fast = kin._replace(vel=kin.vel * 600.0)  # 30 m/s: 3 cm in the step
-    for k, flagged in ((kin, False), (fast, True)):
-        _, state = jax.jit(ground.step)(params, ground.init(params), k, shape, DT)
-        d = ground.diagnostics(state)
-        assert d["body_skin_violation"] == flagged and not d["body_overflow"], d
+    assert fast_flags["body_skin_violation"], fast_flags  # a sphere's 2nd link within reach
 
 
 # ----------------------------------------------------------------------------- (d) config
