@@ -174,6 +174,7 @@ def test_noisy_truth_inside_two_sigma(noisy_fit):
     assert res.report["best_rmse_m"] == pytest.approx(sigma, rel=0.3)
     assert res.report["uncertainty"]["sigma2_m2"] == pytest.approx(sigma**2, rel=0.4)
     assert res.report["settings"]["jacobian"] == "tangent"  # jacobian='auto' on rigid ground
+    assert res.report["noise_check"]["whitened"] is False  # no σ stated: nothing to check
     assert "coverage_note" not in res.report["uncertainty"]  # only on SCM ground
     # the reported interval holds the Laplace one and every start within Δχ² 4 of the best
     ms = res.report["uncertainty"]["multi_start"]
@@ -214,6 +215,36 @@ def test_convergence_check():
     # rounding-level losses still count as equal
     noise_free = [[1e-3, 2e-3], [1e-6, 1e-5], [1e-12, 1e-11]]
     assert convergence(noise_free, np.array([1e-20, 1e-19]), 0, dof=441)["confirmed"]
+
+
+def test_noise_check_against_the_stated_sigma():
+    """The fit's χ²/dof against 1 ± √(2/dof) (whitened residuals only)."""
+    from cobrax.calibrate.report import noise_check
+
+    src = [dict(source="a.csv", rms_whitened=1.0), dict(source="b.npz", rms_whitened=2.9)]
+    ok = noise_check(1.01, 2000, True, src)  # 0.3 standard deviations
+    assert ok["at_noise_level"] and "note" not in ok and ok["z"] == pytest.approx(0.316, rel=0.01)
+    hi = noise_check(5.2, 2195, True, src)
+    assert not hi["at_noise_level"] and "2.28x the stated noise" in hi["note"]
+    assert "b.npz" in hi["note"] and "stopped above the minimum" in hi["note"]
+    lo = noise_check(0.5, 2000, True, src)
+    assert not lo["at_noise_level"] and "overstated" in lo["note"]
+    none = noise_check(3.0, 10, False, src)
+    assert none["whitened"] is False and "at_noise_level" not in none
+
+
+def test_understated_sigma_is_flagged(problem):
+    """The noisy recording with half its noise stated as σ: χ²/dof ≈ 4 at the fit, so the report
+    says the fit does not reach the stated noise, and the run warns."""
+    sim, recording = problem
+    target = prepare_target(sim, recording(NOISE_SIGMA, 8), sigma=NOISE_SIGMA / 2)
+    with pytest.warns(UserWarning, match="the stated noise"):
+        # 2 steps of 2 starts, as the resume test's: the same compiled programs
+        res = calibrate([target], NAMES, seed=0, optimizer="lm", steps=2, starts=2,
+                        progress=False)  # fmt: skip
+    nc = res.report["noise_check"]
+    assert nc["whitened"] and not nc["at_noise_level"] and nc["chi2_per_dof"] > 2.5, nc
+    assert target.source in nc["note"]  # the source with the largest whitened residual
 
 
 def test_identifiability_on_a_known_jacobian():

@@ -45,6 +45,7 @@ from cobrax.calibrate.report import (
     build_report,
     check_estimate,
     fitted_positions,
+    noise_check,
     plot_fit,
     source_report,
     stop_report,
@@ -479,6 +480,9 @@ def calibrate(
         wall, float(est.final[est.best]),
     )  # fmt: skip
     report["sources"] = source_report(r_all[est.best], targets, components, whiten)
+    report["noise_check"] = noise_check(
+        est.analysis["sigma2"], est.analysis["dof"], whiten, report["sources"]
+    )
     check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
     if screening is not None:
         report["screening"] = dict(screening, note=SCREENING_NOTE)
@@ -498,6 +502,8 @@ def calibrate(
     report["stop"] = stop_report(report["stop_reason"], n_done, steps, tol, stop, basin_ratio, lm)
     if not conv["confirmed"]:
         warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
+    if report["noise_check"].get("note") and report["noise_check"]["whitened"]:
+        warnings.warn(f"calibration: {report['noise_check']['note']}", stacklevel=2)
     res = CalibrationResult(
         pset.names, est.theta, est.sigma, est.sigma_log, est.interval,
         est.analysis["identifiable"], est.theta_starts, est.final, est.best, history, theta0,

@@ -125,6 +125,56 @@ def source_report(r, targets, components, whiten: bool) -> list[dict]:
     ]
 
 
+#: how many standard deviations of χ²/dof (√(2/dof)) from 1 the whitened fit may lie and still
+#: count as at the stated noise level
+NOISE_Z = 4.0
+
+
+def noise_check(sigma2: float, dof: int, whiten: bool, sources) -> dict:
+    """Whether the fit reaches the noise its recordings state. With every source's σ given the
+    residual is whitened, and at the minimum of a model that describes the data its sum of
+    squares is χ² with ``dof`` degrees of freedom: χ²/dof (the covariance's ``sigma2``) is
+    1 ± √(2/dof). ``at_noise_level`` is False beyond :data:`NOISE_Z` of those, with a note:
+    above, the optimiser stopped above the minimum (on SCM: the rough loss) or a σ is
+    understated; below, a σ is overstated. Without σ (head tracks in metres) there is nothing to
+    compare with: the noise is estimated from the residual. ``sources``:
+    :func:`source_report`'s rows (the note names the source of the largest RMS whitened
+    residual)."""
+    if not whiten:
+        return {
+            "whitened": False,
+            "note": "no noise sigma stated: the noise level is estimated from the residual "
+            "(uncertainty.sigma2_m2), so the fit cannot be checked against it",
+        }
+    dof = max(int(dof), 1)
+    sd = math.sqrt(2.0 / dof)
+    z = (float(sigma2) - 1.0) / sd
+    out = {
+        "whitened": True,
+        "chi2_per_dof": float(sigma2),
+        "dof": dof,
+        "z": z,
+        "at_noise_level": bool(abs(z) <= NOISE_Z),
+    }
+    if z > NOISE_Z:
+        worst = max(sources, key=lambda s: s["rms_whitened"] or 0.0)
+        out["note"] = (
+            f"the residuals are {math.sqrt(sigma2):.2f}x the stated noise (chi2/dof "
+            f"{sigma2:.3f} over {dof} dof, {z:.0f} standard deviations above 1): the fit does "
+            "not reach the noise level. Either the optimiser stopped above the minimum (on SCM "
+            "ground the loss is rough, and precise data make its dents deep: docs/calibration.md "
+            f"section 11) or a sigma is understated (largest RMS: {worst['source']}, "
+            f"{worst['rms_whitened']:.2f}); the intervals are scaled by chi2/dof and assume the "
+            "fit is at the minimum"
+        )
+    elif z < -NOISE_Z:
+        out["note"] = (
+            f"the residuals are {math.sqrt(sigma2):.2f}x the stated noise (chi2/dof "
+            f"{sigma2:.3f} over {dof} dof): a sigma is overstated, or the model overfits"
+        )
+    return out
+
+
 def _jsonable(x):
     x = np.asarray(x, np.float64)
     return np.where(np.isfinite(x), x, np.nan).tolist() if x.ndim else (
