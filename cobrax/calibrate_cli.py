@@ -282,13 +282,18 @@ def _calibrate(args):
     # stdout: JSON only; the same in words on stderr
     result = dict(parameters=rep["parameters"], best_loss=rep["best_loss"])
     result.update(iterations=rep["iterations"], stop_reason=rep["stop_reason"])
-    print(json.dumps(dict(result, unidentifiable_parameters=bad), indent=2))
+    # True / False against the recordings' stated σ; None without σ (nothing to compare with)
+    at_noise = rep.get("noise_check", {}).get("at_noise_level")
+    result.update(unidentifiable_parameters=bad, at_noise_level=at_noise)
+    print(json.dumps(result, indent=2))
     say(f"stopped after {rep['iterations']} iterations: {rep['stop_reason']}")
     if bad:
         say(f"unidentifiable from these data: {', '.join(bad)}")
     note = rep["uncertainty"].get("coverage_note")
     if note:
         say(f"note: {note}")
+    if at_noise is False:
+        say(f"note: {rep['noise_check']['note']}")
     say(f"report in {args.out}/calibration.json, plot in {args.out}/fit.png")
     return 0
 

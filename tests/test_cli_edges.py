@@ -378,6 +378,7 @@ def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
     report = dict(parameters={"mu_d": {"value": 0.3}}, best_loss=1e-9, iterations=4)
     report.update(stop_reason="converged", identifiability={"unidentifiable_parameters": ["k"]})
     report.update(uncertainty={"coverage_note": "SCM ground: use --interval bootstrap"})
+    report.update(noise_check={"whitened": True, "at_noise_level": False, "note": "2.3x"})
     fake = types.SimpleNamespace(report=report)
     monkeypatch.setattr(cobrax.simulate, "make_simulation", lambda cfg: None)
     monkeypatch.setattr(cobrax.calibrate.targets, "prepare", lambda *a, **k: None)
@@ -392,10 +393,12 @@ def test_tumble_and_calibrate_stdout_is_json(tmp_path, capsys, monkeypatch):
         "iterations": 4,
         "stop_reason": "converged",
         "unidentifiable_parameters": ["k"],
+        "at_noise_level": False,
     }
-    assert err.splitlines()[-4:] == [
+    assert err.splitlines()[-5:] == [
         "cobrax: stopped after 4 iterations: converged",
         "cobrax: unidentifiable from these data: k",
         "cobrax: note: SCM ground: use --interval bootstrap",
+        "cobrax: note: 2.3x",
         f"cobrax: report in {fit}/calibration.json, plot in {fit}/fit.png",
     ]
