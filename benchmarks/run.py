@@ -38,7 +38,9 @@ Suites (``--list`` prints each case's command):
 * ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
   full mode; resumes from its own checkpoint in ``runs/tumble_full``, so several calls finish it),
   and COBRA's ring on the seed's DEM bed beside the rigid ring (``ring_dem_seed``,
-  ``configs/tumble_ring_dem.yaml``; resumes from ``runs/tumble_ring_full``).
+  ``configs/tumble_ring_dem.yaml``; resumes from ``runs/tumble_ring_full``). On machines that
+  start bare, ``--state DIR`` carries each case's settled bed and checkpoint: restored from
+  ``DIR/<case>/`` before the case and copied back after it (atomically).
 """
 
 from __future__ import annotations
@@ -65,10 +67,12 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
     """name → cases ``{"name", "argv", "json" (the file the case writes), "timeout"}``; with
     ``quick`` every case is shrunk to a CPU-sized smoke run."""
 
-    def case(name, argv, out, timeout, fresh=None):
+    def case(name, argv, out, timeout, fresh=None, state=()):
         c = {"name": name, "argv": argv, "json": out, "timeout": timeout}
         if fresh:
             c["fresh"] = fresh  # the case's own working folder, emptied before each attempt
+        if state:
+            c["state"] = list(state)  # files a resumable case continues from (--state)
         return c
 
     j = lambda name: os.path.join(tmp, f"{name}.json")  # noqa: E731
@@ -323,6 +327,10 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             ],
             "runs/tumble_full/tumbling_runs/dem/summary.json",
             560,
+            state=(
+                "runs/tumble_full/tumbling_runs/dem_bed.npz",
+                "runs/tumble_full/tumbling_runs/dem/checkpoint.npz",
+            ),
         ),
         case(
             "ring_dem_seed",
@@ -338,6 +346,10 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             ],
             "runs/tumble_ring_full/tumbling_runs/ring_dem/summary.json",
             560,
+            state=(
+                "runs/tumble_ring_full/tumbling_runs/dem_bed.npz",
+                "runs/tumble_ring_full/tumbling_runs/ring_dem/checkpoint.npz",
+            ),
         ),
     ]
     return {
@@ -394,8 +406,28 @@ def _load(path: str) -> dict:
         return json.load(f)
 
 
-def run_suite(name, cases, path, *, force=False, budget=None, log=print) -> dict:
-    """Run ``cases`` into the suite file ``path`` (resuming); returns the suite record."""
+def _copy_state(case, state_dir, back: bool, log) -> None:
+    """A resumable case's ``state`` files between their places and ``state_dir/<case>/``: into
+    place before the attempt (``back`` False, where the folder has them), into the folder after
+    it (``back`` True), so a bare machine continues where the last one stopped."""
+    if not state_dir or not case.get("state"):
+        return
+    folder = os.path.join(state_dir, case["name"])
+    for rel in case["state"]:
+        here = os.path.join(ROOT, rel)
+        kept = os.path.join(folder, os.path.basename(rel))
+        src, dst = (here, kept) if back else (kept, here)
+        if os.path.isfile(src):
+            os.makedirs(os.path.dirname(dst), exist_ok=True)
+            tmp = dst + ".part"
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)  # a copy cut off mid-way never looks complete
+            log(f"[state] {case['name']}: {'kept' if back else 'restored'} {rel}")
+
+
+def run_suite(name, cases, path, *, force=False, budget=None, log=print, state_dir=None) -> dict:
+    """Run ``cases`` into the suite file ``path`` (resuming); returns the suite record.
+    ``state_dir``: where resumable cases keep their ``state`` files between machines."""
     from cobrax.io import write_json
 
     rec = _load(path) or {"suite": name, **_meta(), "cases": {}}
@@ -419,6 +451,7 @@ def run_suite(name, cases, path, *, force=False, budget=None, log=print) -> dict
             # a benchmark starts clean: checkpoints of a cut-off attempt would be resumed (or
             # refused) and its timing would not be this attempt's
             shutil.rmtree(c["fresh"])
+        _copy_state(c, state_dir, False, log)
         ts = time.perf_counter()
         try:
             p = subprocess.run(
@@ -428,6 +461,7 @@ def run_suite(name, cases, path, *, force=False, budget=None, log=print) -> dict
         except subprocess.TimeoutExpired as e:
             out = (e.stdout or b"") + (e.stderr or b"")
             rc, tail = "timeout", out.decode(errors="replace")[-2000:]
+        _copy_state(c, state_dir, True, log)
         entry = {"command": cmd, "rc": rc, "wall_s": round(time.perf_counter() - ts, 1)}
         if os.path.exists(c["json"]):
             entry["result"] = _load(c["json"])
@@ -460,6 +494,12 @@ def main(argv=None) -> int:
         "--results",
         default=os.path.join(ROOT, "benchmarks", "results"),
         help="folder of the suite files (<results>/<suite>/<device>.json)",
+    )
+    ap.add_argument(
+        "--state",
+        default=None,
+        help="folder where resumable cases (tumble-full) keep their checkpoints between "
+        "machines: restored from it before a case, copied back after",
     )
     ap.add_argument(
         "--tmp",
@@ -498,7 +538,8 @@ def main(argv=None) -> int:
         cases = [c for c in table[s] if not only or c["name"] in only]
         if not cases:
             continue
-        run_suite(s, cases, path, force=a.force, budget=left, log=lambda m: print(m, flush=True))
+        run_suite(s, cases, path, force=a.force, budget=left, state_dir=a.state,
+                  log=lambda m: print(m, flush=True))  # fmt: skip
         print(f"[{s}] -> {path}", flush=True)
     return 0
 

@@ -66,6 +66,32 @@ def test_a_case_with_a_working_folder_starts_clean(tmp_path):
     assert cal and all(c["fresh"] == os.path.dirname(c["json"]) for c in cal)
 
 
+def test_state_carries_a_resumable_case_to_a_bare_machine(tmp_path):
+    """A case that needs two attempts (a checkpoint counter, rc 3 until it reaches 2): with
+    ``state_dir`` its checkpoint is kept after the first attempt and restored on a machine where
+    the working copy is gone, so the second attempt finishes."""
+    ckpt, out = tmp_path / "work" / "ckpt.txt", str(tmp_path / "r.json")
+    step = (
+        "import json, os, sys; p = sys.argv[1]; n = int(open(p).read()) + 1 if os.path.exists(p)"
+        " else 1; os.makedirs(os.path.dirname(p), exist_ok=True); open(p, 'w').write(str(n));"
+        " json.dump({'n': n}, open(sys.argv[2], 'w')); sys.exit(0 if n >= 2 else 3)"
+    )
+    case = {**_case("ring", out, step, str(ckpt), out), "state": [str(ckpt)]}
+    path, state = str(tmp_path / "suite.json"), str(tmp_path / "state")
+    logs = []
+    rec = run.run_suite("demo", [case], path, log=logs.append, state_dir=state)
+    assert rec["cases"]["ring"]["rc"] == 3 and rec["cases"]["ring"]["result"] == {"n": 1}
+    assert (tmp_path / "state" / "ring" / "ckpt.txt").read_text() == "1"
+    ckpt.unlink()  # the next machine starts bare
+    rec = run.run_suite("demo", [case], path, log=logs.append, state_dir=state)
+    assert rec["cases"]["ring"]["rc"] == 0 and rec["cases"]["ring"]["result"] == {"n": 2}
+    assert any("restored" in m for m in logs) and any("kept" in m for m in logs)
+    # without a state folder a bare machine starts the case from the beginning
+    ckpt.unlink()
+    rec = run.run_suite("demo", [case], path, force=True, log=logs.append)
+    assert rec["cases"]["ring"]["result"] == {"n": 1}
+
+
 def test_budget_leaves_cases_unstarted_and_timeout_is_recorded(tmp_path):
     path = str(tmp_path / "cpu.json")
     slow = _case("slow", str(tmp_path / "s.json"), "import time; time.sleep(30)", timeout=1)
