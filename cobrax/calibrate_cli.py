@@ -349,6 +349,8 @@ def _design(args):
     else:
         miss = [n for n, o in zip(names, last["identifiable"]) if not o]
         print(f"not identifiable even with every candidate: {', '.join(miss)}")
+    if rep.get("note"):
+        say(f"note: {rep['note']}")
     if out:
         io.write_json(out, rep)
         print(f"wrote {out}")

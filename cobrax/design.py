@@ -52,6 +52,15 @@ DEFAULT_NOISE = {
     "scan": 2e-3,
 }
 DEFAULT_RATE = {"head": 30.0, "links": 30.0, "servo": 50.0}
+#: what the expected intervals assume, said with every design on SCM ground
+SCM_NOTE = (
+    "the expected intervals assume a fit that reaches the minimum. On SCM ground the loss is "
+    "rough, and precise observations (servo telemetry at register resolution) make its dents "
+    "thousands of chi2 units deep: on the 5 s calibration headline the servo-only and "
+    "all-kinds fits stopped about 2,000 chi2 units above the truth's loss with K_phi 7 % and "
+    "1.4 % off (BENCHMARKS.md, 'Calibration headline with more observations'); check a fit's "
+    "noise_check"
+)
 
 
 @dataclass(frozen=True)
@@ -392,6 +401,7 @@ def design(
         "range (log θ for log parameters, θ for bounded ones)",
         candidates=rows, ranking=[rows[i]["name"] for i in order], selection=selection,
         complete=bool(selection and all(selection[-1]["identifiable"])),
+        **({"note": SCM_NOTE} if base.terrain.model == "scm" else {}),
     )  # fmt: skip
 
 

@@ -140,6 +140,7 @@ def test_ranking_and_selection(world):
     first = rows[sel[0]["add"]]
     assert first["n_identifiable"] == max(c["n_identifiable"] for c in rows.values())
     assert rep["complete"] == all(sel[-1]["identifiable"])
+    assert "note" not in rep  # the rough-loss caution is said on SCM ground only
     # the ranking is by identified count, then by the summed log width ratio
     key = [(-rows[n]["n_identifiable"], rows[n]["score"]) for n in rep["ranking"]]
     assert key == sorted(key)
