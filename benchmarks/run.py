@@ -412,16 +412,16 @@ def _copy_state(case, state_dir, back: bool, log) -> None:
     it (``back`` True), so a bare machine continues where the last one stopped."""
     if not state_dir or not case.get("state"):
         return
+    from cobrax.io import atomic_path
+
     folder = os.path.join(state_dir, case["name"])
     for rel in case["state"]:
         here = os.path.join(ROOT, rel)
         kept = os.path.join(folder, os.path.basename(rel))
         src, dst = (here, kept) if back else (kept, here)
         if os.path.isfile(src):
-            os.makedirs(os.path.dirname(dst), exist_ok=True)
-            tmp = dst + ".part"
-            shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)  # a copy cut off mid-way never looks complete
+            with atomic_path(dst) as tmp:  # a copy cut off mid-way never looks complete
+                shutil.copyfile(src, tmp)
             log(f"[state] {case['name']}: {'kept' if back else 'restored'} {rel}")
 
 
