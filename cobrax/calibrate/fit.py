@@ -502,7 +502,7 @@ def calibrate(
     report["stop"] = stop_report(report["stop_reason"], n_done, steps, tol, stop, basin_ratio, lm)
     if not conv["confirmed"]:
         warnings.warn(f"calibration: {conv['note']}", stacklevel=2)
-    if report["noise_check"].get("note") and report["noise_check"]["whitened"]:
+    if report["noise_check"].get("at_noise_level") is False:
         warnings.warn(f"calibration: {report['noise_check']['note']}", stacklevel=2)
     res = CalibrationResult(
         pset.names, est.theta, est.sigma, est.sigma_log, est.interval,
