@@ -57,9 +57,8 @@ SCM_NOTE = (
     "the expected intervals assume a fit that reaches the minimum. On SCM ground the loss is "
     "rough, and precise observations (servo telemetry at register resolution) make its dents "
     "thousands of chi2 units deep: on the 5 s calibration headline the servo-only and "
-    "all-kinds fits stopped about 2,000 chi2 units above the truth's loss with K_phi 7 % and "
-    "1.4 % off (BENCHMARKS.md, 'Calibration headline with more observations'); check a fit's "
-    "noise_check"
+    "all-kinds fits stopped far above the truth's loss (BENCHMARKS.md, 'Calibration headline "
+    "with more observations'); check a fit's noise_check"
 )
 
 
