@@ -145,6 +145,12 @@ def main(argv=None):
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--jacobian", choices=list(cal.JACOBIANS), default="auto")
     ap.add_argument("--secant-step", type=float, default=cal.SECANT_STEP)
+    ap.add_argument("--search", choices=["none", "cmaes"], default="none",
+                    help="global search before the LM (calibrate's search=): the population is "
+                         "--starts, the LM polishes the --keep lowest points")  # fmt: skip
+    ap.add_argument("--search-generations", type=int, default=40)
+    ap.add_argument("--search-sigma", type=float, default=0.25)
+    ap.add_argument("--search-patience", type=int, default=15)
     ap.add_argument(
         "--init-from",
         help="a bench_calibrate.json: start one LM run at its fit (--starts 1) instead of drawing",
@@ -187,8 +193,9 @@ def main(argv=None):
         targets, PARAMS, starts=a.starts, keep=a.keep, steps=a.steps, init=init,
         prune_to=a.prune_to, prune_after=a.prune_after,
         tol=a.tol, stop=a.stop, optimizer="lm", jacobian=a.jacobian, secant_step=a.secant_step,
-        out_dir=a.out, checkpoint_every=max(a.steps, 1), progress=True,
-        interval=a.interval, bootstrap=a.bootstrap,
+        search=a.search, search_generations=a.search_generations, search_sigma=a.search_sigma,
+        search_patience=a.search_patience, out_dir=a.out, checkpoint_every=max(a.steps, 1),
+        progress=True, interval=a.interval, bootstrap=a.bootstrap,
     )  # fmt: skip
     wall = time.perf_counter() - t0
     # the loss at the hidden truth, by the screening program (same shapes: no new compile):
@@ -225,6 +232,7 @@ def main(argv=None):
         "prune_to": a.prune_to,
         "prune_after": a.prune_after if a.prune_to else None,
         "pruning": res.report.get("pruning", {}).get("kept"),
+        "search": res.report.get("search"),
         "lm_steps_max": a.steps,
         "lm_tol": a.tol,
         "stop_rule": a.stop,

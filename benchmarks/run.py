@@ -247,14 +247,14 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         )
     ]
     # the headline calibration (README "Current results"), with each case's own options
-    headline = [PY, "benchmarks/bench_calibrate.py", "--starts", "256", "--keep", "32",
-                "--duration", "5", "--steps", "12", "--tol", "1e-4",
-                "--stop", "settled"]  # fmt: skip
+    headline_problem = [PY, "benchmarks/bench_calibrate.py", "--duration", "5", "--tol", "1e-4",
+                        "--stop", "settled"]  # fmt: skip
+    multistart = ["--starts", "256", "--keep", "32", "--steps", "12"]
 
-    def calibration(name, args, folder):
+    def calibration(name, args, folder, starts=multistart):
         """A headline case writing into its own ``folder`` (emptied before each attempt)."""
         out = os.path.join(tmp, folder)
-        return case(name, [*headline, *args, "--out", out],
+        return case(name, [*headline_problem, *starts, *args, "--out", out],
                     os.path.join(out, "bench_calibrate.json"), 540, fresh=out)  # fmt: skip
 
     cal = [
@@ -303,6 +303,19 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             ("headline_all_kinds", "head,links,servo,scan", "cal_all_kinds"),
         )
     ]
+    # the servo recording (what `cobrax design` picks for this headline) fitted by the CMA-ES
+    # search from 64 points a generation, the LM polishing the 2 lowest it found
+    cal += [
+        calibration(
+            "headline_search",
+            [
+                "--jacobian", "secant", "--observe", "servo", "--noise-seed", "1",
+                "--search", "cmaes", "--search-generations", "60",
+            ],
+            "cal_search",
+            starts=["--starts", "64", "--keep", "2", "--steps", "4"],
+        )
+    ]  # fmt: skip
     dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]
     sweep = [
         case(

@@ -264,6 +264,10 @@ def _calibrate(args):
         grad=args.grad,
         jacobian=args.jacobian,
         secant_step=args.secant_step,
+        search=args.search,
+        search_generations=args.search_generations,
+        search_sigma=args.search_sigma,
+        search_patience=args.search_patience,
         init_ranges=init_ranges or None,
         out_dir=args.out,
         resume=args.resume,
@@ -432,7 +436,8 @@ def add_parsers(subparsers) -> None:
         "--keep",
         type=int,
         help="evaluate the loss at all --starts initial guesses (forward only) and optimise "
-        "the KEEP best (default: all)",
+        "the KEEP best (default: all; with --search, the KEEP lowest points it found, default "
+        "4)",
     )
     c.add_argument(
         "--prune-to",
@@ -507,6 +512,39 @@ def add_parsers(subparsers) -> None:
         "(P+1; the covariance still central); auto: secant on SCM, tangent otherwise",
     )
     c.add_argument("--secant-step", type=float, default=0.05, help="raw (log/logit) units")
+    c.add_argument(
+        "--search",
+        choices=["none", "cmaes"],
+        default="none",
+        help="a global search before the local fit: cmaes runs CMA-ES with a population of "
+        "--starts (each generation one batch of forward rollouts) and starts the LM from the "
+        "--keep lowest points it found (default 4); for SCM ground with precise data, where "
+        "the loss is dented at every scale and multi-start LM stops in the first dent. "
+        "Recorded for --resume",
+    )
+    c.add_argument(
+        "--search-generations",
+        type=int,
+        default=40,
+        metavar="G",
+        help="--search: most generations (default 40)",
+    )
+    c.add_argument(
+        "--search-sigma",
+        type=float,
+        default=0.25,
+        metavar="S",
+        help="--search: the initial spread, as a fraction of each parameter's initial-guess "
+        "range in raw units (default 0.25)",
+    )
+    c.add_argument(
+        "--search-patience",
+        type=int,
+        default=15,
+        metavar="K",
+        help="--search: end once the lowest loss has fallen by less than one chi2 unit over "
+        "K generations (default 15)",
+    )
     c.add_argument(
         "--interval",
         choices=["laplace", "profile", "bootstrap"],

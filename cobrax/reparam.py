@@ -312,7 +312,16 @@ class ParamSet:
         ranges: dict[str, tuple[float, float]] | None = None,
         spread: float = 3.0,
     ) -> np.ndarray:
-        """(n, P) physical initial guesses: uniform in raw space over each parameter's range.
+        """(n, P) physical initial guesses: uniform in raw space over each parameter's range
+        (:meth:`raw_box`)."""
+        lo_u, hi_u = self.raw_box(nominal, ranges=ranges, spread=spread)
+        u = lo_u + (hi_u - lo_u) * rng.uniform(size=(n, len(self)))
+        return self.physical_host(u)
+
+    def raw_box(
+        self, nominal, *, ranges: dict[str, tuple[float, float]] | None = None, spread: float = 3.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """((P,), (P,)) the raw-space bounds of the initial-guess ranges.
 
         Range per parameter: ``ranges[name]`` if given, else for ``"log"`` parameters
         [nominal/spread, nominal·spread] (log-uniform), for ``"logit"`` ones the middle 80 % of
@@ -339,10 +348,9 @@ class ParamSet:
             if not a < b:
                 raise ValueError(f"parameter {s.name!r}: initial range ({a:g}, {b:g}) is empty")
             lo_u[j], hi_u[j] = self._raw1(j, a), self._raw1(j, b)
-        u = lo_u + (hi_u - lo_u) * rng.uniform(size=(n, len(self)))
-        return self._physical_host(u)
+        return lo_u, hi_u
 
-    def _physical_host(self, u) -> np.ndarray:
+    def physical_host(self, u) -> np.ndarray:
         """NumPy float64 twin of :meth:`to_physical` (host; independent of jax_enable_x64)."""
         u = np.asarray(u, np.float64)
         out = np.empty_like(u)

@@ -306,6 +306,42 @@ def test_resume_equals_uninterrupted(problem, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
+def test_search_starts_the_fit_and_resumes_by_replay(problem, tmp_path):
+    """search="cmaes": the population is the starts (3, the screening program of the resume
+    test), the LM polishes the 2 lowest points found (its 2-start programs, 2 steps); a run
+    stopped after the search's generations and one LM step resumes to the same answer, the
+    search replayed from its log."""
+    sim, recording = problem
+    rec = recording(0.0, 3)
+    kw = dict(steps=2, checkpoint_every=1, plot=False, starts=3, keep=2, search="cmaes",
+              search_generations=3)  # fmt: skip
+    full = _fit(sim, rec, out_dir=str(tmp_path / "a"), **kw)
+    se = full.report["search"]
+    assert se["method"] == "cmaes" and se["generations"] == 3 and se["evaluations"] == 9
+    assert se["replayed_generations"] == 0 and "screening" not in full.report
+    assert se["kept_losses"] == sorted(se["kept_losses"]) and len(se["kept_losses"]) == 2
+    assert full.theta0.shape == (2, 3)
+    # the LM starts at the points found and accepts only lower losses
+    assert np.nanmin(full.final_losses) <= se["kept_losses"][0] * (1 + 1e-12)
+    np.testing.assert_allclose(full.history[0], se["kept_losses"], rtol=1e-9)
+    assert full.report["settings"]["search"] == "cmaes"
+    assert _fit(sim, rec, out_dir=str(tmp_path / "b"), max_steps_this_run=1, **kw) is None
+    resumed = _fit(sim, rec, out_dir=str(tmp_path / "b"), resume=True, **kw)
+    assert resumed.report["search"]["replayed_generations"] == 3
+    np.testing.assert_array_equal(resumed.theta0, full.theta0)
+    np.testing.assert_array_equal(resumed.theta_starts, full.theta_starts)
+    with pytest.raises(ValueError, match="search must be one of"):
+        _fit(sim, rec, search="lbfgs")
+    with pytest.raises(ValueError, match="search_generations must be an integer >= 1"):
+        _fit(sim, rec, search="cmaes", search_generations=0)
+    with pytest.raises(ValueError, match="search_sigma must be a finite number > 0"):
+        _fit(sim, rec, search="cmaes", search_sigma=-1.0)
+    with pytest.raises(ValueError, match="needs starts >= 2"):
+        _fit(sim, rec, search="cmaes", starts=1)
+
+
+@pytest.mark.slow
 @pytest.mark.run_bound(False)  # compile-bound 16-start programs: 33 s at level 0, 41 s optimised
 @pytest.mark.filterwarnings("ignore:.*best estimate is not confirmed as the minimum")
 def test_pruning_keeps_the_lowest_starts_and_resumes(problem, tmp_path):
@@ -660,6 +696,9 @@ def test_cli_choices_match_the_library():
     assert acts["ident_factor"].default == sig["ident_factor"].default
     assert acts["bootstrap"].default == sig["bootstrap"].default
     assert acts["bootstrap_starts"].default == sig["bootstrap_starts"].default
+    assert list(acts["search"].choices) == list(cal.SEARCH_METHODS)
+    for k in ("search", "search_generations", "search_sigma", "search_patience"):
+        assert acts[k].default == sig[k].default, k
 
 
 def test_bootstrap_interval_end_to_end(problem, noisy_fit, tmp_path):

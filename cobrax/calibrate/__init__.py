@@ -105,6 +105,7 @@ from cobrax.calibrate.programs import (
     synthetic_recording,
 )
 from cobrax.calibrate.report import CalibrationResult
+from cobrax.calibrate.search import SEARCH_METHODS, cmaes_search
 from cobrax.calibrate.targets import (
     LinkTarget,
     ScanTarget,
@@ -160,6 +161,8 @@ __all__ = [
     "IDENT_FACTOR",
     "JACOBIANS",
     "SECANT_STEP",
+    "SEARCH_METHODS",
+    "cmaes_search",
     "STOP_RULES",
     "LM_REASONS",
 ]

@@ -41,6 +41,7 @@ from cobrax.calibrate.programs import (
 from cobrax.calibrate.report import (
     PRUNING_NOTE,
     SCREENING_NOTE,
+    SEARCH_NOTE,
     CalibrationResult,
     build_report,
     check_estimate,
@@ -51,6 +52,7 @@ from cobrax.calibrate.report import (
     stop_report,
     timing_report,
 )
+from cobrax.calibrate.search import SEARCH_METHODS, cmaes_search, run_digest
 from cobrax.calibrate.state import (
     check_resume,
     checkpoint_manager,
@@ -61,6 +63,7 @@ from cobrax.calibrate.state import (
     restored_pruning,
     run_config_path,
     screen_starts,
+    search_log_path,
     take_rows,
     take_starts,
     to_host,
@@ -106,6 +109,10 @@ def calibrate(
     grad: str = "forward",
     jacobian: str = "auto",
     secant_step: float = SECANT_STEP,
+    search: str = "none",
+    search_generations: int = 40,
+    search_sigma: float = 0.25,
+    search_patience: int = 15,
     init: np.ndarray | None = None,
     init_ranges: dict[str, tuple[float, float]] | None = None,
     init_spread: float = 3.0,
@@ -139,7 +146,18 @@ def calibrate(
         keep: screen the starts first: evaluate the loss at every initial guess (forward
             rollouts only, no tangents: ~1/(P+1) of an LM iteration) and optimise only the
             ``keep`` lowest (None: all ``starts``). The screening is saved beside the
-            checkpoints, so a resumed run keeps the same starts.
+            checkpoints, so a resumed run keeps the same starts. With ``search``: how many of
+            the search's lowest points the local fit starts from (None: min(starts, 4)).
+        search: ``"none"`` (default) or ``"cmaes"``: a global search before the local fit
+            (:mod:`cobrax.calibrate.search`): CMA-ES in the raw coordinates with a population of
+            ``starts``, its mean at the first initial guess (the nominal values by default), its
+            per-coordinate spread ``search_sigma`` × the width of the initial-guess range, for
+            at most ``search_generations`` generations (each one batch of forward rollouts; it
+            ends earlier when the lowest loss has fallen by less than one χ² unit over
+            ``search_patience`` generations); the ``keep`` lowest points it evaluated are the
+            local fit's starts. For a loss dented at every scale a Jacobian sees (SCM ground
+            with precise data, docs/calibration.md §12), where multi-start LM stops in the first
+            dent. Saved generation by generation: ``resume`` replays it.
         prune_to, prune_after: LM only: after ``prune_after`` iterations go on with only the
             ``prune_to`` optimised starts of lowest accepted loss (None: no pruning; must be
             fewer than the optimised starts). Their Jacobian program is compiled in the
@@ -225,7 +243,8 @@ def calibrate(
     bad names/arguments, RecordingError for bad recordings or quality rejections.
     """
     t_wall = time.perf_counter()
-    keep = starts if keep is None else keep
+    if keep is None:
+        keep = min(starts, 4) if search != "none" else starts
     interval_method_check(interval)
     if not (isinstance(ident_factor, numbers.Real) and ident_factor > 0):
         raise ValueError(f"ident_factor must be a number > 0, got {ident_factor!r}")
@@ -242,7 +261,9 @@ def calibrate(
         prune_to=prune_to, prune_after=prune_after, stop=stop, basin_ratio=basin_ratio,
         optimizer=optimizer, lr=lr, tol=tol, align_mode=align_mode, components=components,
         grad=grad, jacobian=jacobian, secant_step=secant_step,
-        max_steps_this_run=max_steps_this_run,
+        max_steps_this_run=max_steps_this_run, search=search,
+        search_generations=search_generations, search_sigma=search_sigma,
+        search_patience=search_patience,
     )  # fmt: skip
     targets = as_targets(targets)
     whiten = check_sigmas(targets)
@@ -262,6 +283,11 @@ def calibrate(
         optimizer=optimizer,
         align_mode=align_mode, components=components, grad=grad, jacobian=jacobian,
         secant_step=float(secant_step), init_spread=float(init_spread),
+        **(
+            dict(search=search, search_generations=int(search_generations),
+                 search_sigma=float(search_sigma), search_patience=int(search_patience))
+            if search != "none" else {}
+        ),
         include_nominal=bool(include_nominal), init_ranges=init_ranges,
         theta0=theta0.tolist(),
     )  # fmt: skip
@@ -271,7 +297,11 @@ def calibrate(
     # (the run then needs no program for the unpruned starts), else made at the pruning
     pruning = restored_pruning(out_dir, prune_to, latest_step(out_dir)) if restored else None
 
-    # ---- programs, screening, the initial (or restored) state
+    n_resid = sum(t.n_resid(len(COMPONENTS[components])) for t in targets)
+    n_nuisance = sum(t.n_nuisance(align_mode) for t in targets)
+    dof = residual_dof(n_resid, len(pset.names), n_nuisance)
+
+    # ---- programs, screening or search, the initial (or restored) state
     dtype = targets[0].simulation.model.link_mass.dtype  # the simulation's float type
     data = target_data(targets, dtype, whiten)
     loss_grad, jac, loss_only = compiled_programs(
@@ -283,23 +313,34 @@ def calibrate(
     jac_run = jac
     t_screen = t_wait = None
     compiled_ahead = False
-    if keep < starts:
-        ahead = None
-        if update is None and pruning is None:  # the LM's program compiles while screening
-            ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+    search_report = None
+    narrowed = search != "none" or keep < starts  # the LM starts from fewer points
+    ahead = None
+    if narrowed and update is None and pruning is None:
+        # the LM's program compiles while the search or the screening runs
+        ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+    t0 = time.perf_counter()
+    if search != "none":
+        u0, search_report = _search(
+            loss_only, data, dtype, pset, theta0[0], init_ranges, init_spread, search_sigma,
+            starts, search_generations, keep, dof, search_patience, seed, out_dir, resume,
+            run_cfg, progress,
+        )  # fmt: skip
+        theta0 = pset.physical_host(u0)
+    elif narrowed:
         if progress:
             from cobrax.console import say
 
             say(f"compiling the loss and screening {starts} starts for the {keep} best...")
-        t0 = time.perf_counter()
         screening = screen_starts(loss_only, u0, data, dtype, keep, out_dir, restored)
+        kept = np.asarray(screening["kept"])
+        theta0, u0 = theta0[kept], u0[kept]
+    if narrowed:
         t_screen = time.perf_counter() - t0
         if ahead is not None:
             jac_run = ahead.result()
             compiled_ahead = True
         t_wait = time.perf_counter() - t0 - t_screen
-        kept = np.asarray(screening["kept"])
-        theta0, u0 = theta0[kept], u0[kept]
     u = jnp.asarray(u0, dtype)
     state = TrainState(
         u,
@@ -337,10 +378,6 @@ def calibrate(
     # (r, J, flags) at each start's accepted point and whether this process evaluated it there:
     # the final report then needs no second evaluation of points it has already seen
     acc, known = None, np.zeros(state.u.shape[0], bool)
-
-    n_resid = sum(t.n_resid(len(COMPONENTS[components])) for t in targets)
-    n_nuisance = sum(t.n_nuisance(align_mode) for t in targets)
-    dof = residual_dof(n_resid, len(pset.names), n_nuisance)
 
     def run_stop(st):  # the stop rule's reason, or None to go on (optax: never early)
         if update is not None:
@@ -486,6 +523,8 @@ def calibrate(
     check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
     if screening is not None:
         report["screening"] = dict(screening, note=SCREENING_NOTE)
+    if search_report is not None:
+        report["search"] = dict(search_report, note=SEARCH_NOTE)
     if pruning is not None:
         report["pruning"] = dict(pruning, note=PRUNING_NOTE)
     lm = state.opt_state if update is None else None
@@ -520,6 +559,7 @@ def calibrate(
 def _check_arguments(
     *, starts, keep, steps, checkpoint_every, prune_to, prune_after, stop, basin_ratio, optimizer,
     lr, tol, align_mode, components, grad, jacobian, secant_step, max_steps_this_run,
+    search="none", search_generations=40, search_sigma=0.25, search_patience=15,
 ) -> optax.GradientTransformation | None:  # fmt: skip
     """Every check of :func:`calibrate`'s arguments that needs no target (ValueError naming the
     argument); returns the optax optimiser (None: Levenberg–Marquardt)."""
@@ -561,6 +601,18 @@ def _check_arguments(
         raise ValueError(f"secant_step must be a finite number > 0, got {secant_step!r}")
     if max_steps_this_run is not None and max_steps_this_run < 1:
         raise ValueError(f"max_steps_this_run must be >= 1, got {max_steps_this_run}")
+    if search not in SEARCH_METHODS:
+        raise ValueError(f"search must be one of {list(SEARCH_METHODS)}, got {search!r}")
+    if search != "none":
+        for nm, v in dict(search_generations=search_generations,
+                          search_patience=search_patience).items():  # fmt: skip
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{nm} must be an integer >= 1, got {v!r}")
+        ok_sig = isinstance(search_sigma, numbers.Real) and not isinstance(search_sigma, bool)
+        if not (ok_sig and math.isfinite(search_sigma) and search_sigma > 0):
+            raise ValueError(f"search_sigma must be a finite number > 0, got {search_sigma!r}")
+        if starts < 2:
+            raise ValueError(f"search {search!r} needs starts >= 2 (its population), got {starts}")
     opt = make_optimizer(optimizer, lr)
     if opt is None and grad != "forward":
         raise ValueError(f"optimizer {optimizer!r} needs grad='forward' (it uses the Jacobian)")
@@ -610,6 +662,40 @@ def _initial_guesses(
             ]
     pset.check_inside(theta0)
     return theta0
+
+
+def _search(
+    loss_only, data, dtype, pset, center, init_ranges, init_spread, sigma, population,
+    generations, keep, dof, patience, seed, out_dir, resume, run_cfg, progress,
+):  # fmt: skip
+    """The CMA-ES search (:func:`cobrax.calibrate.search.cmaes_search`) from ``center``
+    (physical, (P,)) on the screening program; ``(U (keep, P) raw, report)``."""
+    lo_u, hi_u = pset.raw_box(center, ranges=init_ranges, spread=init_spread)
+    center_u = pset.to_raw(np.asarray(center, np.float64)[None])[0]
+    log_path = search_log_path(out_dir) if out_dir is not None else None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=generations, desc="search", unit="gen", dynamic_ncols=True)
+        bar.set_postfix_str("compiling the loss...", refresh=True)
+
+    def tick(g, best, step):
+        if bar is not None:
+            bar.update(g - bar.n)
+            bar.set_postfix(loss=f"{best:.4e}", step=f"{step:.3g}")
+
+    def loss_batch(U):
+        return np.asarray(loss_only(jnp.asarray(U, dtype), data), np.float64)
+
+    U, rep = cmaes_search(
+        loss_batch, center_u, sigma * (hi_u - lo_u), population=population,
+        generations=generations, keep=keep, dof=dof, patience=patience, seed=seed,
+        log_path=log_path, digest=run_digest(run_cfg), resume=resume, progress=tick,
+    )  # fmt: skip
+    if bar is not None:
+        bar.close()
+    return U, rep
 
 
 def _final_evaluation(state, last, acc, known, stop_reason, is_lm, jac_run, data, h):

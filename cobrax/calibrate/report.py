@@ -374,6 +374,12 @@ SCREENING_NOTE = (
     "the loss at every initial guess (theta0 of all starts, settings.theta0); the kept starts "
     "(indices into them) were optimised; theta0/final_losses/best_start refer to the kept starts"
 )
+SEARCH_NOTE = (
+    "the global search before the local fit (CMA-ES, cobrax.calibrate.search): "
+    "best_loss_per_generation is the lowest loss of each generation's population; the "
+    "kept_losses points (the lowest it evaluated) were the local fit's starts, so theta0 holds "
+    "them"
+)
 PRUNING_NOTE = (
     "after `after` LM iterations only the `kept` optimised starts (indices into them, "
     "screening's order) went on, the prune_to of lowest accepted loss (`accepted_losses`, every "
@@ -395,8 +401,9 @@ def timing_report(t_screen, t_wait, t_iter, n_full, t_prune_wait, t_central) -> 
         ),
         prune_compile_wait_s=t_prune_wait,
         central_jacobian_s=t_central,
-        note="with screening, the Jacobian compiles during it (screening_s, then the wait"
-        " after it); without, the first iteration includes compiling (unless cached);"
+        note="with screening or the search, the Jacobian compiles during it (screening_s: its"
+        " wall, then the wait after it); without, the first iteration includes compiling"
+        " (unless cached);"
         " central_jacobian_s: jacobian='onesided's backward differences at the end;"
         " with prune_to, per_iteration_s is before the pruning and pruned_per_iteration_s"
         " after it (prune_compile_wait_s: the wait for its program, compiled meanwhile)",

@@ -73,6 +73,11 @@ def _ckpt_dir(out_dir):
     return os.path.join(os.path.abspath(out_dir), "checkpoints")
 
 
+def search_log_path(out_dir):
+    """Where the global search saves its generations (:mod:`cobrax.calibrate.search`)."""
+    return os.path.join(_ckpt_dir(out_dir), "search.npz")
+
+
 def run_config_path(out_dir):
     return os.path.join(_ckpt_dir(out_dir), "run_config.json")
 
