@@ -568,8 +568,8 @@ def add_parsers(subparsers) -> None:
         choices=["fit", "best"],
         default="fit",
         help="each bootstrap replicate's start: the fit's optimised starts in turn (the "
-        "procedure repeated) or the best start's initial guess (cheaper; undercovers on a rough "
-        "loss)",
+        "procedure repeated; with --search, each replicate repeats the search first) or the "
+        "best start's initial guess (cheaper; undercovers on a rough loss)",
     )
     c.add_argument(
         "--ident-factor",

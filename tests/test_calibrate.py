@@ -313,7 +313,7 @@ def test_search_starts_the_fit_and_resumes_by_replay(problem, tmp_path):
     stopped after the search's generations and one LM step resumes to the same answer, the
     search replayed from its log."""
     sim, recording = problem
-    rec = recording(0.0, 3)
+    rec = recording(NOISE_SIGMA, 8)
     kw = dict(steps=2, checkpoint_every=1, plot=False, starts=3, keep=2, search="cmaes",
               search_generations=3)  # fmt: skip
     full = _fit(sim, rec, out_dir=str(tmp_path / "a"), **kw)
@@ -331,6 +331,16 @@ def test_search_starts_the_fit_and_resumes_by_replay(problem, tmp_path):
     assert resumed.report["search"]["replayed_generations"] == 3
     np.testing.assert_array_equal(resumed.theta0, full.theta0)
     np.testing.assert_array_equal(resumed.theta_starts, full.theta_starts)
+    # the bootstrap with a search: every replicate repeats the search (3 runs of 3 points in
+    # one batch, 3 generations) and then the LM, on the finished run's analysis
+    boot = _fit(sim, rec, out_dir=str(tmp_path / "a"), resume=True, interval="bootstrap",
+                bootstrap=3, **kw)  # fmt: skip
+    np.testing.assert_array_equal(boot.theta_starts, full.theta_starts)
+    bs = boot.report["uncertainty"]["bootstrap"]
+    assert bs["search"]["generations"] == [3, 3, 3] and bs["used"] == 3
+    reps = np.asarray(bs["theta_replicates"])
+    assert reps.shape == (3, 3) and np.isfinite(reps).all()
+    assert len({tuple(r) for r in reps.round(12)}) == 3  # three searches, three estimates
     with pytest.raises(ValueError, match="search must be one of"):
         _fit(sim, rec, search="lbfgs")
     with pytest.raises(ValueError, match="search_generations must be an integer >= 1"):

@@ -15,7 +15,10 @@ torques, final heights) plus fresh white noise of the fitted size, in every bloc
 target (:func:`replicate_ys`); unfitted coordinates keep their recorded values. Each replicate
 is fitted by the same Levenberg–Marquardt and Jacobian program as the fit, from one of the
 fit's own initial guesses (so a replicate repeats the procedure that found û, where it stops
-on a rough loss included), all replicates in one vmapped batch (:func:`refit`). In raw (log /
+on a rough loss included), all replicates in one vmapped batch (:func:`refit`). A fit that began
+with a global search (:mod:`cobrax.calibrate.search`) repeats it per replicate first: every
+replicate's CMA-ES population is evaluated in one batch (:func:`replicate_losses`) and its LM
+starts from the lowest point its search found. In raw (log /
 logit) coordinates u, with the finite replicates' estimates u*_b,
 
     bias = mean(u*) − û,   s = sd(u*),   interval = û − bias ± t·s,
@@ -105,6 +108,14 @@ def replicate_rows(jac, U, ys, data, h):
         return r[0], J[0], fl[0]
 
     return jax.vmap(one)(U, ys)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def replicate_losses(loss_only, X, ys, data):
+    """(B, S) losses of every row b's points X[b] (S, P) against its own recorded values
+    ``ys`` (per block, leading axis B): the fit's screening program ``loss_only(U, data)`` (a
+    static argument) vmapped over the rows (the global search of each replicate)."""
+    return jax.vmap(lambda x, y: loss_only(x, with_ys(data, y)))(X, ys)
 
 
 def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):

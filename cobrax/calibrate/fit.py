@@ -17,6 +17,7 @@ from cobrax import io
 from cobrax.calibrate.bootstrap import (
     bootstrap_interval,
     refit,
+    replicate_losses,
     replicate_rows,
     replicate_ys,
 )
@@ -52,7 +53,7 @@ from cobrax.calibrate.report import (
     stop_report,
     timing_report,
 )
-from cobrax.calibrate.search import SEARCH_METHODS, cmaes_search, run_digest
+from cobrax.calibrate.search import SEARCH_METHODS, cmaes_search, cmaes_search_rows, run_digest
 from cobrax.calibrate.state import (
     check_resume,
     checkpoint_manager,
@@ -221,7 +222,9 @@ def calibrate(
             ``seed``).
         bootstrap_starts: each replicate's initial guess: ``"fit"`` (replicate b from the fit's
             optimised start b mod their number: the procedure's own start distribution, one
-            start per replicate) or ``"best"`` (every replicate from the best start's guess:
+            start per replicate; with ``search``, replicate b first repeats the search on its own
+            data, seed ``seed + 1 + b``, all replicates' populations in one batch, and starts
+            from its lowest point) or ``"best"`` (every replicate from the best start's guess:
             cheaper to converge, but on a rough loss the replicates then stop in the same dents
             and undercover, docs/calibration.md "Coverage of the intervals").
         ident_factor: a parameter is identifiable iff its interval is finite and this many
@@ -313,7 +316,7 @@ def calibrate(
     jac_run = jac
     t_screen = t_wait = None
     compiled_ahead = False
-    search_report = None
+    search_report = search_center = None
     narrowed = search != "none" or keep < starts  # the LM starts from fewer points
     ahead = None
     if narrowed and update is None and pruning is None:
@@ -321,8 +324,9 @@ def calibrate(
         ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
     t0 = time.perf_counter()
     if search != "none":
+        search_center = theta0[0]
         u0, search_report = _search(
-            loss_only, data, dtype, pset, theta0[0], init_ranges, init_spread, search_sigma,
+            loss_only, data, dtype, pset, search_center, init_ranges, init_spread, search_sigma,
             starts, search_generations, keep, dof, search_patience, seed, out_dir, resume,
             run_cfg, progress,
         )  # fmt: skip
@@ -468,6 +472,37 @@ def calibrate(
             else np.full(bootstrap, best)
         )
         u_start = np.asarray(pset.to_raw(theta0[pick]), np.float64)
+        searched = None
+        if search != "none" and bootstrap_starts == "fit":  # each replicate repeats the search
+            center_u, scale_u = _search_box(pset, search_center, init_ranges, init_spread,
+                                            search_sigma)  # fmt: skip
+            sbar = None
+            if progress:
+                from tqdm.auto import tqdm
+
+                sbar = tqdm(total=search_generations, desc="bootstrap search", unit="gen",
+                            dynamic_ncols=True)  # fmt: skip
+                sbar.set_postfix_str(f"compiling {bootstrap} replicate searches...", refresh=True)
+
+            def stick(g, n_done, n):
+                if sbar is not None:
+                    sbar.update(g - sbar.n)
+                    sbar.set_postfix_str(f"{n_done}/{n} done", refresh=True)
+
+            u_start, _, srep = cmaes_search_rows(
+                lambda X: np.asarray(replicate_losses(loss_only, jnp.asarray(X, dtype), ys, data),
+                                     np.float64),
+                center_u, scale_u, rows=bootstrap, population=starts,
+                generations=search_generations, dof=dof, patience=search_patience,
+                seed=seed + 1, progress=stick,
+            )  # fmt: skip
+            if sbar is not None:
+                sbar.close()
+            searched = dict(
+                generations=[r["generations"] for r in srep],
+                stop_reasons=sorted({r["stop_reason"] for r in srep}),
+                wall_s=srep[0]["wall_s"] if srep else None,
+            )
         rbar = None
         if progress:
             from tqdm.auto import tqdm
@@ -496,7 +531,7 @@ def calibrate(
         return dict(
             res, replicates=bootstrap, not_finite=int((~finite).sum()),
             flagged=int((finite & flagged).sum()), iterations=iters, seed=seed + 1,
-            starts=bootstrap_starts,
+            starts=bootstrap_starts, search=searched,
             theta_replicates=np.asarray(pset.to_physical(jnp.asarray(u_rep)), np.float64),
         )  # fmt: skip
 
@@ -664,14 +699,20 @@ def _initial_guesses(
     return theta0
 
 
+def _search_box(pset, center, init_ranges, init_spread, sigma):
+    """The search's raw mean (the physical ``center``'s) and per-coordinate spread (``sigma`` ×
+    the width of the initial-guess range, :meth:`cobrax.reparam.ParamSet.raw_box`)."""
+    lo_u, hi_u = pset.raw_box(center, ranges=init_ranges, spread=init_spread)
+    return pset.to_raw(np.asarray(center, np.float64)[None])[0], sigma * (hi_u - lo_u)
+
+
 def _search(
     loss_only, data, dtype, pset, center, init_ranges, init_spread, sigma, population,
     generations, keep, dof, patience, seed, out_dir, resume, run_cfg, progress,
 ):  # fmt: skip
     """The CMA-ES search (:func:`cobrax.calibrate.search.cmaes_search`) from ``center``
     (physical, (P,)) on the screening program; ``(U (keep, P) raw, report)``."""
-    lo_u, hi_u = pset.raw_box(center, ranges=init_ranges, spread=init_spread)
-    center_u = pset.to_raw(np.asarray(center, np.float64)[None])[0]
+    center_u, scale_u = _search_box(pset, center, init_ranges, init_spread, sigma)
     log_path = search_log_path(out_dir) if out_dir is not None else None
     bar = None
     if progress:
@@ -689,7 +730,7 @@ def _search(
         return np.asarray(loss_only(jnp.asarray(U, dtype), data), np.float64)
 
     U, rep = cmaes_search(
-        loss_batch, center_u, sigma * (hi_u - lo_u), population=population,
+        loss_batch, center_u, scale_u, population=population,
         generations=generations, keep=keep, dof=dof, patience=patience, seed=seed,
         log_path=log_path, digest=run_digest(run_cfg), resume=resume, progress=tick,
     )  # fmt: skip

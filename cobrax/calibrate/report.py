@@ -194,6 +194,7 @@ def _bootstrap_report(b: dict) -> dict:
         iterations=int(b["iterations"]),
         seed=int(b["seed"]),
         starts=b["starts"],
+        **({} if b.get("search") is None else dict(search=b["search"])),
         t_factor=b["factor"],
         bias_raw=lst(b["bias_raw"]),
         sd_raw=lst(b["sd_raw"]),
@@ -201,7 +202,9 @@ def _bootstrap_report(b: dict) -> dict:
         wall_s=float(b["wall_s"]),
         note="each replicate: the fitted model's observations plus white noise of variance "
         "sigma2, fitted by the same LM and Jacobian from one start (starts: 'fit', the fit's "
-        "optimised starts in turn; 'best', the best start's initial guess); "
+        "optimised starts in turn, or with a search (the search field) the lowest point of the "
+        "replicate's own search, repeated from the fit's centre and spread; 'best', the best "
+        "start's initial guess); "
         "interval = u_hat - (mean(u*) - u_hat) +- t sd(u*) in raw (log/logit) units, t the "
         "Student-t quantile at Phi(2) with used - 1 degrees of freedom",
     )

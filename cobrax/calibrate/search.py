@@ -76,6 +76,93 @@ def _load_log(path: str | None, digest: str, P: int, population: int):
     return z["X"], z["f"], z["sigma"]
 
 
+class _Strategy:
+    """One CMA-ES run (pycma) with its own normal sampler drawn from ``seed`` and the per-
+    generation record the stop tests read."""
+
+    def __init__(self, center_u, scale_u, population: int, seed: int):
+        import cma
+
+        self.rng = np.random.default_rng(seed)
+        opts = {
+            "popsize": int(population),
+            "CMA_stds": np.asarray(scale_u, np.float64).tolist(),
+            "randn": lambda *shape: self.rng.standard_normal(shape),
+            "seed": np.nan,  # our own generator: pycma leaves numpy's global one alone
+            "tolx": TOLX,
+            "tolfun": 0.0,
+            "tolfunhist": 0.0,
+            "tolflatfitness": 10**9,
+            "verbose": -9,
+            "verb_log": 0,
+            "verb_disp": 0,
+        }
+        self.es = cma.CMAEvolutionStrategy(np.asarray(center_u, np.float64).tolist(), 1.0, opts)
+        self.X: list[np.ndarray] = []
+        self.f: list[np.ndarray] = []
+        self.best: list[float] = []
+        self.sigma: list[float] = []
+        self.reason: str | None = None
+
+    def ask(self) -> np.ndarray:
+        return np.asarray(self.es.ask(), np.float64)
+
+    def tell(self, X, f, sigma=None) -> None:
+        f = np.asarray(f, np.float64)
+        self.es.tell(list(X), _ranking_values(f).tolist())
+        self.X.append(np.asarray(X, np.float64))
+        self.f.append(f)
+        self.best.append(_finite_min(f))
+        self.sigma.append(float(self.es.sigma) if sigma is None else float(sigma))
+
+    def check_stop(self, generations: int, patience: int, dof: int) -> bool:
+        """Set and return whether this run has ended: ``generations`` done, no χ² unit of
+        progress over the last ``patience`` generations (``settled``), or CMA-ES's own tests."""
+        if self.reason is None:
+            g = len(self.best)
+            if g >= generations:
+                self.reason = "generations"
+            elif g > patience:
+                best, before = _finite_min(self.best), _finite_min(self.best[: g - patience])
+                if np.isfinite(best) and before - best < best / max(dof, 1):
+                    self.reason = "settled"
+            if self.reason is None:
+                stop = self.es.stop()
+                if stop:
+                    self.reason = "cmaes_" + "_".join(sorted(stop))
+        return self.reason is not None
+
+    def lowest(self, keep: int):
+        """(U (keep, P), losses (keep,)): the lowest distinct points evaluated."""
+        X = np.concatenate(self.X)
+        f = np.concatenate(self.f)
+        order = np.argsort(np.where(np.isfinite(f), f, np.inf), kind="stable")
+        picked: list[int] = []
+        for i in order:
+            if all(not np.array_equal(X[i], X[j]) for j in picked):
+                picked.append(int(i))
+            if len(picked) == keep:
+                break
+        return X[picked], f[picked]
+
+    def report(self, kept_losses, replayed: int, patience: int, wall: float) -> dict:
+        f = np.concatenate(self.f) if self.f else np.zeros(0)
+        return dict(
+            method="cmaes",
+            population=int(self.es.popsize),
+            generations=len(self.f),
+            replayed_generations=int(replayed),
+            evaluations=int(f.size),
+            not_finite=int(np.sum(~np.isfinite(f))),
+            stop_reason=self.reason,
+            patience=int(patience),
+            best_loss_per_generation=[float(v) if np.isfinite(v) else None for v in self.best],
+            step_size_per_generation=list(self.sigma),
+            kept_losses=[float(v) for v in kept_losses],
+            wall_s=wall,
+        )
+
+
 def cmaes_search(
     loss_batch,
     center_u: np.ndarray,
@@ -103,100 +190,82 @@ def cmaes_search(
     Returns ``(U (keep, P) raw, report)``; the report lists each generation's lowest loss and
     step size, the number of evaluations, why it ended and its wall time.
     """
-    import cma
-
     center_u = np.asarray(center_u, np.float64)
     scale_u = np.asarray(scale_u, np.float64)
     P = center_u.shape[0]
     if population < 2:
         raise ValueError(f"search: the CMA-ES population (starts) must be >= 2, got {population}")
-    rng = np.random.default_rng(seed)
-    opts = {
-        "popsize": int(population),
-        "CMA_stds": scale_u.tolist(),
-        "randn": lambda *shape: rng.standard_normal(shape),
-        "seed": np.nan,  # our own generator: pycma leaves numpy's global one alone
-        "tolx": TOLX,
-        "tolfun": 0.0,
-        "tolfunhist": 0.0,
-        "tolflatfitness": 10**9,
-        "verbose": -9,
-        "verb_log": 0,
-        "verb_disp": 0,
-    }
-    es = cma.CMAEvolutionStrategy(center_u.tolist(), 1.0, opts)
+    run = _Strategy(center_u, scale_u, population, seed)
     X_log, f_log, s_log = (
         _load_log(log_path, digest, P, population) if resume else _empty(P, population)
     )
     replayed = 0
     for g in range(X_log.shape[0]):  # a resumed search: the same draws, the same ranking
-        X = np.asarray(es.ask(), np.float64)
+        X = run.ask()
         if not np.allclose(X, X_log[g], rtol=0, atol=1e-12):
             break
-        es.tell(list(X), _ranking_values(f_log[g]).tolist())
+        run.tell(X, f_log[g], s_log[g])
         replayed += 1
     if replayed < X_log.shape[0]:  # a log that does not replay (another pycma): start again
-        rng = np.random.default_rng(seed)  # the sampler's closure reads this name
-        es = cma.CMAEvolutionStrategy(center_u.tolist(), 1.0, opts)
-        X_log, f_log, s_log = _empty(P, population)
+        run = _Strategy(center_u, scale_u, population, seed)
         replayed = 0
     t0 = time.perf_counter()
-    X_all, f_all, sigma_hist = list(X_log), list(f_log), [float(v) for v in s_log]
-    best_hist = [_finite_min(f) for f in f_all]
-
-    def settled() -> bool:  # no χ² unit of progress over the last ``patience`` generations
-        g = len(best_hist)
-        if g <= patience:
-            return False
-        best = _finite_min(best_hist)
-        before = _finite_min(best_hist[: g - patience])
-        return bool(np.isfinite(best) and before - best < best / max(dof, 1))
-
-    reason = "generations"
-    while len(f_all) < generations:
-        if settled():
-            reason = "settled"
-            break
-        stop = es.stop()
-        if stop:
-            reason = "cmaes_" + "_".join(sorted(stop))
-            break
-        X = np.asarray(es.ask(), np.float64)
-        f = np.asarray(loss_batch(X), np.float64).reshape(population)
-        es.tell(list(X), _ranking_values(f).tolist())
-        X_all.append(X)
-        f_all.append(f)
-        best_hist.append(_finite_min(f))
-        sigma_hist.append(float(es.sigma))
+    while not run.check_stop(generations, patience, dof):
+        X = run.ask()
+        run.tell(X, np.asarray(loss_batch(X), np.float64).reshape(population))
         if log_path is not None:
-            io.write_npz(log_path, X=np.stack(X_all), f=np.stack(f_all),
-                         sigma=np.asarray(sigma_hist), run=np.asarray(digest))  # fmt: skip
+            io.write_npz(log_path, X=np.stack(run.X), f=np.stack(run.f),
+                         sigma=np.asarray(run.sigma), run=np.asarray(digest))  # fmt: skip
         if progress is not None:
-            progress(len(f_all), _finite_min(best_hist), float(es.sigma))
-    X_cat = np.concatenate(X_all) if X_all else np.zeros((0, P))
-    f_cat = np.concatenate(f_all) if f_all else np.zeros((0,))
-    order = np.argsort(np.where(np.isfinite(f_cat), f_cat, np.inf), kind="stable")
-    picked: list[int] = []
-    for i in order:  # the lowest distinct points (a point can be drawn once only, but be safe)
-        if all(not np.array_equal(X_cat[i], X_cat[j]) for j in picked):
-            picked.append(int(i))
-        if len(picked) == keep:
-            break
-    U = X_cat[picked]
-    report = dict(
-        method="cmaes",
-        population=int(population),
-        generations=len(f_all),
-        replayed_generations=replayed,
-        evaluations=int(f_cat.size),
-        not_finite=int(np.sum(~np.isfinite(f_cat))),
-        stop_reason=reason,
-        patience=int(patience),
-        best_loss_per_generation=[float(v) if np.isfinite(v) else None for v in best_hist],
-        step_size_per_generation=sigma_hist,
-        center_raw=center_u.tolist(),
-        scale_raw=scale_u.tolist(),
-        kept_losses=[float(f_cat[i]) for i in picked],
-        wall_s=time.perf_counter() - t0,
-    )
-    return U, report
+            progress(len(run.f), _finite_min(run.best), run.sigma[-1])
+    U, kept = run.lowest(keep)
+    rep = run.report(kept, replayed, patience, time.perf_counter() - t0)
+    rep.update(center_raw=center_u.tolist(), scale_raw=scale_u.tolist())
+    return U, rep
+
+
+def cmaes_search_rows(
+    loss_rows,
+    center_u: np.ndarray,
+    scale_u: np.ndarray,
+    *,
+    rows: int,
+    population: int,
+    generations: int,
+    dof: int,
+    patience: int = 15,
+    seed: int = 0,
+    progress=None,
+) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """``rows`` independent CMA-ES runs in lockstep, each on its own loss: ``loss_rows(X (rows,
+    population, P)) -> (rows, population)`` evaluates every run's population in one batch (a
+    bootstrap replicate per row). Run b draws from ``seed + b``; a run that has ended keeps its
+    last population in the batch (its losses are not read) until every run has ended.
+
+    Returns ``(U (rows, P) each run's lowest point, L (rows,) its loss, reports)``.
+    """
+    center_u = np.asarray(center_u, np.float64)
+    runs = [_Strategy(center_u, scale_u, population, seed + b) for b in range(rows)]
+    t0 = time.perf_counter()
+    last = [None] * rows
+    g = 0
+    while not all([r.check_stop(generations, patience, dof) for r in runs]):
+        X = np.stack(
+            [
+                r.ask() if r.reason is None or last[b] is None else last[b]
+                for b, r in enumerate(runs)
+            ]
+        )
+        f = np.asarray(loss_rows(X), np.float64).reshape(rows, population)
+        for b, r in enumerate(runs):
+            if r.reason is None:
+                r.tell(X[b], f[b])
+                last[b] = X[b]
+        g += 1
+        if progress is not None:
+            progress(g, sum(r.reason is not None for r in runs), rows)
+    wall = time.perf_counter() - t0
+    out = [r.lowest(1) for r in runs]
+    U = np.concatenate([u for u, _ in out])
+    L = np.concatenate([f for _, f in out])
+    return U, L, [r.report(f, 0, patience, wall) for r, (_, f) in zip(runs, out)]
