@@ -316,6 +316,20 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             starts=["--starts", "64", "--keep", "2", "--steps", "4"],
         )
     ]  # fmt: skip
+    # ... with bootstrap intervals (each replicate repeats the search), one case per noise seed
+    cal += [
+        calibration(
+            f"headline_search_bootstrap_seed{seed}",
+            [
+                "--jacobian", "secant", "--observe", "servo", "--noise-seed", str(seed),
+                "--search", "cmaes", "--search-generations", "60",
+                "--interval", "bootstrap", "--bootstrap", "8",
+            ],
+            f"cal_search_boot{seed}",
+            starts=["--starts", "64", "--keep", "2", "--steps", "4"],
+        )
+        for seed in range(1, 9)
+    ]  # fmt: skip
     dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]
     sweep = [
         case(

@@ -56,9 +56,9 @@ DEFAULT_RATE = {"head": 30.0, "links": 30.0, "servo": 50.0}
 SCM_NOTE = (
     "the expected intervals assume a fit that reaches the minimum. On SCM ground the loss is "
     "rough, and precise observations (servo telemetry at register resolution) make its dents "
-    "thousands of chi2 units deep: on the 5 s calibration headline the servo-only and "
-    "all-kinds fits stopped far above the truth's loss (BENCHMARKS.md, 'Calibration headline "
-    "with more observations'); check a fit's noise_check"
+    "thousands of chi2 units deep: on the 5 s calibration headline the LM from 256 starts "
+    "stopped far above the truth's loss, where cobrax calibrate --search cmaes reached it "
+    "(BENCHMARKS.md, 'Calibration headline with a global search'); check a fit's noise_check"
 )
 
 

@@ -80,6 +80,15 @@ analog of the headline: half the iteration (21 s against 38 s), but two of four 
 stalled and the fit settled 1.1 χ² units above the truth's loss, where ``secant`` reached the
 minimum; so ``auto`` keeps ``secant``.
 
+Global search (``search="cmaes"``, :mod:`cobrax.calibrate.search`, docs/calibration.md §12). On
+SCM ground a precise recording (servo telemetry, mocap) makes the loss a narrow V dented at
+every scale the Jacobians see, and the LM stops in the first dent whatever its start (the 5 s
+servo headline: about 2,000 χ² units above the truth's loss from 256 starts). CMA-ES over the
+raw parameters, its population the ``starts`` evaluated as one batch of forward rollouts a
+generation, goes past the dents; the LM then polishes the ``keep`` lowest points it found
+(measured: below the truth's loss, K_φ / n / φ / k within 0.35 %, c 9.2 %). With
+``interval="bootstrap"`` each replicate repeats the search.
+
 Checkpoints. With ``out_dir``, ``DIR/checkpoints/`` holds orbax checkpoints of the training state
 (u, optax state, step, loss history) every ``checkpoint_every`` iterations and
 ``DIR/checkpoints/run_config.json`` beside them (everything needed to rebuild the run: parameter
