@@ -32,15 +32,20 @@ Suites (``--list`` prints each case's command):
   bootstrap intervals (32 replicates) for noise seeds 1–8 (``headline_bootstrap_seedK``: the
   coverage of the 2σ intervals over seeds); the same fit to the observations ``cobrax design``
   recommends (``headline_designed``) and to all four kinds (``headline_all_kinds``: head, link
-  mocap, servo telemetry, the terrain scan), bootstrap intervals.
+  mocap, servo telemetry, the terrain scan), bootstrap intervals; the servo recording fitted with
+  the global search (``headline_search``: CMA-ES, 64 points × 60 generations, then the LM), and
+  the coverage of the search's bootstrap intervals over noise seeds 1–8
+  (``search_coverage``: ``experiments/search_coverage.py``, resumable seed by seed with
+  ``--state``).
 * ``dem``: DEM throughput (``benchmarks/bench_dem.py``) at three bed sizes and the seed bed.
 * ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``).
 * ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
   full mode; resumes from its own checkpoint in ``runs/tumble_full``, so several calls finish it),
   and COBRA's ring on the seed's DEM bed beside the rigid ring (``ring_dem_seed``,
   ``configs/tumble_ring_dem.yaml``; resumes from ``runs/tumble_ring_full``). On machines that
-  start bare, ``--state DIR`` carries each case's settled bed and checkpoint: restored from
-  ``DIR/<case>/`` before the case and copied back after it (atomically).
+  start bare, ``--state DIR`` carries each case's settled bed and checkpoint (and
+  ``search_coverage``'s results so far): restored from ``DIR/<case>/`` before the case and copied
+  back after it (atomically).
 """
 
 from __future__ import annotations
@@ -316,20 +321,18 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             starts=["--starts", "64", "--keep", "2", "--steps", "4"],
         )
     ]  # fmt: skip
-    # ... with bootstrap intervals (each replicate repeats the search), one case per noise seed
+    # ... coverage of its bootstrap intervals (each replicate repeats the search) over noise
+    # seeds 1-8, all in one process, resumable seed by seed
+    cov = os.path.join(tmp, "search_coverage")
     cal += [
-        calibration(
-            f"headline_search_bootstrap_seed{seed}",
-            [
-                "--jacobian", "secant", "--observe", "servo", "--noise-seed", str(seed),
-                "--search", "cmaes", "--search-generations", "60",
-                "--interval", "bootstrap", "--bootstrap", "8",
-            ],
-            f"cal_search_boot{seed}",
-            starts=["--starts", "64", "--keep", "2", "--steps", "4"],
+        case(
+            "search_coverage",
+            [PY, "experiments/search_coverage.py", "--seeds", "1-8", "--out", cov],
+            os.path.join(cov, "search_coverage.json"),
+            560,
+            state=(os.path.join(cov, "search_coverage.json"),),
         )
-        for seed in range(1, 9)
-    ]  # fmt: skip
+    ]
     dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]
     sweep = [
         case(

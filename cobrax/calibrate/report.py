@@ -162,8 +162,9 @@ def noise_check(sigma2: float, dof: int, whiten: bool, sources) -> dict:
             f"the residuals are {math.sqrt(sigma2):.2f}x the stated noise (chi2/dof "
             f"{sigma2:.3f} over {dof} dof, {z:.0f} standard deviations above 1): the fit does "
             "not reach the noise level. Either the optimiser stopped above the minimum (on SCM "
-            "ground the loss is rough, and precise data make its dents deep: docs/calibration.md "
-            f"section 11) or a sigma is understated (largest RMS: {worst['source']}, "
+            "ground the loss is rough, and precise data make its dents deep: --search cmaes "
+            "goes past them, docs/calibration.md section 12) or a sigma is understated (largest "
+            f"RMS: {worst['source']}, "
             f"{worst['rms_whitened']:.2f}); the intervals are scaled by chi2/dof and assume the "
             "fit is at the minimum"
         )
