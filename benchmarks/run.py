@@ -330,7 +330,7 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             [PY, "experiments/search_coverage.py", "--seeds", "1-8", "--out", cov],
             os.path.join(cov, "search_coverage.json"),
             560,
-            state=(os.path.join(cov, "search_coverage.json"),),
+            state=(os.path.join(cov, "seeds.json"),),
         )
     ]
     dem = [case("dem", [PY, "benchmarks/bench_dem.py", "--out", j("dem")], j("dem"), 540)]

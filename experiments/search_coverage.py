@@ -6,8 +6,10 @@ For each noise seed: the recordings of ``--observe`` synthesised from the one tr
 φ 31°, k 0.03 m), then ``cobrax.calibrate.calibrate(search="cmaes", interval="bootstrap")``
 (each bootstrap replicate repeats the search and the LM), and whether each parameter's reported
 2σ interval holds the truth. Every seed runs in this one process, so the programs compile once.
-Results go to ``OUT/search_coverage.json`` after every seed (atomically); rerunning the same
-command skips the seeds already there, so a run cut off by its machine continues.
+After every seed the seeds done so far go to ``OUT/seeds.json`` and the summary (coverage per
+parameter, every seed's fit and intervals) to ``OUT/search_coverage.json``, both atomically;
+rerunning the same command skips the seeds in ``seeds.json``, so a run cut off by its machine
+continues.
 
     python experiments/search_coverage.py --seeds 1-8 --out runs/search_coverage     # GPU
     python experiments/search_coverage.py --quick --out runs/search_coverage_quick   # smoke
@@ -65,11 +67,12 @@ def main(argv=None):
     seeds = _seeds(a.seeds)
     io.check_out_dir(a.out)
     path = os.path.join(a.out, "search_coverage.json")
+    progress = os.path.join(a.out, "seeds.json")
     keys = ("duration", "size", "observe", "starts", "generations", "keep", "steps", "bootstrap")
     settings = {k: getattr(a, k) for k in keys}
     rec = None
-    if os.path.isfile(path):
-        with open(path) as f:
+    if os.path.isfile(progress):
+        with open(progress) as f:
             rec = json.load(f)
     if rec is None or rec.get("settings") != settings:
         rec = dict(settings=settings, truth=dict(zip(bc.PARAMS.split(","), bc.TRUTH)), seeds={})
@@ -107,6 +110,7 @@ def main(argv=None):
         rec["coverage"] = {n: float(np.mean([s["inside_2sigma"][n] for s in done]))
                            for n in pset.names}  # fmt: skip
         rec["seeds_done"] = len(rec["seeds"])
+        io.write_json(progress, rec)
         io.write_json(path, rec)
         print(f"seed {seed}: inside {inside}, {time.perf_counter() - t0:.0f} s", flush=True)
     print("coverage:", rec.get("coverage"), "over", rec.get("seeds_done"), "seeds")

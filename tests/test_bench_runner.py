@@ -61,9 +61,12 @@ def test_a_case_with_a_working_folder_starts_clean(tmp_path):
     rec = run.run_suite("demo", [case], str(tmp_path / "cpu.json"), log=lambda m: None)
     assert rec["cases"]["cal"]["rc"] == 0
     assert not (work / "checkpoints").exists()
-    # every calibration case of the real suites names its own folder
+    # every calibration case of the real suites names its own folder, except the resumable one
+    # (its progress is carried as state, so it must not start clean)
     cal = run.suites(False, str(tmp_path / "t"))["calibration"]
-    assert cal and all(c["fresh"] == os.path.dirname(c["json"]) for c in cal)
+    fresh = [c for c in cal if not c.get("state")]
+    assert fresh and all(c["fresh"] == os.path.dirname(c["json"]) for c in fresh)
+    assert all(c.get("fresh") is None for c in cal if c.get("state"))
 
 
 def test_state_carries_a_resumable_case_to_a_bare_machine(tmp_path):
