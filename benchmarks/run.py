@@ -33,7 +33,8 @@ Suites (``--list`` prints each case's command):
   coverage of the 2σ intervals over seeds); the same fit to the observations ``cobrax design``
   recommends (``headline_designed``) and to all four kinds (``headline_all_kinds``: head, link
   mocap, servo telemetry, the terrain scan), bootstrap intervals; the servo recording fitted with
-  the global search (``headline_search``: CMA-ES, 64 points × 60 generations, then the LM), and
+  the global search (``headline_search``: CMA-ES, 64 points × 60 generations, then the LM; and
+  ``headline_search_all_kinds``, the four kinds), and
   the coverage of the search's bootstrap intervals over noise seeds 1–8
   (``search_coverage``: ``experiments/search_coverage.py``, resumable seed by seed with
   ``--state``).
@@ -312,13 +313,17 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
     # search from 64 points a generation, the LM polishing the 2 lowest it found
     cal += [
         calibration(
-            "headline_search",
+            name,
             [
-                "--jacobian", "secant", "--observe", "servo", "--noise-seed", "1",
+                "--jacobian", "secant", "--observe", observe, "--noise-seed", "1",
                 "--search", "cmaes", "--search-generations", "60",
             ],
-            "cal_search",
+            folder,
             starts=["--starts", "64", "--keep", "2", "--steps", "4"],
+        )
+        for name, observe, folder in (
+            ("headline_search", "servo", "cal_search"),
+            ("headline_search_all_kinds", "head,links,servo,scan", "cal_search_all"),
         )
     ]  # fmt: skip
     # ... coverage of its bootstrap intervals (each replicate repeats the search) over noise
