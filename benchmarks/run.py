@@ -326,6 +326,19 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             ("headline_search_all_kinds", "head,links,servo,scan", "cal_search_all"),
         )
     ]  # fmt: skip
+    # ... a 4x larger population for half the generations: at 64 worlds a generation is
+    # latency-bound on the GPU, so more points a generation may cost little more wall
+    cal += [
+        calibration(
+            "headline_search_p256",
+            [
+                "--jacobian", "secant", "--observe", "servo", "--noise-seed", "1",
+                "--search", "cmaes", "--search-generations", "30",
+            ],
+            "cal_search_p256",
+            starts=["--starts", "256", "--keep", "2", "--steps", "4"],
+        )
+    ]  # fmt: skip
     # ... coverage of its bootstrap intervals (each replicate repeats the search) over noise
     # seeds 1-8, all in one process, resumable seed by seed
     cov = os.path.join(tmp, "search_coverage")
