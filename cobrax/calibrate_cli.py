@@ -355,6 +355,8 @@ def _design(args):
         print(f"not identifiable even with every candidate: {', '.join(miss)}")
     if rep.get("note"):
         say(f"note: {rep['note']}")
+    if rep.get("step_check", {}).get("note"):
+        say(f"note: {rep['step_check']['note']}")
     if out:
         io.write_json(out, rep)
         print(f"wrote {out}")

@@ -269,6 +269,27 @@ def _intervals(pset, u0, F):
     return iv, sd
 
 
+#: a parameter whose expected 2σ interval changes by more than this factor between secant steps
+#: h and 2h is ``step_sensitive``: the differences see the loss's steps, not its trend
+STEP_FACTOR = 2.0
+
+
+def step_ratio(pset, u0, F_h, F_2h) -> np.ndarray:
+    """(P,) expected σ from the information at secant step 2h over that at step h (NaN where
+    either is infinite). About 1 where the differences follow a smooth trend; on a rough loss the
+    information of a parameter the data see only through jumps falls with the step (ratio > 1)."""
+    sd_h = _intervals(pset, u0, F_h)[1]
+    sd_2h = _intervals(pset, u0, F_2h)[1]
+    ok = np.isfinite(sd_h) & np.isfinite(sd_2h) & (sd_h > 0)
+    return np.where(ok, sd_2h / np.where(ok, sd_h, 1.0), np.nan)
+
+
+def step_sensitive(names, ratio, factor: float = STEP_FACTOR) -> list[str]:
+    """The names whose :func:`step_ratio` is beyond ``factor`` either way."""
+    r = np.asarray(ratio, np.float64)
+    return [n for n, x in zip(names, r) if np.isfinite(x) and max(x, 1.0 / x) > factor]
+
+
 def _score(pset, u0, F, prior, factor):
     from cobrax.calibrate.uncertainty import interval_identifiable
 
@@ -298,6 +319,10 @@ def design(
     default the config's values). Returns the report: each candidate's expected 2σ intervals,
     width ratios and identifiability alone, and the greedy ``selection`` with the combined
     intervals after each addition (``complete``: whether it makes every parameter identifiable).
+    With the secant Jacobian the information is also taken at twice the step: each candidate's
+    and each selection step's ``step_ratio`` (:func:`step_ratio`) and the report's
+    ``step_check`` (the parameters of the final selection whose expected interval changes by more
+    than :data:`STEP_FACTOR`: their expected intervals are optimistic on a rough loss).
     """
     from cobrax import rollout as ro
     from cobrax.calibrate.uncertainty import IDENT_FACTOR, prior_range
@@ -324,6 +349,7 @@ def design(
     pset = None
     rows: list = [None] * len(candidates)
     infos: list = [None] * len(candidates)
+    infos2: list = [None] * len(candidates)  # at twice the secant step (secant only)
     for sets_c, members in groups.items():
         try:
             cfg = load_config(config, list(sets) + list(sets_c))
@@ -359,9 +385,14 @@ def design(
             owner += [i] * len(ts)
         say(f"{label}: Jacobian ({jac}, {len(pset)} parameters, {len(targets)} observations)...")
         J = _jacobian(targets, pset, u0, jac, secant_step, align_mode)
+        J2 = None
+        if jac == "secant":  # the same program at twice the step: does the information hold?
+            say(f"{label}: Jacobian at twice the step ({2 * secant_step:g})...")
+            J2 = _jacobian(targets, pset, u0, jac, 2 * secant_step, align_mode)
         blocks = _row_blocks(targets)
         for i in members:
-            Ji = J[np.concatenate([b for o, b in zip(owner, blocks) if o == i])]
+            sel_rows = np.concatenate([b for o, b in zip(owner, blocks) if o == i])
+            Ji = J[sel_rows]
             F = Ji.T @ Ji
             iv, sd, ok, ratio, score = _score(pset, u0, F, prior, factor)
             c = candidates[i]
@@ -372,9 +403,13 @@ def design(
                 width_ratio=_finite(ratio), identifiable=ok.tolist(),
                 n_identifiable=int(ok.sum()), score=score,
             )  # fmt: skip
+            if J2 is not None:
+                infos2[i] = J2[sel_rows].T @ J2[sel_rows]
+                rows[i]["step_ratio"] = _finite(step_ratio(pset, u0, F, infos2[i]))
     order = sorted(range(len(rows)), key=lambda i: (-rows[i]["n_identifiable"], rows[i]["score"]))
     selection, chosen = [], []
     F_sum = np.zeros_like(infos[0])
+    F2_sum = np.zeros_like(infos[0])
     while len(chosen) < len(rows):
         best = None
         for i in range(len(rows)):
@@ -390,6 +425,9 @@ def design(
             add=rows[i]["name"], interval_2sigma=iv.tolist(), width_ratio=_finite(ratio),
             identifiable=ok.tolist(), score=score,
         ))  # fmt: skip
+        if infos2[i] is not None:
+            F2_sum = F2_sum + infos2[i]
+            selection[-1]["step_ratio"] = _finite(step_ratio(pset, u0, F_sum, F2_sum))
         if ok.all():
             break
     return dict(
@@ -401,7 +439,25 @@ def design(
         candidates=rows, ranking=[rows[i]["name"] for i in order], selection=selection,
         complete=bool(selection and all(selection[-1]["identifiable"])),
         **({"note": SCM_NOTE} if base.terrain.model == "scm" else {}),
+        **(
+            {"step_check": _step_check(pset.names, selection[-1]["step_ratio"], secant_step)}
+            if "step_ratio" in selection[-1] else {}
+        ),
     )  # fmt: skip
+
+
+def _step_check(names, ratio, h) -> dict:
+    """The report's ``step_check`` of the final selection's ``step_ratio``."""
+    r = np.array([np.nan if x is None else x for x in ratio], np.float64)
+    bad = step_sensitive(names, r)
+    out = dict(steps=[h, 2 * h], factor=STEP_FACTOR, sensitive=bad)
+    if bad:
+        out["note"] = (
+            f"the expected intervals of {', '.join(bad)} change by more than {STEP_FACTOR:g}x "
+            f"between secant steps {h:g} and {2 * h:g}: the differences see the loss's steps, not "
+            "its trend, so those intervals are optimistic (docs/calibration.md section 11)"
+        )
+    return out
 
 
 def _finite(a) -> list:

@@ -56,6 +56,30 @@ def test_intervals_are_the_laplace_ones_of_the_information():
     assert tuple(iv[1]) == (0.0, np.inf)
 
 
+def test_step_ratio_flags_information_that_falls_with_the_secant_step():
+    """The step check: the σ at twice the secant step over that at the step, per parameter; a
+    parameter whose σ changes by more than STEP_FACTOR is step-sensitive; an unseen one is
+    neither (NaN)."""
+    from cobrax.config import load_config
+    from cobrax.simulate import make_simulation
+
+    sim = make_simulation(load_config(CFG, ["sim.duration=0.01"]))
+    pset = resolve(NAMES, sim.params)
+    u0 = pset.to_raw(np.array([0.4, 1e-3]))
+    F_h = np.diag([100.0, 100.0])
+    r = dz.step_ratio(pset, u0, F_h, np.diag([81.0, 100.0 / 16]))  # σ ×1.11 and ×4
+    np.testing.assert_allclose(r, [10 / 9, 4.0])
+    assert dz.step_sensitive(["mu_d", "v_crit"], r) == ["v_crit"]
+    assert dz.step_sensitive(["mu_d", "v_crit"], 1.0 / r) == ["v_crit"]  # either way
+    r0 = dz.step_ratio(pset, u0, np.diag([100.0, 0.0]), np.diag([100.0, 0.0]))
+    assert r0[0] == pytest.approx(1.0) and np.isnan(r0[1])
+    chk = dz._step_check(["mu_d", "v_crit"], [1.1, 4.0], 0.05)
+    assert (
+        chk["sensitive"] == ["v_crit"] and "v_crit" in chk["note"] and chk["steps"] == [0.05, 0.1]
+    )
+    assert "note" not in dz._step_check(["mu_d", "v_crit"], [1.1, None], 0.05)
+
+
 def test_candidates_file_is_validated(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("candidates:\n  - name: a\n    observe: [head, {kind: scan, sigma: 0.002}]\n"
@@ -141,6 +165,7 @@ def test_ranking_and_selection(world):
     assert first["n_identifiable"] == max(c["n_identifiable"] for c in rows.values())
     assert rep["complete"] == all(sel[-1]["identifiable"])
     assert "note" not in rep  # the rough-loss caution is said on SCM ground only
+    assert "step_check" not in rep and "step_ratio" not in rep["candidates"][0]  # tangents
     # the ranking is by identified count, then by the summed log width ratio
     key = [(-rows[n]["n_identifiable"], rows[n]["score"]) for n in rep["ranking"]]
     assert key == sorted(key)
