@@ -47,7 +47,7 @@ def _seeds(spec: str) -> list[int]:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", default="1-8", help="noise seeds N-M")
+    ap.add_argument("--seeds", default=None, help="noise seeds N-M (default 1-8; --quick: 1-2)")
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--size", default="3.0,2.4", help="grid size x,y [m]")
     ap.add_argument("--observe", default="servo", help="as bench_calibrate.py's --observe")
@@ -56,15 +56,13 @@ def main(argv=None):
     ap.add_argument("--keep", type=int, default=2)
     ap.add_argument("--steps", type=int, default=4, help="LM iterations after the search")
     ap.add_argument("--bootstrap", type=int, default=8, help="replicates per seed")
-    ap.add_argument(
-        "--quick", action="store_true", help="CPU smoke: 1 s, seeds 1-2, 4 x 2 generations"
-    )
+    ap.add_argument("--quick", action="store_true", help="CPU smoke: 1 s, 4 points x 2 generations")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     if a.quick:
-        a.seeds, a.duration, a.starts, a.generations = "1-2", 1.0, 4, 2
+        a.duration, a.starts, a.generations = 1.0, 4, 2
         a.keep, a.steps, a.bootstrap = 1, 1, 3
-    seeds = _seeds(a.seeds)
+    seeds = _seeds(a.seeds or ("1-2" if a.quick else "1-8"))
     io.check_out_dir(a.out)
     path = os.path.join(a.out, "search_coverage.json")
     progress = os.path.join(a.out, "seeds.json")
