@@ -226,8 +226,10 @@ def _row_blocks(targets):
     return out
 
 
-def _jacobian(targets, pset, u0, jacobian: str, step: float, align_mode: str) -> np.ndarray:
-    """The whitened residual's Jacobian (N, P) of ``targets`` (in this order) at raw ``u0``."""
+def _jacobians(targets, pset, u0, jacobian: str, steps, align_mode: str) -> list[np.ndarray]:
+    """The whitened residual's Jacobian (N, P) of ``targets`` (in this order) at raw ``u0``, one
+    per secant step of ``steps`` (the tangent ignores the step), by one compiled program on one
+    copy of the device data."""
     import cobrax.calibrate.programs as cprog
     from cobrax.calibrate.targets import COMPONENTS, check_sigmas
 
@@ -237,11 +239,14 @@ def _jacobian(targets, pset, u0, jacobian: str, step: float, align_mode: str) ->
         targets, pset, align_mode, COMPONENTS["xyz"], "forward", jacobian
     )
     U = jnp.asarray(u0, dtype)[None]
-    _, J, flags = jac(U, data, jnp.asarray(step, dtype))
-    J = np.asarray(J, np.float64)[0]
-    if not np.all(np.isfinite(J)) or np.any(np.asarray(flags)):
-        raise FloatingPointError("the rollout diverged or left the ground at the prior guess")
-    return J
+    out = []
+    for step in steps:
+        _, J, flags = jac(U, data, jnp.asarray(step, dtype))
+        J = np.asarray(J, np.float64)[0]
+        if not np.all(np.isfinite(J)) or np.any(np.asarray(flags)):
+            raise FloatingPointError("the rollout diverged or left the ground at the prior guess")
+        out.append(J)
+    return out
 
 
 def _intervals(pset, u0, F):
@@ -383,12 +388,13 @@ def design(
             ts = observation_targets(sim, log, final, c.observe, seed=seed, name=c.name)
             targets += ts
             owner += [i] * len(ts)
-        say(f"{label}: Jacobian ({jac}, {len(pset)} parameters, {len(targets)} observations)...")
-        J = _jacobian(targets, pset, u0, jac, secant_step, align_mode)
-        J2 = None
-        if jac == "secant":  # the same program at twice the step: does the information hold?
-            say(f"{label}: Jacobian at twice the step ({2 * secant_step:g})...")
-            J2 = _jacobian(targets, pset, u0, jac, 2 * secant_step, align_mode)
+        h_txt = f", steps {secant_step:g} and {2 * secant_step:g}" if jac == "secant" else ""
+        say(f"{label}: Jacobian ({jac}{h_txt}, {len(pset)} parameters, {len(targets)} "
+            "observations)...")  # fmt: skip
+        # with the secant, also at twice the step: does the information hold?
+        steps = (secant_step, 2 * secant_step) if jac == "secant" else (secant_step,)
+        Js = _jacobians(targets, pset, u0, jac, steps, align_mode)
+        J, J2 = Js[0], (Js[1] if len(Js) > 1 else None)
         blocks = _row_blocks(targets)
         for i in members:
             sel_rows = np.concatenate([b for o, b in zip(owner, blocks) if o == i])

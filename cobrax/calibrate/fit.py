@@ -316,19 +316,18 @@ def calibrate(
     jac_run = jac
     t_screen = t_wait = None
     compiled_ahead = False
-    search_report = search_center = None
+    search_report = search_box = None
     narrowed = search != "none" or keep < starts  # the LM starts from fewer points
     ahead = None
     if narrowed and update is None and pruning is None:
         # the LM's program compiles while the search or the screening runs
         ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
     t0 = time.perf_counter()
-    if search != "none":
-        search_center = theta0[0]
+    if search != "none":  # from the first initial guess; the bootstrap's searches start alike
+        search_box = _search_box(pset, theta0[0], init_ranges, init_spread, search_sigma)
         u0, search_report = _search(
-            loss_only, data, dtype, pset, search_center, init_ranges, init_spread, search_sigma,
-            starts, search_generations, keep, dof, search_patience, seed, out_dir, resume,
-            run_cfg, progress,
+            loss_only, data, dtype, search_box, starts, search_generations, keep, dof,
+            search_patience, seed, out_dir, resume, run_cfg, progress,
         )  # fmt: skip
         theta0 = pset.physical_host(u0)
     elif narrowed:
@@ -474,8 +473,6 @@ def calibrate(
         u_start = np.asarray(pset.to_raw(theta0[pick]), np.float64)
         searched = None
         if search != "none" and bootstrap_starts == "fit":  # each replicate repeats the search
-            center_u, scale_u = _search_box(pset, search_center, init_ranges, init_spread,
-                                            search_sigma)  # fmt: skip
             sbar = None
             if progress:
                 from tqdm.auto import tqdm
@@ -492,7 +489,7 @@ def calibrate(
             u_start, _, srep = cmaes_search_rows(
                 lambda X: np.asarray(replicate_losses(loss_only, jnp.asarray(X, dtype), ys, data),
                                      np.float64),
-                center_u, scale_u, rows=bootstrap, population=starts,
+                *search_box, rows=bootstrap, population=starts,
                 generations=search_generations, dof=dof, patience=search_patience,
                 seed=seed + 1, progress=stick,
             )  # fmt: skip
@@ -707,12 +704,13 @@ def _search_box(pset, center, init_ranges, init_spread, sigma):
 
 
 def _search(
-    loss_only, data, dtype, pset, center, init_ranges, init_spread, sigma, population,
-    generations, keep, dof, patience, seed, out_dir, resume, run_cfg, progress,
+    loss_only, data, dtype, search_box, population, generations, keep, dof, patience, seed,
+    out_dir, resume, run_cfg, progress,
 ):  # fmt: skip
-    """The CMA-ES search (:func:`cobrax.calibrate.search.cmaes_search`) from ``center``
-    (physical, (P,)) on the screening program; ``(U (keep, P) raw, report)``."""
-    center_u, scale_u = _search_box(pset, center, init_ranges, init_spread, sigma)
+    """The CMA-ES search (:func:`cobrax.calibrate.search.cmaes_search`) from ``search_box``
+    (raw mean and spread, :func:`_search_box`) on the screening program; ``(U (keep, P) raw,
+    report)``."""
+    center_u, scale_u = search_box
     log_path = search_log_path(out_dir) if out_dir is not None else None
     bar = None
     if progress:

@@ -37,7 +37,7 @@ from cobrax import io
 
 #: ``search=`` choices of :func:`cobrax.calibrate.calibrate`
 SEARCH_METHODS = ("none", "cmaes")
-#: CMA-ES's own end: its step size (× the largest coordinate scale) below this, in raw units
+#: CMA-ES's own end: every coordinate's step (and evolution path) below this, in raw units
 TOLX = 1e-4
 
 
