@@ -52,6 +52,8 @@ def _make_recording(args):
         source=args.out,
         return_frame=True,
     )
+    for path in [args.out, *(extra[k] for k in ("links", "servo", "scan") if k in extra)]:
+        io.make_parent(path)  # checked writable before the simulation
     (write_trajectory_csv if fmt == "csv" else write_tum)(args.out, rec)
     g = cfg.terrain
     truth = {"model": g.model}
@@ -549,9 +551,11 @@ def add_parsers(subparsers) -> None:
     )
     c.add_argument(
         "--interval",
-        choices=["laplace", "profile", "bootstrap"],
-        default="laplace",
-        help="2-sigma intervals: laplace (local curvature, no extra rollouts), profile "
+        choices=["auto", "laplace", "profile", "bootstrap"],
+        default="auto",
+        help="2-sigma intervals: auto (default: bootstrap on SCM ground, where the loss is "
+        "rough at the interval's scale, laplace elsewhere), laplace (local curvature, no extra "
+        "rollouts), profile "
         "(profile likelihood, delta chi2 = 4 with the other parameters re-optimised; follows a "
         "curved valley; costs rounds of Jacobian evaluations of the kept starts' batch) or "
         "bootstrap (the fit repeated on --bootstrap recordings synthesised at the estimate; "

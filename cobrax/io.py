@@ -78,8 +78,9 @@ def check_out_dir(path: str, clear: tuple[str, ...] = ()) -> None:
 
 
 def check_out_file(path: str) -> None:
-    """Before any work: make sure file ``path`` can be written (not a folder; its folder created
-    if missing and writable). Raises :class:`OutputError` naming ``path``."""
+    """Before any work: make sure file ``path`` can be written (not a folder; its folder writable
+    or, where missing, creatable: nothing is created here, :func:`make_parent` does it when the
+    file is written). Raises :class:`OutputError` naming ``path``."""
     if os.path.isdir(path):
         raise OutputError(f"output file {path}: is a folder")
     above = _file_above(path)
@@ -90,6 +91,12 @@ def check_out_file(path: str) -> None:
         _probe(_nearest_existing(d))
     except OSError as e:
         raise OutputError(f"output file {path}: cannot write there: {e.strerror}") from None
+
+
+def make_parent(path: str) -> None:
+    """Create the folder of file ``path`` (and the folders above it) where missing: called when
+    the file is written, after :func:`check_out_file` passed before the work."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
 
 
 def file_mode() -> int:

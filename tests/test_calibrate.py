@@ -688,6 +688,26 @@ def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeyp
     assert fresh[2] == fresh[0]
 
 
+def test_auto_interval_is_the_bootstrap_on_scm_with_the_lm():
+    """interval="auto" (the default) runs the bootstrap where the Laplace and profile intervals
+    undercover (SCM, docs/calibration.md "Coverage of the intervals") and the LM can refit,
+    the Laplace interval elsewhere; an explicit method is kept; a bad one is refused by name."""
+    from cobrax.calibrate.uncertainty import interval_for, interval_method_check
+
+    assert inspect.signature(cal.calibrate).parameters["interval"].default == "auto"
+    assert interval_for("auto", "scm", "lm") == "bootstrap"
+    assert interval_for("auto", "scm", "adam") == "laplace"
+    for model in ("rigid", "compliant"):
+        assert interval_for("auto", model, "lm") == "laplace"
+    for m in cal.INTERVAL_METHODS:
+        assert interval_for(m, "scm", "lm") == m
+        assert interval_method_check(m) == m
+    assert interval_method_check("auto", allow_auto=True) == "auto"
+    for bad in ("auto", "Laplace", None):
+        with pytest.raises(ValueError, match="interval must be one of"):
+            interval_method_check(bad)
+
+
 def test_cli_choices_match_the_library():
     """The CLI imports cobrax.calibrate lazily, so it spells its choices and defaults out: they
     must stay those of the library."""
@@ -702,7 +722,7 @@ def test_cli_choices_match_the_library():
     sig = inspect.signature(cal.calibrate).parameters
     assert acts["prune_after"].default == sig["prune_after"].default
     assert acts["prune_to"].default == sig["prune_to"].default
-    assert list(acts["interval"].choices) == list(cal.INTERVAL_METHODS)
+    assert list(acts["interval"].choices) == ["auto", *cal.INTERVAL_METHODS]
     assert acts["interval"].default == sig["interval"].default
     assert acts["ident_factor"].default == sig["ident_factor"].default
     assert acts["bootstrap"].default == sig["bootstrap"].default
@@ -762,7 +782,9 @@ def test_scm_report_notes_that_the_laplace_interval_undercovers(problem, noisy_f
     real = cfit._parameters
     monkeypatch.setattr(cfit, "_parameters", lambda *a: ("scm", real(*a)[1]))
     fit, out = noisy_fit
-    res = _fit(sim, rec, jacobian="tangent", out_dir=out, resume=True, plot=False)
+    res = _fit(sim, rec, jacobian="tangent", interval="laplace", out_dir=out, resume=True,
+               plot=False)  # fmt: skip
     np.testing.assert_array_equal(res.theta_starts, fit.theta_starts)  # the same fit
+    assert res.report["uncertainty"]["interval_method"] == "laplace"
     assert res.report["uncertainty"]["coverage_note"] == cfit.ROUGH_LOSS_NOTE
     assert "--interval bootstrap" in cfit.ROUGH_LOSS_NOTE

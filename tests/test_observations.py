@@ -342,12 +342,14 @@ def test_head_alone_cannot_identify_kphi_and_n_the_scan_and_servo_can(world):
 
 
 def test_make_recording_writes_every_kind(world, tmp_path, monkeypatch):
-    """The CLI writes every kind; its simulation is the fixture's (the run is the fixture's
+    """The CLI writes every kind, into folders it creates (the README's worked example writes
+    into runs/demo/ of a fresh clone); its simulation is the fixture's (the run is the fixture's
     rollout, so no second program compiles)."""
     import cobrax.simulate
     from cobrax.cli import main
 
     monkeypatch.setattr(cobrax.simulate, "run", lambda *a, **k: (world.final, world.log, 0.0, []))
+    base, tmp_path = tmp_path, tmp_path / "new" / "demo"  # neither folder exists yet
     out = tmp_path / "rec.csv"
     args = ["make-recording", CFG, "--out", str(out), "--rate", "30", "--noise", "0.001",
             "--links-out", str(tmp_path / "l.csv"), "--links", "link0,link2",
@@ -369,7 +371,7 @@ def test_make_recording_writes_every_kind(world, tmp_path, monkeypatch):
     assert {"links", "servo", "scan"} <= set(side)
     assert side["servo"]["torque_constant"] == pytest.approx(10.6 / 4.4)
     # a scan of rigid ground is refused before anything runs or is written
-    bad = ["make-recording", CFG, "--out", str(tmp_path / "r2.csv"), "--set",
-           "terrain.model=rigid", "--scan-out", str(tmp_path / "z2.npz")]  # fmt: skip
+    bad = ["make-recording", CFG, "--out", str(base / "no" / "r2.csv"), "--set",
+           "terrain.model=rigid", "--scan-out", str(base / "no" / "z2.npz")]  # fmt: skip
     assert main(bad) == 2
-    assert not (tmp_path / "r2.csv").exists() and not (tmp_path / "z2.npz").exists()
+    assert not (base / "no").exists()

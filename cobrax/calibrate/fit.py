@@ -74,6 +74,7 @@ from cobrax.calibrate.uncertainty import (
     IDENT_FACTOR,
     convergence,
     estimate,
+    interval_for,
     interval_method_check,
     prior_range,
     residual_dof,
@@ -85,8 +86,9 @@ ROUGH_LOSS_NOTE = (
     "SCM ground: the loss over seconds of contact is rough at the scale of the 2-sigma "
     "interval, and the Laplace and profile intervals undercover there (measured: 30-40 % "
     "instead of 95 % on the CPU coverage problem, docs/calibration.md 'Coverage of the "
-    "intervals'), so 'identifiable' may be wrong; --interval bootstrap (interval='bootstrap') "
-    "repeats the fit on synthesised replicates and held the truth at its nominal rate"
+    "intervals'), so 'identifiable' may be wrong; --interval bootstrap "
+    "(interval='bootstrap', what the default 'auto' runs on SCM) repeats the fit on "
+    "synthesised replicates and held the truth at its nominal rate"
 )
 
 
@@ -120,7 +122,7 @@ def calibrate(
     include_nominal: bool = True,
     rel_threshold: float = 1e-4,
     max_sigma_log: float = 1.0,
-    interval: str = "laplace",
+    interval: str = "auto",
     ident_factor: float = IDENT_FACTOR,
     profile_steps: int = 20,
     bootstrap: int = 32,
@@ -217,7 +219,10 @@ def calibrate(
             recordings synthesised at the estimate with noise of the fitted size, from
             ``bootstrap_starts``, at most ``steps`` iterations, all in one batch; for a loss too
             rough at the interval's scale for the other two, docs/calibration.md §6), each widened
-            by the starts within Δχ² ≤ 4 (:func:`estimate`).
+            by the starts within Δχ² ≤ 4 (:func:`estimate`). ``"auto"`` (default): the
+            bootstrap on SCM ground with the LM (where the other two undercover), the Laplace
+            interval otherwise (:func:`~cobrax.calibrate.uncertainty.interval_for`; the report's
+            ``uncertainty.interval_method`` says which ran).
         bootstrap: replicates of ``interval="bootstrap"`` (an integer >= 3; drawn from
             ``seed``).
         bootstrap_starts: each replicate's initial guess: ``"fit"`` (replicate b from the fit's
@@ -248,7 +253,7 @@ def calibrate(
     t_wall = time.perf_counter()
     if keep is None:
         keep = min(starts, 4) if search != "none" else starts
-    interval_method_check(interval)
+    interval_method_check(interval, allow_auto=True)
     if not (isinstance(ident_factor, numbers.Real) and ident_factor > 0):
         raise ValueError(f"ident_factor must be a number > 0, got {ident_factor!r}")
     if not (isinstance(profile_steps, (int, np.integer)) and profile_steps >= 1):
@@ -271,6 +276,7 @@ def calibrate(
     targets = as_targets(targets)
     whiten = check_sigmas(targets)
     model, pset = _parameters(targets, param_names)
+    interval = interval_for(interval, model, optimizer)
     if jacobian == "auto":
         jacobian = "secant" if model == "scm" else "tangent"
     theta0 = _initial_guesses(

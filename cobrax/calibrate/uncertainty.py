@@ -108,7 +108,7 @@ def identifiability(
 DELTA_CHI2_2SIGMA = 4.0
 
 
-#: ``interval=`` choices of :func:`cobrax.calibrate.calibrate`
+#: ``interval=`` choices of :func:`cobrax.calibrate.calibrate` (``"auto"``: :func:`interval_for`)
 INTERVAL_METHODS = ("laplace", "profile", "bootstrap")
 #: a parameter is identifiable iff its 2σ interval is finite and at least this many times
 #: narrower than its prior range (:func:`interval_identifiable`)
@@ -332,11 +332,24 @@ def estimate(
     return Estimate(theta, sigma, sl, interval, ana, theta_starts, final, best)
 
 
-def interval_method_check(method) -> str:
-    """``method`` if it is one of :data:`INTERVAL_METHODS`, else ValueError naming it."""
-    if not isinstance(method, str) or method not in INTERVAL_METHODS:
-        raise ValueError(f"interval must be one of {list(INTERVAL_METHODS)}, got {method!r}")
+def interval_method_check(method, allow_auto: bool = False) -> str:
+    """``method`` if it is one of :data:`INTERVAL_METHODS` (or ``"auto"`` where allowed), else
+    ValueError naming it."""
+    known = INTERVAL_METHODS + (("auto",) if allow_auto else ())
+    if not isinstance(method, str) or method not in known:
+        raise ValueError(f"interval must be one of {list(known)}, got {method!r}")
     return method
+
+
+def interval_for(method: str, model: str, optimizer: str) -> str:
+    """The interval method ``"auto"`` stands for: the bootstrap on SCM ground, where the loss
+    over seconds of contact is rough at the interval's scale and the Laplace and profile
+    intervals undercover (docs/calibration.md "Coverage of the intervals"), when the optimiser
+    is Levenberg–Marquardt (the bootstrap refits by it); the Laplace interval otherwise. Any
+    other ``method`` is returned as given."""
+    if method != "auto":
+        return method
+    return "bootstrap" if model == "scm" and optimizer == "lm" else "laplace"
 
 
 def profile_to_physical(pset, bound_u, is_open) -> np.ndarray:
