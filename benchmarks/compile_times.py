@@ -15,7 +15,12 @@ Programs (float32, 12 links; ``robot.dynamics`` auto: the serial chain on a CPU,
 * ``jac_tangent`` / ``jac_secant``: the calibration's Jacobian program of that problem for
   (K_φ, n, c, φ, k) and 2 starts, forward-mode tangents or central differences
   (``cobrax.calibrate.programs.compiled_programs``);
-* ``loss_scm``: its screening loss (forward rollouts only).
+* ``loss_scm``: its screening loss (forward rollouts only);
+* ``jac_tangent_rigid`` / ``loss_rigid``: the same two programs for the rigid law's calibration
+  (k, b, μ_s, μ_d, v_crit of configs/sidewinding_rigid.yaml with the README worked example's
+  short gait start, 2 starts), where the tangent is
+  the default Jacobian: ``--runs N`` gives each program's run time, so the tangent's cost per
+  direction is (jac − loss) / (5 · loss).
 
 Stages: trace (``jax.jit(f).trace``: Python to jaxpr), lower (jaxpr to StableHLO), compile (XLA);
 ``XLA_FLAGS`` applies as set by the caller (the test suite compiles at
@@ -34,8 +39,13 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-PROGRAMS = ("rollout_rigid", "grad_rigid", "rollout_scm", "jac_tangent", "jac_secant", "loss_scm")
+PROGRAMS = (
+    "rollout_rigid", "grad_rigid", "rollout_scm", "jac_tangent", "jac_secant", "loss_scm",
+    "jac_tangent_rigid", "loss_rigid",
+)  # fmt: skip
 SOIL = "kphi,n,c,phi,k"
+#: the rigid law's parameters of ``jac_tangent_rigid`` / ``loss_rigid``, their truth and guess
+RIGID = "k_rigid,b,mu_s,mu_d,v_crit"
 
 
 def _build(name: str, duration: float):
@@ -70,22 +80,34 @@ def _build(name: str, duration: float):
     import cobrax.calibrate.programs as cprog
     import cobrax.calibrate.targets as ctarg
 
-    sim = headline_simulation(duration)
-    if name == "rollout_scm":
-        st = ro.init(sim.model, sim.params, sim.qpos0)
-        return jax.jit(ro.rollout), (sim.model, sim.params, st)
-    pset = resolve(SOIL, sim.params)
-    truth = np.array([65000.0, 0.7, 40.0, 31.0, 0.03])
-    rec = cal.synthetic_recording(sim, SOIL, truth, rate_hz=30.0, noise_sigma=0.002, seed=1)
+    if name.endswith("_rigid"):  # the rigid law's calibration: tangents are its default
+        short = ["gait.t_settle=0.2", "gait.t_ramp=0.2", "gait.freq=1.0"]  # README's example
+        cfg = load_config(os.path.join(ROOT, "configs/sidewinding_rigid.yaml"),
+                          [f"sim.duration={duration}", *short])  # fmt: skip
+        sim = make_simulation(cfg)
+        names = RIGID
+        pset = resolve(names, sim.params)
+        nominal = np.asarray(pset.get(sim.params), np.float64)
+        truth, guess = nominal * 1.2, nominal
+    else:
+        sim = headline_simulation(duration)
+        if name == "rollout_scm":
+            st = ro.init(sim.model, sim.params, sim.qpos0)
+            return jax.jit(ro.rollout), (sim.model, sim.params, st)
+        names = SOIL
+        pset = resolve(names, sim.params)
+        truth = np.array([65000.0, 0.7, 40.0, 31.0, 0.03])
+        guess = np.array([50000.0, 0.6, 25.0, 28.0, 0.04])
+    rec = cal.synthetic_recording(sim, names, truth, rate_hz=30.0, noise_sigma=0.002, seed=1)
     targets = ctarg.as_targets([cal.prepare_target(sim, rec)])
     data = cprog.target_data(targets, jnp.float32)
-    u = jnp.asarray(pset.to_raw(np.array([[50000.0, 0.6, 25.0, 28.0, 0.04]] * 2)), jnp.float32)
+    u = jnp.asarray(pset.to_raw(np.array([guess] * 2)), jnp.float32)
     h = jnp.asarray(cal.SECANT_STEP, jnp.float32)
     jacobian = "secant" if name == "jac_secant" else "tangent"
     _, jac, loss_only = cprog.compiled_programs(
         targets, pset, "yaw", ctarg.COMPONENTS["xyz"], "forward", jacobian
     )
-    return (loss_only, (u, data)) if name == "loss_scm" else (jac, (u, data, h))
+    return (loss_only, (u, data)) if name.startswith("loss_") else (jac, (u, data, h))
 
 
 def measure(name: str, duration: float, runs: int = 0) -> dict:

@@ -12,6 +12,7 @@ one message and exits with status 2; nothing is written before validation has pa
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -52,6 +53,8 @@ def _make_recording(args):
         source=args.out,
         return_frame=True,
     )
+    if args.noise > 0 and args.drift == 0:  # white noise alone: the file states its sigma
+        rec = dataclasses.replace(rec, sigma=float(args.noise))
     for path in [args.out, *(extra[k] for k in ("links", "servo", "scan") if k in extra)]:
         io.make_parent(path)  # checked writable before the simulation
     (write_trajectory_csv if fmt == "csv" else write_tum)(args.out, rec)

@@ -29,7 +29,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ import numpy as np
 
 from cobrax.io import file_mode
 from cobrax.recording import (
+    _META,
     QUAT_TOL,
     RecordingError,
     _atomic_write_text,
@@ -48,6 +48,7 @@ from cobrax.recording import (
     _parse_float,
     _parse_units,
     _slerp,
+    meta_float,
     parse_units,
     quat_from_matrix,
     quat_mul,
@@ -229,9 +230,6 @@ class TerrainScan:
 # --------------------------------------------------------------------------- CSV helpers
 
 
-_META = re.compile(r"^#\s*([A-Za-z_]\w*)\s*:\s*(.*?)\s*$")
-
-
 def _read_long_csv(path, source, fields, name_field):
     """A long-format CSV: ({meta key: (value, line)}, (N,) name tokens, (N, k) floats of the
     other fields, (N,) lines). ``# key: value`` comment lines before the header are metadata."""
@@ -283,21 +281,6 @@ def _read_long_csv(path, source, fields, name_field):
             lines.append(reader.line_num)
     data = np.asarray(rows, np.float64).reshape(-1, len(fields) - 1)
     return meta, names, data, np.asarray(lines, np.int64)
-
-
-def _meta_float(meta, key, source) -> float | None:
-    if key not in meta:
-        return None
-    tok, line = meta[key]
-    try:
-        v = float(tok)
-    except ValueError:
-        raise RecordingError(
-            f"{source}, line {line}: cannot parse {tok!r} in header field {key!r} as a number"
-        ) from None
-    if not (v > 0 and math.isfinite(v)):
-        raise RecordingError(f"{source}, line {line}: header field {key!r} must be > 0, got {v}")
-    return v
 
 
 def _meta_units(meta, units, source):
@@ -376,7 +359,7 @@ def read_link_poses(
     meta, names, data, lines = _read_long_csv(path, source, LINK_FIELDS, "link")
     units = _meta_units(meta, units, source)
     lscale, tscale, _ = parse_units(units)
-    sigma = _meta_float(meta, "sigma_m", source)
+    sigma = meta_float(meta, "sigma_m", source)
     if data.shape[0] == 0:
         raise RecordingError(f"{source}: no data rows")
     known = link_names(n_links)
@@ -468,8 +451,8 @@ def read_servo_log(
         raise ValueError(f"current_unit must be one of {list(_CURRENT_UNITS)}, got {cu!r}")
     _, tscale, ascale = parse_units(units)
     iscale = _CURRENT_UNITS[cu]
-    sq = _meta_float(meta, "sigma_rad", source)
-    si = _meta_float(meta, "sigma_a", source)
+    sq = meta_float(meta, "sigma_rad", source)
+    si = meta_float(meta, "sigma_a", source)
     if data.shape[0] == 0:
         raise RecordingError(f"{source}: no data rows")
     known = joint_names(n_links)

@@ -103,6 +103,9 @@ class Trajectory:
         quat_wxyz: (N, 4) unit head orientation, scalar first (w, x, y, z) like MuJoCo. (TUM
             files store x, y, z, w; the readers reorder.)
         source: where it came from (file path or a label), used in error messages.
+        sigma: position noise σ per coordinate [m] where the recording states it (a file's
+            ``# sigma_m:`` header, in the file's length unit), else None. The calibration
+            weights the recording by it.
 
     Construction checks shapes only; the readers (or :meth:`validate`) check values.
     """
@@ -111,6 +114,7 @@ class Trajectory:
     pos: np.ndarray
     quat_wxyz: np.ndarray
     source: str = "<array>"
+    sigma: float | None = None
 
     def __post_init__(self):
         t = np.asarray(self.t, dtype=np.float64)
@@ -145,7 +149,7 @@ class Trajectory:
         t, pos, quat = _validate_pose_rows(
             self.t, self.pos, self.quat_wxyz, self.source, rows, "row", min_rows, quat_tol
         )
-        return Trajectory(t, pos, quat, self.source)
+        return Trajectory(t, pos, quat, self.source, self.sigma)
 
     def transformed(self, R, t) -> Trajectory:
         """The trajectory expressed in another frame: pos' = R pos + t, q' = q_R ⊗ q.
@@ -160,6 +164,7 @@ class Trajectory:
             self.pos @ R.T + np.asarray(t, dtype=np.float64),
             quat_mul(np.broadcast_to(qr, self.quat_wxyz.shape), self.quat_wxyz),
             self.source,
+            self.sigma,
         )
 
 
@@ -458,7 +463,7 @@ def _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, quat_tol
 
 
 def _finish_trajectory(
-    t, pos, quat, source, rows, row_word, units, check_units, min_rows, tol, names
+    t, pos, quat, source, rows, row_word, units, check_units, min_rows, tol, names, sigma=None
 ):
     lscale, tscale, _ = parse_units(units)
     t, pos, quat = _validate_pose_rows(t, pos, quat, source, rows, row_word, min_rows, tol, names)
@@ -468,7 +473,48 @@ def _finish_trajectory(
         u = _parse_units(units)
         _check_time_scale(t, source, u)
         _check_length_scale(t, pos, source, u, rows, row_word)
-    return Trajectory(t, pos, quat, source)
+    return Trajectory(t, pos, quat, source, None if sigma is None else sigma * lscale)
+
+
+_META = re.compile(r"^#\s*([A-Za-z_]\w*)\s*:\s*(.*?)\s*$")
+
+
+def leading_meta(path, source) -> dict[str, tuple[str, int]]:
+    """``# key: value`` comment lines before a file's first other line: {key (lower case):
+    (value, line)}. Other comments (a TUM field list) are skipped."""
+    meta: dict[str, tuple[str, int]] = {}
+    with _open_text(path, source, newline="") as f:
+        for lineno, raw in enumerate(f, start=1):
+            line = raw.strip()
+            if not line:
+                continue
+            if not line.startswith("#"):
+                break
+            m = _META.match(line)
+            if m:
+                meta[m.group(1).lower()] = (m.group(2), lineno)
+    return meta
+
+
+def meta_float(meta, key, source) -> float | None:
+    """The positive number of header field ``key`` of :func:`leading_meta`'s ``meta``, None
+    where absent; :class:`RecordingError` naming the file, line and field otherwise."""
+    if key not in meta:
+        return None
+    tok, line = meta[key]
+    try:
+        v = float(tok)
+    except ValueError:
+        raise RecordingError(
+            f"{source}, line {line}: cannot parse {tok!r} in header field {key!r} as a number"
+        ) from None
+    if not (v > 0 and math.isfinite(v)):
+        raise RecordingError(f"{source}, line {line}: header field {key!r} must be > 0, got {v}")
+    return v
+
+
+def _sigma_line(traj) -> str:
+    return "" if traj.sigma is None else f"# sigma_m: {_fmt(traj.sigma)}\n"
 
 
 def _parse_float(tok, source, where, col):
@@ -495,7 +541,9 @@ def read_tum(
     quat_tol: float = QUAT_TOL,
 ) -> Trajectory:
     """Read a TUM trajectory (``t tx ty tz qx qy qz qw`` per line, whitespace separated, ``#``
-    comments and blank lines ignored): the format of VIO exports and of the evo tool.
+    comments and blank lines ignored): the format of VIO exports and of the evo tool. An optional
+    ``# sigma_m: 0.002`` comment before the data states the position noise σ
+    (:attr:`Trajectory.sigma`, in the file's length unit).
 
     Args:
         path: file to read.
@@ -530,6 +578,7 @@ def read_tum(
             lines.append(lineno)
     data = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
     quat = data[:, [7, 4, 5, 6]]
+    sigma = meta_float(leading_meta(path, source), "sigma_m", source)
     return _finish_trajectory(
         data[:, 0],
         data[:, 1:4],
@@ -542,14 +591,16 @@ def read_tum(
         min_rows,
         quat_tol,
         ("t", "tx", "ty", "tz", "qw", "qx", "qy", "qz"),
+        sigma,
     )
 
 
 def write_tum(path, traj: Trajectory, *, comment: str | None = None) -> None:
     """Write ``traj`` as a TUM file (``t tx ty tz qx qy qz qw``, SI, full float64 precision so a
-    read returns the same numbers). Atomic: the trajectory is validated and the whole text
-    formatted first, then written to a temporary file beside ``path`` and moved over it with
-    ``os.replace``; on any error nothing is left at ``path`` (or its old content stays).
+    read returns the same numbers; ``# sigma_m:`` where the trajectory states its noise).
+    Atomic: the trajectory is validated and the whole text formatted first, then written to a
+    temporary file beside ``path`` and moved over it with ``os.replace``; on any error nothing
+    is left at ``path`` (or its old content stays).
 
     Raises:
         RecordingError: invalid trajectory, or ``path`` is a directory / its folder is missing.
@@ -557,7 +608,7 @@ def write_tum(path, traj: Trajectory, *, comment: str | None = None) -> None:
     traj = traj.validate(min_rows=1)
     q = traj.quat_wxyz[:, [1, 2, 3, 0]]
     data = np.concatenate([traj.t[:, None], traj.pos, q], axis=1)
-    head = "# " + " ".join(TUM_FIELDS) + "\n"
+    head = _sigma_line(traj) + "# " + " ".join(TUM_FIELDS) + "\n"
     if comment:
         head = "".join(f"# {c}\n" for c in comment.splitlines()) + head
     body = "".join(" ".join(_fmt(v) for v in row) + "\n" for row in data)
@@ -717,6 +768,9 @@ def read_mocap_csv(
     Returns:
         :class:`Trajectory` (SI, w,x,y,z quaternions).
 
+    A ``# sigma_m: 0.002`` comment line before the header states the position noise σ (as in
+    :func:`read_tum`).
+
     Raises:
         RecordingError: naming the file and the row's line (see :func:`read_tum`), or a column
             missing from the header.
@@ -724,6 +778,7 @@ def read_mocap_csv(
     source = str(path)
     cols = _pose_columns(columns, quat_order)
     _, names, data, lines = _read_csv_table(path, delimiter, cols, source)
+    sigma = meta_float(leading_meta(path, source), "sigma_m", source)
     return _finish_trajectory(
         data[:, 0],
         data[:, 1:4],
@@ -736,6 +791,7 @@ def read_mocap_csv(
         min_rows,
         quat_tol,
         names,
+        sigma,
     )
 
 
@@ -756,7 +812,7 @@ def write_trajectory_csv(
     traj = traj.validate(min_rows=1)
     names = [(columns or {}).get(k, k) for k in TRAJ_KEYS]
     data = np.concatenate([traj.t[:, None], traj.pos, traj.quat_wxyz], axis=1)
-    text = delimiter.join(names) + "\n"
+    text = _sigma_line(traj) + delimiter.join(names) + "\n"
     text += "".join(delimiter.join(_fmt(v) for v in row) + "\n" for row in data)
     _atomic_write_text(path, text)
 
@@ -880,7 +936,7 @@ def resample(traj: Trajectory, t_new, *, tol: float = 1e-9) -> Trajectory:
     tc, i, a = _bracket(traj.t, t_new, tol, traj.source)
     pos = traj.pos[i] + a[:, None] * (traj.pos[i + 1] - traj.pos[i])
     quat = _slerp(traj.quat_wxyz[i], traj.quat_wxyz[i + 1], a)
-    return Trajectory(np.asarray(t_new, dtype=np.float64), pos, quat, traj.source)
+    return Trajectory(np.asarray(t_new, dtype=np.float64), pos, quat, traj.source, traj.sigma)
 
 
 def resample_joints(rec: JointRecording, t_new, *, tol: float = 1e-9) -> JointRecording:
@@ -1010,7 +1066,9 @@ def synthesize(
       * random-walk drift with increments N(0, random_walk² dt) per axis (``random_walk`` in
         m/√s);
 
-    and is finally expressed in ``start_frame``: pos_rec = R pos + t, q_rec = q_R ⊗ q.
+    and is finally expressed in ``start_frame``: pos_rec = R pos + t, q_rec = q_R ⊗ q. The
+    result states no ``sigma`` (``dataclasses.replace(rec, sigma=noise_sigma)`` where white noise
+    is all it has, as ``cobrax make-recording`` does).
 
     Args:
         t_sim: (N,) simulation times [s], strictly increasing.

@@ -30,7 +30,7 @@ from cobrax.calibrate.targets import (
 )
 from cobrax.calibrate_cli import parse_recorded
 from cobrax.config import load_config
-from cobrax.recording import RecordingError, synthesize
+from cobrax.recording import RecordingError, read_mocap_csv, synthesize
 from cobrax.reparam import resolve
 from cobrax.simulate import make_simulation
 
@@ -358,6 +358,8 @@ def test_make_recording_writes_every_kind(world, tmp_path, monkeypatch):
     for s in SMALL:
         args += ["--set", s]
     assert main(args) == 0
+    assert read_mocap_csv(out).sigma == 0.001  # the head file states its white noise ...
+    assert prepare("head", world.sim, str(out)).sigma == 0.001  # ... and is weighted by it
     lp = ob.read_link_poses(tmp_path / "l.csv", n_links=4)
     assert lp.tracked == (0, 2) and lp.sigma == 0.001
     sv = ob.read_servo_log(tmp_path / "s.csv", n_links=4)

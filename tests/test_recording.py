@@ -80,6 +80,35 @@ def test_tum_reader_skips_comments_and_blank_lines(tmp_path):
     assert len(tr) == 2 and tr.rate_hz == 2.0
 
 
+def test_head_recordings_state_their_noise_sigma(tmp_path):
+    """A ``# sigma_m:`` header (in the file's length unit) gives Trajectory.sigma: the writers
+    write it where the trajectory has one, both readers read it back, resampling and frame
+    changes keep it, and a bad value is refused naming the file, line and field."""
+    import dataclasses
+
+    tr = dataclasses.replace(_sim_traj(20), sigma=0.002)
+    for name, write, read in (("h.tum", rc.write_tum, rc.read_tum),
+                              ("h.csv", rc.write_trajectory_csv, rc.read_mocap_csv)):  # fmt: skip
+        write(tmp_path / name, tr)
+        assert "# sigma_m: 0.002\n" in (tmp_path / name).read_text()
+        back = read(tmp_path / name)
+        assert back.sigma == 0.002
+        np.testing.assert_array_equal(back.pos, tr.pos)
+        write(tmp_path / name, _sim_traj(20))  # none stated: no header, None
+        assert "sigma" not in (tmp_path / name).read_text() and read(tmp_path / name).sigma is None
+    assert rc.resample(tr, tr.t[:5]).sigma == 0.002
+    assert tr.transformed(np.eye(3), np.ones(3)).sigma == 0.002 and tr.validate().sigma == 0.002
+    mm = _write(tmp_path / "mm.tum", "# sigma_m: 2\n0 1000 0 0 0 0 0 1\n1 1001 0 0 0 0 0 1\n")
+    assert rc.read_tum(mm, units="mm", check_units=False).sigma == pytest.approx(0.002)
+    for bad, msg in (("abc", "cannot parse 'abc' in header field 'sigma_m'"),
+                     ("-1", "header field 'sigma_m' must be > 0"),
+                     ("nan", "header field 'sigma_m' must be > 0")):  # fmt: skip
+        p = _write(tmp_path / "bad.tum", f"# t tx ty tz qx qy qz qw\n# sigma_m: {bad}\n"
+                   "0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n")  # fmt: skip
+        with pytest.raises(rc.RecordingError, match=f"bad.tum, line 2: {msg}"):
+            rc.read_tum(p)
+
+
 def test_csv_round_trip_custom_columns(tmp_path):
     tr = _sim_traj(40)
     cols = {

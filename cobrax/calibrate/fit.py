@@ -49,6 +49,7 @@ from cobrax.calibrate.report import (
     fitted_positions,
     noise_check,
     plot_fit,
+    position_rmse,
     source_report,
     stop_report,
     timing_report,
@@ -554,6 +555,7 @@ def calibrate(
         est.theta_starts, est.final, est.best, history, targets, settings,
         wall, float(est.final[est.best]),
     )  # fmt: skip
+    report["best_rmse_m"] = position_rmse(r_all[est.best], targets, components, whiten)
     report["sources"] = source_report(r_all[est.best], targets, components, whiten)
     report["noise_check"] = noise_check(
         est.analysis["sigma2"], est.analysis["dof"], whiten, report["sources"]

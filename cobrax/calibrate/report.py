@@ -103,6 +103,18 @@ def fitted_positions(r, targets, components, whiten: bool | None = None):
     return out
 
 
+def position_rmse(r, targets, components, whiten: bool) -> float | None:
+    """RMS distance [m] between the fitted and the recorded positions of the head and link-pose
+    targets (per fitted coordinate, unweighted; None when there are none): the residual blocks
+    unscaled by √w (and σ where whitened)."""
+    ss, n = 0.0, 0
+    for t, b in zip(targets, split_residual(r, targets, components)):
+        if t.kind in ("head", "links"):
+            d = np.asarray(b, np.float64) / _scale(t, whiten)
+            ss, n = ss + float(np.sum(d * d)), n + d.size
+    return math.sqrt(ss / n) if n else None
+
+
 def source_report(r, targets, components, whiten: bool) -> list[dict]:
     """The report's ``sources``: per target its kind, file, residual count, σ, χ² (the sum of
     its squared residuals: whitened, a χ² with about that many degrees of freedom at the right
@@ -252,7 +264,7 @@ def build_report(pset, theta, sigma, sl, interval, ana, theta0, theta_starts, fi
     return dict(
         parameters=params,
         best_loss=loss,
-        best_rmse_m=math.sqrt(loss),
+        best_rmse_m=None,  # the positions' RMS in metres (position_rmse), set by the fit
         best_start=best,
         final_losses=[fin(v) for v in final],
         theta0=theta0.tolist(),

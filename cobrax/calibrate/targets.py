@@ -104,7 +104,8 @@ def prepare_target(
         quality: ``True`` runs :func:`~cobrax.recording.check_quality` with its defaults, a dict
             passes those keyword arguments, ``False`` skips it.
         weight: residual weight (> 0).  min_samples: fewest fitted samples accepted.
-        sigma: position noise σ [m] (:class:`Target`).
+        sigma: position noise σ [m] (:class:`Target`); default the recording's own
+            (:attr:`~cobrax.recording.Trajectory.sigma`: a ``# sigma_m:`` header), else None.
 
     Raises:
         RecordingError: unreadable or invalid file, the quality check's rejection (with every
@@ -127,6 +128,7 @@ def prepare_target(
         simulation, rec.t, rec.source, time_offset, t_start, t_end, min_samples
     )
     y = np.asarray(rec.pos, np.float64)[keep]
+    sigma = rec.sigma if sigma is None else sigma  # the recording's own (a header), if stated
     return Target(
         simulation, index, ts, y, frac, float(weight), rec.source, float(time_offset), qmetrics,
         None if sigma is None else float(sigma),
