@@ -650,6 +650,11 @@ def test_target_fits_each_recorded_sample_at_its_own_time(problem):
     # too few recorded samples inside the window: a clear error naming the count
     with pytest.raises(RecordingError, match="only 2 recorded samples"):
         prepare_target(sim, Trajectory(tr[-2:], pos[-2:], quat[-2:]), quality=False)
+    # a simulation that ends before the gait starts: the window's cause named, not a count
+    short = make_simulation(load_config(CFG, [*BASE, f"sim.duration={sim.cfg.gait.t_settle}"]))
+    with pytest.raises(ValueError, match=r"starts with the gait \(gait.t_settle .* after the "
+                       r"simulation ends \(sim.duration"):  # fmt: skip
+        prepare_target(short, rec, quality=False)
 
 
 def test_final_report_reuses_the_evaluations_at_accepted_points(problem, monkeypatch):

@@ -152,6 +152,12 @@ def _place(simulation, t_rec, source, time_offset, t_start, t_end, min_samples):
     g = simulation.cfg.gait
     lo = (g.t_settle if not g.csv else 0.0) if t_start is None else float(t_start)
     hi = t_sim[-1] if t_end is None else float(t_end)
+    if t_start is None and lo >= t_sim[-1]:  # nothing of the gait is simulated
+        raise ValueError(
+            f"{source}: the fitted window starts with the gait (gait.t_settle {lo:g} s) after "
+            f"the simulation ends (sim.duration {simulation.cfg.sim.duration:g} s): lengthen "
+            "sim.duration or shorten gait.t_settle"
+        )
     eps = 1e-9
     t_rec = np.asarray(t_rec, np.float64)
     ts = t_rec - time_offset  # the samples' simulation times
