@@ -333,9 +333,14 @@ def test_search_starts_the_fit_and_resumes_by_replay(problem, tmp_path):
     np.testing.assert_array_equal(resumed.theta0, full.theta0)
     np.testing.assert_array_equal(resumed.theta_starts, full.theta_starts)
     # the bootstrap with a search: every replicate repeats the search (3 runs of 3 points in
-    # one batch, 3 generations) and then the LM, on the finished run's analysis
+    # one batch, 3 generations) and then the LM, on the finished run's analysis; both replicate
+    # programs compiled ahead of time (cobrax.calibrate.bootstrap.compile_replicates) and kept
+    import cobrax.calibrate.bootstrap as cboot
+
+    n_aot = len(cboot._AOT)
     boot = _fit(sim, rec, out_dir=str(tmp_path / "a"), resume=True, interval="bootstrap",
                 bootstrap=3, **kw)  # fmt: skip
+    assert len(cboot._AOT) == n_aot + 1 and None not in list(cboot._AOT.values())[-1]
     np.testing.assert_array_equal(boot.theta_starts, full.theta_starts)
     bs = boot.report["uncertainty"]["bootstrap"]
     assert bs["search"]["generations"] == [3, 3, 3] and bs["used"] == 3

@@ -118,6 +118,31 @@ def replicate_losses(loss_only, X, ys, data):
     return jax.vmap(lambda x, y: loss_only(x, with_ys(data, y)))(X, ys)
 
 
+#: ahead-of-time compiled replicate programs (the jit's own cache does not see them)
+_AOT: dict = {}
+
+
+def compile_replicates(jac, loss_only, data, n_rep: int, n_par: int, population: int, dtype):
+    """:func:`replicate_rows` (and, with ``loss_only``, :func:`replicate_losses` for a search of
+    ``population`` points) compiled ahead of time for ``n_rep`` replicates of ``data``'s blocks,
+    so they can compile while the fit runs (``cobrax.calibrate.programs.COMPILE_AHEAD``).
+    Returns ``(rows(U, ys, data, h), losses(X, ys, data) or None)``, cached by the programs and
+    shapes."""
+    leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
+    key = (jac, loss_only, n_rep, n_par, population, str(jnp.dtype(dtype)),
+           jax.tree.structure(data), leaves)  # fmt: skip
+    if key not in _AOT:
+        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)  # noqa: E731
+        ys = [spec(n_rep, *b.y.shape) for g in data for b in g.blocks]
+        rows = replicate_rows.lower(jac, spec(n_rep, n_par), ys, data, spec()).compile()
+        losses = None
+        if loss_only is not None:
+            X = spec(n_rep, population, n_par)
+            losses = replicate_losses.lower(loss_only, X, ys, data).compile()
+        _AOT[key] = (rows, losses)
+    return _AOT[key]
+
+
 def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):
     """Levenberg–Marquardt from ``u0`` (B, P) raw for every row at once, ``jac_rows(U) ->
     (r, J, flags)`` (host or device arrays, row b against replicate b), at most ``steps``

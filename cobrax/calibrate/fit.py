@@ -16,9 +16,8 @@ import optax
 from cobrax import io
 from cobrax.calibrate.bootstrap import (
     bootstrap_interval,
+    compile_replicates,
     refit,
-    replicate_losses,
-    replicate_rows,
     replicate_ys,
 )
 from cobrax.calibrate.lm import (
@@ -329,6 +328,15 @@ def calibrate(
     if narrowed and update is None and pruning is None:
         # the LM's program compiles while the search or the screening runs
         ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
+
+    def submit_boot():  # the bootstrap's replicate programs, compiled in the background
+        searched = search != "none" and bootstrap_starts == "fit"
+        return COMPILE_AHEAD.submit(compile_replicates, jac, loss_only if searched else None,
+                                    data, bootstrap, u0.shape[1], starts, dtype)  # fmt: skip
+
+    # ... after the LM's: they compile while the fit runs (not in a run cut into pieces, which
+    # may end before its bootstrap)
+    boot_ahead = submit_boot() if interval == "bootstrap" and max_steps_this_run is None else None
     t0 = time.perf_counter()
     if search != "none":  # from the first initial guess; the bootstrap's searches start alike
         search_box = _search_box(pset, theta0[0], init_ranges, init_spread, search_sigma)
@@ -472,6 +480,7 @@ def calibrate(
     def boot(u_best, r_best, sigma2, best):  # the parametric bootstrap's replicate fits
         ys = replicate_ys(data, r_best, sigma2, COMPONENTS[components], bootstrap, seed + 1)
         ys = [jnp.asarray(y, dtype) for y in ys]
+        rows_aot, losses_aot = (boot_ahead or submit_boot()).result()  # compiled meanwhile
         pick = (
             np.arange(bootstrap) % theta0.shape[0]
             if bootstrap_starts == "fit"
@@ -494,8 +503,7 @@ def calibrate(
                     sbar.set_postfix_str(f"{n_done}/{n} done", refresh=True)
 
             u_start, _, srep = cmaes_search_rows(
-                lambda X: np.asarray(replicate_losses(loss_only, jnp.asarray(X, dtype), ys, data),
-                                     np.float64),
+                lambda X: np.asarray(losses_aot(jnp.asarray(X, dtype), ys, data), np.float64),
                 *search_box, rows=bootstrap, population=starts,
                 generations=search_generations, dof=dof, patience=search_patience,
                 seed=seed + 1, progress=stick,
@@ -520,7 +528,7 @@ def calibrate(
                 rbar.set_postfix_str(f"{n_conv + n_settled}/{n} done", refresh=True)
 
         u_rep, L_rep, flagged, iters = refit(
-            lambda U: replicate_rows(jac, U, ys, data, h),
+            lambda U: rows_aot(U, ys, data, h),
             jnp.asarray(u_start, dtype),
             steps,
             tol,
