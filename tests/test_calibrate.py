@@ -347,6 +347,14 @@ def test_search_starts_the_fit_and_resumes_by_replay(problem, tmp_path):
     reps = np.asarray(bs["theta_replicates"])
     assert reps.shape == (3, 3) and np.isfinite(reps).all()
     assert len({tuple(r) for r in reps.round(12)}) == 3  # three searches, three estimates
+    # saved as it went (checkpoints/bootstrap_*.npz): run again, it replays the replicates'
+    # searches and LM state and evaluates none of them
+    assert bs["search"]["replayed_generations"] == 0
+    again = _fit(sim, rec, out_dir=str(tmp_path / "a"), resume=True, interval="bootstrap",
+                 bootstrap=3, **kw)  # fmt: skip
+    bs2 = again.report["uncertainty"]["bootstrap"]
+    assert bs2["search"]["replayed_generations"] == 3
+    np.testing.assert_array_equal(bs2["theta_replicates"], bs["theta_replicates"])
     with pytest.raises(ValueError, match="search must be one of"):
         _fit(sim, rec, search="lbfgs")
     with pytest.raises(ValueError, match="search_generations must be an integer >= 1"):

@@ -98,3 +98,50 @@ def test_bad_population_is_rejected():
 def test_run_digest_depends_on_the_run():
     assert run_digest({"a": 1}) == run_digest({"a": 1})
     assert run_digest({"a": 1}) != run_digest({"a": 2})
+
+
+def test_rows_search_resumes_by_replay(tmp_path):
+    """The bootstrap's lockstep searches (cmaes_search_rows): a run cut off after 4 generations
+    and resumed replays the saved batches (no evaluation repeated) and ends where an uncut run
+    ends; a finished log replays whole; a log of another digest or shape is ignored."""
+    from cobrax.calibrate.search import cmaes_search_rows
+
+    shifts = np.array([0.0, 0.05, -0.05])[:, None, None]  # each row its own loss
+
+    def rows_loss(X):
+        return np.stack([rough_v(x - s[0]) for x, s in zip(X, shifts)])
+
+    def run(fn, **kw):
+        kw.setdefault("generations", 10)
+        return cmaes_search_rows(fn, np.zeros(5), np.full(5, 0.5), rows=3, population=8,
+                                 dof=1000, seed=2, **kw)  # fmt: skip
+
+    U_full, L_full, rep_full = run(Counting(rows_loss))
+    log = str(tmp_path / "bootstrap_search.npz")
+    cut = Counting(rows_loss)
+    run(cut, generations=4, log_path=log, digest="d")
+    assert cut.calls == 4
+    again = Counting(rows_loss)
+    U, L, rep = run(again, log_path=log, digest="d", resume=True)
+    n_gen = max(r["generations"] for r in rep_full)
+    assert again.calls == n_gen - 4 and {r["replayed_generations"] for r in rep} == {4}
+    np.testing.assert_array_equal(U, U_full)
+    np.testing.assert_array_equal(L, L_full)
+    whole = Counting(rows_loss)
+    U2, _, _ = run(whole, log_path=log, digest="d", resume=True)
+    assert whole.calls == 0
+    np.testing.assert_array_equal(U2, U_full)
+    for other in (dict(digest="e"), dict(digest="d", population=6)):
+        fn = Counting(rows_loss if "population" not in other else
+                      lambda X: np.stack([rough_v(x) for x in X]))  # fmt: skip
+        kw = dict(log_path=str(tmp_path / "copy.npz"), resume=True)
+        import shutil
+
+        shutil.copy(log, kw["log_path"])
+        if "population" in other:
+            cmaes_search_rows(fn, np.zeros(5), np.full(5, 0.5), rows=3, population=6,
+                              generations=3, dof=1000, seed=2, digest="d", **kw)  # fmt: skip
+            assert fn.calls == 3
+        else:
+            run(fn, generations=3, **other, **kw)
+            assert fn.calls == 3

@@ -246,6 +246,66 @@ def _bootstrap_toy(res, u_hat, y_fit, scale, B, seed, u0):
     return u.reshape(F, B, P)
 
 
+def test_refit_resumes_from_its_saved_state(tmp_path):
+    """refit with state_path saves the LM state after every iteration: a run cut off after 3
+    iterations and resumed continues from there (no iteration repeated) and ends where an uncut
+    run ends; a finished state returns at once; another digest starts again."""
+    from cobrax.calibrate.bootstrap import refit
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(20, 2))
+    Y = X @ np.array([0.7, -1.2]) + 0.1 * rng.normal(size=(4, 20))  # 4 replicates
+    f = jax.jit(jax.vmap(lambda u, y: (jnp.tanh(X @ u) - jnp.tanh(y), jax.jacfwd(
+        lambda v: jnp.tanh(X @ v) - jnp.tanh(y))(u))))  # fmt: skip
+    calls = []
+
+    def jac_rows(U):
+        calls.append(1)
+        r, J = f(jnp.asarray(U), jnp.asarray(Y))
+        return r, J, np.zeros((U.shape[0], 1), bool)
+
+    U0 = jnp.zeros((4, 2))
+    u_full, L_full, _, it_full = refit(jac_rows, U0, 12, 1e-12, dof=None)
+    assert it_full > 4
+    path = str(tmp_path / "bootstrap_fit.npz")
+    refit(jac_rows, U0, 3, 1e-12, dof=None, state_path=path, digest="d")
+    z = np.load(path, allow_pickle=False)
+    assert int(z["it"]) == 3 and not bool(z["done"])
+    # the same run with more steps allowed: its history is (steps, B), so a state saved with
+    # another number of steps is not this run's and starts again; with the same steps it goes on
+    calls.clear()
+    u, L, _, it = refit(jac_rows, U0, 12, 1e-12, dof=None, state_path=path, digest="d",
+                        resume=True)  # fmt: skip
+    assert it == it_full and len(calls) == it_full  # 3-step state: not this run's shape
+    calls.clear()
+    u2, L2, _, it2 = refit(jac_rows, U0, 12, 1e-12, dof=None, state_path=path, digest="d",
+                           resume=True)  # fmt: skip
+    assert len(calls) == 0 and it2 == it_full  # finished: returned at once
+    np.testing.assert_array_equal(u2, u_full)
+    np.testing.assert_array_equal(L2, L_full)
+    np.testing.assert_array_equal(u, u_full)
+    # cut off: a state of this run's shape after 3 of its 12 iterations
+    cut = str(tmp_path / "cut.npz")
+    n_seen = []
+
+    def stop_after_3(U):
+        if len(n_seen) == 3:
+            raise KeyboardInterrupt
+        n_seen.append(1)
+        return jac_rows(U)
+
+    with pytest.raises(KeyboardInterrupt):
+        refit(stop_after_3, U0, 12, 1e-12, dof=None, state_path=cut, digest="d")
+    calls.clear()
+    u3, L3, _, it3 = refit(jac_rows, U0, 12, 1e-12, dof=None, state_path=cut, digest="d",
+                           resume=True)  # fmt: skip
+    assert len(calls) == it_full - 3 and it3 == it_full
+    np.testing.assert_array_equal(u3, u_full)
+    calls.clear()
+    refit(jac_rows, U0, 12, 1e-12, dof=None, state_path=cut, digest="other", resume=True)
+    assert len(calls) == it_full  # another run's state: from the start
+
+
 def test_bootstrap_equals_laplace_on_a_linear_gaussian_model():
     """r = X u − y (σ = 1): the replicates' estimates are Gaussian around û with the Laplace
     covariance, so the bootstrap interval û ± t·s tends to û ± 2√((XᵀX)⁻¹_jj)."""

@@ -33,11 +33,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cobrax import io
 from cobrax.calibrate.lm import TrainState, is_settled, lm_init, lm_update
 
 #: Φ(2): the one-sided level of a ±2σ interval (nominal coverage 95.45 %)
@@ -86,6 +89,29 @@ def replicate_ys(data, r_hat, sigma2: float, comps, n_rep: int, seed: int) -> li
             ys += e / scale
         out.append(ys)
     return out
+
+
+def replicate_data(path: str | None, key: str, u_best, make, resume: bool):
+    """``(ys, digest)``: the replicates' recorded values (as :func:`replicate_ys`) and a digest of
+    them that the bootstrap's saved search and LM state carry. Where ``resume`` finds the ones
+    saved at ``path`` for this run (``key``) and this estimate ``u_best``, those (a resumed run on
+    a GPU, whose rollouts are not bit-reproducible, so goes on with the data its saved state
+    belongs to); else ``make()``, saved at ``path`` (atomically) before any replicate runs."""
+    u_best = np.asarray(u_best, np.float64)
+    ys = None
+    if resume and path is not None and os.path.isfile(path):
+        z = io.load_npz(path)
+        if str(z.get("key", "")) == key and np.array_equal(z.get("u_best"), u_best):
+            ys = [z[f"y{i}"] for i in range(int(z["n"]))]
+    if ys is None:
+        ys = [np.asarray(y) for y in make()]
+        if path is not None:
+            io.write_npz(path, key=np.asarray(key), u_best=u_best, n=np.asarray(len(ys)),
+                         **{f"y{i}": y for i, y in enumerate(ys)})  # fmt: skip
+    h = hashlib.sha256(key.encode())
+    for y in ys:
+        h.update(np.ascontiguousarray(y, np.float64).tobytes())
+    return ys, h.hexdigest()[:16]
 
 
 def with_ys(data, ys):
@@ -143,13 +169,17 @@ def compile_replicates(jac, loss_only, data, n_rep: int, n_par: int, population:
     return _AOT[key]
 
 
-def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):
+def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None,
+          state_path: str | None = None, digest: str = "", resume: bool = False):  # fmt: skip
     """Levenberg–Marquardt from ``u0`` (B, P) raw for every row at once, ``jac_rows(U) ->
     (r, J, flags)`` (host or device arrays, row b against replicate b), at most ``steps``
     iterations; a row stops when it converges (:func:`~cobrax.calibrate.lm.lm_update`'s tests)
     or settles (:func:`~cobrax.calibrate.lm.is_settled` with ``dof`` residual degrees of
     freedom; None: no settle test). Returns (u (B, P) each row's accepted
     point, L (B,) its loss, flagged (B,) bool: a ground flag at the accepted point, iterations).
+    ``state_path``: the LM state is saved there after every iteration (atomically, with
+    ``digest``, the replicate data it belongs to); ``resume`` continues from a saved state of the
+    same ``digest`` and shapes, so a killed bootstrap repeats no iteration.
     """
     U = jnp.asarray(u0)
     B = U.shape[0]
@@ -157,8 +187,22 @@ def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):
         U, lm_init(U), jnp.asarray(0, jnp.int32), jnp.full((steps, B), jnp.nan, U.dtype)
     )
     flagged = np.zeros(B, bool)
-    it = 0
-    for it in range(1, steps + 1):
+    it = it0 = 0
+    done = False
+    if resume and state_path is not None and os.path.isfile(state_path):
+        z = io.load_npz(state_path)
+        leaves, tree = jax.tree.flatten(st)
+        saved = [z.get(f"leaf{i}") for i in range(len(leaves))]
+        if str(z.get("run", "")) == digest and all(
+            a is not None and a.shape == np.shape(b) for a, b in zip(saved, leaves)
+        ):
+            st = jax.tree.unflatten(tree, [jnp.asarray(a, b.dtype) for a, b in zip(saved, leaves)])
+            flagged, it0, done = z["flagged"].astype(bool), int(z["it"]), bool(z["done"])
+    it = it0
+    for it in range(it0 + 1, steps + 1):
+        if done:
+            it -= 1
+            break
         u_eval = np.asarray(st.u)
         r, J, fl = jac_rows(st.u)
         st = lm_update(st, jnp.asarray(r, U.dtype), jnp.asarray(J, U.dtype), tol)
@@ -174,7 +218,12 @@ def refit(jac_rows, u0, steps: int, tol: float, dof: int | None, progress=None):
         )
         if progress is not None:
             progress(it, int(conv.sum()), int((settled & ~conv).sum()), B)
-        if (conv | settled).all():
+        done = bool((conv | settled).all())
+        if state_path is not None:
+            leaves = {f"leaf{i}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(st))}
+            io.write_npz(state_path, **leaves, flagged=flagged, it=np.asarray(it),
+                         done=np.asarray(done), run=np.asarray(digest))  # fmt: skip
+        if done:
             break
     u = np.asarray(st.opt_state.u, np.float64)
     L = np.asarray(st.opt_state.L, np.float64)

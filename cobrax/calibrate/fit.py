@@ -18,6 +18,7 @@ from cobrax.calibrate.bootstrap import (
     bootstrap_interval,
     compile_replicates,
     refit,
+    replicate_data,
     replicate_ys,
 )
 from cobrax.calibrate.lm import (
@@ -55,6 +56,7 @@ from cobrax.calibrate.report import (
 )
 from cobrax.calibrate.search import SEARCH_METHODS, cmaes_search, cmaes_search_rows, run_digest
 from cobrax.calibrate.state import (
+    bootstrap_paths,
     check_resume,
     checkpoint_manager,
     choose_pruning,
@@ -478,7 +480,15 @@ def calibrate(
         return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
     def boot(u_best, r_best, sigma2, best):  # the parametric bootstrap's replicate fits
-        ys = replicate_ys(data, r_best, sigma2, COMPONENTS[components], bootstrap, seed + 1)
+        # saved as it goes (checkpoints/bootstrap_*.npz): a resumed run repeats none of it
+        p_data, p_search, p_fit = bootstrap_paths(out_dir)
+        key = run_digest(dict(run=run_cfg, bootstrap=dict(
+            replicates=bootstrap, starts=bootstrap_starts, seed=seed + 1, steps=steps, tol=tol,
+        )))  # fmt: skip
+        ys, bdig = replicate_data(
+            p_data, key, u_best, lambda: replicate_ys(data, r_best, sigma2,
+            COMPONENTS[components], bootstrap, seed + 1), restored,
+        )  # fmt: skip
         ys = [jnp.asarray(y, dtype) for y in ys]
         rows_aot, losses_aot = (boot_ahead or submit_boot()).result()  # compiled meanwhile
         pick = (
@@ -506,13 +516,14 @@ def calibrate(
                 lambda X: np.asarray(losses_aot(jnp.asarray(X, dtype), ys, data), np.float64),
                 *search_box, rows=bootstrap, population=starts,
                 generations=search_generations, dof=dof, patience=search_patience,
-                seed=seed + 1, progress=stick,
+                seed=seed + 1, log_path=p_search, digest=bdig, resume=restored, progress=stick,
             )  # fmt: skip
             if sbar is not None:
                 sbar.close()
             searched = dict(
                 generations=[r["generations"] for r in srep],
                 stop_reasons=sorted({r["stop_reason"] for r in srep}),
+                replayed_generations=srep[0]["replayed_generations"] if srep else 0,
                 wall_s=srep[0]["wall_s"] if srep else None,
             )
         rbar = None
@@ -528,13 +539,9 @@ def calibrate(
                 rbar.set_postfix_str(f"{n_conv + n_settled}/{n} done", refresh=True)
 
         u_rep, L_rep, flagged, iters = refit(
-            lambda U: rows_aot(U, ys, data, h),
-            jnp.asarray(u_start, dtype),
-            steps,
-            tol,
-            dof,
-            tick,
-        )
+            lambda U: rows_aot(U, ys, data, h), jnp.asarray(u_start, dtype), steps, tol, dof,
+            tick, state_path=p_fit, digest=bdig, resume=restored,
+        )  # fmt: skip
         if rbar is not None:
             rbar.close()
         finite = np.isfinite(L_rep) & np.isfinite(u_rep).all(1)

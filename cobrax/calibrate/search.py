@@ -235,20 +235,36 @@ def cmaes_search_rows(
     dof: int,
     patience: int = 15,
     seed: int = 0,
+    log_path: str | None = None,
+    digest: str = "",
+    resume: bool = False,
     progress=None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """``rows`` independent CMA-ES runs in lockstep, each on its own loss: ``loss_rows(X (rows,
     population, P)) -> (rows, population)`` evaluates every run's population in one batch (a
     bootstrap replicate per row). Run b draws from ``seed + b``; a run that has ended keeps its
     last population in the batch (its losses are not read) until every run has ended.
+    ``log_path``, ``digest``, ``resume``: as :func:`cmaes_search` (each generation's batch saved;
+    a resumed search replays the saved batches and evaluates none of them again).
 
     Returns ``(U (rows, P) each run's lowest point, L (rows,) its loss, reports)``.
     """
     center_u = np.asarray(center_u, np.float64)
-    runs = [_Strategy(center_u, scale_u, population, seed + b) for b in range(rows)]
+    P = center_u.shape[0]
+
+    def fresh():  # the runs, and each run's last population
+        runs = [_Strategy(center_u, scale_u, population, seed + b) for b in range(rows)]
+        return runs, [None] * rows
+
+    runs, last = fresh()
+    X_log = f_log = s_log = None
+    if resume and log_path is not None and os.path.isfile(log_path):
+        z = io.load_npz(log_path)
+        if str(z.get("run", "")) == digest and z["X"].shape[1:] == (rows, population, P):
+            X_log, f_log, s_log = z["X"], z["f"], z["sigma"]
     t0 = time.perf_counter()
-    last = [None] * rows
-    g = 0
+    logged: list = []  # (X, f, sigma) of every generation so far, for the log
+    replayed = 0
     while not all([r.check_stop(generations, patience, dof) for r in runs]):
         X = np.stack(
             [
@@ -256,16 +272,29 @@ def cmaes_search_rows(
                 for b, r in enumerate(runs)
             ]
         )
-        f = np.asarray(loss_rows(X), np.float64).reshape(rows, population)
+        g = len(logged)
+        sig = None
+        if X_log is not None and g < X_log.shape[0]:  # a resumed search: the saved batch
+            if not np.allclose(X, X_log[g], rtol=0, atol=1e-12):  # it does not replay: again
+                runs, last, logged, replayed, X_log = *fresh(), [], 0, None
+                continue
+            f, sig = f_log[g], s_log[g]
+            replayed += 1
+        else:
+            f = np.asarray(loss_rows(X), np.float64).reshape(rows, population)
         for b, r in enumerate(runs):
             if r.reason is None:
-                r.tell(X[b], f[b])
+                r.tell(X[b], f[b], None if sig is None else sig[b])
                 last[b] = X[b]
-        g += 1
+        logged.append((X, f, np.array([r.sigma[-1] if r.sigma else np.nan for r in runs])))
+        if log_path is not None and replayed < len(logged):
+            Xs, fs, ss = (np.stack(a) for a in zip(*logged))
+            io.write_npz(log_path, X=Xs, f=fs, sigma=ss, run=np.asarray(digest))
         if progress is not None:
-            progress(g, sum(r.reason is not None for r in runs), rows)
+            progress(len(logged), sum(r.reason is not None for r in runs), rows)
     wall = time.perf_counter() - t0
     out = [r.lowest(1) for r in runs]
     U = np.concatenate([u for u, _ in out])
     L = np.concatenate([f for _, f in out])
-    return U, L, [r.report(f, 0, patience, wall) for r, (_, f) in zip(runs, out)]
+    reports = [r.report(f, replayed, patience, wall) for r, (_, f) in zip(runs, out)]
+    return U, L, reports

@@ -78,6 +78,15 @@ def search_log_path(out_dir):
     return os.path.join(_ckpt_dir(out_dir), "search.npz")
 
 
+def bootstrap_paths(out_dir):
+    """Where the bootstrap saves its replicate data, its replicates' search and their LM state
+    (:mod:`cobrax.calibrate.bootstrap`); None for each without ``out_dir``."""
+    if out_dir is None:
+        return None, None, None
+    d = _ckpt_dir(out_dir)
+    return tuple(os.path.join(d, f"bootstrap_{n}.npz") for n in ("data", "search", "fit"))
+
+
 def run_config_path(out_dir):
     return os.path.join(_ckpt_dir(out_dir), "run_config.json")
 
