@@ -228,6 +228,9 @@ def test_noise_check_against_the_stated_sigma():
     assert not hi["at_noise_level"] and "2.28x the stated noise" in hi["note"]
     assert "b.npz" in hi["note"] and "stopped above the minimum" in hi["note"]
     assert "--search cmaes" in hi["note"]
+    # after a search the remedy is a longer one
+    searched = noise_check(5.2, 2195, True, src, searched=True)["note"]
+    assert "more --search-generations" in searched and "--search cmaes" not in searched
     lo = noise_check(0.5, 2000, True, src)
     assert not lo["at_noise_level"] and "overstated" in lo["note"]
     none = noise_check(3.0, 10, False, src)

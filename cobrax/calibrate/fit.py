@@ -573,7 +573,7 @@ def calibrate(
     report["best_rmse_m"] = position_rmse(r_all[est.best], targets, components, whiten)
     report["sources"] = source_report(r_all[est.best], targets, components, whiten)
     report["noise_check"] = noise_check(
-        est.analysis["sigma2"], est.analysis["dof"], whiten, report["sources"]
+        est.analysis["sigma2"], est.analysis["dof"], whiten, report["sources"], search != "none"
     )
     check_estimate(report, targets, pset, est.theta, np.asarray(flags_all)[est.best])
     if screening is not None:

@@ -142,7 +142,12 @@ def source_report(r, targets, components, whiten: bool) -> list[dict]:
 NOISE_Z = 4.0
 
 
-def noise_check(sigma2: float, dof: int, whiten: bool, sources) -> dict:
+#: the noise check's remedy for a fit that stopped above the minimum, without and with a search
+REMEDY = "--search cmaes goes past them"
+REMEDY_SEARCHED = "more --search-generations or a larger --starts population take the search there"
+
+
+def noise_check(sigma2: float, dof: int, whiten: bool, sources, searched: bool = False) -> dict:
     """Whether the fit reaches the noise its recordings state. With every source's σ given the
     residual is whitened, and at the minimum of a model that describes the data its sum of
     squares is χ² with ``dof`` degrees of freedom: χ²/dof (the covariance's ``sigma2``) is
@@ -151,7 +156,8 @@ def noise_check(sigma2: float, dof: int, whiten: bool, sources) -> dict:
     understated; below, a σ is overstated. Without σ (head tracks in metres) there is nothing to
     compare with: the noise is estimated from the residual. ``sources``:
     :func:`source_report`'s rows (the note names the source of the largest RMS whitened
-    residual)."""
+    residual); ``searched``: the fit began with a global search (the note's remedy is then a
+    longer one)."""
     if not whiten:
         return {
             "whitened": False,
@@ -174,8 +180,9 @@ def noise_check(sigma2: float, dof: int, whiten: bool, sources) -> dict:
             f"the residuals are {math.sqrt(sigma2):.2f}x the stated noise (chi2/dof "
             f"{sigma2:.3f} over {dof} dof, {z:.0f} standard deviations above 1): the fit does "
             "not reach the noise level. Either the optimiser stopped above the minimum (on SCM "
-            "ground the loss is rough, and precise data make its dents deep: --search cmaes "
-            "goes past them, docs/calibration.md section 12) or a sigma is understated (largest "
+            "ground the loss is rough, and precise data make its dents deep: "
+            f"{REMEDY_SEARCHED if searched else REMEDY}, docs/calibration.md section 12) or a "
+            "sigma is understated (largest "
             f"RMS: {worst['source']}, "
             f"{worst['rms_whitened']:.2f}); the intervals are scaled by chi2/dof and assume the "
             "fit is at the minimum"
