@@ -131,6 +131,14 @@ def test_rows_search_resumes_by_replay(tmp_path):
     U2, _, _ = run(whole, log_path=log, digest="d", resume=True)
     assert whole.calls == 0
     np.testing.assert_array_equal(U2, U_full)
+    # a log whose batches do not replay (here: drawn from another seed) is run again in full
+    other_seed = str(tmp_path / "seed5.npz")
+    cmaes_search_rows(rows_loss, np.zeros(5), np.full(5, 0.5), rows=3, population=8,
+                      generations=4, dof=1000, seed=5, log_path=other_seed, digest="d")  # fmt: skip
+    redo = Counting(rows_loss)
+    U3, _, rep3 = run(redo, log_path=other_seed, digest="d", resume=True)
+    assert redo.calls == n_gen and {r["replayed_generations"] for r in rep3} == {0}
+    np.testing.assert_array_equal(U3, U_full)
     for other in (dict(digest="e"), dict(digest="d", population=6)):
         fn = Counting(rows_loss if "population" not in other else
                       lambda X: np.stack([rough_v(x) for x in X]))  # fmt: skip

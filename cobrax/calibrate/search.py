@@ -55,8 +55,9 @@ def _ranking_values(f: np.ndarray) -> np.ndarray:
     return np.where(ok, f, abs(worst) * 10.0 + 1e30)
 
 
-def _empty(P: int, population: int):
-    return np.zeros((0, population, P)), np.zeros((0, population)), np.zeros((0,))
+def _empty(shape: tuple):
+    """An empty log of batches of ``shape`` (population, P) or (rows, population, P)."""
+    return np.zeros((0, *shape)), np.zeros((0, *shape[:-1])), np.zeros((0, *shape[:-2]))
 
 
 def _finite_min(f) -> float:
@@ -65,14 +66,15 @@ def _finite_min(f) -> float:
     return float(f.min()) if f.size else float("nan")
 
 
-def _load_log(path: str | None, digest: str, P: int, population: int):
-    """(X (G, pop, P), f (G, pop), step sizes (G,)) of a saved search of this run, or empty
-    arrays (no log, or one of another run or shape)."""
+def _load_log(path: str | None, digest: str, shape: tuple):
+    """(X (G, *shape), f (G, *shape[:-1]), step sizes (G, *shape[:-2])) of a saved search of
+    this run whose batches have ``shape`` ((population, P), or (rows, population, P) for
+    :func:`cmaes_search_rows`), or empty arrays (no log, or one of another run or shape)."""
     if path is None or not os.path.isfile(path):
-        return _empty(P, population)
+        return _empty(shape)
     z = io.load_npz(path)
-    if str(z.get("run", "")) != digest or z["X"].shape[1:] != (population, P):
-        return _empty(P, population)
+    if str(z.get("run", "")) != digest or z["X"].shape[1:] != tuple(shape):
+        return _empty(shape)
     return z["X"], z["f"], z["sigma"]
 
 
@@ -197,7 +199,7 @@ def cmaes_search(
         raise ValueError(f"search: the CMA-ES population (starts) must be >= 2, got {population}")
     run = _Strategy(center_u, scale_u, population, seed)
     X_log, f_log, s_log = (
-        _load_log(log_path, digest, P, population) if resume else _empty(P, population)
+        _load_log(log_path, digest, (population, P)) if resume else _empty((population, P))
     )
     replayed = 0
     for g in range(X_log.shape[0]):  # a resumed search: the same draws, the same ranking
@@ -257,11 +259,8 @@ def cmaes_search_rows(
         return runs, [None] * rows
 
     runs, last = fresh()
-    X_log = f_log = s_log = None
-    if resume and log_path is not None and os.path.isfile(log_path):
-        z = io.load_npz(log_path)
-        if str(z.get("run", "")) == digest and z["X"].shape[1:] == (rows, population, P):
-            X_log, f_log, s_log = z["X"], z["f"], z["sigma"]
+    shape = (rows, population, P)
+    X_log, f_log, s_log = _load_log(log_path, digest, shape) if resume else _empty(shape)
     t0 = time.perf_counter()
     logged: list = []  # (X, f, sigma) of every generation so far, for the log
     replayed = 0
@@ -274,9 +273,10 @@ def cmaes_search_rows(
         )
         g = len(logged)
         sig = None
-        if X_log is not None and g < X_log.shape[0]:  # a resumed search: the saved batch
+        if g < X_log.shape[0]:  # a resumed search: the saved batch
             if not np.allclose(X, X_log[g], rtol=0, atol=1e-12):  # it does not replay: again
-                runs, last, logged, replayed, X_log = *fresh(), [], 0, None
+                (runs, last), logged, replayed = fresh(), [], 0
+                X_log, f_log, s_log = _empty(shape)
                 continue
             f, sig = f_log[g], s_log[g]
             replayed += 1
