@@ -42,6 +42,7 @@ import numpy as np
 
 from cobrax import io
 from cobrax.calibrate.lm import TrainState, is_settled, lm_init, lm_update
+from cobrax.calibrate.programs import data_signature
 
 #: Φ(2): the one-sided level of a ±2σ interval (nominal coverage 95.45 %)
 LEVEL_2SIGMA = 0.9772498680518208
@@ -154,9 +155,8 @@ def compile_replicates(jac, loss_only, data, n_rep: int, n_par: int, population:
     so they can compile while the fit runs (``cobrax.calibrate.programs.COMPILE_AHEAD``).
     Returns ``(rows(U, ys, data, h), losses(X, ys, data) or None)``, cached by the programs and
     shapes."""
-    leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
     key = (jac, loss_only, n_rep, n_par, population, str(jnp.dtype(dtype)),
-           jax.tree.structure(data), leaves)  # fmt: skip
+           *data_signature(data))  # fmt: skip
     if key not in _AOT:
         spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)  # noqa: E731
         ys = [spec(n_rep, *b.y.shape) for g in data for b in g.blocks]

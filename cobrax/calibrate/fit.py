@@ -331,9 +331,10 @@ def calibrate(
         # the LM's program compiles while the search or the screening runs
         ahead = COMPILE_AHEAD.submit(compiled_for, jac, (keep, u0.shape[1]), dtype, data)
 
+    boot_search = search != "none" and bootstrap_starts == "fit"  # replicates repeat the search
+
     def submit_boot():  # the bootstrap's replicate programs, compiled in the background
-        searched = search != "none" and bootstrap_starts == "fit"
-        return COMPILE_AHEAD.submit(compile_replicates, jac, loss_only if searched else None,
+        return COMPILE_AHEAD.submit(compile_replicates, jac, loss_only if boot_search else None,
                                     data, bootstrap, u0.shape[1], starts, dtype)  # fmt: skip
 
     # ... after the LM's: they compile while the fit runs (not in a run cut into pieces, which
@@ -498,7 +499,7 @@ def calibrate(
         )
         u_start = np.asarray(pset.to_raw(theta0[pick]), np.float64)
         searched = None
-        if search != "none" and bootstrap_starts == "fit":  # each replicate repeats the search
+        if boot_search:  # each replicate repeats the search
             sbar = None
             if progress:
                 from tqdm.auto import tqdm

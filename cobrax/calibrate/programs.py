@@ -286,13 +286,20 @@ COMPILE_AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cob
 _AOT: dict = {}
 
 
+def data_signature(data) -> tuple:
+    """What an ahead-of-time compiled program of ``data`` depends on: its tree structure and
+    every leaf's shape and dtype (a cache key part of :func:`compiled_for` and
+    :func:`cobrax.calibrate.bootstrap.compile_replicates`)."""
+    leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
+    return jax.tree.structure(data), leaves
+
+
 def compiled_for(fn, u_shape, dtype, data):
     """``fn`` (jitted, ``fn(u, data, h)``) compiled ahead of time for u of ``u_shape``,
     ``data``'s shapes and a scalar h of ``dtype``, cached
     (the jit's own cache does not see ahead-of-time compilations, so repeated calibrations in one
     process would otherwise compile again)."""
-    leaves = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data))
-    key = (fn, tuple(u_shape), str(jnp.dtype(dtype)), jax.tree.structure(data), leaves)
+    key = (fn, tuple(u_shape), str(jnp.dtype(dtype)), *data_signature(data))
     if key not in _AOT:
         u, h = jax.ShapeDtypeStruct(u_shape, dtype), jax.ShapeDtypeStruct((), dtype)
         _AOT[key] = fn.lower(u, data, h).compile()
