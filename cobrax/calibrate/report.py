@@ -106,12 +106,13 @@ def fitted_positions(r, targets, components, whiten: bool | None = None):
 def position_rmse(r, targets, components, whiten: bool) -> float | None:
     """RMS distance [m] between the fitted and the recorded positions of the head and link-pose
     targets (per fitted coordinate, unweighted; None when there are none): the residual blocks
-    unscaled by √w (and σ where whitened)."""
+    unscaled by √w (and σ where whitened): :func:`fitted_positions` against the recording."""
+    n_comp = len(COMPONENTS[components])
     ss, n = 0.0, 0
-    for t, b in zip(targets, split_residual(r, targets, components)):
-        if t.kind in ("head", "links"):
-            d = np.asarray(b, np.float64) / _scale(t, whiten)
-            ss, n = ss + float(np.sum(d * d)), n + d.size
+    for t, s in zip(targets, fitted_positions(r, targets, components, whiten)):
+        if s is not None:
+            d = s - t.rec_xyz  # 0 in the unfitted coordinates
+            ss, n = ss + float(np.sum(d * d)), n + d.shape[0] * n_comp
     return math.sqrt(ss / n) if n else None
 
 
