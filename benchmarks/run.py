@@ -175,6 +175,25 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         )
         for n in (4096, 16384)
     ] + [
+        # the grid as tiles allocated where worked (terrain.scm.storage=tiles): 16384 worlds fit
+        case(
+            f"scm{n}_tiles",
+            _bench(
+                j(f"scm{n}_tiles"),
+                "--terrains",
+                terr,
+                "--batches",
+                str(n),
+                "--steps",
+                "200",
+                "--set",
+                "terrain.scm.storage=tiles",
+            ),
+            j(f"scm{n}_tiles"),
+            540,
+        )
+        for n, terr in ((16384, "native,scm"), (4096, "scm"))
+    ] + [
         case(
             "profile",
             [
@@ -191,7 +210,7 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
     ]
     # before the kernel profile: batch 4096 with every link ray-tested in every window (the cost
     # without culling), and the per-stage profile with culled-vs-all rollouts
-    scm[2:2] = [
+    scm[4:4] = [
         case(
             "scm4096_all",
             _bench(

@@ -118,10 +118,28 @@ def throughput(terrain, batch, steps, repeats=3, config=DEFAULT_CONFIG, sets=())
         return native_throughput(batch, steps, repeats, config)
     s = simulation_for(terrain, steps * 1e-3, config, sets=sets)
     params, axes = variants(s, terrain, batch)
-    fn = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
+    ground = s.model.ground
+
+    def run(p):
+        final, log = batched_rollout(s.model, p, axes, s.qpos0)
+        counts = ground.counters(final.ground) if hasattr(ground, "counters") else {}
+        if getattr(ground, "tiled", False):
+            counts = counts | {"tiles_used": final.ground.tiles_used}
+        return log.xpos, counts
+
+    fn = jax.jit(run)
     first, dt = time_call(fn, (params,), repeats)
     n = batch * s.model.n_steps
-    return {"steps_per_s": n / dt, "wall_s": dt, "compile_s": first - dt}
+    out = {"steps_per_s": n / dt, "wall_s": dt, "compile_s": first - dt}
+    counts = fn(params)[1]
+    if counts:  # the ground's validity counters, summed over the worlds (0 for valid results)
+        out["ground_counters"] = {k: int(np.sum(v)) for k, v in counts.items() if k != "tiles_used"}
+    if "tiles_used" in counts:
+        out["tiles_used_max"] = int(np.max(counts["tiles_used"]))
+        out["tile_capacity"] = ground.tile_capacity
+    if hasattr(ground, "state_bytes"):
+        out["ground_state_bytes_per_world"] = ground.state_bytes()
+    return out
 
 
 def native_model(cfg_robot):

@@ -146,8 +146,9 @@ def _write_extra_outputs(args, cfg, extra, simulation, log, final) -> dict:
     if "scan" in extra:
         g = simulation.model.ground
         noise = args.scan_noise or 0.0
+        level = g.heights(simulation.params.ground, final.ground)
         scan = ob.synthesize_scan(
-            *g.node_axes(), np.asarray(final.ground.level, np.float64),
+            *g.node_axes(), np.asarray(level, np.float64),
             noise_sigma=noise, seed=seed + 2, source=extra["scan"],
         )  # fmt: skip
         ob.write_scan(extra["scan"], scan)

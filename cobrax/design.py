@@ -207,7 +207,8 @@ def observation_targets(sim, log, final, observe, *, seed: int = 0, noisy: bool 
                     f"{src}: a terrain scan needs SCM ground (terrain.model: scm), the config is "
                     f"on {sim.cfg.terrain.model!r} ground"
                 )
-            level = np.asarray(final.ground.level, np.float64)
+            level = sim.model.ground.heights(sim.params.ground, final.ground)
+            level = np.asarray(level, np.float64)
             scan = ob.synthesize_scan(*sim.model.ground.node_axes(), level, noise_sigma=noise,
                                       seed=seed + i, source=src)  # fmt: skip
             out.append(prepare("scan", sim, scan, sigma=sigma))

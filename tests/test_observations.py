@@ -272,7 +272,9 @@ def test_each_residual_matches_numpy_on_the_log(world):
     (g,) = cprog.target_data(world.targets, jnp.float64, True)
     x = jnp.asarray(log.xpos[:, list(g.links)])
     for t, b, blk in zip(world.targets, ref, g.blocks):
-        a = cprog.block_residual(blk, x, log.q, log.torque, world.final, "yaw", (0, 1, 2))
+        a = cprog.block_residual(
+            blk, x, log.q, log.torque, world.final.ground.level, "yaw", (0, 1, 2)
+        )
         np.testing.assert_allclose(np.asarray(a), b, rtol=1e-9, atol=1e-9, err_msg=t.kind)
     for t, a, b in zip(world.targets, got, ref):
         # the fit's program (its own scan emitting only these observables, vmapped over the
@@ -314,7 +316,9 @@ def test_scan_world_dz_profiles_out_an_offset(world):
     shifted = ob.TerrainScan(sc.x, sc.y, sc.z + 0.05, None, "world_dz", SIG_SCAN, "dz")
     t = prepare_scan_target(world.sim, shifted)
     b = cprog._block(t, (0,), True, jnp.float64)
-    r = np.asarray(cprog.block_residual(b, None, None, None, world.final, "yaw", (0, 1, 2)))
+    r = np.asarray(
+        cprog.block_residual(b, None, None, None, world.final.ground.level, "yaw", (0, 1, 2))
+    )
     d = world.level.ravel()[t.nodes] - t.z
     np.testing.assert_allclose(r, (d - d.mean()) / SIG_SCAN, atol=1e-9)
     assert t.n_nuisance("yaw") == 1 and world.targets[3].n_nuisance("yaw") == 0

@@ -76,7 +76,7 @@ def test_spatial_soil_incline_and_memory(tmp_path):
     lvl = np.asarray(model.init(params).level)
     assert lvl[0, 0] > lvl[0, -1]  # descends along +x
     rep = memory_report(make_scm({}, 12)[0], batch=4096)
-    assert rep["grid"] == (400, 450) and rep["bytes_per_world"] == 7 * 400 * 450 * 4 + 12 * 8 + 8
+    assert rep["grid"] == (400, 450) and rep["bytes_per_world"] == 7 * 400 * 450 * 4 + 12 * 8 + 20
     with pytest.raises(ValueError, match=r"fields\.K_phi"):
         np.save(f, np.ones((3, 3)))
         make_scm({"size": [0.6, 0.4], "fields": {"K_phi": str(f)}}, 1)

@@ -134,7 +134,7 @@ def _interp_log(a, index, frac, slot):
     return a[index, slot] * (1.0 - f) + a[index + 1, slot] * f
 
 
-def block_residual(b: BlockData, xpos, q, tau, final, mode, comps):
+def block_residual(b: BlockData, xpos, q, tau, level, mode, comps):
     """(n,) residual of one observation block (docs/calibration.md §10): head / links: the
     aligned simulated positions minus the recorded ones, fitted components; servo: the joint
     angles' then the joint torques' differences; scan: the final SCM level at the covered nodes
@@ -149,7 +149,7 @@ def block_residual(b: BlockData, xpos, q, tau, final, mode, comps):
         qs = _interp_log(q, b.index, b.frac, b.slot)
         ts = _interp_log(tau, b.index, b.frac, b.slot)
         return jnp.concatenate([(qs - b.y[:, 0]) * b.scale[0], (ts - b.y[:, 1]) * b.scale[1]])
-    d = final.ground.level.reshape(-1)[b.nodes] - b.y
+    d = level.reshape(-1)[b.nodes] - b.y
     if b.free_dz:
         d = d - jnp.mean(d)
     return d * b.scale
@@ -166,8 +166,11 @@ def residual_and_flags(u, data, statics):
         params = pset.apply(g.base, theta)
         xpos, q, tau, final = model_observables(g.model, params, g.qpos0, g.links, g.joints, ck)
         flag = ground_flags(g.model, final)
+        level = None
+        if any(b.kind == "scan" for b in g.blocks):  # the final height field (ny, nx)
+            level = g.model.ground.heights(params.ground, final.ground)
         for b in g.blocks:
-            blocks.append(block_residual(b, xpos, q, tau, final, mode, comps))
+            blocks.append(block_residual(b, xpos, q, tau, level, mode, comps))
             flags.append(flag)
     return jnp.concatenate(blocks), jnp.stack(flags)
 

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 
 from cobrax.mathx import smoothstep
 from cobrax.soil import windows
+from cobrax.soil.tiles import DenseStore
 
 
 def dilate4(m):
@@ -70,13 +71,15 @@ def soft_dilate4(m):
 
 def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle, flow_factor, *,
              nx, ny, window, spacing, iterations, rings, index=False, touch_ramp=0.0,
-             stiffness=None):  # fmt: skip
-    """Apply boundary raise and erosion; returns new (level, level0), grid arrays (ny, nx).
+             stiffness=None, store=None):  # fmt: skip
+    """Apply boundary raise and erosion; returns new (level, level0), grid arrays (ny, nx)
+    (or the pooled fields of a :class:`cobrax.soil.tiles.TileStore` ``store``).
 
     sigma: (ny, nx) this step's pressure; origin: (nb, 2) core window origins (ix, iy);
     touched_core: (nb, W, W) nodes touched by each body in its core window; dsp_sum: (nb,)
     sum of this step's plastic sinkage increments over them. index: move windows by per-node
-    indices instead of slices (:func:`cobrax.soil.windows.use_index`).
+    indices instead of slices (:func:`cobrax.soil.windows.use_index`); store: how windows move
+    between the fields and the sweeps (default the dense grid, :class:`DenseStore` (index)).
 
     touch_ramp > 0 (m, config ``bulldozing.touch_ramp``; needs ``stiffness`` K, Pa/m): the smooth
     formulation. "Touched" becomes a weight t = smoothstep(sigma / K, touch_ramp) (pressure as an
@@ -86,17 +89,18 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     conservative as before) and each erosion edge's flux is scaled by its weight. With 0/1
     weights every step is the exact one, so touch_ramp -> 0 recovers the exact bulldozing.
     """
+    store = store or DenseStore(index)
     if touch_ramp > 0.0:
         return _bulldoze_smooth(level, level0, sigma, origin, touched_core, dsp_sum,
                                 erosion_angle, flow_factor, nx=nx, ny=ny, window=window,
-                                spacing=spacing, iterations=iterations, rings=rings, index=index,
+                                spacing=spacing, iterations=iterations, rings=rings, store=store,
                                 touch_ramp=touch_ramp, stiffness=stiffness)  # fmt: skip
     P = rings + 2
     Q = rings + 1
     Wd = window + 2 * P
     dor = origin - P
     ve = windows.inside(dor - Q, Wd + 2 * Q, (ny, nx))
-    T_e = (windows.gather(sigma, dor - Q, Wd + 2 * Q, index=index) > 0) & ve
+    T_e = (store.gather(sigma, dor - Q, Wd + 2 * Q) > 0) & ve
     B_e = dilate4(T_e) & ~T_e & ve
     D_e = B_e
     for _ in range(rings):
@@ -110,19 +114,19 @@ def bulldoze(level, level0, sigma, origin, touched_core, dsp_sum, erosion_angle,
     nB = jnp.sum(Bb, axis=(1, 2))
     rise = flow_factor * dsp_sum / jnp.maximum(nB, 1).astype(level.dtype)
     dh = jnp.where(Bb, rise[:, None, None], 0.0)
-    level = windows.add(level, dor, dh, index=index)
-    level0 = windows.add(level0, dor, dh, index=index)
+    level = store.add(level, dor, dh)
+    level0 = store.add(level0, dor, dh)
 
     own_h, own_v = edge_ownership(dor, Wd)
     free = valid & ~T
     act_h = own_h & free[:, :, :-1] & free[:, :, 1:] & (D[:, :, :-1] | D[:, :, 1:])
     act_v = own_v & free[:, :-1, :] & free[:, 1:, :] & (D[:, :-1, :] | D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
-    return _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, _masked)
+    return _erode(level, level0, dor, Wd, store, act_h, act_v, dylim, iterations, _masked)
 
 
 def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angle, flow_factor, *,
-                     nx, ny, window, spacing, iterations, rings, index, touch_ramp,
+                     nx, ny, window, spacing, iterations, rings, store, touch_ramp,
                      stiffness):  # fmt: skip
     """:func:`bulldoze` with touched / boundary / domain weights instead of masks."""
     P = rings + 2
@@ -130,7 +134,7 @@ def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angl
     Wd = window + 2 * P
     dor = origin - P
     ve = windows.inside(dor - Q, Wd + 2 * Q, (ny, nx)).astype(level.dtype)
-    sig_e = windows.gather(sigma, dor - Q, Wd + 2 * Q, index=index)
+    sig_e = store.gather(sigma, dor - Q, Wd + 2 * Q)
     T_e = smoothstep(sig_e / stiffness, touch_ramp) * ve
     B_e = soft_dilate4(T_e) * (1.0 - T_e) * ve
     D_e = B_e
@@ -145,15 +149,15 @@ def _bulldoze_smooth(level, level0, sigma, origin, t_core, dsp_sum, erosion_angl
     nB = jnp.sum(Bb, axis=(1, 2))
     share = jnp.where(nB[:, None, None] > 0, Bb / jnp.where(nB > 0, nB, 1.0)[:, None, None], 0.0)
     dh = flow_factor * dsp_sum[:, None, None] * share
-    level = windows.add(level, dor, dh, index=index)
-    level0 = windows.add(level0, dor, dh, index=index)
+    level = store.add(level, dor, dh)
+    level0 = store.add(level0, dor, dh)
 
     own_h, own_v = edge_ownership(dor, Wd)
     free = valid * (1.0 - T)
     act_h = own_h * free[:, :, :-1] * free[:, :, 1:] * jnp.maximum(D[:, :, :-1], D[:, :, 1:])
     act_v = own_v * free[:, :-1, :] * free[:, 1:, :] * jnp.maximum(D[:, :-1, :], D[:, 1:, :])
     dylim = spacing * jnp.tan(erosion_angle * (math.pi / 180.0))
-    return _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, _weighted)
+    return _erode(level, level0, dor, Wd, store, act_h, act_v, dylim, iterations, _weighted)
 
 
 def _masked(act, f):
@@ -164,12 +168,12 @@ def _weighted(act, f):
     return act * f
 
 
-def _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, gate):
+def _erode(level, level0, dor, Wd, store, act_h, act_v, dylim, iterations, gate):
     """``iterations`` Jacobi erosion sweeps of the windows at ``dor``: between neighbours whose
     pair is active (``gate(act, flux)``: a mask, or a weight of the smooth bulldozing), a flux
     max(|dy| - dylim, 0) / 8 moves downhill; level and initial level move together."""
     for _ in range(iterations):
-        h = windows.gather(level, dor, Wd, index=index)
+        h = store.gather_level(level, dor, Wd)
         dyh = h[:, :, :-1] - h[:, :, 1:]
         fh = gate(act_h, jnp.sign(dyh) * jnp.maximum(jnp.abs(dyh) - dylim, 0.0) / 8.0)
         dyv = h[:, :-1, :] - h[:, 1:, :]
@@ -177,6 +181,6 @@ def _erode(level, level0, dor, Wd, index, act_h, act_v, dylim, iterations, gate)
         delta = jnp.zeros_like(h)
         delta = delta.at[:, :, :-1].add(-fh).at[:, :, 1:].add(fh)
         delta = delta.at[:, :-1, :].add(-fv).at[:, 1:, :].add(fv)
-        level = windows.add(level, dor, delta, index=index)
-        level0 = windows.add(level0, dor, delta, index=index)
+        level = store.add(level, dor, delta)
+        level0 = store.add(level0, dor, delta)
     return level, level0

@@ -10,6 +10,7 @@ Example dict (every key optional)::
      "window": "auto", "sharpness": None, "slip_eps": 0.0, "test_height": 0.1,
      "contact_ramp": 0.0, "damping_ramp": 0.0, "owner_ramp": 0.0,
      "window_transfer": "auto", "node_law": "chrono", "ray_candidates": "auto",
+     "storage": "dense", "tile_size": 8, "tile_capacity": "auto",
      "regions": [{"box": [xmin, xmax, ymin, ymax], "soil": "chrono_soft", "overrides": {}}],
      "fields": {"K_phi": "kphi_map.npy"}}
 
@@ -51,6 +52,15 @@ accelerators, slices on CPU, the faster of the two on each as measured; same res
 counted in ``SCMState.crowded`` (raise K; the results are those of testing every body while
 it stays 0). 0 tests every body in every window; "auto" (default) is
 :data:`~cobrax.soil.scm.AUTO_CANDIDATES` (``docs/scm.md`` §2.2).
+``storage`` is how each world holds the grid: "dense" (default: 7 fields of every node, 5 MB a
+world on the 9 x 8 m grid at 2 cm) or "tiles" (tiles of ``tile_size`` x ``tile_size`` nodes
+allocated where a body works the soil, at most ``tile_capacity`` a world, as Chrono's SCM keeps
+only the nodes it modified; :mod:`cobrax.soil.tiles`). The results are the dense grid's, to float
+rounding, while the pool has room; a tile that finds it full is counted in
+``SCMState.tiles_full`` and its writes are lost (raise ``tile_capacity``). "auto" capacity is
+the larger of :data:`~cobrax.soil.scm.AUTO_TILES` and
+:data:`~cobrax.soil.scm.AUTO_TILE_FRACTION` of the grid's tiles, at most all of them (12 s of
+the main job's sidewinding works 94 tiles of 8 x 8 nodes; auto gives 285 on its 9 x 8 m grid).
 ``node_law``: "chrono" (default, Chrono's per-node law) or "passive" (its plastic branch capped
 at the elastic trial so plastic sinkage never decreases). They differ only where
 K s < K_phi s^n (n < 1): below (K_phi/K)^(1/(1-n)) of sinkage Chrono's law is an energy source
@@ -69,6 +79,7 @@ from cobrax.soil.params import FIELDS, get_preset
 from cobrax.soil.windows import TRANSFERS
 
 NODE_LAWS = ("chrono", "passive")
+STORAGES = ("dense", "tiles")
 
 
 def _num(v, path, positive=False, nonneg=False):
@@ -216,6 +227,9 @@ class SCMConfig:
     window_transfer: str = "auto"
     node_law: str = "chrono"
     ray_candidates: int | str = "auto"
+    storage: str = "dense"
+    tile_size: int = 8
+    tile_capacity: int | str = "auto"
     regions: tuple[SoilRegion, ...] = ()
     fields: tuple[tuple[str, str], ...] = ()
 
@@ -274,6 +288,20 @@ class SCMConfig:
                 raise ValueError(f"{path}.ray_candidates: expected an integer >= 0 or 'auto', "
                                  f"got {v!r}")  # fmt: skip
             kw["ray_candidates"] = v if v == "auto" else _int(v, f"{path}.ray_candidates", 0)
+        if "storage" in d:
+            v = d["storage"]
+            if v not in STORAGES:
+                raise ValueError(f"{path}.storage: expected one of {', '.join(STORAGES)}, "
+                                 f"got {v!r}")  # fmt: skip
+            kw["storage"] = v
+        if "tile_size" in d:
+            kw["tile_size"] = _int(d["tile_size"], f"{path}.tile_size", 2)
+        if "tile_capacity" in d:
+            v = d["tile_capacity"]
+            if isinstance(v, str) and v != "auto":
+                raise ValueError(f"{path}.tile_capacity: expected an integer >= 1 or 'auto', "
+                                 f"got {v!r}")  # fmt: skip
+            kw["tile_capacity"] = v if v == "auto" else _int(v, f"{path}.tile_capacity", 1)
         if "regions" in d:
             if not isinstance(d["regions"], list | tuple):
                 raise ValueError(f"{path}.regions: expected a list")

@@ -329,8 +329,8 @@ def write_heightfield(path, model, params, state):
     with ``np.load(path, allow_pickle=False)``."""
     from cobrax import io
 
-    level = np.asarray(state.level)
-    level_init = np.asarray(model.init(params).level)
+    level = np.asarray(model.heights(params, state))
+    level_init = np.asarray(model.heights(params, model.init(params)))
     io.write_npz(path, level=level, level_init=level_init, sinkage=level_init - level,
                  x0=np.float64(model.x0), y0=np.float64(model.y0),
                  spacing=np.float64(model.spacing))  # fmt: skip

@@ -96,7 +96,7 @@ from cobrax.contact.base import Kinematics, LinkShape, TerrainOutput
 from cobrax.contact.ground import Surface, SurfaceParams, make_surface
 from cobrax.mathx import safe_norm, safe_pow, smoothstep
 from cobrax.soil import bulldozing as bz
-from cobrax.soil import windows
+from cobrax.soil import tiles, windows
 from cobrax.soil.config import SCMConfig
 from cobrax.soil.params import (
     FIELDS,
@@ -120,11 +120,16 @@ class SCMParams(NamedTuple):
 
 
 class SCMState(NamedTuple):
-    """Per-world grid state. Grid arrays (ny, nx); ``origin`` (nbody, 2) int32 window origins of
-    the last step (ix, iy), to reset its pressure; ``overflow`` / ``off_grid`` () int32 counts of
-    body-steps whose footprint left its window / the grid; ``crowded`` () int32 count of
-    window-steps where more bodies could reach a window than ``SCMModel.candidates`` (all three
-    must stay 0 for valid results)."""
+    """Per-world grid state. Grid arrays (ny, nx) with ``storage: dense``; with ``storage:
+    tiles`` each is a flat pool (capacity size²,) of tiles, ``level`` and ``level0`` relative to
+    the undeformed surface (:mod:`cobrax.soil.tiles`; :meth:`SCMModel.grid_state` gives the dense
+    fields of either). ``origin`` (nbody, 2) int32 window origins of the last step (ix, iy), to
+    reset its pressure; ``overflow`` / ``off_grid`` () int32 counts of body-steps whose footprint
+    left its window / the grid; ``crowded`` () int32 count of window-steps where more bodies
+    could reach a window than ``SCMModel.candidates``; ``table`` (nty, ntx) int32 the tiles'
+    pool slots (-1: never worked; (0, 0) for the dense grid), ``tiles_used`` () int32 the slots
+    handed out, ``tiles_full`` () int32 tile allocations that found the pool full. ``overflow``,
+    ``off_grid``, ``crowded`` and ``tiles_full`` must stay 0 for valid results."""
 
     level: jax.Array
     level0: jax.Array
@@ -137,6 +142,9 @@ class SCMState(NamedTuple):
     overflow: jax.Array
     off_grid: jax.Array
     crowded: jax.Array
+    table: jax.Array
+    tiles_used: jax.Array
+    tiles_full: jax.Array
 
 
 class Patch(NamedTuple):
@@ -263,7 +271,9 @@ class SCMModel:
     sigmoid sharpness in 1/m; test_height: Chrono's ray test height above the surface;
     slip_eps: shear-direction regularisation in m/s (0: exact); contact_ramp, damping_ramp,
     owner_ramp, touch_ramp: widths (m) of the smooth formulation (0: exact, see the module
-    docstring); transfer: how windows move
+    docstring); storage: "dense" (every node of the grid per world) or "tiles" (tiles of
+    ``tile_size`` nodes allocated where worked, at most ``tile_capacity`` a world,
+    :mod:`cobrax.soil.tiles`); transfer: how windows move
     between the grid and the node law ("auto" | "slice" | "index", :func:`windows.use_index`);
     node_law: "chrono" (Chrono's per-node law) or "passive" (its plastic branch capped at the
     elastic trial, :func:`node_law`); candidates: the most bodies each window's nodes are
@@ -292,10 +302,22 @@ class SCMModel:
     transfer: str = "auto"
     node_law: str = "chrono"
     candidates: int = 0
+    storage: str = "dense"
+    tile_size: int = 8
+    tile_capacity: int = 0
 
     @property
     def n_bodies(self) -> int:
         return len(self.kinds)
+
+    @property
+    def tiled(self) -> bool:
+        return self.storage == "tiles"
+
+    @property
+    def tile_grid(self) -> tuple[int, int]:
+        """(nty, ntx) tiles covering the grid (``storage: tiles``)."""
+        return tiles.tile_grid((self.ny, self.nx), self.tile_size)
 
     # ----------------------------------------------------------------------------- host side
     def node_axes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -313,19 +335,63 @@ class SCMModel:
 
     def init(self, params: SCMParams) -> SCMState:
         dtype = params.surface.z0.dtype
+        i0 = jnp.zeros((), jnp.int32)
+        common = dict(origin=jnp.zeros((self.n_bodies, 2), jnp.int32), overflow=i0,
+                      off_grid=i0, crowded=i0, tiles_used=i0, tiles_full=i0)  # fmt: skip
+        if self.tiled:
+            z = jnp.zeros((self.tile_capacity * self.tile_size**2,), dtype)
+            table = jnp.full(self.tile_grid, -1, jnp.int32)
+            return SCMState(level=z, level0=z, sp=z, sy=z, j=z, sigma=z, tau=z, table=table,
+                            **common)  # fmt: skip
         h0, _ = self.surface.height_normal(params.surface, self.node_xy(dtype))
         z = jnp.zeros_like(h0)
-        return SCMState(
-            level=h0, level0=h0, sp=z, sy=z, j=z, sigma=z, tau=z,
-            origin=jnp.zeros((self.n_bodies, 2), jnp.int32),
-            overflow=jnp.zeros((), jnp.int32), off_grid=jnp.zeros((), jnp.int32),
-            crowded=jnp.zeros((), jnp.int32),
-        )  # fmt: skip
+        return SCMState(level=h0, level0=h0, sp=z, sy=z, j=z, sigma=z, tau=z,
+                        table=jnp.zeros((0, 0), jnp.int32), **common)  # fmt: skip
 
     def state_bytes(self, dtype=jnp.float32) -> int:
-        """Bytes of one world's SCMState (plus per-node soil fields, if any)."""
+        """Bytes of one world's SCMState, plus its per-node soil fields (``spatial_fields``,
+        always dense), if any."""
         item = jnp.dtype(dtype).itemsize
-        return (7 + len(self.spatial_fields)) * self.nx * self.ny * item + self.n_bodies * 8 + 8
+        small = self.n_bodies * 8 + 5 * 4
+        fields = len(self.spatial_fields) * self.nx * self.ny * item
+        if self.tiled:
+            nty, ntx = self.tile_grid
+            pools = 7 * self.tile_capacity * self.tile_size**2 * item
+            return pools + nty * ntx * 4 + fields + small
+        return 7 * self.nx * self.ny * item + fields + small
+
+    def _base(self, params: SCMParams, dtype):
+        """h0(r, c): the undeformed level at node rows r and columns c (as :meth:`init`)."""
+
+        def base(r, c):
+            x = self.x0 + self.spacing * c.astype(dtype)
+            y = self.y0 + self.spacing * r.astype(dtype)
+            xy = jnp.stack(jnp.broadcast_arrays(x, y), axis=-1)
+            return self.surface.height_normal(params.surface, xy)[0]
+
+        return base
+
+    def _store(self, params: SCMParams, table, dtype):
+        if self.tiled:
+            return tiles.TileStore(table, self.tile_size, self.tile_capacity, (self.ny, self.nx),
+                                   self._base(params, dtype))  # fmt: skip
+        return tiles.DenseStore(windows.use_index(self.transfer))
+
+    def grid_state(self, params: SCMParams, state: SCMState) -> SCMState:
+        """The state with dense (ny, nx) grid fields (``state`` itself for ``storage: dense``;
+        traceable)."""
+        if not self.tiled:
+            return state
+        shape = (self.ny, self.nx)
+        f = lambda a: tiles.dense_field(a, state.table, self.tile_size, self.tile_capacity, shape)  # noqa: E731
+        h0, _ = self.surface.height_normal(params.surface, self.node_xy(state.level.dtype))
+        return state._replace(level=h0 + f(state.level), level0=h0 + f(state.level0),
+                              sp=f(state.sp), sy=f(state.sy), j=f(state.j),
+                              sigma=f(state.sigma), tau=f(state.tau))  # fmt: skip
+
+    def heights(self, params: SCMParams, state: SCMState):
+        """(ny, nx) current soil level of every node (traceable)."""
+        return self.grid_state(params, state).level
 
     # ----------------------------------------------------------------------------- traced
     def _origins(self, center):
@@ -433,11 +499,13 @@ class SCMModel:
             half_extents = jnp.zeros((nb, 3), dtype)
         origin = self._origins(kin.center)
         ix = windows.use_index(self.transfer)
+        store = self._store(params, state.table, dtype)
 
         def win(a):
-            return windows.gather(a, origin, W, in_grid=True, index=ix)
+            return store.gather(a, origin, W, in_grid=True)
 
-        lev, lev0 = win(state.level), win(state.level0)
+        lev = store.gather_level(state.level, origin, W, in_grid=True)
+        lev0 = store.gather_level(state.level0, origin, W, in_grid=True)
         sp_w, sy_w, j_w = win(state.sp), win(state.sy), win(state.j)
         ar = jnp.arange(W, dtype=dtype)
         X = self.x0 + d * (origin[:, 0, None, None].astype(dtype) + ar[None, None, :])
@@ -454,7 +522,12 @@ class SCMModel:
 
         soil = params.soil
         if self.spatial_fields:
-            soil = soil._replace(**{f: win(getattr(soil, f)) for f in self.spatial_fields})
+            soil = soil._replace(
+                **{
+                    f: windows.gather(getattr(soil, f), origin, W, in_grid=True, index=ix)
+                    for f in self.spatial_fields
+                }
+            )
 
         _, N = self.surface.height_normal(params.surface, xy)
         p = jnp.concatenate([xy, lev[..., None]], axis=-1)
@@ -485,17 +558,26 @@ class SCMModel:
         loaded = res.weight > 0
         touched = res.sigma > 0  # Chrono's bulldozing "touched" test (damping included)
 
+        table, used, full = state.table, state.tiles_used, jnp.zeros((), jnp.int32)
+        if self.tiled:  # tiles for every node this step can write (tiles.py)
+            P = self.rings + 2 if self.bulldozing else 0
+            table, used, full = tiles.allocate(
+                table, used, origin - P, W + 2 * P, jnp.any(hit, axis=(1, 2)), self.tile_size,
+                self.tile_capacity, (self.ny, self.nx),
+            )  # fmt: skip
+            store = self._store(params, table, dtype)
+
         def add(a, new, old):
-            return windows.add(a, origin, new - old, in_grid=True, index=ix)
+            return store.add(a, origin, new - old, in_grid=True)
 
         level = add(state.level, res.level, lev)
         sp = add(state.sp, res.sp, sp_w)
         sy = add(state.sy, res.sy, sy_w)
         j = add(state.j, res.j, j_w)
-        sigma = windows.set_zero(state.sigma, state.origin, W, index=ix)
-        sigma = windows.add(sigma, origin, res.sigma, in_grid=True, index=ix)
-        tau = windows.set_zero(state.tau, state.origin, W, index=ix)
-        tau = windows.add(tau, origin, res.tau, in_grid=True, index=ix)
+        sigma = store.set_zero(state.sigma, state.origin, W)
+        sigma = store.add(sigma, origin, res.sigma, in_grid=True)
+        tau = store.set_zero(state.tau, state.origin, W)
+        tau = store.add(tau, origin, res.tau, in_grid=True)
 
         # Overflow: footprint outside the window / grid while within test height of the soil.
         over = jnp.zeros((), jnp.int32)
@@ -528,7 +610,7 @@ class SCMModel:
                 level, level0, sigma, origin, touched, jnp.sum(dsp, axis=(1, 2)),
                 soil_scalar(params.soil.erosion_angle), soil_scalar(params.soil.flow_factor),
                 nx=self.nx, ny=self.ny, window=W, spacing=d, iterations=self.iterations,
-                rings=self.rings, index=ix, touch_ramp=self.touch_ramp, stiffness=Ks,
+                rings=self.rings, touch_ramp=self.touch_ramp, stiffness=Ks, store=store,
             )  # fmt: skip
 
         out = TerrainOutput(
@@ -538,7 +620,8 @@ class SCMModel:
             penetration=jnp.max(res.s, axis=(1, 2)),
         )
         new = SCMState(level, level0, sp, sy, j, sigma, tau, origin, state.overflow + over,
-                       state.off_grid + off, state.crowded + crowded)  # fmt: skip
+                       state.off_grid + off, state.crowded + crowded, table, used,
+                       state.tiles_full + full)  # fmt: skip
         return out, new
 
     # ----------------------------------------------------------------------------- host side
@@ -548,6 +631,7 @@ class SCMModel:
         last yield s_p = s − σ_y/K), plastic sinkage, pressure and shear stress of the last
         step, shear displacement j."""
         K = np.maximum(np.asarray(params.soil.K), np.asarray(params.soil.K_phi))
+        state = self.grid_state(params, state)
         sp, sy = np.asarray(state.sp), np.asarray(state.sy)
         level, level0 = np.asarray(state.level), np.asarray(state.level0)
         return {
@@ -563,14 +647,16 @@ class SCMModel:
     def counters(self, state: SCMState) -> dict:
         """The :meth:`diagnostics` counts as arrays, traceable (``jax.jit``/``vmap``: a batched
         state gives one count per world); sweeps use it to flag worlds that left the grid."""
-        return {"scm_overflow": state.overflow, "scm_off_grid": state.off_grid,
-                "scm_crowded": state.crowded}  # fmt: skip
+        out = {"scm_overflow": state.overflow, "scm_off_grid": state.off_grid,
+               "scm_crowded": state.crowded}  # fmt: skip
+        return out | ({"scm_tiles_full": state.tiles_full} if self.tiled else {})
 
     def diagnostics(self, state: SCMState) -> dict:
         """Counts that must be 0 for a valid run: body-steps whose footprint left its window
         (``overflow``: raise ``terrain.scm.window``) or the grid (``off_grid``), window-steps
         with more reaching bodies than ray candidates (``crowded``: raise
-        ``terrain.scm.ray_candidates``)."""
+        ``terrain.scm.ray_candidates``), tiles that found the pool full (``tiles_full``: raise
+        ``terrain.scm.tile_capacity``)."""
         return {k: int(v) for k, v in self.counters(state).items()}
 
     def extent(self):
@@ -622,6 +708,8 @@ def _soil_arrays(cfg: SCMConfig, xy: np.ndarray, path: str):
 
 
 AUTO_CANDIDATES = 3  # ray_candidates: auto (a link and its two neighbours in a chain)
+AUTO_TILES = 256  # tile_capacity: auto, at least this many tiles a world ...
+AUTO_TILE_FRACTION = 0.1  # ... or this fraction of the grid's tiles, if more (at most all)
 WINDOW_UNSIZED = 16  # window: auto for bodies of unknown size (0.32 m at 2 cm)
 
 
@@ -640,6 +728,19 @@ def fit_window(extent: float, spacing: float) -> int:
         raise ValueError(f"window extent must be > 0, got {extent}")
     m = math.floor(extent / spacing - 0.5 + 0.01) + 1
     return 2 * max(m, 1) + 1
+
+
+def _capacity(cfg: SCMConfig, path: str) -> int:
+    """Tiles per world of ``storage: tiles`` (0 for the dense grid)."""
+    if cfg.storage != "tiles":
+        return 0
+    nty, ntx = tiles.tile_grid(cfg.grid_shape, cfg.tile_size)
+    if cfg.tile_capacity == "auto":
+        return min(nty * ntx, max(AUTO_TILES, math.ceil(AUTO_TILE_FRACTION * nty * ntx)))
+    if cfg.tile_capacity > nty * ntx:
+        raise ValueError(f"{path}.tile_capacity: {cfg.tile_capacity} tiles exceeds the grid's "
+                         f"{nty * ntx} ({nty} x {ntx} tiles of {cfg.tile_size} nodes)")  # fmt: skip
+    return cfg.tile_capacity
 
 
 def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
@@ -690,6 +791,7 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
         touch_ramp=cfg.bulldozing.touch_ramp, owner_ramp=cfg.owner_ramp,
         transfer=cfg.window_transfer, node_law=cfg.node_law,
         candidates=AUTO_CANDIDATES if cfg.ray_candidates == "auto" else cfg.ray_candidates,
+        storage=cfg.storage, tile_size=cfg.tile_size, tile_capacity=_capacity(cfg, path),
     )  # fmt: skip
     msg = nonpassive_message(values["K_phi"], values["K"], values["n"], path)
     if msg and cfg.node_law == "chrono":
@@ -700,5 +802,6 @@ def make_scm(cfg: SCMConfig | dict, n_bodies: int, dtype=None, kinds=None,
 def memory_report(model: SCMModel, batch: int = 1, dtype=jnp.float32) -> dict:
     """Bytes of SCM state per world and for ``batch`` worlds."""
     per = model.state_bytes(dtype)
-    return dict(grid=(model.ny, model.nx), bytes_per_world=per, bytes_total=per * batch,
+    return dict(grid=(model.ny, model.nx), storage=model.storage,
+                tile_capacity=model.tile_capacity, bytes_per_world=per, bytes_total=per * batch,
                 window_nodes=model.n_bodies * model.window**2)  # fmt: skip
