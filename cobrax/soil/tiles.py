@@ -13,7 +13,8 @@ grid is cut into ``size x size``-node tiles; a world holds
 A node outside every allocated tile is undisturbed: its level and initial level are the
 undeformed surface h0 and every other field is 0. So the pool stores the levels **relative to
 h0** (``level - h0``, ``level0 - h0``): a fresh tile is all zeros, and allocating it writes only
-the table. On flat ground (h0 = 0) the stored numbers are the dense grid's, bit for bit.
+the table. The step's results are the dense grid's to float rounding (``tests/test_scm_tiles.py``:
+float64, 1e-11 relative).
 
 Each step allocates, before any write, every tile that the windows of the bodies that hit the
 soil this step write to (their core window, or with bulldozing the dilated window, which holds
