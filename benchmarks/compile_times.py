@@ -5,7 +5,7 @@ persistent compilation cache off (so nothing is shared or cached between program
     python benchmarks/compile_times.py --out FILE.json              # every program
     python benchmarks/compile_times.py --programs rollout_rigid,jac_secant --duration 1
 
-Programs (float32, 12 links; ``robot.dynamics`` auto: the serial chain on a CPU, MJX on a GPU):
+Programs (float32, 12 links; ``robot.dynamics`` auto: the serial chain):
 
 * ``rollout_rigid``: ``jax.jit(cobrax.rollout.rollout)`` of configs/sidewinding_rigid.yaml;
 * ``grad_rigid``: value and reverse-mode gradient of the final head position's x with respect

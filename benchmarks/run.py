@@ -166,48 +166,54 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         )
         for dyn in ("mjx", "chain")
     ]
-    scm = [
-        case(
-            f"scm{n}",
-            _bench(j(f"scm{n}"), "--terrains", "native,scm", "--batches", str(n), "--steps", "200"),
-            j(f"scm{n}"),
-            540,
-        )
-        for n in (4096, 16384)
-    ] + [
-        # the grid as tiles allocated where worked (terrain.scm.storage=tiles): 16384 worlds fit
-        case(
-            f"scm{n}_tiles",
-            _bench(
+    scm = (
+        [
+            case(
+                f"scm{n}",
+                _bench(
+                    j(f"scm{n}"), "--terrains", "native,scm", "--batches", str(n), "--steps", "200"
+                ),
+                j(f"scm{n}"),
+                540,
+            )
+            for n in (4096, 16384)
+        ]
+        + [
+            # the grid as tiles allocated where worked (terrain.scm.storage=tiles): 16384 worlds fit
+            case(
+                f"scm{n}_tiles",
+                _bench(
+                    j(f"scm{n}_tiles"),
+                    "--terrains",
+                    terr,
+                    "--batches",
+                    str(n),
+                    "--steps",
+                    "200",
+                    "--set",
+                    "terrain.scm.storage=tiles",
+                ),
                 j(f"scm{n}_tiles"),
-                "--terrains",
-                terr,
-                "--batches",
-                str(n),
-                "--steps",
-                "200",
-                "--set",
-                "terrain.scm.storage=tiles",
-            ),
-            j(f"scm{n}_tiles"),
-            540,
-        )
-        for n, terr in ((16384, "native,scm"), (4096, "scm"))
-    ] + [
-        case(
-            "profile",
-            [
-                PY,
-                "benchmarks/profile_scm.py",
-                "--batch",
-                "4096",
-                "--out",
-                os.path.join(tmp, "profile"),
-            ],
-            os.path.join(tmp, "profile", "profile_scm.json"),
-            540,
-        )
-    ]
+                540,
+            )
+            for n, terr in ((16384, "native,scm"), (4096, "scm"))
+        ]
+        + [
+            case(
+                "profile",
+                [
+                    PY,
+                    "benchmarks/profile_scm.py",
+                    "--batch",
+                    "4096",
+                    "--out",
+                    os.path.join(tmp, "profile"),
+                ],
+                os.path.join(tmp, "profile", "profile_scm.json"),
+                540,
+            )
+        ]
+    )
     # before the kernel profile: batch 4096 with every link ray-tested in every window (the cost
     # without culling), and the per-stage profile with culled-vs-all rollouts
     scm[4:4] = [

@@ -81,7 +81,7 @@ class RobotSection:
     # (cobrax.observations.XH540_TORQUE_CONSTANT: XH540-W270 stall torque / current at 12 V)
     torque_constant: float = 10.6 / 4.4
     # multibody dynamics: MJX's tree passes, the serial-chain passes of cobrax.chain, or auto
-    # (chain on the CPU, MJX on a GPU: cobrax.rollout.auto_dynamics)
+    # (the chain for a serial chain such as COBRA, else MJX: cobrax.rollout.auto_dynamics)
     dynamics: str = "auto"
 
     def validate(self, path):

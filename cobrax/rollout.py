@@ -158,13 +158,12 @@ DYNAMICS = ("auto", "mjx", "chain")
 
 
 def auto_dynamics(mjx_model, backend: str | None = None) -> str:
-    """``"chain"`` on the CPU for a serial-chain model, ``"mjx"`` otherwise. Measured on CPU
-    (BENCHMARKS.md, "Robot dynamics"): the chain's rollout traces 3-5x and compiles 3-5x faster
-    than MJX's at 12 links and runs no slower per step; on a GPU MJX stays the choice until the
-    chain is measured there."""
-    backend = backend or jax.default_backend()
-    if backend != "cpu":
-        return "mjx"
+    """``"chain"`` for a serial-chain model, ``"mjx"`` otherwise, on every backend (``backend``
+    is accepted for callers that name one). Measured (BENCHMARKS.md, "Multibody dynamics"): at
+    12 links the chain's rollout traces and compiles 3-5x faster than MJX's on a CPU and runs
+    no slower per step; on an H100 it runs the robot step 12-24 % faster (rigid ground at 16384
+    worlds: 17.5M against 15.4M env-steps/s)."""
+    del backend
     try:
         chain.check_chain(mjx_model)
     except ValueError:

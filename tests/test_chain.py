@@ -203,9 +203,9 @@ def test_dynamics_config_field_is_validated():
     with pytest.raises(ConfigError, match="robot.dynamics: expected auto, mjx or chain"):
         load_config("configs/sidewinding_rigid.yaml", ["robot.dynamics=warp"])
     assert load_config("configs/sidewinding_rigid.yaml").robot.dynamics == "auto"
-    # auto: the chain on the CPU for COBRA, MJX on a GPU or for a model that is not a chain
+    # auto: the chain for COBRA on every backend, MJX for a model that is not a chain
     r = build_robot(RobotConfig(n_links=3))
     assert ro.auto_dynamics(r.mjx_model, "cpu") == "chain"
-    assert ro.auto_dynamics(r.mjx_model, "gpu") == "mjx"
+    assert ro.auto_dynamics(r.mjx_model, "gpu") == "chain"
     assert ro.auto_dynamics(mjx.put_model(mujoco.MjModel.from_xml_string(BRANCHED)), "cpu") == "mjx"
     assert ro.make_model(r, None, 1, 1).dynamics == ro.auto_dynamics(r.mjx_model)
