@@ -39,7 +39,8 @@ Suites (``--list`` prints each case's command):
   (``search_coverage``: ``experiments/search_coverage.py``, resumable seed by seed with
   ``--state``).
 * ``dem``: DEM throughput (``benchmarks/bench_dem.py``) at three bed sizes and the seed bed.
-* ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``).
+* ``sweep``: the 4096-variant soil sweep (``experiments/soil_sweep.py``), with the dense grid and
+  with tiles (``terrain.scm.storage=tiles``).
 * ``tumble-full``: the seed's DEM tumbling case end to end (``experiments/tumbling_terrains.py``
   full mode; resumes from its own checkpoint in ``runs/tumble_full``, so several calls finish it),
   and COBRA's ring on the seed's DEM bed beside the rigid ring (``ring_dem_seed``,
@@ -383,7 +384,22 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             [PY, "experiments/soil_sweep.py", "--out", os.path.join(tmp, "sweep"), "--no-progress"],
             os.path.join(tmp, "sweep", "soil_sweep.json"),
             540,
-        )
+        ),
+        # the same with the grid as tiles (terrain.scm.storage=tiles): larger chunks fit
+        case(
+            "soil_sweep_tiles",
+            [
+                PY,
+                "experiments/soil_sweep.py",
+                "--out",
+                os.path.join(tmp, "sweep_tiles"),
+                "--no-progress",
+                "--set",
+                "terrain.scm.storage=tiles",
+            ],
+            os.path.join(tmp, "sweep_tiles", "soil_sweep.json"),
+            540,
+        ),
     ]
     tumble = [
         case(
