@@ -167,73 +167,24 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         )
         for dyn in ("mjx", "chain")
     ]
-    scm = (
-        [
-            case(
-                f"scm{n}",
-                _bench(
-                    j(f"scm{n}"), "--terrains", "native,scm", "--batches", str(n), "--steps", "200"
-                ),
-                j(f"scm{n}"),
-                540,
-            )
-            for n in (4096, 16384)
-        ]
-        + [
-            # the grid as tiles allocated where worked (terrain.scm.storage=tiles): 16384 worlds fit
-            case(
-                f"scm{n}_tiles",
-                _bench(
-                    j(f"scm{n}_tiles"),
-                    "--terrains",
-                    terr,
-                    "--batches",
-                    str(n),
-                    "--steps",
-                    "200",
-                    "--set",
-                    "terrain.scm.storage=tiles",
-                ),
-                j(f"scm{n}_tiles"),
-                540,
-            )
-            for n, terr in ((16384, "native,scm"), (4096, "scm"))
-        ]
-        + [
-            case(
-                "profile",
-                [
-                    PY,
-                    "benchmarks/profile_scm.py",
-                    "--batch",
-                    "4096",
-                    "--out",
-                    os.path.join(tmp, "profile"),
-                ],
-                os.path.join(tmp, "profile", "profile_scm.json"),
-                540,
-            )
-        ]
-    )
-    # before the kernel profile: batch 4096 with every link ray-tested in every window (the cost
-    # without culling), and the per-stage profile with culled-vs-all rollouts
-    scm[4:4] = [
-        case(
-            "scm4096_all",
-            _bench(
-                j("scm4096_all"),
-                "--terrains",
-                "scm",
-                "--batches",
-                "4096",
-                "--steps",
-                "200",
-                "--set",
-                "terrain.scm.ray_candidates=0",
-            ),
-            j("scm4096_all"),
-            540,
-        ),
+
+    def scm_case(name, terrains, n, *sets):
+        """SCM sidewinding at batch n for 200 steps, with config overrides ``sets``."""
+        extra = [a for kv in sets for a in ("--set", kv)]
+        argv = _bench(
+            j(name), "--terrains", terrains, "--batches", str(n), "--steps", "200", *extra
+        )
+        return case(name, argv, j(name), 540)
+
+    scm = [
+        scm_case("scm4096", "native,scm", 4096),
+        scm_case("scm16384", "native,scm", 16384),
+        # the grid as tiles allocated where worked (terrain.scm.storage=tiles): 16384 worlds fit
+        scm_case("scm16384_tiles", "native,scm", 16384, "terrain.scm.storage=tiles"),
+        scm_case("scm4096_tiles", "scm", 4096, "terrain.scm.storage=tiles"),
+        # every link ray-tested in every window (the cost without culling)
+        scm_case("scm4096_all", "scm", 4096, "terrain.scm.ray_candidates=0"),
+        # the per-stage profile with culled-vs-all rollouts, then the kernel profile
         case(
             "stages",
             [
@@ -247,6 +198,19 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
                 os.path.join(tmp, "stages"),
             ],
             os.path.join(tmp, "stages", "profile_scm_stages.json"),
+            540,
+        ),
+        case(
+            "profile",
+            [
+                PY,
+                "benchmarks/profile_scm.py",
+                "--batch",
+                "4096",
+                "--out",
+                os.path.join(tmp, "profile"),
+            ],
+            os.path.join(tmp, "profile", "profile_scm.json"),
             540,
         ),
     ]

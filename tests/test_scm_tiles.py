@@ -146,7 +146,7 @@ def test_allocation_gives_each_wanted_tile_one_slot():
         np.testing.assert_array_equal(np.asarray(t2), t)
 
 
-def test_windows_through_the_table_match_the_dense_windows():
+def test_windows_through_the_table_match_the_dense_windows(x64):
     """A random dense grid stored as tiles (all allocated, in shuffled slots): gathers over the
     grid edge read the clipped edge nodes, adds drop the nodes outside, set_zero clears, as
     :mod:`cobrax.soil.windows` does on the dense grid."""

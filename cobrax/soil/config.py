@@ -103,6 +103,18 @@ def _int(v, path, minimum=0):
     return v
 
 
+def _choice(v, choices, path):
+    if v not in choices:
+        raise ValueError(f"{path}: expected one of {', '.join(choices)}, got {v!r}")
+    return v
+
+
+def _int_or_auto(v, path, minimum):
+    if isinstance(v, str) and v != "auto":
+        raise ValueError(f"{path}: expected an integer >= {minimum} or 'auto', got {v!r}")
+    return v if v == "auto" else _int(v, path, minimum)
+
+
 def _pair(v, path, positive=False):
     if not isinstance(v, list | tuple) or len(v) != 2:
         raise ValueError(f"{path}: expected a list of 2 numbers, got {v!r}")
@@ -257,10 +269,7 @@ class SCMConfig:
         if "bulldozing" in d:
             kw["bulldozing"] = BulldozingConfig.from_dict(d["bulldozing"], f"{path}.bulldozing")
         if "window" in d:
-            w = d["window"]
-            if isinstance(w, str) and w != "auto":
-                raise ValueError(f"{path}.window: expected an integer >= 3 or 'auto', got {w!r}")
-            kw["window"] = w if w == "auto" else _int(w, f"{path}.window", 3)
+            kw["window"] = _int_or_auto(d["window"], f"{path}.window", 3)
         if "sharpness" in d and d["sharpness"] is not None:
             kw["sharpness"] = _num(d["sharpness"], f"{path}.sharpness", positive=True)
         if "slip_eps" in d:
@@ -270,38 +279,16 @@ class SCMConfig:
                 kw[k] = _num(d[k], f"{path}.{k}", nonneg=True)
         if "test_height" in d:
             kw["test_height"] = _num(d["test_height"], f"{path}.test_height", positive=True)
-        if "window_transfer" in d:
-            v = d["window_transfer"]
-            if v not in TRANSFERS:
-                raise ValueError(f"{path}.window_transfer: expected one of "
-                                 f"{', '.join(TRANSFERS)}, got {v!r}")  # fmt: skip
-            kw["window_transfer"] = v
-        if "node_law" in d:
-            v = d["node_law"]
-            if v not in NODE_LAWS:
-                raise ValueError(f"{path}.node_law: expected one of "
-                                 f"{', '.join(NODE_LAWS)}, got {v!r}")  # fmt: skip
-            kw["node_law"] = v
+        for k, choices in (("window_transfer", TRANSFERS), ("node_law", NODE_LAWS),
+                           ("storage", STORAGES)):  # fmt: skip
+            if k in d:
+                kw[k] = _choice(d[k], choices, f"{path}.{k}")
         if "ray_candidates" in d:
-            v = d["ray_candidates"]
-            if isinstance(v, str) and v != "auto":
-                raise ValueError(f"{path}.ray_candidates: expected an integer >= 0 or 'auto', "
-                                 f"got {v!r}")  # fmt: skip
-            kw["ray_candidates"] = v if v == "auto" else _int(v, f"{path}.ray_candidates", 0)
-        if "storage" in d:
-            v = d["storage"]
-            if v not in STORAGES:
-                raise ValueError(f"{path}.storage: expected one of {', '.join(STORAGES)}, "
-                                 f"got {v!r}")  # fmt: skip
-            kw["storage"] = v
+            kw["ray_candidates"] = _int_or_auto(d["ray_candidates"], f"{path}.ray_candidates", 0)
         if "tile_size" in d:
             kw["tile_size"] = _int(d["tile_size"], f"{path}.tile_size", 2)
         if "tile_capacity" in d:
-            v = d["tile_capacity"]
-            if isinstance(v, str) and v != "auto":
-                raise ValueError(f"{path}.tile_capacity: expected an integer >= 1 or 'auto', "
-                                 f"got {v!r}")  # fmt: skip
-            kw["tile_capacity"] = v if v == "auto" else _int(v, f"{path}.tile_capacity", 1)
+            kw["tile_capacity"] = _int_or_auto(d["tile_capacity"], f"{path}.tile_capacity", 1)
         if "regions" in d:
             if not isinstance(d["regions"], list | tuple):
                 raise ValueError(f"{path}.regions: expected a list")
