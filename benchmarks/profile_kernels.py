@@ -6,7 +6,8 @@ SCM rollout from a ``jax.profiler`` trace (perfetto JSON), summed per kernel nam
 * ``dem``: 40 steps (one rebuild period, no rebuild) of a lattice bed of ``--dem-clumps`` seed
   clumps at neighbour capacity ``--K`` (benchmarks/bench_dem.py's case).
 * ``scm``: ``--scm-steps`` steps of the SCM sidewinding rollout at batch ``--scm-batch`` on the
-  9 x 8 m grid (cobrax bench's case).
+  9 x 8 m grid (cobrax bench's case), with the config overrides ``--scm-set`` (e.g.
+  ``terrain.scm.storage=tiles``).
 
 Writes ``DIR/kernels_<what>.json`` (total traced device time, the top kernels with their time,
 call count and share) and prints the top of each table. The kernel names are XLA fusion names;
@@ -100,11 +101,11 @@ def dem_case(n: int, K: int, reduce: str = "auto"):
     return fn, (params, state)
 
 
-def scm_case(batch: int, steps: int):
+def scm_case(batch: int, steps: int, sets=()):
     from cobrax import bench
     from cobrax.batch import batched_rollout
 
-    s = bench.simulation_for("scm", steps * 1e-3)
+    s = bench.simulation_for("scm", steps * 1e-3, sets=sets)
     params, axes = bench.variants(s, "scm", batch)
     fn = jax.jit(lambda p: batched_rollout(s.model, p, axes, s.qpos0)[1].xpos)
     return fn, (params,)
@@ -120,6 +121,14 @@ def main(argv=None):
                     "kernels_dem_<form>.json)")  # fmt: skip
     ap.add_argument("--scm-batch", type=int, default=4096)
     ap.add_argument("--scm-steps", type=int, default=200)
+    ap.add_argument(
+        "--scm-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="SCM config override, e.g. terrain.scm.storage=tiles (repeatable)",
+    )
+    ap.add_argument("--name", default=None, help="file name stem (default: the case, dem / scm)")
     ap.add_argument("--out", default="runs/profile_kernels")
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
@@ -130,7 +139,7 @@ def main(argv=None):
                 name = "dem" if forms == ["auto"] else f"dem_{how}"
                 profile(*dem_case(a.dem_clumps, a.K, how), a.out, name)
         elif what == "scm":
-            profile(*scm_case(a.scm_batch, a.scm_steps), a.out, "scm")
+            profile(*scm_case(a.scm_batch, a.scm_steps, a.scm_set), a.out, a.name or "scm")
         else:
             raise SystemExit(f"--what: unknown case {what!r} (dem, scm)")
 

@@ -214,6 +214,18 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
             540,
         ),
     ]
+    # kernel times of the SCM rollout (a jax.profiler trace): dense at 4096, tiles at 16384
+    kdir = os.path.join(tmp, "kernels")
+    scm += [
+        case(
+            f"kernels{n}_{st}",
+            [PY, "benchmarks/profile_kernels.py", "--what", "scm", "--scm-batch", str(n)]
+            + ["--scm-set", f"terrain.scm.storage={st}", "--name", f"scm{n}_{st}", "--out", kdir],
+            os.path.join(kdir, f"kernels_scm{n}_{st}.json"),
+            540,
+        )
+        for n, st in ((4096, "dense"), (16384, "tiles"))
+    ]
     grad = [
         case(
             f"grad{d:g}s",
