@@ -206,3 +206,34 @@ def test_tile_config_and_memory():
     assert (
         SCMConfig.from_dict(SCMConfig.from_dict({"storage": "tiles"}).to_dict()).storage == "tiles"
     )
+
+
+def test_tiles_batch_and_differentiate_like_the_dense_grid(x64):
+    """vmap over worlds with different K_phi, and the forward-mode derivative of the final
+    sinkage and the wrenches in K_phi: the tiled grid gives the dense grid's, to rounding."""
+    surf, sp = make_surface("flat", dtype=jnp.float64)
+    shape = LinkShape(radius=jnp.full(NB, R), half_length=jnp.full(NB, HL),
+                      mass=jnp.full(NB, 0.5))  # fmt: skip
+
+    def final(cfg, kphi, steps=40):
+        model, params = make_scm(cfg, NB, dtype=jnp.float64)
+        params = params._replace(soil=params.soil._replace(K_phi=kphi))
+
+        def body(state, i):
+            out, state = model.step(params, state, _kinematics(i, surf, sp), shape, 1e-3)
+            return state, out.wrench
+
+        state, w = jax.lax.scan(body, model.init(params), jnp.arange(steps))
+        g = model.grid_state(params, state)
+        return jnp.sum(g.level0 - g.level), w
+
+    kphi = jnp.asarray([4e4, 8e4])
+    for cfg in (CFG, {**CFG, "storage": "tiles"}):
+        f = jax.jit(jax.vmap(lambda k, c=cfg: jax.jvp(lambda x: final(c, x), (k,), (1.0,))))
+        (s, w), (ds, dw) = f(kphi)
+        if cfg is CFG:
+            ref = (s, w, ds, dw)
+            assert float(jnp.min(jnp.abs(ds))) > 0  # the sinkage depends on K_phi
+        else:
+            for a, b in zip((s, w, ds, dw), ref):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
