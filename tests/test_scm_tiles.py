@@ -5,7 +5,8 @@ The tiled grid must change nothing but the memory: the same step as the dense gr
 rounding, with bulldozing, on flat and inclined ground, over a chain that ploughs a curved
 trench; a pool too small for the trench must be counted in ``tiles_full``; the allocation must
 hand every wanted tile exactly one slot (a NumPy reference); windows through the table must read
-and write what the dense windows do, over the grid edge too."""
+and write what the dense windows do, over the grid edge too; vmap and forward-mode derivatives
+must agree with the dense grid's."""
 
 import jax
 import jax.numpy as jnp
