@@ -60,8 +60,10 @@ def dense_reference(level, sigma, origin, touched_core, V, angle, ff, W, d, iter
     return level
 
 
-@pytest.mark.parametrize("index", [False, True], ids=["slice", "index"])
-def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume(index):
+@pytest.mark.parametrize(
+    "index,packed", [(False, None), (True, None), (False, False)], ids=["slice", "index", "bool"]
+)
+def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume(index, packed):
     rng = np.random.default_rng(0)
     ny = nx = 48
     W, rings, iters, d = 10, 2, 3, 0.02
@@ -78,7 +80,7 @@ def test_windowed_bulldozing_equals_dense_reference_and_conserves_volume(index):
     ref = dense_reference(level, sigma, origin, touched, V, 25.0, 1.0, W, d, iters, rings)
     # one compiled program for both calls below (the displaced volumes are traced)
     bz = jax.jit(lambda *a: bulldoze(*a, nx=nx, ny=ny, window=W, spacing=d, iterations=iters,
-                                     rings=rings, index=index))  # fmt: skip
+                                     rings=rings, index=index, packed=packed))  # fmt: skip
     grid = (jnp.asarray(level), jnp.asarray(level), jnp.asarray(sigma), jnp.asarray(origin),
             jnp.asarray(touched))  # fmt: skip
     new, new0 = bz(*grid, jnp.asarray(V), 25.0, 1.0)
@@ -158,3 +160,36 @@ def test_window_transfer_config_is_validated():
 
     with pytest.raises(ValueError, match="terrain.scm.window_transfer: expected one of auto"):
         SCMConfig.from_dict({"window_transfer": "fast"})
+
+
+def test_packed_masks_equal_the_boolean_masks():
+    """The boundary and erosion-edge masks on row bit masks (bulldozing._masks_packed, the
+    default where the grown window fits 31 columns) are the boolean ones (_masks), for random
+    touched sets, windows that overlap, coincide or hang over the grid edge, and every ring
+    count; so are the edge ownerships."""
+    from cobrax.soil import bulldozing as bzm
+    from cobrax.soil import windows
+
+    rng = np.random.default_rng(4)
+    ny, nx, W = 40, 44, 9
+    for rings in (0, 1, 3, 4):
+        P, Q = rings + 2, rings + 1
+        Wd, E = W + 2 * P, W + 2 * (P + Q)
+        assert E <= bzm.MAX_PACKED
+        for trial in range(6):
+            origin = rng.integers(-3, 38, size=(7, 2)).astype(np.int32)
+            origin[3] = origin[2]  # two windows in the same place
+            origin[4] = origin[2] + [1, -2]
+            dor = jnp.asarray(origin) - P
+            ve = windows.inside(dor - Q, E, (ny, nx))
+            T_e = jnp.asarray(rng.random((7, E, E)) < 0.15 * (trial % 3)) & ve
+            core = jnp.asarray(rng.random((7, W, W)) < 0.3)
+            a = bzm._masks(T_e, ve, core, dor, W, rings)
+            b = bzm._masks_packed(T_e, ve, core, dor, W, rings)
+            for x, y, name in zip(a, b, ("Bb", "act_h", "act_v")):
+                np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=name)
+            oh, ov = bzm.edge_ownership(dor, Wd)
+            rh, rv = bzm.edge_ownership_rows(dor, Wd)
+            np.testing.assert_array_equal(np.asarray(bzm.unpack_rows(rh, Wd - 1)), np.asarray(oh))
+            np.testing.assert_array_equal(np.asarray(bzm.unpack_rows(rv, Wd)), np.asarray(ov))
+            assert not np.all(np.asarray(oh))  # some edges belong to a lower window
