@@ -168,6 +168,11 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         for dyn in ("mjx", "chain")
     ]
 
+    def script_case(name, script, json_name, *args):
+        """A benchmark script writing ``json_name`` into its own folder ``tmp/name``."""
+        out = os.path.join(tmp, name)
+        return case(name, [PY, script, *args, "--out", out], os.path.join(out, json_name), 540)
+
     def scm_case(name, terrains, n, *sets):
         """SCM sidewinding at batch n for 200 steps, with config overrides ``sets``."""
         extra = [a for kv in sets for a in ("--set", kv)]
@@ -185,35 +190,12 @@ def suites(quick: bool, tmp: str) -> dict[str, list[dict]]:
         # every link ray-tested in every window (the cost without culling)
         scm_case("scm4096_all", "scm", 4096, "terrain.scm.ray_candidates=0"),
         # the per-stage profile with culled-vs-all rollouts, then the kernel profile
-        case(
-            "stages",
-            [
-                PY,
-                "benchmarks/profile_scm_stages.py",
-                "--batches",
-                "1,1024",
-                "--dtypes",
-                "float32",
-                "--out",
-                os.path.join(tmp, "stages"),
-            ],
-            os.path.join(tmp, "stages", "profile_scm_stages.json"),
-            540,
+        script_case(
+            "stages", "benchmarks/profile_scm_stages.py", "profile_scm_stages.json",
+            "--batches", "1,1024", "--dtypes", "float32",
         ),
-        case(
-            "profile",
-            [
-                PY,
-                "benchmarks/profile_scm.py",
-                "--batch",
-                "4096",
-                "--out",
-                os.path.join(tmp, "profile"),
-            ],
-            os.path.join(tmp, "profile", "profile_scm.json"),
-            540,
-        ),
-    ]
+        script_case("profile", "benchmarks/profile_scm.py", "profile_scm.json", "--batch", "4096"),
+    ]  # fmt: skip
     # kernel times of the SCM rollout (a jax.profiler trace): dense at 4096, tiles at 16384
     kdir = os.path.join(tmp, "kernels")
     scm += [
