@@ -68,17 +68,18 @@ class NoGround:
         return TerrainOutput(jnp.zeros((z.shape[0], 6), z.dtype), z, z, z), state
 
 
-def time_call(fn: Callable, args: tuple, repeats: int) -> tuple[float, float]:
-    """(compile + first run seconds, median seconds of ``repeats`` further runs)."""
+def time_call(fn: Callable, args: tuple, repeats: int, keep: bool = False):
+    """(compile + first run seconds, median seconds of ``repeats`` further runs), and with
+    ``keep`` the last run's output too."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        out = jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t0)
-    return first, float(np.median(ts))
+    return (first, float(np.median(ts))) + ((out,) if keep else ())
 
 
 def simulation_for(
@@ -127,11 +128,9 @@ def throughput(terrain, batch, steps, repeats=3, config=DEFAULT_CONFIG, sets=())
             counts = counts | {"tiles_used": final.ground.tiles_used}
         return log.xpos, counts
 
-    fn = jax.jit(run)
-    first, dt = time_call(fn, (params,), repeats)
+    first, dt, (_, counts) = time_call(jax.jit(run), (params,), repeats, keep=True)
     n = batch * s.model.n_steps
     out = {"steps_per_s": n / dt, "wall_s": dt, "compile_s": first - dt}
-    counts = fn(params)[1]
     if counts:  # the ground's validity counters, summed over the worlds (0 for valid results)
         out["ground_counters"] = {k: int(np.sum(v)) for k, v in counts.items() if k != "tiles_used"}
     if "tiles_used" in counts:

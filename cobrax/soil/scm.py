@@ -343,7 +343,7 @@ class SCMModel:
             table = jnp.full(self.tile_grid, -1, jnp.int32)
             return SCMState(level=z, level0=z, sp=z, sy=z, j=z, sigma=z, tau=z, table=table,
                             **common)  # fmt: skip
-        h0, _ = self.surface.height_normal(params.surface, self.node_xy(dtype))
+        h0 = self.undeformed(params, dtype)
         z = jnp.zeros_like(h0)
         return SCMState(level=h0, level0=h0, sp=z, sy=z, j=z, sigma=z, tau=z,
                         table=jnp.zeros((0, 0), jnp.int32), **common)  # fmt: skip
@@ -359,6 +359,10 @@ class SCMModel:
             pools = 7 * self.tile_capacity * self.tile_size**2 * item
             return pools + nty * ntx * 4 + fields + small
         return 7 * self.nx * self.ny * item + fields + small
+
+    def undeformed(self, params: SCMParams, dtype):
+        """(ny, nx) level of every node of the undeformed surface."""
+        return self.surface.height_normal(params.surface, self.node_xy(dtype))[0]
 
     def _base(self, params: SCMParams, dtype):
         """h0(r, c): the undeformed level at node rows r and columns c (as :meth:`init`)."""
@@ -384,7 +388,7 @@ class SCMModel:
             return state
         shape = (self.ny, self.nx)
         f = lambda a: tiles.dense_field(a, state.table, self.tile_size, self.tile_capacity, shape)  # noqa: E731
-        h0, _ = self.surface.height_normal(params.surface, self.node_xy(state.level.dtype))
+        h0 = self.undeformed(params, state.level.dtype)
         return state._replace(level=h0 + f(state.level), level0=h0 + f(state.level0),
                               sp=f(state.sp), sy=f(state.sy), j=f(state.j),
                               sigma=f(state.sigma), tau=f(state.tau))  # fmt: skip

@@ -58,6 +58,15 @@ def _rows_cols(origin, size, shape, clip):
     return r, c
 
 
+def _pool_index(table, r, c, size: int, capacity: int):
+    """Flat pool indices of the in-grid nodes at rows ``r`` and columns ``c`` (broadcastable):
+    ``slot size² + (r mod size) size + (c mod size)``, or ``capacity size²`` (out of bounds) in
+    an unallocated tile."""
+    slot = table[r // size, c // size]
+    return jnp.where(slot >= 0, slot * (size * size) + (r % size) * size + c % size,
+                     capacity * size * size)  # fmt: skip
+
+
 def node_index(table, origin, win: int, size: int, capacity: int, shape, clip: bool = True):
     """(nb, win, win) flat pool indices of the window nodes; ``capacity size²`` (out of bounds:
     reads give 0, writes are dropped) for unallocated tiles and, with ``clip=False``, for nodes
@@ -66,10 +75,8 @@ def node_index(table, origin, win: int, size: int, capacity: int, shape, clip: b
     r, c = _rows_cols(origin, win, shape, clip)
     ok = ((r >= 0) & (r < ny))[:, :, None] & ((c >= 0) & (c < nx))[:, None, :]
     rc, cc = jnp.clip(r, 0, ny - 1), jnp.clip(c, 0, nx - 1)
-    slot = table[(rc // size)[:, :, None], (cc // size)[:, None, :]]
-    local = (rc % size)[:, :, None] * size + (cc % size)[:, None, :]
-    oob = capacity * size * size
-    return jnp.where(ok & (slot >= 0), slot * (size * size) + local, oob)
+    idx = _pool_index(table, rc[:, :, None], cc[:, None, :], size, capacity)
+    return jnp.where(ok, idx, capacity * size * size)
 
 
 def allocate(table, used, origin, win: int, active, size: int, capacity: int, shape):
@@ -110,10 +117,7 @@ def allocate(table, used, origin, win: int, active, size: int, capacity: int, sh
 def dense_field(pool, table, size: int, capacity: int, shape):
     """(ny, nx) grid of a pooled field (0 at unallocated nodes)."""
     ny, nx = shape
-    r, c = jnp.arange(ny), jnp.arange(nx)
-    slot = table[(r // size)[:, None], (c // size)[None, :]]
-    local = (r % size)[:, None] * size + (c % size)[None, :]
-    idx = jnp.where(slot >= 0, slot * (size * size) + local, capacity * size * size)
+    idx = _pool_index(table, jnp.arange(ny)[:, None], jnp.arange(nx)[None, :], size, capacity)
     return pool.at[idx].get(mode="fill", fill_value=0)
 
 
